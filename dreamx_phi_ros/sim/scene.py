@@ -1,0 +1,159 @@
+"""Load the gym-aloha bimanual ViperX end-effector scenes, fix them for MuJoCo 3, randomise them.
+
+The scenes ship inside the ``gym-aloha`` wheel (``assets/bimanual_viperx_end_effector_*.xml``):
+each gripper link is welded to a mocap body, so moving the mocap moves the arm. Fixes applied here:
+
+- the shipped weld (solimp 0.25) is too soft in MuJoCo 3 and the cube slips out of the grasp:
+  ``eq_solimp[:, :3] = (0.9, 0.95, 0.001)`` and torquescale ``eq_data[:, 10] = 3.75``;
+- the mocap marker sites are hidden (alpha 0) so they never show in the images;
+- shadows off and no multi-sampling, which makes rendering about 5x faster.
+
+The randomised variant (the clean vs domain-randomised split of the paper's benchmark) draws the
+lights, the table colour and texture, the sky and a few distractor objects from the seed. The
+distractors are visual only (no collisions), so the physics, and with it every outcome, is the
+same as in the clean scene with the same seed.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import mujoco
+import numpy as np
+
+from dreamx_phi_ros.sim.config import SceneConfig, Task
+from dreamx_phi_ros.sim.errors import SimError
+
+ARMS: tuple[str, str] = ("left", "right")
+WELD_SOLIMP = (0.9, 0.95, 0.001)
+WELD_TORQUESCALE = 3.75
+# Objects whose pixels make the mask and whose poses decide success, per task.
+OBJECT_BODIES: dict[str, tuple[str, ...]] = {
+    "transfer_cube": ("box",),
+    "insertion": ("peg", "socket"),
+}
+SCENE_FILES: dict[str, str] = {
+    "transfer_cube": "bimanual_viperx_end_effector_transfer_cube.xml",
+    "insertion": "bimanual_viperx_end_effector_insertion.xml",
+}
+# Seed offset for the look of a randomised scene, so it is not correlated with object poses.
+_LOOK_SEED_OFFSET = 7919
+
+
+def assets_dir() -> Path:
+    """The gym-aloha assets folder (found through the installed package, no download)."""
+    try:
+        import gym_aloha
+    except ImportError as error:
+        raise SimError(
+            "the simulator needs the gym-aloha package for its scenes; install gym-aloha==0.1.5"
+        ) from error
+    folder = Path(gym_aloha.__file__).parent / "assets"
+    if not folder.is_dir():
+        raise SimError(f"gym-aloha is installed but {folder} is missing; reinstall gym-aloha")
+    return folder
+
+
+@dataclass(slots=True)
+class Scene:
+    """A compiled scene and the ids the simulator needs."""
+
+    model: mujoco.MjModel
+    task: Task
+    mocap_index: dict[str, int]
+    """Arm -> row in ``data.mocap_pos``."""
+    gripper_body: dict[str, int]
+    """Arm -> body id of the welded gripper link."""
+    weld_relpose: dict[str, tuple[np.ndarray, np.ndarray]]
+    """Arm -> pose (position, wxyz) of the gripper link in the mocap (TCP) frame."""
+    finger_qpos: dict[str, int]
+    """Arm -> qpos address of the arm's ``left_finger`` slide joint (its opening)."""
+    object_bodies: tuple[str, ...]
+    object_geoms: frozenset[int]
+    """Geom ids of the manipulated objects (the mask)."""
+
+
+def _randomise_look(spec: mujoco.MjSpec, seed: int) -> None:
+    rng = np.random.default_rng(seed + _LOOK_SEED_OFFSET)
+    spec.visual.headlight.ambient = rng.uniform(0.2, 0.5, size=3)
+    for light in spec.lights:
+        light.diffuse = rng.uniform(0.15, 0.5) * rng.uniform(0.8, 1.0, size=3)
+        direction = np.asarray(light.dir, dtype=np.float64) + rng.normal(0.0, 0.3, size=3)
+        direction[2] = -abs(direction[2]) - 0.2  # keep the light shining down
+        light.dir = direction / np.linalg.norm(direction)
+    sky = spec.add_texture(
+        name="random_sky", type=mujoco.mjtTexture.mjTEXTURE_SKYBOX,
+        builtin=mujoco.mjtBuiltin.mjBUILTIN_GRADIENT,
+        rgb1=rng.uniform(0.0, 1.0, size=3), rgb2=rng.uniform(0.0, 0.3, size=3), width=64, height=64,
+    )
+    del sky
+    table_texture = spec.add_texture(
+        name="random_table", type=mujoco.mjtTexture.mjTEXTURE_2D,
+        builtin=[mujoco.mjtBuiltin.mjBUILTIN_CHECKER, mujoco.mjtBuiltin.mjBUILTIN_FLAT][
+            int(rng.integers(0, 2))],
+        rgb1=rng.uniform(0.1, 0.7, size=3), rgb2=rng.uniform(0.1, 0.7, size=3),
+        width=64, height=64,
+    )
+    material = spec.add_material(name="random_table")
+    material.textures[mujoco.mjtTextureRole.mjTEXROLE_RGB] = table_texture.name
+    material.texrepeat = rng.uniform(4.0, 16.0, size=2)
+    table = spec.geom("table")
+    table.material = material.name
+    table.rgba = [1.0, 1.0, 1.0, 1.0]
+    kinds = [mujoco.mjtGeom.mjGEOM_BOX, mujoco.mjtGeom.mjGEOM_SPHERE,
+             mujoco.mjtGeom.mjGEOM_CYLINDER, mujoco.mjtGeom.mjGEOM_CAPSULE]
+    for i in range(int(rng.integers(2, 5))):
+        # The far edge of the table, out of the arms' paths; static and without collisions.
+        size = rng.uniform(0.015, 0.04, size=3)
+        pos = [rng.uniform(-0.45, 0.45), rng.uniform(0.74, 0.92), size[2]]
+        body = spec.worldbody.add_body(name=f"distractor_{i}", pos=pos)
+        body.add_geom(
+            name=f"distractor_{i}", type=kinds[int(rng.integers(0, len(kinds)))], size=size,
+            rgba=[*rng.uniform(0.0, 1.0, size=3), 1.0], contype=0, conaffinity=0, group=1,
+        )
+
+
+def load_scene(config: SceneConfig, seed: int = 0) -> Scene:
+    """Compile the scene of ``config.task``; ``seed`` only matters for the randomised variant."""
+    path = assets_dir() / SCENE_FILES[config.task]
+    try:
+        spec = mujoco.MjSpec.from_file(str(path))
+    except Exception as error:  # mujoco raises plain ValueError with the parser's message
+        raise SimError(f"cannot load the scene {path}: {error}") from error
+    spec.visual.quality.offsamples = 0
+    for site in spec.sites:
+        if site.name.startswith("mocap_"):
+            site.rgba = [site.rgba[0], site.rgba[1], site.rgba[2], 0.0]
+    for light in spec.lights:
+        light.castshadow = False
+    if config.variant == "randomised":
+        _randomise_look(spec, seed)
+    model = spec.compile()
+    model.opt.timestep = 0.002
+    model.eq_solimp[:, :3] = WELD_SOLIMP
+    model.eq_data[:, 10] = WELD_TORQUESCALE
+    substeps = config.control_period / model.opt.timestep
+    if abs(substeps - round(substeps)) > 1e-9:
+        raise SimError(
+            f"control_period={config.control_period} is not a multiple of the physics timestep "
+            f"{model.opt.timestep}; expected e.g. 0.02"
+        )
+    mocap_index: dict[str, int] = {}
+    gripper_body: dict[str, int] = {}
+    relpose: dict[str, tuple[np.ndarray, np.ndarray]] = {}
+    finger_qpos: dict[str, int] = {}
+    for eq in range(model.neq):
+        body1, body2 = int(model.eq_obj1id[eq]), int(model.eq_obj2id[eq])
+        arm = "left" if "left" in model.body(body1).name else "right"
+        mocap_index[arm] = int(model.body_mocapid[body1])
+        gripper_body[arm] = body2
+        relpose[arm] = (model.eq_data[eq, 3:6].copy(), model.eq_data[eq, 6:10].copy())
+    for arm in ARMS:
+        finger_qpos[arm] = int(model.jnt_qposadr[model.joint(f"vx300s_{arm}/left_finger").id])
+    bodies = OBJECT_BODIES[config.task]
+    body_ids = {model.body(name).id for name in bodies}
+    geoms = frozenset(g for g in range(model.ngeom) if int(model.geom_bodyid[g]) in body_ids)
+    return Scene(model=model, task=config.task, mocap_index=mocap_index, gripper_body=gripper_body,
+                 weld_relpose=relpose, finger_qpos=finger_qpos, object_bodies=bodies,
+                 object_geoms=geoms)
