@@ -129,6 +129,8 @@ class BagConfig:
     """Depth as 16UC1 PNG ``CompressedImage`` on ``.../depth/compressed`` or raw ``Image``."""
     jpeg_quality: int = 90
     """JPEG quality of compressed RGB, 1-100."""
+    mcap_compression: Literal["zstd", "none"] = "zstd"
+    """MCAP chunk compression (raw masks and depth shrink ~10x); ignored for sqlite3."""
 
     def __post_init__(self) -> None:
         _choice("storage", self.storage, STORAGES)
@@ -136,3 +138,4 @@ class BagConfig:
         _choice("depth_transport", self.depth_transport, TRANSPORTS)
         if not isinstance(self.jpeg_quality, int) or not 1 <= self.jpeg_quality <= 100:
             raise SimError(f"jpeg_quality={self.jpeg_quality!r} is not valid; expected 1-100")
+        _choice("mcap_compression", self.mcap_compression, ("zstd", "none"))

@@ -1,0 +1,70 @@
+"""Record scripted demonstrations into rosbag2 bags, one bag per episode.
+
+The bag's ``custom_data`` (in ``metadata.yaml`` and the MCAP metadata record) holds ``dreamx.task``,
+``dreamx.variant``, ``dreamx.seed``, ``dreamx.success``, ``dreamx.stage`` and
+``dreamx.config`` (the JSON of every config), so a reader knows what an episode is and whether it
+succeeded without replaying it.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+from dreamx_phi_ros.sim.bag import BagWriter
+from dreamx_phi_ros.sim.config import BagConfig, RecordConfig, RenderConfig, SceneConfig
+from dreamx_phi_ros.sim.episode import run_episode
+from dreamx_phi_ros.sim.messages import Flavour
+from dreamx_phi_ros.sim.policies import scripted_plan
+from dreamx_phi_ros.sim.render import SceneRenderer
+from dreamx_phi_ros.sim.scene import load_scene
+from dreamx_phi_ros.sim.tasks import outcome
+from dreamx_phi_ros.sim.topics import observation_topics, step_messages
+from dreamx_phi_ros.sim.world import World
+
+ROSBAGS: Flavour = "rosbags"
+
+
+@dataclass(frozen=True, slots=True)
+class EpisodeSummary:
+    path: Path
+    seed: int
+    success: bool
+    stage: int
+    steps: int
+    """Recorded steps."""
+    messages: int
+    duration_s: float
+    """Simulated seconds."""
+
+
+def config_json(scene: SceneConfig, render: RenderConfig, record: RecordConfig,
+                bag: BagConfig) -> str:
+    return json.dumps({"scene": asdict(scene), "render": asdict(render),
+                       "record": asdict(record), "bag": asdict(bag)}, sort_keys=True)
+
+
+def record_episode(out: Path, seed: int, scene: SceneConfig, render: RenderConfig,
+                   record: RecordConfig, bag: BagConfig) -> EpisodeSummary:
+    """Simulate the scripted plan from ``seed`` and write every recorded step to the bag ``out``."""
+    world = World(load_scene(scene, seed), scene)
+    world.reset(seed)
+    plan = scripted_plan(world)
+    topics = observation_topics(render, bag)
+    steps = 0
+    metadata = {"dreamx.task": scene.task, "dreamx.variant": scene.variant,
+                "dreamx.seed": str(seed),
+                "dreamx.config": config_json(scene, render, record, bag)}
+    with SceneRenderer(world, render) as renderer, BagWriter(
+            out, bag.storage, metadata, compress=bag.mcap_compression == "zstd") as writer:
+        for step in run_episode(world, plan, renderer, scene, record):
+            for topic, msg in step_messages(step, bag, ROSBAGS):
+                writer.write(topic, topics[topic], step.stamp_ns, msg)
+            steps += 1
+        result = outcome(world)
+        writer.metadata["dreamx.success"] = str(result.success).lower()
+        writer.metadata["dreamx.stage"] = str(result.stage)
+    return EpisodeSummary(path=out, seed=seed, success=result.success, stage=result.stage,
+                          steps=steps, messages=writer.messages,
+                          duration_s=scene.steps * scene.control_period)
