@@ -72,15 +72,23 @@ class Plan:
     name: str = "nominal"
     stop_at: float | None = None
     """If set, every arm freezes at its commanded state at this time (a plan that stops short)."""
+    blend_from: Plan | None = None
+    """If set, the plan starts as ``blend_from`` and fades into this one over ``blend_window``."""
+    blend_window: tuple[float, float] = (0.0, 0.0)
 
     def arm(self, name: str) -> ArmTrajectory:
         return self.left if name == "left" else self.right
 
     def at(self, arm: str, t: float) -> tuple[np.ndarray, np.ndarray, float]:
         """Commanded state of ``arm`` at time ``t``."""
-        if self.stop_at is not None:
-            t = min(t, self.stop_at)
-        return self.arm(arm).at(t)
+        pos, quat, g = self.arm(arm).at(t if self.stop_at is None else min(t, self.stop_at))
+        if self.blend_from is not None:
+            start, end = self.blend_window
+            w = 1.0 if t >= end else 0.0 if t <= start else (t - start) / (end - start)
+            if w < 1.0:
+                p0, q0, g0 = self.blend_from.at(arm, t)
+                pos, quat, g = (1 - w) * p0 + w * pos, geo.slerp(q0, quat, w), (1 - w) * g0 + w * g
+        return pos, quat, g
 
     def sample(self, t0: float, period: float, count: int) -> tuple[np.ndarray, np.ndarray]:
         """Poses (2, count, 4, 4) and openings (2, count) at t0 + k * period, arms [left, right]."""
@@ -108,8 +116,8 @@ class PlanParams:
     """Whether the receiving gripper closes at the handover (transfer cube)."""
 
     def __post_init__(self) -> None:
-        if not -0.8 <= self.close_shift <= 1.0:
-            raise SimError(f"close_shift={self.close_shift} is not valid; expected [-0.8, 1.0] s")
+        if not -2.0 <= self.close_shift <= 1.0:
+            raise SimError(f"close_shift={self.close_shift} is not valid; expected [-2.0, 1.0] s")
         if not -0.1 <= self.meet_height <= 0.2:
             raise SimError(f"meet_height={self.meet_height} is not valid; expected [-0.1, 0.2] m")
 
