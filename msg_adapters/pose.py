@@ -73,16 +73,16 @@ def rotations_to_quaternions(rotations: npt.ArrayLike) -> Float64Array:
     # Each branch computes (x, y, z, w) from the pivot's 4*component = 2*sqrt(1 + ...).
     branches = [
         (1 + m00 + m11 + m22, lambda s: (r[..., 2, 1] - r[..., 1, 2], r[..., 0, 2] - r[..., 2, 0],
-                                          r[..., 1, 0] - r[..., 0, 1], s * s)),
-        (1 + m00 - m11 - m22, lambda s: (s * s, r[..., 0, 1] + r[..., 1, 0],
+                                          r[..., 1, 0] - r[..., 0, 1], 0.25 * s * s)),
+        (1 + m00 - m11 - m22, lambda s: (0.25 * s * s, r[..., 0, 1] + r[..., 1, 0],
                                           r[..., 0, 2] + r[..., 2, 0], r[..., 2, 1] - r[..., 1, 2])),
-        (1 - m00 + m11 - m22, lambda s: (r[..., 0, 1] + r[..., 1, 0], s * s,
+        (1 - m00 + m11 - m22, lambda s: (r[..., 0, 1] + r[..., 1, 0], 0.25 * s * s,
                                           r[..., 1, 2] + r[..., 2, 1], r[..., 0, 2] - r[..., 2, 0])),
         (1 - m00 - m11 + m22, lambda s: (r[..., 0, 2] + r[..., 2, 0], r[..., 1, 2] + r[..., 2, 1],
-                                          s * s, r[..., 1, 0] - r[..., 0, 1])),
+                                          0.25 * s * s, r[..., 1, 0] - r[..., 0, 1])),
     ]
     for index, (radicand, components) in enumerate(branches):
-        s = 2.0 * np.sqrt(np.maximum(radicand, 1e-300))  # s = 4 * pivot component
+        s = 2.0 * np.sqrt(np.maximum(radicand, 1e-300))  # s = 4 * pivot component, so it is s²/4 / s
         values = np.stack(components(s), axis=-1) / s[..., None]
         q = np.where((pivot == index)[..., None], values, q)
     q /= np.linalg.norm(q, axis=-1, keepdims=True)
