@@ -1,0 +1,73 @@
+"""`ros2 run dreamx_phi_ros <exe>` works after a plain `pip install .` (no colcon).
+
+ros2cli resolves an executable as ``get_package_prefix(pkg) / "lib" / pkg / exe`` and requires it
+to be executable (ros2run.api.get_executable_path). This test installs the package from the
+source tree into a fresh prefix with pip, points AMENT_PREFIX_PATH at it, and repeats that lookup.
+"""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+import sysconfig
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parents[2]
+PACKAGE = "dreamx_phi_ros"
+
+
+@pytest.fixture(scope="module")
+def pip_prefix(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    prefix = tmp_path_factory.mktemp("prefix")
+    build = tmp_path_factory.mktemp("build")
+    subprocess.run(
+        [sys.executable, "-m", "pip", "install", "--quiet", "--no-deps", "--no-build-isolation",
+         "--prefix", str(prefix), str(REPO)],
+        check=True, cwd=build, env={**os.environ, "PIP_NO_WARN_SCRIPT_LOCATION": "1"},
+    )
+    return prefix
+
+
+def _env(prefix: Path) -> dict[str, str]:
+    purelib = sysconfig.get_path("purelib", vars={"base": str(prefix), "platbase": str(prefix)})
+    return {
+        **os.environ,
+        "AMENT_PREFIX_PATH": str(prefix),
+        "PYTHONPATH": purelib,  # the prefix is not a venv: tell python3 where the package went
+        "PATH": os.pathsep.join([str(Path(sys.executable).parent), os.environ.get("PATH", "")]),
+    }
+
+
+def _lookup(prefix: Path) -> str:
+    code = f"from ament_index_python import get_package_prefix; print(get_package_prefix({PACKAGE!r}))"
+    done = subprocess.run([sys.executable, "-c", code], env=_env(prefix), capture_output=True,
+                          text=True, check=True)
+    return done.stdout.strip()
+
+
+def test_ament_index_resolves_the_pip_prefix(pip_prefix: Path) -> None:
+    assert Path(_lookup(pip_prefix)) == pip_prefix
+    assert (pip_prefix / "share" / PACKAGE / "package.xml").is_file()
+
+
+def test_every_executable_answers_help(pip_prefix: Path) -> None:
+    lib = Path(_lookup(pip_prefix)) / "lib" / PACKAGE
+    executables = sorted(p for p in lib.iterdir() if p.is_file())
+    shipped = sorted(p.name for p in (REPO / "launchers").iterdir())
+    assert [p.name for p in executables] == shipped
+    for exe in executables:
+        assert os.access(exe, os.X_OK), f"{exe} is not executable"
+        done = subprocess.run([str(exe), "--help"], env=_env(pip_prefix), capture_output=True,
+                              text=True, timeout=120, check=False)
+        assert done.returncode == 0, f"{exe.name} --help failed:\n{done.stderr}"
+        assert "usage:" in done.stdout
+
+
+def test_console_script_is_installed(pip_prefix: Path) -> None:
+    done = subprocess.run([str(pip_prefix / "bin" / "dreamx-phi"), "--help"], env=_env(pip_prefix),
+                          capture_output=True, text=True, timeout=120, check=False)
+    assert done.returncode == 0, done.stderr
+    assert "selfcheck" in done.stdout
