@@ -1,7 +1,7 @@
 """Microseconds per message conversion at camera size (480x640) and per 64-pose PoseArray.
 
-Run from the repository root: ``.venv/bin/python -m bench.adapters`` (add ``--repeat N`` for more samples). Prints the
-median and the best of the timed runs for each direction; messages are rclpy ones.
+Run from the repository root: ``.venv/bin/python -m bench.adapters`` (``--repeat N`` for more
+samples). Prints the median and the best of the timed runs; messages are rclpy ones.
 """
 
 from __future__ import annotations
