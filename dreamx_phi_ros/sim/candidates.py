@@ -244,7 +244,7 @@ def write_candidates(out: Path, seed: int, scene: SceneConfig, render: RenderCon
                 writer.write(f"{prefix}object_pose", T_POSE, end_ns, msgs.pose_stamped(
                     np.array(o.object_pos), np.array(o.object_quat_xyzw), end_ns, WORLD, ROSBAGS))
                 writer.write(f"{prefix}outcome", T_STRING, end_ns,
-                             msgs.string(json.dumps(result.summary(), sort_keys=True), ROSBAGS))
+                             msgs.json_string(result.summary(), ROSBAGS))
                 results.append(result)
         index_doc = {"task": scene.task, "variant": scene.variant, "seed": seed,
                      "start_ns": start_ns, "period_ns": period_ns, "frames": count,
@@ -252,7 +252,7 @@ def write_candidates(out: Path, seed: int, scene: SceneConfig, render: RenderCon
                      "candidates": [r.summary() for r in results],
                      "candidate_config": asdict(candidates)}
         writer.write(f"{PREFIX}/index", T_STRING, start_ns,
-                     msgs.string(json.dumps(index_doc, sort_keys=True), ROSBAGS))
+                     msgs.json_string(index_doc, ROSBAGS))
         writer.metadata["dreamx.candidates"] = json.dumps(
             [{"id": r.id, "kind": r.kind, "success": r.outcome.success} for r in results],
             sort_keys=True)

@@ -1,25 +1,45 @@
-"""numpy -> ROS message construction for the simulator, the one place that builds messages.
+"""numpy -> ROS message construction for the simulator: the one module that builds messages.
 
-Two flavours: ``rosbags`` (dataclasses of the rosbags Jazzy typestore, for bag writing) and
-``rclpy`` (the ROS 2 message classes, for the live node). Both have the same field names, so each
-builder is written once over :func:`make`.
+Everything goes through :mod:`msg_adapters` (flavour ``rosbags`` for bag writing, ``rclpy`` for
+the live node); only ``CameraInfo``, which has no adapter, is assembled here from the adapters'
+primitives. Adapter errors are translated into :class:`~dreamx_phi_ros.sim.errors.SimError`.
 """
 
 from __future__ import annotations
 
-import array
-import importlib
-from collections.abc import Sequence
-from functools import cache
-from typing import Any, Literal
+import json
+from collections.abc import Callable, Sequence
+from functools import cache, wraps
+from typing import Any, Literal, ParamSpec, TypeVar
 
-import cv2
 import numpy as np
 
+from dreamx_phi_ros.sim import geometry as geo
 from dreamx_phi_ros.sim.errors import SimError
+from msg_adapters.compressed import array_to_compressed
+from msg_adapters.errors import AdapterError
+from msg_adapters.flavour import Flavour, float64_sequence, make
+from msg_adapters.flavour import message_class as _message_class
+from msg_adapters.header import make_header, ns_to_time
+from msg_adapters.image import array_to_image
+from msg_adapters.joints import arrays_to_jointtrajectory, dict_to_jointstate
+from msg_adapters.pose import matrices_to_posearray, matrix_to_posestamped
+from msg_adapters.text import instruction_to_string
 
-Flavour = Literal["rclpy", "rosbags"]
+__all__ = ["Flavour", "message_class", "typestore"]
 NS_PER_S = 1_000_000_000
+P = ParamSpec("P")
+R = TypeVar("R")
+
+
+def _translated(fn: Callable[P, R]) -> Callable[P, R]:
+    @wraps(fn)
+    def wrapper(*args: P.args, **kwargs: P.kwargs) -> R:
+        try:
+            return fn(*args, **kwargs)
+        except AdapterError as error:
+            raise SimError(f"cannot build a message in {fn.__name__}: {error}") from error
+    return wrapper
 
 
 @cache
@@ -30,77 +50,29 @@ def typestore() -> Any:
     return get_typestore(Stores.ROS2_JAZZY)
 
 
-@cache
 def message_class(type_name: str, flavour: Flavour) -> Any:
     """The class of e.g. ``sensor_msgs/msg/Image`` in ``flavour``."""
-    if flavour == "rosbags":
-        return typestore().types[type_name]
-    package, kind, name = type_name.split("/")
-    return getattr(importlib.import_module(f"{package}.{kind}"), name)
-
-
-def make(type_name: str, flavour: Flavour, **fields: Any) -> Any:
-    return message_class(type_name, flavour)(**fields)
-
-
-def _bytes(data: bytes, flavour: Flavour) -> Any:
-    if flavour == "rosbags":
-        return np.frombuffer(data, dtype=np.uint8)
-    return array.array("B", data)
-
-
-def _float64s(values: Sequence[float] | np.ndarray, flavour: Flavour) -> Any:
-    values = np.ascontiguousarray(values, dtype=np.float64).ravel()
-    if flavour == "rosbags":
-        return values
-    out = array.array("d")
-    out.frombytes(values.tobytes())
-    return out
+    return _message_class(type_name, flavour)
 
 
 def time_msg(ns: int, flavour: Flavour) -> Any:
-    sec, nanosec = divmod(int(ns), NS_PER_S)
-    return make("builtin_interfaces/msg/Time", flavour, sec=sec, nanosec=nanosec)
+    return ns_to_time(ns, flavour)
 
 
-def duration_msg(ns: int, flavour: Flavour) -> Any:
-    sec, nanosec = divmod(int(ns), NS_PER_S)
-    return make("builtin_interfaces/msg/Duration", flavour, sec=sec, nanosec=nanosec)
-
-
-def header(stamp_ns: int, frame_id: str, flavour: Flavour) -> Any:
-    return make("std_msgs/msg/Header", flavour, stamp=time_msg(stamp_ns, flavour),
-                frame_id=frame_id)
-
-
+@_translated
 def image(pixels: np.ndarray, encoding: str, stamp_ns: int, frame_id: str,
           flavour: Flavour) -> Any:
-    """Raw ``sensor_msgs/Image`` (rgb8, mono8 or 16UC1, little-endian)."""
-    pixels = np.ascontiguousarray(pixels)
-    height, width = pixels.shape[:2]
-    step = pixels.strides[0]
-    return make("sensor_msgs/msg/Image", flavour, header=header(stamp_ns, frame_id, flavour),
-                height=height, width=width, encoding=encoding, is_bigendian=0, step=step,
-                data=_bytes(pixels.tobytes(), flavour))
+    """Raw ``sensor_msgs/Image`` (rgb8, mono8 or 16UC1)."""
+    return array_to_image(pixels, encoding, stamp_ns=stamp_ns, frame_id=frame_id, flavour=flavour)
 
 
+@_translated
 def compressed(pixels: np.ndarray, stamp_ns: int, frame_id: str, flavour: Flavour, *,
                jpeg_quality: int = 90) -> Any:
-    """``CompressedImage``: RGB as jpeg, uint16 depth as PNG with format "16UC1; png compressed"."""
-    if pixels.dtype == np.uint16:
-        ok, buf = cv2.imencode(".png", pixels, [cv2.IMWRITE_PNG_COMPRESSION, 3])
-        fmt = "16UC1; png compressed"
-    elif pixels.ndim == 3:
-        ok, buf = cv2.imencode(".jpg", pixels[..., ::-1], [cv2.IMWRITE_JPEG_QUALITY, jpeg_quality])
-        fmt = "rgb8; jpeg compressed bgr8"
-    else:
-        ok, buf = cv2.imencode(".png", pixels, [cv2.IMWRITE_PNG_COMPRESSION, 3])
-        fmt = "mono8; png compressed"
-    if not ok:
-        raise SimError(f"OpenCV could not encode a {pixels.shape} {pixels.dtype} image as {fmt}")
-    return make("sensor_msgs/msg/CompressedImage", flavour,
-                header=header(stamp_ns, frame_id, flavour), format=fmt,
-                data=_bytes(buf.tobytes(), flavour))
+    """``CompressedImage``: RGB as jpeg, uint16 depth as PNG ("16UC1; png compressed")."""
+    fmt: Literal["jpeg", "png"] = "png" if pixels.dtype == np.uint16 or pixels.ndim == 2 else "jpeg"
+    return array_to_compressed(pixels, fmt, quality=jpeg_quality, stamp_ns=stamp_ns,
+                               frame_id=frame_id, flavour=flavour)
 
 
 def camera_info(k: np.ndarray, height: int, width: int, stamp_ns: int, frame_id: str,
@@ -110,54 +82,54 @@ def camera_info(k: np.ndarray, height: int, width: int, stamp_ns: int, frame_id:
     p[:, :3] = k
     roi = make("sensor_msgs/msg/RegionOfInterest", flavour, x_offset=0, y_offset=0, height=0,
                width=0, do_rectify=False)
-    return make("sensor_msgs/msg/CameraInfo", flavour, header=header(stamp_ns, frame_id, flavour),
-                height=height, width=width, distortion_model="plumb_bob",
-                d=_float64s(np.zeros(5), flavour), k=_float64s(k, flavour),
-                r=_float64s(np.eye(3), flavour), p=_float64s(p, flavour), binning_x=0,
-                binning_y=0, roi=roi)
+    return make("sensor_msgs/msg/CameraInfo", flavour,
+                header=make_header(stamp_ns, frame_id, flavour), height=height, width=width,
+                distortion_model="plumb_bob", d=float64_sequence(np.zeros(5), flavour),
+                k=float64_sequence(k, flavour), r=float64_sequence(np.eye(3), flavour),
+                p=float64_sequence(p, flavour), binning_x=0, binning_y=0, roi=roi)
 
 
-def pose(pos: np.ndarray, quat_xyzw: np.ndarray, flavour: Flavour) -> Any:
-    point = make("geometry_msgs/msg/Point", flavour, x=float(pos[0]), y=float(pos[1]),
-                 z=float(pos[2]))
-    quat = make("geometry_msgs/msg/Quaternion", flavour, x=float(quat_xyzw[0]),
-                y=float(quat_xyzw[1]), z=float(quat_xyzw[2]), w=float(quat_xyzw[3]))
-    return make("geometry_msgs/msg/Pose", flavour, position=point, orientation=quat)
+def _matrix(pos: np.ndarray, quat_xyzw: np.ndarray) -> np.ndarray:
+    q = np.asarray(quat_xyzw, dtype=np.float64)
+    return geo.pose_matrix(np.asarray(pos), np.array([q[3], q[0], q[1], q[2]]))
 
 
+@_translated
 def pose_stamped(pos: np.ndarray, quat_xyzw: np.ndarray, stamp_ns: int, frame_id: str,
                  flavour: Flavour) -> Any:
-    return make("geometry_msgs/msg/PoseStamped", flavour,
-                header=header(stamp_ns, frame_id, flavour), pose=pose(pos, quat_xyzw, flavour))
+    return matrix_to_posestamped(_matrix(pos, quat_xyzw), stamp_ns=stamp_ns, frame_id=frame_id,
+                                 flavour=flavour)
 
 
-def pose_array(positions: np.ndarray, quats_xyzw: np.ndarray, stamp_ns: int, frame_id: str,
-               flavour: Flavour) -> Any:
-    poses = [pose(p, q, flavour) for p, q in zip(positions, quats_xyzw, strict=True)]
-    return make("geometry_msgs/msg/PoseArray", flavour,
-                header=header(stamp_ns, frame_id, flavour), poses=poses)
+@_translated
+def pose_array(matrices: np.ndarray, stamp_ns: int, frame_id: str, flavour: Flavour) -> Any:
+    """``PoseArray`` of (N, 4, 4) poses."""
+    return matrices_to_posearray(matrices, stamp_ns=stamp_ns, frame_id=frame_id, flavour=flavour)
 
 
+@_translated
 def joint_state(names: Sequence[str], positions: np.ndarray, stamp_ns: int,
                 flavour: Flavour) -> Any:
-    return make("sensor_msgs/msg/JointState", flavour, header=header(stamp_ns, "", flavour),
-                name=list(names), position=_float64s(positions, flavour),
-                velocity=_float64s([], flavour), effort=_float64s([], flavour))
+    return dict_to_jointstate({n: float(v) for n, v in zip(names, positions, strict=True)},
+                              stamp_ns=stamp_ns, frame_id="", flavour=flavour)
 
 
+@_translated
 def joint_trajectory(names: Sequence[str], positions: np.ndarray, period_ns: int, stamp_ns: int,
                      flavour: Flavour) -> Any:
     """One point per row of ``positions`` (N, J), at time_from_start = k * period."""
-    points = [
-        make("trajectory_msgs/msg/JointTrajectoryPoint", flavour,
-             positions=_float64s(row, flavour), velocities=_float64s([], flavour),
-             accelerations=_float64s([], flavour), effort=_float64s([], flavour),
-             time_from_start=duration_msg(k * period_ns, flavour))
-        for k, row in enumerate(np.asarray(positions, dtype=np.float64))
-    ]
-    return make("trajectory_msgs/msg/JointTrajectory", flavour,
-                header=header(stamp_ns, "world", flavour), joint_names=list(names), points=points)
+    count = np.asarray(positions).shape[0]
+    times = np.arange(count) * (period_ns / NS_PER_S)
+    return arrays_to_jointtrajectory(names, positions, times, stamp_ns=stamp_ns,
+                                     frame_id="world", flavour=flavour)
 
 
-def string(text: str, flavour: Flavour) -> Any:
-    return make("std_msgs/msg/String", flavour, data=text)
+@_translated
+def instruction(text: str, flavour: Flavour) -> Any:
+    """``std_msgs/String`` carrying a language instruction (checked by the adapter)."""
+    return instruction_to_string(text, flavour=flavour)
+
+
+def json_string(document: object, flavour: Flavour) -> Any:
+    """``std_msgs/String`` carrying ``document`` as compact JSON with sorted keys."""
+    return make("std_msgs/msg/String", flavour, data=json.dumps(document, sort_keys=True))

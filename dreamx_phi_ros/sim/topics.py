@@ -80,9 +80,7 @@ def plan_messages(poses: np.ndarray, grippers: np.ndarray, stamp_ns: int, period
                   flavour: Flavour, prefix: str = "") -> Iterator[tuple[str, Any]]:
     """``plan/left``, ``plan/right`` (PoseArray) and ``plan/gripper`` of (2, N, 4, 4) + (2, N)."""
     for a, arm in enumerate(ARMS):
-        positions = poses[a, :, :3, 3]
-        quats = np.stack([geo.wxyz_to_xyzw(geo.matrix_to_quat(m[:3, :3])) for m in poses[a]])
-        yield f"{prefix}plan/{arm}", msgs.pose_array(positions, quats, stamp_ns, WORLD, flavour)
+        yield f"{prefix}plan/{arm}", msgs.pose_array(poses[a], stamp_ns, WORLD, flavour)
     yield f"{prefix}plan/gripper", msgs.joint_trajectory(ARMS, grippers.T, period_ns, stamp_ns,
                                                           flavour)
 
@@ -120,6 +118,6 @@ def step_messages(step: Step, bag: BagConfig, flavour: Flavour) -> Iterator[tupl
         yield f"observation/{arm}_ee", msgs.pose_stamped(
             step.tcp_pos[a], step.tcp_quat_xyzw[a], step.stamp_ns, WORLD, flavour)
     yield "observation/grippers", msgs.joint_state(ARMS, step.grippers, step.stamp_ns, flavour)
-    yield "instruction", msgs.string(step.instruction, flavour)
+    yield "instruction", msgs.instruction(step.instruction, flavour)
     yield from plan_messages(step.plan_poses, step.plan_grippers, step.stamp_ns,
                              step.plan_period_ns, flavour)
