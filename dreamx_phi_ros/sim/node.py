@@ -16,6 +16,7 @@ Example: ``ros2 run dreamx_phi_ros sim --ros-args -p task:=insertion -p variant:
 
 from __future__ import annotations
 
+import argparse
 import sys
 from collections.abc import Sequence
 from typing import Any
@@ -121,11 +122,24 @@ def make_node(args: Sequence[str] | None = None) -> Any:
     return SimNode()
 
 
+def _parser() -> argparse.ArgumentParser:
+    lines = [f"  {name} (default {default!r}): {text}" for name, (default, text) in
+             PARAMETERS.items()]
+    return argparse.ArgumentParser(
+        prog="ros2 run dreamx_phi_ros sim", formatter_class=argparse.RawDescriptionHelpFormatter,
+        description="The bimanual MuJoCo simulator live on a ROS 2 graph: scripted episodes "
+                    "back to back, published on the observation/plan topic contract.",
+        epilog="ROS parameters (--ros-args -p name:=value):\n" + "\n".join(lines))
+
+
 def main(args: Sequence[str] | None = None) -> int:
     import rclpy
     from rclpy.executors import ExternalShutdownException
+    from rclpy.utilities import remove_ros_args
 
-    rclpy.init(args=list(args) if args is not None else None)
+    argv = list(sys.argv[1:] if args is None else args)
+    _parser().parse_args(remove_ros_args(["sim", *argv])[1:])  # --help exits here
+    rclpy.init(args=["sim", *argv])
     node = None
     try:
         node = make_node()
