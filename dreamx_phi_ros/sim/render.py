@@ -59,7 +59,14 @@ def ensure_headless_gl() -> None:
 
 
 class SceneRenderer:
-    """Renders the configured cameras of a :class:`World`; a context manager (frees GL)."""
+    """Renders the configured cameras of a :class:`World`; a context manager (frees GL).
+
+    Per camera and instant the scene is updated once and drawn at most twice: a colour pass for
+    RGB, and a segmentation pass (flat id colours) whose colour buffer gives the mask and whose
+    depth buffer gives the depth. Depth is converted to metres exactly as
+    ``mujoco.Renderer`` does in its depth mode (which also draws with segmentation flags), so
+    the figures match it while one of its three passes is saved.
+    """
 
     def __init__(self, world: World, config: RenderConfig) -> None:
         ensure_headless_gl()
@@ -73,17 +80,43 @@ class SceneRenderer:
         # The offscreen buffer must hold the image.
         model.vis.global_.offwidth = max(int(model.vis.global_.offwidth), config.width)
         model.vis.global_.offheight = max(int(model.vis.global_.offheight), config.height)
+        h, w = config.height, config.width
         try:
-            self._renderer = mujoco.Renderer(model, config.height, config.width)
+            self._gl = mujoco.GLContext(w, h)
+            self._gl.make_current()
+            self._context: mujoco.MjrContext | None = mujoco.MjrContext(
+                model, mujoco.mjtFontScale.mjFONTSCALE_150)
         except Exception as error:  # GL context errors come as various types
             raise SimError(
-                f"cannot create a {config.width}x{config.height} MuJoCo renderer: {error}; on a "
-                "machine without a display set MUJOCO_GL=egl (or osmesa)"
+                f"cannot create a {w}x{h} MuJoCo offscreen context: {error}; on a machine "
+                "without a display set MUJOCO_GL=egl (or osmesa)"
             ) from error
-        self._object_geoms = np.array(sorted(world.scene.object_geoms), dtype=np.int32)
+        mujoco.mjr_setBuffer(mujoco.mjtFramebuffer.mjFB_OFFSCREEN, self._context)
+        self._context.readDepthMap = mujoco.mjtDepthMap.mjDEPTH_ZEROFAR
+        self._scene = mujoco.MjvScene(model, maxgeom=10000)
+        self._option = mujoco.MjvOption()
+        self._rect = mujoco.MjrRect(0, 0, w, h)
+        self._rgb = np.empty((h, w, 3), dtype=np.uint8)
+        self._seg = np.empty((h, w, 3), dtype=np.uint8)
+        self._depth = np.empty((h, w), dtype=np.float32)
+        self._geom_set = world.scene.object_geoms
+        self._camera = mujoco.MjvCamera()
+        self._camera.type = mujoco.mjtCamera.mjCAMERA_FIXED
+        # Depth buffer -> metres: the reverse-z projection of glFrustum, in float32 as OpenGL.
+        extent = model.stat.extent
+        znear = np.float32(model.vis.map.znear * extent)
+        zfar = np.float32(model.vis.map.zfar * extent)
+        c = -(zfar + znear) / (zfar - znear)
+        d = -(np.float32(2) * zfar * znear) / (zfar - znear)
+        self._c = float(np.float32(-0.5) * c - np.float32(0.5))
+        self._d = float(np.float32(-0.5) * d)
 
     def close(self) -> None:
-        self._renderer.close()
+        if self._context is not None:
+            self._gl.make_current()
+            self._context.free()
+            self._context = None
+            self._gl.free()
 
     def __enter__(self) -> SceneRenderer:
         return self
@@ -105,23 +138,44 @@ class SceneRenderer:
 
     def render(self, name: str) -> Frame:
         """RGB, and depth and mask as configured, of camera ``name`` in the current state."""
-        r, data = self._renderer, self.world.data
-        r.update_scene(data, camera=name)
-        rgb = r.render().copy()
+        if self._context is None:
+            raise SimError("the renderer is closed")
+        model, scene = self.world.model, self._scene
+        self._gl.make_current()
+        self._camera.fixedcamid = model.camera(name).id
+        mujoco.mjv_updateScene(model, self.world.data, self._option, None, self._camera,
+                               mujoco.mjtCatBit.mjCAT_ALL, scene)
+        mujoco.mjr_render(self._rect, scene, self._context)
+        mujoco.mjr_readPixels(self._rgb, None, self._rect, self._context)
+        rgb = np.flipud(self._rgb).copy()  # OpenGL rows run bottom-up
         depth_mm = mask = None
-        if self.config.depth:
-            r.enable_depth_rendering()
-            r.update_scene(data, camera=name)
-            depth = r.render()
-            r.disable_depth_rendering()
-            valid = np.isfinite(depth) & (depth > 0) & (depth < DEPTH_MAX_M)
-            depth_mm = np.where(valid, np.rint(depth * 1000.0), 0).astype(np.uint16)
-        if self.config.mask:
-            r.enable_segmentation_rendering()
-            r.update_scene(data, camera=name)
-            seg = r.render()
-            r.disable_segmentation_rendering()
-            hit = (seg[..., 1] == int(mujoco.mjtObj.mjOBJ_GEOM)) & np.isin(
-                seg[..., 0], self._object_geoms)
-            mask = np.where(hit, 255, 0).astype(np.uint8)
+        if self.config.depth or self.config.mask:
+            scene.flags[mujoco.mjtRndFlag.mjRND_SEGMENT] = True
+            scene.flags[mujoco.mjtRndFlag.mjRND_IDCOLOR] = True
+            try:
+                mujoco.mjr_render(self._rect, scene, self._context)
+            finally:
+                scene.flags[mujoco.mjtRndFlag.mjRND_SEGMENT] = False
+                scene.flags[mujoco.mjtRndFlag.mjRND_IDCOLOR] = False
+            mujoco.mjr_readPixels(self._seg, self._depth, self._rect, self._context)
+            if self.config.depth:
+                metres = (self._d / (self._depth.astype(np.float64) + self._c)).astype(np.float32)
+                metres = np.flipud(metres)
+                valid = np.isfinite(metres) & (metres > 0) & (metres < DEPTH_MAX_M)
+                depth_mm = np.where(valid, np.rint(metres * 1000.0), 0).astype(np.uint16)
+            if self.config.mask:
+                mask = self._mask(np.flipud(self._seg))
         return Frame(rgb=rgb, depth_mm=depth_mm, mask=mask)
+
+    def _mask(self, seg: np.ndarray) -> np.ndarray:
+        """255 where the id colour belongs to a geom of a manipulated object."""
+        ids = seg[..., 0].astype(np.int32) | (seg[..., 1].astype(np.int32) << 8) | (
+            seg[..., 2].astype(np.int32) << 16)  # segid + 1, 0 = background
+        scene = self._scene
+        hit = np.zeros(scene.ngeom + 2, dtype=bool)
+        geom_type = int(mujoco.mjtObj.mjOBJ_GEOM)
+        for i in range(scene.ngeom):
+            g = scene.geoms[i]
+            if g.segid >= 0 and g.objtype == geom_type and g.objid in self._geom_set:
+                hit[g.segid + 1] = True
+        return np.where(hit[np.clip(ids, 0, scene.ngeom + 1)], 255, 0).astype(np.uint8)
