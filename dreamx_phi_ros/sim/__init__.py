@@ -10,3 +10,8 @@ import os
 
 if "MUJOCO_GL" not in os.environ and not os.environ.get("DISPLAY"):
     os.environ["MUJOCO_GL"] = "egl"
+
+# Load the bag writer's zstd before any OpenGL driver can: Mesa pulls in the system libzstd,
+# and a compressor module loaded after it binds to that library, whose (equally valid) output
+# differs byte for byte. Importing it first keeps same-seed bags byte-identical in every process.
+import rosbags.rosbag2  # noqa: F401
