@@ -124,3 +124,24 @@ def test_success_rate_over_20_fresh_seeds(task: str, required: float) -> None:
     print(f"{task}: {sum(r.success for r in results)}/{len(results)} successful "
           f"(stages {[r.stage for r in results]})")
     assert rate >= required
+
+
+def test_randomised_scene_changes_pixels_not_physics() -> None:
+    from dreamx_phi_ros.sim.config import RenderConfig
+    from dreamx_phi_ros.sim.render import SceneRenderer
+
+    qpos, images = {}, {}
+    for variant in ("clean", "randomised"):
+        scene = SceneConfig(variant=variant)  # type: ignore[arg-type]
+        world = World(load_scene(scene, 4), scene)
+        world.reset(4)
+        plan = scripted_plan(world)
+        for i in range(60):
+            command(world, plan, (i + 1) * scene.control_period)
+            world.step()
+        qpos[variant] = world.data.qpos.copy()
+        with SceneRenderer(world, RenderConfig(cameras=("angle",), height=32, width=48)) as r:
+            images[variant] = r.render("angle")
+    assert np.array_equal(qpos["clean"], qpos["randomised"])
+    assert not np.array_equal(images["clean"].rgb, images["randomised"].rgb)
+    assert np.array_equal(images["clean"].mask, images["randomised"].mask)
