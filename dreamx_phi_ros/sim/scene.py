@@ -74,6 +74,16 @@ class Scene:
     """Geom ids of the manipulated objects (the mask)."""
 
 
+def _distractor_colour(rng: np.random.Generator) -> np.ndarray:
+    """A random colour that is not the red of the objects nor the blue of the socket."""
+    while True:
+        rgb = rng.uniform(0.0, 1.0, size=3)
+        red = rgb[0] > 0.5 and rgb[1] < 0.4 and rgb[2] < 0.4
+        blue = rgb[2] > 0.5 and rgb[0] < 0.4 and rgb[1] < 0.4
+        if not (red or blue):
+            return rgb
+
+
 def _randomise_look(spec: mujoco.MjSpec, seed: int) -> None:
     rng = np.random.default_rng(seed + _LOOK_SEED_OFFSET)
     spec.visual.headlight.ambient = rng.uniform(0.2, 0.5, size=3)
@@ -88,19 +98,23 @@ def _randomise_look(spec: mujoco.MjSpec, seed: int) -> None:
         rgb1=rng.uniform(0.0, 1.0, size=3), rgb2=rng.uniform(0.0, 0.3, size=3), width=64, height=64,
     )
     del sky
-    table_texture = spec.add_texture(
-        name="random_table", type=mujoco.mjtTexture.mjTEXTURE_2D,
-        builtin=[mujoco.mjtBuiltin.mjBUILTIN_CHECKER, mujoco.mjtBuiltin.mjBUILTIN_FLAT][
-            int(rng.integers(0, 2))],
-        rgb1=rng.uniform(0.1, 0.7, size=3), rgb2=rng.uniform(0.1, 0.7, size=3),
-        width=64, height=64,
-    )
-    material = spec.add_material(name="random_table")
-    material.textures[mujoco.mjtTextureRole.mjTEXROLE_RGB] = table_texture.name
-    material.texrepeat = rng.uniform(4.0, 16.0, size=2)
+    # The table mesh has no texture coordinates, so the table is recoloured and, half of the
+    # time, covered by a thin visual-only box (which has them) carrying a checker texture.
     table = spec.geom("table")
-    table.material = material.name
-    table.rgba = [1.0, 1.0, 1.0, 1.0]
+    table.rgba = [*rng.uniform(0.1, 0.7, size=3), 1.0]
+    if rng.integers(0, 2):
+        checker = spec.add_texture(
+            name="random_table", type=mujoco.mjtTexture.mjTEXTURE_2D,
+            builtin=mujoco.mjtBuiltin.mjBUILTIN_CHECKER, rgb1=rng.uniform(0.1, 0.7, size=3),
+            rgb2=rng.uniform(0.1, 0.7, size=3), width=64, height=64,
+        )
+        material = spec.add_material(name="random_table")
+        material.textures[mujoco.mjtTextureRole.mjTEXROLE_RGB] = checker.name
+        material.texrepeat = rng.uniform(2.0, 8.0, size=2)
+        cover = spec.worldbody.add_body(name="table_cover", pos=[0.0, 0.6, 0.0005])
+        cover.add_geom(name="table_cover", type=mujoco.mjtGeom.mjGEOM_BOX,
+                       size=[0.6, 0.37, 0.0005], material=material.name, contype=0,
+                       conaffinity=0, group=1)
     kinds = [mujoco.mjtGeom.mjGEOM_BOX, mujoco.mjtGeom.mjGEOM_SPHERE,
              mujoco.mjtGeom.mjGEOM_CYLINDER, mujoco.mjtGeom.mjGEOM_CAPSULE]
     for i in range(int(rng.integers(2, 5))):
@@ -110,7 +124,7 @@ def _randomise_look(spec: mujoco.MjSpec, seed: int) -> None:
         body = spec.worldbody.add_body(name=f"distractor_{i}", pos=pos)
         body.add_geom(
             name=f"distractor_{i}", type=kinds[int(rng.integers(0, len(kinds)))], size=size,
-            rgba=[*rng.uniform(0.0, 1.0, size=3), 1.0], contype=0, conaffinity=0, group=1,
+            rgba=[*_distractor_colour(rng), 1.0], contype=0, conaffinity=0, group=1,
         )
 
 
