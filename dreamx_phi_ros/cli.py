@@ -19,6 +19,8 @@ from dreamx_phi_ros.errors import DreamXError
 # name -> (module, one-line help). Add a line here to add a subcommand.
 COMMANDS: dict[str, tuple[str, str]] = {
     "selfcheck": ("dreamx_phi_ros.selfcheck", "round-trip every message adapter on real messages"),
+    "convert": ("dreamx_phi_ros.lerobot.convert", "rosbag2 recordings -> a LeRobot dataset"),
+    "validate": ("dreamx_phi_ros.lerobot.validate", "check a LeRobot dataset against its format"),
 }
 
 

@@ -1,0 +1,108 @@
+"""Reading rosbag2 recordings (MCAP or sqlite3, zstd-compressed too) with ``rosbags``.
+
+Every low-level failure (missing metadata, truncated chunk, bad CDR) becomes a ``BagError`` that
+names the bag, here at the file boundary.
+"""
+
+from __future__ import annotations
+
+import difflib
+from collections.abc import Iterable, Iterator
+from pathlib import Path
+from types import TracebackType
+from typing import Any
+
+from rosbags.rosbag2 import Reader
+from rosbags.typesys import Stores, get_typestore
+
+from dreamx_phi_ros.lerobot.errors import BagError
+from dreamx_phi_ros.lerobot.topics import StreamConfig
+
+_TYPESTORE = get_typestore(Stores.ROS2_JAZZY)
+
+
+class Bag:
+    """An open rosbag2 recording; use as a context manager."""
+
+    def __init__(self, path: Path) -> None:
+        self.path = Path(path)
+        if not self.path.exists():
+            raise BagError(f"{self.path}: no such bag")
+        try:
+            self._reader = Reader(self.path)
+            self._reader.open()
+        except Exception as error:  # rosbags raises several types; all mean "unreadable"
+            raise BagError(
+                f"{self.path}: not a readable rosbag2 recording (truncated or corrupt?): {error}"
+            ) from None
+        self.topics: dict[str, str] = {c.topic: c.msgtype for c in self._reader.connections}
+        self._connections = {c.topic: c for c in self._reader.connections}
+        self.message_count = int(self._reader.message_count)
+        if self.message_count == 0:
+            self.close()
+            raise BagError(f"{self.path}: the bag is empty (no messages)")
+
+    def close(self) -> None:
+        """Close the underlying reader."""
+        self._reader.close()
+
+    def __enter__(self) -> Bag:
+        return self
+
+    def __exit__(
+        self,
+        kind: type[BaseException] | None,
+        value: BaseException | None,
+        tb: TracebackType | None,
+    ) -> None:
+        self.close()
+
+    def count(self, topic: str) -> int:
+        """Messages recorded on ``topic``."""
+        return int(self._connections[topic].msgcount)
+
+    def resolve(
+        self, stream: StreamConfig, feature: str, *, required: bool | None = None
+    ) -> str | None:
+        """The first of the stream's candidate topics that the bag has messages on; None when the
+        stream is optional and absent; a ``BagError`` listing the bag's topics otherwise."""
+        for topic in stream.topics:
+            if topic in self.topics and self.count(topic) > 0:
+                return topic
+        if not (stream.required if required is None else required):
+            return None
+        wanted = ", ".join(stream.topics)
+        close = sorted(
+            {m for t in stream.topics for m in difflib.get_close_matches(t, self.topics)}
+        )
+        hint = f"; did you mean {', '.join(close)}?" if close else ""
+        empty = [t for t in stream.topics if t in self.topics]
+        what = "has no messages on" if empty else "has no topic"
+        raise BagError(
+            f"{self.path}: {feature} needs topic {wanted}, but the bag {what} it{hint} "
+            f"The bag has: {', '.join(sorted(self.topics)) or 'no topics'}. "
+            "Fix the topic names with --config topics.yaml."
+        )
+
+    def messages(self, topics: Iterable[str]) -> Iterator[tuple[str, int, bytes]]:
+        """(topic, receive time ns, raw CDR bytes) in receive-time order."""
+        connections = [self._connections[t] for t in topics]
+        try:
+            for connection, timestamp, rawdata in self._reader.messages(connections=connections):
+                yield connection.topic, int(timestamp), rawdata
+        except BagError:
+            raise
+        except Exception as error:
+            raise BagError(
+                f"{self.path}: reading messages failed (truncated or corrupt bag?): {error}"
+            ) from None
+
+    def deserialize(self, rawdata: bytes, topic: str) -> Any:
+        """A raw message of ``topic`` -> message object (fields as in rclpy)."""
+        try:
+            return _TYPESTORE.deserialize_cdr(rawdata, self.topics[topic])
+        except Exception as error:
+            raise BagError(
+                f"{self.path}: a message on {topic} ({self.topics[topic]}) does not deserialise "
+                f"(corrupt data?): {error}"
+            ) from None

@@ -1,0 +1,286 @@
+"""`dreamx-phi convert BAG... --out DIR`: rosbag2 recordings -> a LeRobot dataset (v2.1 or v3.0).
+
+Each bag is converted in a worker process into ``DIR.parts/`` (its episodes staged: numeric table,
+videos, metadata); the dataset is then assembled into a temporary folder next to DIR and renamed
+into place, so an interrupted run leaves any earlier DIR untouched and ``--resume`` re-uses every
+bag already staged. Bags that cannot be converted are listed with the reason; the exit status is
+0 when everything was converted, 1 when anything was skipped.
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import json
+import os
+import shutil
+import sys
+import time
+from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
+from dataclasses import asdict
+from pathlib import Path
+from typing import Any
+
+from dreamx_phi_ros.lerobot.errors import ConfigError, ConvertError
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Options of the ``convert`` subcommand."""
+    parser.add_argument("bags", nargs="+", type=Path, metavar="BAG", help="rosbag2 folders")
+    parser.add_argument("--out", type=Path, required=True, help="dataset folder to create")
+    parser.add_argument(
+        "--format",
+        choices=("v2.1", "v3.0"),
+        default="v3.0",
+        help="LeRobot format (v2.1: lerobot <= 0.3.3; v3.0: lerobot >= 0.4)",
+    )
+    parser.add_argument("--config", type=Path, default=None, help="topic map YAML")
+    parser.add_argument("--fps", type=int, default=None, help="frame rate of the dataset")
+    parser.add_argument("--workers", type=int, default=1, help="bags converted in parallel")
+    parser.add_argument("--vcodec", choices=("libsvtav1", "h264"), default="libsvtav1")
+    parser.add_argument("--preset", type=int, default=None, help="svt-av1 preset (default 12)")
+    parser.add_argument(
+        "--encoder-threads",
+        type=int,
+        default=None,
+        help="threads per video encoder (default: the encoder's choice)",
+    )
+    parser.add_argument(
+        "--resume", action="store_true", help="continue an interrupted conversion into --out"
+    )
+    parser.add_argument(
+        "--keep-parts",
+        action="store_true",
+        help="keep DIR.parts after success (to add bags later with --resume)",
+    )
+
+
+def _fingerprint(bag: Path) -> str:
+    h = hashlib.sha256(str(bag.resolve()).encode())
+    if bag.is_dir():
+        for f in sorted(bag.iterdir()):
+            st = f.stat()
+            h.update(f"{f.name}:{st.st_size}:{st.st_mtime_ns}".encode())
+    return h.hexdigest()[:16]
+
+
+def _bag_bytes(bag: Path) -> int:
+    return sum(f.stat().st_size for f in bag.iterdir() if f.is_file()) if bag.is_dir() else 0
+
+
+def _job(
+    bag: str, stage: str, topic_map: Any, video: Any, fmt: str, optional: dict[str, bool]
+) -> dict[str, Any]:
+    """Worker: stage one bag; a bag-level error becomes ``{"error": message}``."""
+    from dreamx_phi_ros.lerobot.episode import convert_bag
+
+    stage_dir = Path(stage)
+    tmp = stage_dir.with_name(stage_dir.name + ".tmp")
+    shutil.rmtree(tmp, ignore_errors=True)
+    tmp.mkdir(parents=True)
+    try:
+        result = convert_bag(Path(bag), tmp, topic_map, video, fmt, optional)  # type: ignore[arg-type]
+    except ConvertError as error:
+        shutil.rmtree(tmp, ignore_errors=True)
+        return {"bag": bag, "error": str(error)}
+    except Exception as error:  # a bug or an unforeseen library failure: report, keep going
+        shutil.rmtree(tmp, ignore_errors=True)
+        return {"bag": bag, "error": f"{bag}: unexpected {type(error).__name__}: {error}"}
+    (tmp / "result.json").write_text(json.dumps(result), encoding="utf-8")
+    shutil.rmtree(stage_dir, ignore_errors=True)
+    tmp.rename(stage_dir)
+    return result
+
+
+def run(args: argparse.Namespace) -> int:
+    """Convert, assemble, print the summary; exit status 1 if anything was skipped."""
+    from tqdm import tqdm
+
+    from dreamx_phi_ros.lerobot import episode as ep_mod
+    from dreamx_phi_ros.lerobot import layout, writer_v21, writer_v30
+    from dreamx_phi_ros.lerobot.bag import Bag
+    from dreamx_phi_ros.lerobot.errors import BagError
+    from dreamx_phi_ros.lerobot.topics import load_topic_map
+    from dreamx_phi_ros.lerobot.video import VideoConfig
+
+    started = time.perf_counter()
+    if args.workers < 1:
+        raise ConfigError(f"--workers={args.workers}: expected a positive number of processes")
+    topic_map = load_topic_map(args.config)
+    try:
+        topic_map = topic_map.with_fps(args.fps)
+    except ConfigError as error:
+        raise ConfigError(f"--fps: {error}") from None
+    video = VideoConfig(vcodec=args.vcodec, preset=args.preset, threads=args.encoder_threads)
+    out: Path = args.out
+    parts = out.with_name(out.name + ".parts")
+    if out.exists() and not args.resume:
+        raise ConvertError(
+            f"{out} exists; pass --resume to continue a conversion into it, or choose another --out"
+        )
+    if parts.exists() and not args.resume:
+        raise ConvertError(
+            f"{parts} holds an unfinished conversion; pass --resume to continue "
+            f"it or delete {parts}"
+        )
+
+    # 1. which optional features every bag has (a dataset has one feature set)
+    skipped: list[str] = []
+    readable: list[Path] = []
+    bag_topics: dict[Path, set[str]] = {}
+    for bag in args.bags:
+        try:
+            with Bag(bag) as b:
+                bag_topics[bag] = {t for t in b.topics if b.count(t) > 0}
+            readable.append(bag)
+        except BagError as error:
+            skipped.append(str(error))
+    optional = {
+        key: bool(readable) and all(any(t in bag_topics[b] for t in cfg.topics) for b in readable)
+        for key, cfg in ep_mod.optional_features(topic_map).items()
+    }
+    settings = {
+        "format": args.format,
+        "topic_map": repr(topic_map),
+        "video": asdict(video),
+        "optional": optional,
+    }
+    parts.mkdir(parents=True, exist_ok=True)
+    settings_path = parts / "settings.json"
+    if settings_path.exists():
+        if json.loads(settings_path.read_text(encoding="utf-8")) != json.loads(
+            json.dumps(settings)
+        ):
+            raise ConvertError(
+                f"{parts} was made with other settings (format, topic map, fps, "
+                f"codec or feature set); use the same options or delete {parts}"
+            )
+    else:
+        settings_path.write_text(json.dumps(settings), encoding="utf-8")
+
+    # 2. stage every bag (re-using what an earlier run finished)
+    results: dict[Path, dict[str, Any]] = {}
+    todo: list[tuple[Path, Path]] = []
+    for i, bag in enumerate(readable):
+        stage = parts / f"bag-{i:05d}-{_fingerprint(bag)}"
+        done = stage / "result.json"
+        if done.exists():
+            results[bag] = json.loads(done.read_text(encoding="utf-8"))
+        else:
+            todo.append((bag, stage))
+    bar = tqdm(total=len(readable), initial=len(results), desc="convert", unit="bag", disable=None)
+    job_args = [(str(b), str(s), topic_map, video, args.format, optional) for b, s in todo]
+    if args.workers == 1 or len(todo) <= 1:
+        for (bag, _), a in zip(todo, job_args, strict=True):
+            results[bag] = _job(*a)
+            bar.update(1)
+    else:
+        with ProcessPoolExecutor(max_workers=min(args.workers, len(todo))) as pool:
+            futures: dict[Future[dict[str, Any]], Path] = {
+                pool.submit(_job, *a): bag for (bag, _), a in zip(todo, job_args, strict=True)
+            }
+            pending = set(futures)
+            while pending:
+                finished, pending = wait(pending, return_when=FIRST_COMPLETED)
+                for future in finished:
+                    results[futures[future]] = future.result()
+                    bar.update(1)
+    bar.close()
+
+    # 3. assemble in input order
+    staged: list[layout.Staged] = []
+    report_bags = []
+    for i, bag in enumerate(readable):
+        result = results[bag]
+        if "error" in result:
+            skipped.append(result["error"])
+            report_bags.append({"bag": str(bag), "error": result["error"]})
+            continue
+        skipped.extend(result["skipped"])
+        stage = parts / f"bag-{i:05d}-{_fingerprint(bag)}"
+        for e in result["episodes"]:
+            staged.append(layout.load_staged(stage / e["dir"], str(bag)))
+        report_bags.append(result)
+    if not staged:
+        raise ConvertError("no episode could be converted:\n  " + "\n  ".join(skipped))
+    keys = ep_mod.video_keys(topic_map, optional)
+    first = staged[0]
+    kept: list[layout.Staged] = []
+    for s in staged:
+        if s.meta["shapes"] != first.meta["shapes"]:
+            skipped.append(
+                f"{s.bag} ({s.dir.name}): image sizes {s.meta['shapes']} differ from "
+                f"the dataset's {first.meta['shapes']} (from {first.bag})"
+            )
+            continue
+        kept.append(s)
+    extras = {k: list(v.names) if v.names else None for k, v in topic_map.extras.items() if k in first.meta["stats"]}
+    extra_dims = {k: len(first.meta["stats"][k]["mean"]) for k in extras}
+    features = layout.build_features(
+        [k for k, _, _ in keys],
+        first.meta["shapes"],
+        ep_mod.state_names(list(topic_map.arms)),
+        extras,
+        extra_dims,
+    )
+    tasks = list(dict.fromkeys(t for s in kept for t in s.meta["tasks"]))
+    tmp = out.with_name(f"{out.name}.tmp-{os.getpid()}")
+    shutil.rmtree(tmp, ignore_errors=True)
+    tmp.mkdir(parents=True)
+    try:
+        writer = writer_v21 if args.format == "v2.1" else writer_v30
+        writer.write(
+            tmp,
+            kept,
+            features=features,
+            fps=topic_map.fps,
+            robot_type=topic_map.robot_type,
+            tasks=tasks,
+        )
+        episodes_report = [
+            {
+                "episode_index": e,
+                "bag": s.bag,
+                "start_s": s.meta["start_s"],
+                "length": s.length,
+                "sync": s.meta["sync"],
+            }
+            for e, s in enumerate(kept)
+        ]
+        layout.write_json(
+            tmp / layout.REPORT_PATH,
+            {
+                "bags": [{"bag": str(b), "fingerprint": _fingerprint(b)} for b in readable],
+                "episodes": episodes_report,
+                "skipped": skipped,
+            },
+        )
+        if out.exists():
+            old = out.with_name(f"{out.name}.old-{os.getpid()}")
+            out.rename(old)
+            tmp.rename(out)
+            shutil.rmtree(old)
+        else:
+            tmp.rename(out)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    if not args.keep_parts:
+        shutil.rmtree(parts, ignore_errors=True)
+
+    # 4. summary
+    elapsed = time.perf_counter() - started
+    frames = sum(s.length for s in kept)
+    stale = sum(int(s.meta["sync"]["stale_frames"]) for s in kept)
+    dropped = sum(int(s.meta["sync"]["dropped_frames"]) for s in kept)
+    mb = sum(_bag_bytes(b) for b in readable) / 1e6
+    for reason in skipped:
+        print(f"skipped: {reason}", file=sys.stderr)
+    print(
+        f"converted {len(readable) - sum('error' in r for r in report_bags)}/{len(args.bags)} "
+        f"bag(s) -> {len(kept)} episode(s), {frames} frames ({args.format}, {topic_map.fps} fps) "
+        f"in {elapsed:.1f} s ({frames / elapsed:.1f} frames/s, {mb / elapsed:.1f} MB/s); "
+        f"stale frames filled {stale}, dropped {dropped}; skipped {len(skipped)}; "
+        f"sync report: {out / layout.REPORT_PATH}"
+    )
+    return 1 if skipped else 0

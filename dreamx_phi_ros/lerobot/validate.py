@@ -1,0 +1,363 @@
+"""`dreamx-phi validate DIR`: check a LeRobot dataset (v2.1 or v3.0) against its format.
+
+Checked: the file set (every referenced file exists, no unreferenced parquet/mp4), totals in
+info.json, per-frame columns (frame_index from 0, timestamp = frame_index / fps, episode_index,
+contiguous index, valid task_index), decoded video frame counts and their times, statistics keys
+and shapes. Every problem is printed; the exit status is 1 when there is any.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from dreamx_phi_ros.lerobot.errors import DatasetError
+
+TOLERANCE_S = 1e-4
+_BASIC = ("min", "max", "mean", "std", "count")
+_QUANTILES = ("q01", "q10", "q50", "q90", "q99")
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Options of the ``validate`` subcommand."""
+    parser.add_argument("dataset", type=Path, metavar="DIR", help="LeRobot dataset folder")
+    parser.add_argument("--no-video", action="store_true", help="skip decoding the videos")
+
+
+def run(args: argparse.Namespace) -> int:
+    """Print the problems found (or a one-line OK); exit status 1 when there is any."""
+    problems = validate(args.dataset, decode_videos=not args.no_video)
+    for problem in problems:
+        print(f"{args.dataset}: {problem}")
+    if problems:
+        print(f"{len(problems)} problem(s) in {args.dataset}")
+        return 1
+    info = json.loads((args.dataset / "meta/info.json").read_text(encoding="utf-8"))
+    print(
+        f"{args.dataset}: OK ({info['codebase_version']}, {info['total_episodes']} episodes, "
+        f"{info['total_frames']} frames)"
+    )
+    return 0
+
+
+def _load_json(path: Path) -> Any:
+    try:
+        return json.loads(path.read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise DatasetError(f"missing {path.name} ({path})") from None
+    except json.JSONDecodeError as error:
+        raise DatasetError(f"{path}: not valid JSON: {error}") from None
+
+
+def _jsonl(path: Path) -> list[dict[str, Any]]:
+    try:
+        return [json.loads(line) for line in path.read_text(encoding="utf-8").splitlines() if line]
+    except FileNotFoundError:
+        raise DatasetError(f"missing {path.relative_to(path.parents[1])}") from None
+
+
+def validate(root: Path, *, decode_videos: bool = True) -> list[str]:
+    """All problems found in the dataset at ``root`` (empty = valid)."""
+    root = Path(root)
+    try:
+        info = _load_json(root / "meta/info.json")
+        version = info.get("codebase_version")
+        if version == "v2.1":
+            return _validate_v21(root, info, decode_videos)
+        if version == "v3.0":
+            return _validate_v30(root, info, decode_videos)
+        return [f"meta/info.json: codebase_version {version!r}, expected 'v2.1' or 'v3.0'"]
+    except DatasetError as error:
+        return [str(error)]
+
+
+def _feature_lists(info: dict[str, Any]) -> tuple[list[str], list[str]]:
+    features = info["features"]
+    videos = [k for k, f in features.items() if f["dtype"] == "video"]
+    columns = [k for k, f in features.items() if f["dtype"] not in ("video", "image")]
+    return videos, columns
+
+
+def _check_stats(
+    where: str, st: dict[str, Any], info: dict[str, Any], quantiles: bool
+) -> list[str]:
+    problems = []
+    for key, ft in info["features"].items():
+        if ft["dtype"] == "string":
+            continue
+        if key not in st:
+            problems.append(f"{where}: statistics lack feature {key!r}")
+            continue
+        wanted = (*_BASIC, *(_QUANTILES if quantiles else ()))
+        missing = [k for k in wanted if k not in st[key]]
+        if missing:
+            problems.append(f"{where}: statistics of {key!r} lack {missing}")
+        shape = (3, 1, 1) if ft["dtype"] in ("video", "image") else tuple(ft["shape"])
+        for name, value in st[key].items():
+            got = np.asarray(value).shape
+            expected = (1,) if name == "count" else shape
+            if got != expected:
+                problems.append(f"{where}: {key}/{name} has shape {got}, expected {expected}")
+    return problems
+
+
+def _check_frames(
+    where: str,
+    table: Any,
+    ep: int,
+    start: int,
+    length: int,
+    fps: int,
+    n_tasks: int,
+    columns: list[str],
+) -> list[str]:
+    problems = []
+    names = list(table.column_names)
+    if names != columns:
+        problems.append(f"{where}: columns {names}, expected {columns}")
+        return problems
+    if table.num_rows != length:
+        return [f"{where}: {table.num_rows} rows, episode length is {length}"]
+    frame_index = table.column("frame_index").to_numpy()
+    if not np.array_equal(frame_index, np.arange(length)):
+        problems.append(f"{where}: frame_index is not 0..{length - 1}")
+    ts = table.column("timestamp").to_numpy().astype(np.float64)
+    err = np.abs(ts - np.arange(length) / fps)
+    if err.size and err.max() > TOLERANCE_S:
+        k = int(err.argmax())
+        problems.append(
+            f"{where}: timestamp of frame {k} is {ts[k]:.6f}, expected "
+            f"{k / fps:.6f} (frame_index / fps)"
+        )
+    if not np.all(table.column("episode_index").to_numpy() == ep):
+        problems.append(f"{where}: episode_index is not {ep} on every row")
+    if not np.array_equal(table.column("index").to_numpy(), np.arange(start, start + length)):
+        problems.append(f"{where}: index is not {start}..{start + length - 1}")
+    task = table.column("task_index").to_numpy()
+    if task.size and (task.min() < 0 or task.max() >= n_tasks):
+        problems.append(f"{where}: task_index outside 0..{n_tasks - 1}")
+    return problems
+
+
+def _check_video(
+    where: str, path: Path, start_s: float, length: int, fps: int, times: list[float] | None = None
+) -> list[str]:
+    from dreamx_phi_ros.lerobot.video import frame_times
+
+    if not path.exists():
+        return [f"{where}: missing video {path}"]
+    all_times = frame_times(path) if times is None else times
+    inside = [
+        t for t in all_times if start_s - TOLERANCE_S <= t < start_s + length / fps - TOLERANCE_S
+    ]
+    if len(inside) != length:
+        return [
+            f"{where}: {path.name} decodes to {len(inside)} frame(s) in "
+            f"[{start_s:.4f}, {start_s + length / fps:.4f}) s, episode length is {length}"
+        ]
+    err = np.abs(np.asarray(inside) - (start_s + np.arange(length) / fps))
+    if err.max() > TOLERANCE_S:
+        k = int(err.argmax())
+        return [
+            f"{where}: {path.name} frame {k} is at {inside[k]:.6f} s, expected "
+            f"{start_s + k / fps:.6f} s"
+        ]
+    return []
+
+
+def _validate_v21(root: Path, info: dict[str, Any], decode_videos: bool) -> list[str]:
+    import pyarrow.parquet as pq
+
+    problems: list[str] = []
+    fps = info["fps"]
+    if not isinstance(fps, int):
+        problems.append(f"meta/info.json: fps {fps!r} is not an integer")
+    episodes = _jsonl(root / "meta/episodes.jsonl")
+    tasks = _jsonl(root / "meta/tasks.jsonl")
+    ep_stats = {
+        row["episode_index"]: row["stats"] for row in _jsonl(root / "meta/episodes_stats.jsonl")
+    }
+    videos, columns = _feature_lists(info)
+    n, total = len(episodes), sum(int(e["length"]) for e in episodes)
+    expected = {
+        "total_episodes": n,
+        "total_frames": total,
+        "total_tasks": len(tasks),
+        "total_videos": n * len(videos),
+        "total_chunks": (n - 1) // info["chunks_size"] + 1,
+        "splits": {"train": f"0:{n}"},
+    }
+    for key, value in expected.items():
+        if info.get(key) != value:
+            problems.append(f"meta/info.json: {key} is {info.get(key)!r}, expected {value!r}")
+    task_names = {t["task"] for t in tasks}
+    referenced: set[Path] = set()
+    start = 0
+    for e, episode in enumerate(episodes):
+        if episode["episode_index"] != e:
+            problems.append(
+                f"meta/episodes.jsonl: line {e} has episode_index {episode['episode_index']}"
+            )
+        unknown = set(episode["tasks"]) - task_names
+        if unknown:
+            problems.append(
+                f"meta/episodes.jsonl: episode {e} tasks {sorted(unknown)} not in tasks.jsonl"
+            )
+        chunk = e // info["chunks_size"]
+        length = int(episode["length"])
+        path = root / info["data_path"].format(episode_chunk=chunk, episode_index=e)
+        referenced.add(path)
+        if not path.exists():
+            problems.append(f"episode {e}: missing {path.relative_to(root)}")
+        else:
+            problems += _check_frames(
+                f"episode {e} ({path.relative_to(root)})",
+                pq.read_table(path),
+                e,
+                start,
+                length,
+                fps,
+                len(tasks),
+                columns,
+            )
+        for key in videos:
+            vpath = root / info["video_path"].format(
+                episode_chunk=chunk, video_key=key, episode_index=e
+            )
+            referenced.add(vpath)
+            if decode_videos:
+                problems += _check_video(f"episode {e} {key}", vpath, 0.0, length, fps)
+            elif not vpath.exists():
+                problems.append(f"episode {e} {key}: missing video {vpath}")
+        if e not in ep_stats:
+            problems.append(f"meta/episodes_stats.jsonl: no statistics for episode {e}")
+        else:
+            problems += _check_stats(
+                f"meta/episodes_stats.jsonl episode {e}", ep_stats[e], info, False
+            )
+        start += length
+    problems += _unreferenced(root, referenced)
+    return problems
+
+
+def _unreferenced(root: Path, referenced: set[Path]) -> list[str]:
+    found = {p for p in root.glob("data/**/*.parquet")} | {p for p in root.glob("videos/**/*.mp4")}
+    return [f"unreferenced file {p.relative_to(root)}" for p in sorted(found - referenced)]
+
+
+def _validate_v30(root: Path, info: dict[str, Any], decode_videos: bool) -> list[str]:
+    import pyarrow.parquet as pq
+
+    problems: list[str] = []
+    fps = info["fps"]
+    if not isinstance(fps, int):
+        problems.append(f"meta/info.json: fps {fps!r} is not an integer")
+    ep_files = sorted((root / "meta/episodes").glob("*/*.parquet"))
+    if not ep_files:
+        return [*problems, "missing meta/episodes/chunk-*/file-*.parquet"]
+    rows: list[dict[str, Any]] = []
+    for path in ep_files:
+        rows += pq.read_table(path).to_pylist()
+    if not (root / "meta/tasks.parquet").exists():
+        return [*problems, "missing meta/tasks.parquet"]
+    tasks = pq.read_table(root / "meta/tasks.parquet")
+    if "task_index" not in tasks.column_names:
+        problems.append("meta/tasks.parquet: no task_index column")
+    task_names = (
+        set(tasks.column("__index_level_0__").to_pylist())
+        if "__index_level_0__" in tasks.column_names
+        else set()
+    )
+    stats = _load_json(root / "meta/stats.json")
+    problems += _check_stats("meta/stats.json", stats, info, True)
+    videos, columns = _feature_lists(info)
+    n, total = len(rows), sum(int(r["length"]) for r in rows)
+    expected = {
+        "total_episodes": n,
+        "total_frames": total,
+        "total_tasks": tasks.num_rows,
+        "splits": {"train": f"0:{n}"},
+    }
+    for key, value in expected.items():
+        if info.get(key) != value:
+            problems.append(f"meta/info.json: {key} is {info.get(key)!r}, expected {value!r}")
+    referenced: set[Path] = set()
+    tables: dict[Path, Any] = {}
+    times: dict[Path, list[float]] = {}
+    start = 0
+    for e, row in enumerate(rows):
+        where = f"episode {e}"
+        if row["episode_index"] != e:
+            problems.append(f"meta/episodes: row {e} has episode_index {row['episode_index']}")
+        length = int(row["length"])
+        if (row["dataset_from_index"], row["dataset_to_index"]) != (start, start + length):
+            problems.append(
+                f"{where}: dataset_from/to_index {row['dataset_from_index']}.."
+                f"{row['dataset_to_index']}, expected {start}..{start + length}"
+            )
+        unknown = set(row["tasks"]) - task_names
+        if unknown:
+            problems.append(f"{where}: tasks {sorted(unknown)} not in meta/tasks.parquet")
+        path = root / info["data_path"].format(
+            chunk_index=row["data/chunk_index"], file_index=row["data/file_index"]
+        )
+        referenced.add(path)
+        if not path.exists():
+            problems.append(f"{where}: missing {path.relative_to(root)}")
+        else:
+            if path not in tables:
+                tables[path] = pq.read_table(path)
+            table = tables[path]
+            index = table.column("index").to_numpy() if "index" in table.column_names else None
+            if index is None:
+                problems.append(f"{path.relative_to(root)}: no index column")
+            else:
+                sel = np.flatnonzero((index >= start) & (index < start + length))
+                part = table.take(sel) if sel.size else table.slice(0, 0)
+                problems += _check_frames(
+                    f"{where} ({path.relative_to(root)})",
+                    part,
+                    e,
+                    start,
+                    length,
+                    fps,
+                    tasks.num_rows,
+                    columns,
+                )
+        for key in videos:
+            vpath = root / info["video_path"].format(
+                video_key=key,
+                chunk_index=row[f"videos/{key}/chunk_index"],
+                file_index=row[f"videos/{key}/file_index"],
+            )
+            referenced.add(vpath)
+            if decode_videos and vpath.exists():
+                if vpath not in times:
+                    from dreamx_phi_ros.lerobot.video import frame_times
+
+                    times[vpath] = frame_times(vpath)
+                from_ts = float(row[f"videos/{key}/from_timestamp"])
+                to_ts = float(row[f"videos/{key}/to_timestamp"])
+                if abs(to_ts - from_ts - length / fps) > TOLERANCE_S:
+                    problems.append(
+                        f"{where} {key}: from/to_timestamp span {to_ts - from_ts:.6f} s, "
+                        f"expected {length / fps:.6f} s"
+                    )
+                problems += _check_video(
+                    f"{where} {key}", vpath, from_ts, length, fps, times[vpath]
+                )
+            elif not vpath.exists():
+                problems.append(f"{where} {key}: missing video {vpath.relative_to(root)}")
+        ep_stats: dict[str, dict[str, Any]] = {}
+        for name, value in row.items():
+            if name.startswith("stats/"):
+                feature, stat = name[len("stats/") :].rsplit("/", 1)
+                ep_stats.setdefault(feature, {})[stat] = value
+        problems += _check_stats(f"meta/episodes episode {e}", ep_stats, info, True)
+        start += length
+    problems += _unreferenced(root, referenced)
+    return problems

@@ -1,0 +1,225 @@
+"""Video files with PyAV: streaming encoder, file info as lerobot reads it, frame decoding.
+
+Codec options follow lerobot 0.4.4 (``video_utils._get_codec_options``): g=2, crf=30, yuv420p;
+libsvtav1 gets ``preset`` 12 unless another is given. Frame i has pts i in time base 1/fps.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+from collections.abc import Iterator
+from dataclasses import dataclass
+from fractions import Fraction
+from pathlib import Path
+from types import TracebackType
+from typing import Any, Literal
+
+import av
+import numpy as np
+
+from dreamx_phi_ros.lerobot.errors import ConfigError, DatasetError
+
+logging.getLogger("libav").setLevel(logging.ERROR)
+os.environ.setdefault("SVT_LOG", "1")  # svt-av1 prints its banner on stderr otherwise
+
+
+@dataclass(frozen=True, kw_only=True, slots=True)
+class VideoConfig:
+    """Encoder settings shared by every video of a dataset."""
+
+    vcodec: Literal["libsvtav1", "h264"] = "libsvtav1"
+    pix_fmt: Literal["yuv420p"] = "yuv420p"
+    g: int | None = 2
+    """Keyframe interval (frames)."""
+    crf: int | None = 30
+    preset: int | None = None
+    """libsvtav1 speed preset; None = 12 as lerobot 0.4.4 uses."""
+    threads: int | None = None
+    """Encoder threads (svt-av1 ``lp``, x264 ``threads``); None = the encoder's choice."""
+
+    def __post_init__(self) -> None:
+        if self.vcodec not in ("libsvtav1", "h264"):
+            raise ConfigError(f"vcodec={self.vcodec!r}: expected one of ('libsvtav1', 'h264')")
+        if self.pix_fmt != "yuv420p":
+            raise ConfigError(f"pix_fmt={self.pix_fmt!r}: expected 'yuv420p'")
+        if self.g is not None and self.g < 1:
+            raise ConfigError(f"g={self.g!r}: expected a positive keyframe interval")
+        if self.crf is not None and not 0 <= self.crf <= 63:
+            raise ConfigError(f"crf={self.crf!r}: expected an integer in [0, 63]")
+        if self.preset is not None and not -2 <= self.preset <= 13:
+            raise ConfigError(f"preset={self.preset!r}: expected an svt-av1 preset in [-2, 13]")
+        if self.threads is not None and self.threads < 1:
+            raise ConfigError(f"threads={self.threads!r}: expected a positive thread count")
+
+    def options(self) -> dict[str, str]:
+        """The codec options handed to FFmpeg."""
+        options: dict[str, str] = {}
+        if self.g is not None:
+            options["g"] = str(self.g)
+        if self.crf is not None:
+            options["crf"] = str(self.crf)
+        if self.vcodec == "libsvtav1":
+            options["preset"] = str(self.preset if self.preset is not None else 12)
+            if self.threads is not None:
+                options["svtav1-params"] = f"lp={self.threads}"
+        elif self.threads is not None:
+            options["threads"] = str(self.threads)
+        return options
+
+
+class VideoEncoder:
+    """Writes RGB frames one at a time into an mp4; use as a context manager."""
+
+    def __init__(
+        self, path: Path, *, fps: int, width: int, height: int, config: VideoConfig
+    ) -> None:
+        if width % 2 or height % 2:
+            raise ConfigError(
+                f"image size {width}x{height}: yuv420p video needs an even width and height"
+            )
+        self.path = Path(path)
+        self.width, self.height, self.fps = width, height, fps
+        self.frames = 0
+        self._container: Any = av.open(str(self.path), "w")
+        try:
+            stream = self._container.add_stream(config.vcodec, rate=fps, options=config.options())
+            stream.pix_fmt = config.pix_fmt
+            stream.width, stream.height = width, height
+            stream.time_base = Fraction(1, fps)
+        except Exception:
+            self._container.close()
+            raise
+        self._stream = stream
+
+    def write(self, rgb: np.ndarray) -> None:
+        """Append one HxWx3 uint8 frame (pts = number of frames written so far)."""
+        if rgb.shape != (self.height, self.width, 3) or rgb.dtype != np.uint8:
+            raise ConfigError(
+                f"{self.path.name}: frame {self.frames} is {rgb.shape} {rgb.dtype}, expected "
+                f"({self.height}, {self.width}, 3) uint8"
+            )
+        frame = av.VideoFrame.from_ndarray(rgb, format="rgb24")
+        frame.pts = self.frames
+        frame.time_base = Fraction(1, self.fps)
+        for packet in self._stream.encode(frame):
+            self._container.mux(packet)
+        self.frames += 1
+
+    def close(self) -> None:
+        """Flush the encoder and close the file."""
+        if self._container is None:
+            return
+        try:
+            for packet in self._stream.encode(None):
+                self._container.mux(packet)
+        finally:
+            self._container.close()
+            self._container = None
+
+    def abort(self) -> None:
+        """Close without flushing (on failure; the caller deletes the file)."""
+        if self._container is not None:
+            self._container.close()
+            self._container = None
+
+    def __enter__(self) -> VideoEncoder:
+        return self
+
+    def __exit__(
+        self,
+        kind: type[BaseException] | None,
+        value: BaseException | None,
+        tb: TracebackType | None,
+    ) -> None:
+        if kind is None:
+            self.close()
+        else:
+            self.abort()
+
+
+def _pixel_channels(pix_fmt: str) -> int:
+    if "gray" in pix_fmt or "depth" in pix_fmt or "monochrome" in pix_fmt:
+        return 1
+    if "rgba" in pix_fmt or "yuva" in pix_fmt:
+        return 4
+    if "rgb" in pix_fmt or "yuv" in pix_fmt:
+        return 3
+    raise DatasetError(f"unknown pixel format {pix_fmt!r}")
+
+
+def video_info(path: Path) -> dict[str, Any]:
+    """The ``info`` block lerobot's ``get_video_info`` reads from a video file."""
+    try:
+        with av.open(str(path), "r") as container:
+            if not container.streams.video:
+                return {}
+            stream: Any = container.streams.video[0]
+            info: dict[str, Any] = {
+                "video.height": stream.height,
+                "video.width": stream.width,
+                "video.codec": stream.codec.canonical_name,
+                "video.pix_fmt": stream.pix_fmt,
+                "video.is_depth_map": False,
+                "video.fps": int(stream.base_rate),
+                "video.channels": _pixel_channels(stream.pix_fmt),
+            }
+            has_audio = bool(container.streams.audio)
+    except av.error.FFmpegError as error:
+        raise DatasetError(f"{path}: not a readable video: {error}") from None
+    info["has_audio"] = has_audio
+    return info
+
+
+def duration_s(path: Path) -> float:
+    """Stream duration as lerobot's ``get_video_duration_in_s`` computes it."""
+    with av.open(str(path)) as container:
+        stream: Any = container.streams.video[0]
+        if stream.duration is not None:
+            return float(stream.duration * stream.time_base)
+        return float((container.duration or 0) / av.time_base)
+
+
+def frame_times(path: Path) -> list[float]:
+    """Presentation times (s) of every decoded frame, in order."""
+    try:
+        with av.open(str(path)) as container:
+            return [float(f.time) for f in container.decode(video=0)]
+    except av.error.FFmpegError as error:
+        raise DatasetError(f"{path}: video does not decode: {error}") from None
+
+
+def decode_at(
+    path: Path, timestamps: list[float], *, tolerance_s: float
+) -> Iterator[tuple[float, np.ndarray]]:
+    """Frames (HxWx3 uint8 RGB) at the given ascending timestamps, as lerobot decodes them:
+    seek to the first, decode forward, take the closest frame to each, and fail when it is further
+    than ``tolerance_s`` (lerobot's timestamp rule)."""
+    if not timestamps:
+        return
+    with av.open(str(path)) as container:
+        stream: Any = container.streams.video[0]
+        container.seek(
+            int(timestamps[0] / stream.time_base), stream=stream, backward=True, any_frame=False
+        )
+        wanted = iter(timestamps)
+        target: float | None = next(wanted)
+        previous: tuple[float, np.ndarray] | None = None
+        for frame in container.decode(stream):
+            t = float(frame.time)
+            while target is not None and t >= target - tolerance_s:
+                best = (t, frame.to_ndarray(format="rgb24"))
+                if previous is not None and abs(previous[0] - target) < abs(t - target):
+                    best = previous
+                if abs(best[0] - target) > tolerance_s:
+                    raise DatasetError(
+                        f"{path}: no frame within {tolerance_s} s of {target:.6f} s (closest "
+                        f"{best[0]:.6f} s); the video's timestamps do not follow frame_index / fps"
+                    )
+                yield target, best[1]
+                target = next(wanted, None)
+            if target is None:
+                return
+            previous = (t, frame.to_ndarray(format="rgb24"))
+        if target is not None:
+            raise DatasetError(f"{path}: video ends before {target:.6f} s")
