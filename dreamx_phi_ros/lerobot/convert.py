@@ -214,7 +214,11 @@ def run(args: argparse.Namespace) -> int:
             )
             continue
         kept.append(s)
-    extras = {k: list(v.names) if v.names else None for k, v in topic_map.extras.items() if k in first.meta["stats"]}
+    extras = {
+        k: list(v.names) if v.names else None
+        for k, v in topic_map.extras.items()
+        if k in first.meta["stats"]
+    }
     extra_dims = {k: len(first.meta["stats"][k]["mean"]) for k in extras}
     features = layout.build_features(
         [k for k, _, _ in keys],
@@ -251,6 +255,7 @@ def run(args: argparse.Namespace) -> int:
             tmp / layout.REPORT_PATH,
             {
                 "bags": [{"bag": str(b), "fingerprint": _fingerprint(b)} for b in readable],
+                "depth_max_m": topic_map.depth_max_m,
                 "episodes": episodes_report,
                 "skipped": skipped,
             },

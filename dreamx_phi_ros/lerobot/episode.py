@@ -307,6 +307,7 @@ def _pieces(
             )
             continue
         runs = np.split(np.arange(n), np.flatnonzero(np.diff(stale.astype(np.int8)) != 0) + 1)
+        first_run = True
         for run in runs:
             if stale[run[0]]:
                 continue
@@ -336,9 +337,10 @@ def _pieces(
                     grid=grid[run],
                     selections=sub,
                     reports=sub_reports,
-                    dropped_frames=int(stale.sum()),
+                    dropped_frames=int(stale.sum()) if first_run else 0,
                 )
             )
+            first_run = False
     return pieces, skipped
 
 

@@ -44,6 +44,12 @@ class SyntheticBag:
     start_s: float = 100.0
     textured: bool = False
     """Random-texture frames (for the benchmark) instead of uniform grey."""
+    drop_frames: tuple[int, ...] = ()
+    """Camera frames left out (gaps for staleness and splitting tests)."""
+    resize_at: int | None = None
+    """From this camera frame on, images are half the size (an error case)."""
+    raw_encoding: str | None = None
+    """Encoding name written into raw images instead of rgb8 (an error case)."""
 
 
 def frame_value(i: int, cam_index: int) -> int:
@@ -131,16 +137,21 @@ def write_bag(
     suffix = "image" if spec.raw else "image/compressed"
     for c, cam in enumerate(spec.cameras):
         for i in range(spec.frames):
+            if i in spec.drop_frames:
+                continue
             t = i / spec.camera_hz
             tn = round((spec.start_s + t) * 1e9)
             if texture is not None:
                 rgb = np.roll(texture, i * 3, axis=1)
             else:
                 rgb = np.full((h, w, 3), frame_value(i, c), dtype=np.uint8)
+            if spec.resize_at is not None and i >= spec.resize_at:
+                rgb = np.ascontiguousarray(rgb[::2, ::2])
             itype = "sensor_msgs/msg/Image" if spec.raw else "sensor_msgs/msg/CompressedImage"
-            entries.append(
-                (t, f"/observation/{cam}/{suffix}", itype, image_msg(rgb, tn, raw=spec.raw))
-            )
+            image = image_msg(rgb, tn, raw=spec.raw)
+            if spec.raw_encoding is not None:
+                image.encoding = spec.raw_encoding
+            entries.append((t, f"/observation/{cam}/{suffix}", itype, image))
             if spec.depth:
                 depth = np.full((h, w), 500 + 10 * i, dtype=np.uint16)
                 dsuffix = "depth" if spec.raw else "depth/compressed"

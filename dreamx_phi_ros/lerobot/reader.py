@@ -1,0 +1,205 @@
+"""Training clips from our LeRobot datasets (v2.1 or v3.0): T+1 consecutive frames with their
+state, action, plan, colour, depth and mask, decoded with PyAV.
+
+LeRobot's timestamp rules are kept: frame k of an episode is at ``k / fps`` in its video (plus the
+episode's ``from_timestamp`` in a v3.0 file); the decoded frame used is the one closest to that
+time and it must lie within ``tolerance_s`` (1e-4 s, lerobot's default), else ``DatasetError``.
+A clip never crosses an episode boundary.
+
+The plan of a clip is the trajectory the arms followed over it: for arm a and clip frame k the
+4x4 world-frame TCP pose and the gripper opening from ``observation.state`` at that frame, so
+plan pose 0 is the current state and predicted frame k is the camera image at frame k (the
+model API's convention). The commanded targets are in ``action``.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+from dreamx_phi_ros.lerobot.errors import ConfigError, DatasetError
+from dreamx_phi_ros.lerobot.video import decode_at
+
+
+@dataclass(frozen=True, kw_only=True, slots=True)
+class ClipConfig:
+    """Which clips to cut."""
+
+    frames: int = 16
+    """T: a clip has T + 1 frames (the observation and T future frames)."""
+    stride: int = 1
+    """Dataset frames between clip frames."""
+    video_keys: tuple[str, ...] | None = None
+    """Videos to decode (None = all)."""
+    tolerance_s: float = 1e-4
+
+    def __post_init__(self) -> None:
+        if self.frames < 1:
+            raise ConfigError(f"frames={self.frames!r}: expected T >= 1")
+        if self.stride < 1:
+            raise ConfigError(f"stride={self.stride!r}: expected a positive stride")
+        if not self.tolerance_s > 0:
+            raise ConfigError(f"tolerance_s={self.tolerance_s!r}: expected a positive tolerance")
+
+
+def quat_to_matrix(q_xyzw: np.ndarray) -> np.ndarray:
+    """(..., 4) unit quaternions [x, y, z, w] -> (..., 3, 3) rotation matrices."""
+    q = q_xyzw / np.linalg.norm(q_xyzw, axis=-1, keepdims=True)
+    x, y, z, w = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
+    return np.stack(
+        [
+            np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)], -1),
+            np.stack([2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)], -1),
+            np.stack([2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)], -1),
+        ],
+        -2,
+    )
+
+
+def state_to_plan(state: np.ndarray, arms: list[str]) -> tuple[np.ndarray, np.ndarray]:
+    """(N, 8 * arms) state rows -> poses (arms, N, 4, 4) and grippers (arms, N)."""
+    n = state.shape[0]
+    per_arm = state.reshape(n, len(arms), 8).transpose(1, 0, 2).astype(np.float64)
+    poses = np.zeros((len(arms), n, 4, 4))
+    poses[..., :3, :3] = quat_to_matrix(per_arm[..., 3:7])
+    poses[..., :3, 3] = per_arm[..., :3]
+    poses[..., 3, 3] = 1.0
+    return poses, per_arm[..., 7]
+
+
+class ClipReader:
+    """Indexable clips of a dataset folder: ``len(reader)`` clips, ``reader[i]`` -> dict."""
+
+    def __init__(self, root: Path, config: ClipConfig | None = None) -> None:
+        self.root = Path(root)
+        self.config = config or ClipConfig()
+        info_path = self.root / "meta/info.json"
+        if not info_path.exists():
+            raise DatasetError(f"{self.root}: no meta/info.json (not a LeRobot dataset?)")
+        self.info: dict[str, Any] = json.loads(info_path.read_text(encoding="utf-8"))
+        self.version = self.info["codebase_version"]
+        if self.version not in ("v2.1", "v3.0"):
+            raise DatasetError(
+                f"{self.root}: codebase_version {self.version!r}, expected v2.1 or v3.0"
+            )
+        self.fps = int(self.info["fps"])
+        features = self.info["features"]
+        videos = [k for k, f in features.items() if f["dtype"] == "video"]
+        if self.config.video_keys is not None:
+            unknown = sorted(set(self.config.video_keys) - set(videos))
+            if unknown:
+                raise ConfigError(f"video_keys {unknown} not in the dataset; it has {videos}")
+            videos = list(self.config.video_keys)
+        self.video_keys = videos
+        names = features["observation.state"]["names"]
+        self.arms = list(dict.fromkeys(n.rsplit("_", 1)[0] for n in names))
+        report = self.root / "meta/conversion.json"
+        meta = json.loads(report.read_text(encoding="utf-8")) if report.exists() else {}
+        self.depth_max_m = float(meta.get("depth_max_m", 2.0))
+        self.episodes = self._episodes()
+        self.tasks = self._tasks()
+        span = self.config.frames * self.config.stride
+        self._starts: list[tuple[int, int]] = [
+            (e, s) for e, ep in enumerate(self.episodes) for s in range(int(ep["length"]) - span)
+        ]
+        self._tables: dict[Path, Any] = {}
+
+    def _episodes(self) -> list[dict[str, Any]]:
+        if self.version == "v2.1":
+            lines = (self.root / "meta/episodes.jsonl").read_text(encoding="utf-8").splitlines()
+            return [json.loads(line) for line in lines if line]
+        rows: list[dict[str, Any]] = []
+        for path in sorted((self.root / "meta/episodes").glob("*/*.parquet")):
+            table = pq.read_table(path)
+            keep = [c for c in table.column_names if not c.startswith("stats/")]
+            rows += table.select(keep).to_pylist()
+        return sorted(rows, key=lambda r: r["episode_index"])
+
+    def _tasks(self) -> dict[int, str]:
+        if self.version == "v2.1":
+            lines = (self.root / "meta/tasks.jsonl").read_text(encoding="utf-8").splitlines()
+            return {int(r["task_index"]): r["task"] for r in map(json.loads, lines) if r}
+        table = pq.read_table(self.root / "meta/tasks.parquet").to_pylist()
+        return {int(r["task_index"]): r["__index_level_0__"] for r in table}
+
+    def __len__(self) -> int:
+        return len(self._starts)
+
+    def _rows(self, e: int, frames: np.ndarray) -> dict[str, np.ndarray]:
+        ep = self.episodes[e]
+        if self.version == "v2.1":
+            chunk = e // int(self.info["chunks_size"])
+            path = self.root / self.info["data_path"].format(episode_chunk=chunk, episode_index=e)
+            offset = 0
+        else:
+            path = self.root / self.info["data_path"].format(
+                chunk_index=ep["data/chunk_index"], file_index=ep["data/file_index"]
+            )
+            offset = -1
+        if path not in self._tables:
+            self._tables[path] = pq.read_table(path)
+        table = self._tables[path]
+        if offset == -1:
+            index = table.column("index").to_numpy()
+            base = int(np.searchsorted(index, int(ep["dataset_from_index"])))
+        else:
+            base = 0
+        part = table.take(base + frames)
+        out = {}
+        for name in part.column_names:
+            column = part.column(name).combine_chunks()
+            if pa.types.is_fixed_size_list(column.type):
+                out[name] = column.flatten().to_numpy().reshape(len(column), column.type.list_size)
+            else:
+                out[name] = column.to_numpy()
+        return out
+
+    def _video(self, e: int, key: str) -> tuple[Path, float]:
+        ep = self.episodes[e]
+        if self.version == "v2.1":
+            chunk = e // int(self.info["chunks_size"])
+            return self.root / self.info["video_path"].format(
+                episode_chunk=chunk, video_key=key, episode_index=e
+            ), 0.0
+        return self.root / self.info["video_path"].format(
+            video_key=key,
+            chunk_index=ep[f"videos/{key}/chunk_index"],
+            file_index=ep[f"videos/{key}/file_index"],
+        ), float(ep[f"videos/{key}/from_timestamp"])
+
+    def __getitem__(self, i: int) -> dict[str, Any]:
+        if not -len(self) <= i < len(self):
+            raise IndexError(f"clip {i} out of range ({len(self)} clips)")
+        e, start = self._starts[i]
+        frames = start + np.arange(self.config.frames + 1) * self.config.stride
+        rows = self._rows(e, frames)
+        clip: dict[str, Any] = {
+            "episode_index": e,
+            "frame_index": rows["frame_index"],
+            "timestamp": rows["timestamp"],
+            "observation.state": rows["observation.state"].astype(np.float32),
+            "action": rows["action"].astype(np.float32),
+            "task": self.tasks[int(rows["task_index"][0])],
+        }
+        clip["plan.poses"], clip["plan.grippers"] = state_to_plan(
+            rows["observation.state"], self.arms
+        )
+        for key in self.video_keys:
+            path, from_ts = self._video(e, key)
+            times = [from_ts + float(f) / self.fps for f in frames]
+            decoded = np.stack(
+                [img for _, img in decode_at(path, times, tolerance_s=self.config.tolerance_s)]
+            )
+            if key.startswith("observation.depth."):
+                clip[key] = decoded[..., 0].astype(np.float32) / 255.0 * self.depth_max_m
+            elif key.startswith("observation.mask."):
+                clip[key] = decoded[..., 0] >= 128
+            else:
+                clip[key] = decoded
+        return clip
