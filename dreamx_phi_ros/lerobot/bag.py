@@ -61,9 +61,7 @@ class Bag:
         """Messages recorded on ``topic``."""
         return int(self._connections[topic].msgcount)
 
-    def resolve(
-        self, stream: StreamConfig, feature: str, *, required: bool | None = None
-    ) -> str | None:
+    def resolve(self, stream: StreamConfig, feature: str, *, required: bool | None = None) -> str | None:
         """The first of the stream's candidate topics that the bag has messages on; None when the
         stream is optional and absent; a ``BagError`` listing the bag's topics otherwise."""
         for topic in stream.topics:
@@ -72,14 +70,12 @@ class Bag:
         if not (stream.required if required is None else required):
             return None
         wanted = ", ".join(stream.topics)
-        close = sorted(
-            {m for t in stream.topics for m in difflib.get_close_matches(t, self.topics)}
-        )
-        hint = f"; did you mean {', '.join(close)}?" if close else ""
+        close = sorted({m for t in stream.topics for m in difflib.get_close_matches(t, self.topics, 3, 0.8)})
+        hint = f" (did you mean {', '.join(close)}?)" if close else ""
         empty = [t for t in stream.topics if t in self.topics]
-        what = "has no messages on" if empty else "has no topic"
+        what = "has no messages on it" if empty else "does not have it"
         raise BagError(
-            f"{self.path}: {feature} needs topic {wanted}, but the bag {what} it{hint} "
+            f"{self.path}: {feature} needs topic {wanted}, but the bag {what}{hint}. "
             f"The bag has: {', '.join(sorted(self.topics)) or 'no topics'}. "
             "Fix the topic names with --config topics.yaml."
         )

@@ -45,9 +45,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         default=None,
         help="threads per video encoder (default: the encoder's choice)",
     )
-    parser.add_argument(
-        "--resume", action="store_true", help="continue an interrupted conversion into --out"
-    )
+    parser.add_argument("--resume", action="store_true", help="continue an interrupted conversion into --out")
     parser.add_argument(
         "--keep-parts",
         action="store_true",
@@ -120,8 +118,7 @@ def run(args: argparse.Namespace) -> int:
         )
     if parts.exists() and not args.resume:
         raise ConvertError(
-            f"{parts} holds an unfinished conversion; pass --resume to continue "
-            f"it or delete {parts}"
+            f"{parts} holds an unfinished conversion; pass --resume to continue it or delete {parts}"
         )
 
     # 1. which optional features every bag has (a dataset has one feature set)
@@ -148,9 +145,7 @@ def run(args: argparse.Namespace) -> int:
     parts.mkdir(parents=True, exist_ok=True)
     settings_path = parts / "settings.json"
     if settings_path.exists():
-        if json.loads(settings_path.read_text(encoding="utf-8")) != json.loads(
-            json.dumps(settings)
-        ):
+        if json.loads(settings_path.read_text(encoding="utf-8")) != json.loads(json.dumps(settings)):
             raise ConvertError(
                 f"{parts} was made with other settings (format, topic map, fps, "
                 f"codec or feature set); use the same options or delete {parts}"
@@ -215,9 +210,7 @@ def run(args: argparse.Namespace) -> int:
             continue
         kept.append(s)
     extras = {
-        k: list(v.names) if v.names else None
-        for k, v in topic_map.extras.items()
-        if k in first.meta["stats"]
+        k: list(v.names) if v.names else None for k, v in topic_map.extras.items() if k in first.meta["stats"]
     }
     extra_dims = {k: len(first.meta["stats"][k]["mean"]) for k in extras}
     features = layout.build_features(

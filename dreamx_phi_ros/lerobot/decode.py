@@ -1,32 +1,32 @@
 """Deserialised ROS messages -> numpy, the only place the converter looks inside messages.
 
-Messages come from ``rosbags`` (same field names as rclpy). Images become HxWx3 uint8 RGB
+Messages come from ``rosbags`` (same field names as rclpy) and are read with ``msg_adapters``;
+its errors become ``BagError``. Images become HxWx3 uint8 RGB
 (colour), HxW uint8 (mask) or HxW float32 metres (depth). Poses become [x, y, z, qx, qy, qz, qw].
 """
 
 from __future__ import annotations
 
 import struct
+from collections.abc import Iterator
+from contextlib import contextmanager
 from typing import Any
 
-import cv2
 import numpy as np
 
 from dreamx_phi_ros.lerobot.errors import BagError
+from msg_adapters import compressed, header, image, joints, pose
+from msg_adapters import text as textmsg
+from msg_adapters.errors import AdapterError
 
-_CHANNELS = {
-    "rgb8": 3,
-    "bgr8": 3,
-    "rgba8": 4,
-    "bgra8": 4,
-    "mono8": 1,
-    "8UC1": 1,
-    "8UC3": 3,
-    "mono16": 1,
-    "16UC1": 1,
-    "32FC1": 1,
-}
-_DTYPES = {"mono16": np.uint16, "16UC1": np.uint16, "32FC1": np.float32}
+
+@contextmanager
+def _adapted() -> Iterator[None]:
+    """Message-adapter errors become BagError (the caller adds the bag and topic)."""
+    try:
+        yield
+    except AdapterError as error:
+        raise BagError(str(error)) from None
 
 
 def header_stamp_ns(rawdata: bytes | memoryview) -> int:
@@ -41,78 +41,25 @@ def header_stamp_ns(rawdata: bytes | memoryview) -> int:
 
 def stamp_ns(stamp: Any) -> int:
     """A builtin_interfaces/Time as integer nanoseconds."""
-    return int(stamp.sec) * 1_000_000_000 + int(stamp.nanosec)
-
-
-def raw_image(msg: Any) -> np.ndarray:
-    """sensor_msgs/Image -> HxWxC (or HxW) array in the message's own encoding order."""
-    encoding = str(msg.encoding)
-    if encoding not in _CHANNELS:
-        raise BagError(f"unknown image encoding {encoding!r}; supported: {sorted(_CHANNELS)}")
-    channels = _CHANNELS[encoding]
-    dtype = np.dtype(_DTYPES.get(encoding, np.uint8))
-    if msg.is_bigendian:
-        dtype = dtype.newbyteorder(">")
-    height, width, step = int(msg.height), int(msg.width), int(msg.step)
-    data = np.asarray(msg.data, dtype=np.uint8)
-    if step < width * channels * dtype.itemsize or data.size < height * step:
-        raise BagError(
-            f"image {height}x{width} {encoding!r} with step {step} needs {height * step} bytes, "
-            f"message has {data.size}"
-        )
-    rows = data[: height * step].reshape(height, step)[:, : width * channels * dtype.itemsize]
-    array = (
-        rows.view(dtype).reshape(height, width, channels)
-        if channels > 1
-        else rows.view(dtype).reshape(height, width)
-    )
-    return array.astype(dtype.newbyteorder("="), copy=False)
-
-
-def _decode_compressed(msg: Any) -> tuple[np.ndarray, str]:
-    fmt = str(msg.format)
-    data = np.asarray(msg.data, dtype=np.uint8)
-    if "16UC1" in fmt or "mono16" in fmt:
-        array = cv2.imdecode(data, cv2.IMREAD_UNCHANGED)
-        kind = "16UC1"
-    elif "jpeg" in fmt.lower() or "jpg" in fmt.lower() or "png" in fmt.lower() or fmt == "":
-        array = cv2.imdecode(data, cv2.IMREAD_UNCHANGED)
-        kind = "bgr8"
-    else:
-        raise BagError(
-            f"unknown compressed image format {fmt!r}; supported: jpeg, png, "
-            "'16UC1; png compressed'"
-        )
-    if array is None:
-        raise BagError(f"compressed image ({fmt!r}, {data.size} bytes) does not decode (corrupt?)")
-    if kind == "bgr8" and array.ndim == 2:
-        kind = "mono8"
-    if kind == "bgr8" and array.shape[2] == 4:
-        kind = "bgra8"
-    return array, kind
+    return int(header.stamp_to_ns(stamp))
 
 
 def image_array(msg: Any) -> tuple[np.ndarray, str]:
-    """Image or CompressedImage -> (array, encoding name of the array's layout)."""
-    if hasattr(msg, "encoding"):
-        return raw_image(msg), str(msg.encoding)
-    return _decode_compressed(msg)
+    """Image or CompressedImage -> (array, its layout: an encoding name, RGB for colour)."""
+    with _adapted():
+        if hasattr(msg, "encoding"):
+            return image.image_to_array(msg), str(msg.encoding)
+        array = compressed.compressed_to_array(msg)
+    if array.ndim == 3:
+        return array, "rgb8" if array.shape[2] == 3 else "rgba8"
+    return array, "16UC1" if array.dtype == np.uint16 else "mono8"
 
 
 def to_rgb(msg: Any) -> np.ndarray:
     """Colour image -> HxWx3 uint8 RGB."""
     array, encoding = image_array(msg)
-    if array.dtype != np.uint8:
-        raise BagError(f"colour image with encoding {encoding!r}: expected an 8-bit encoding")
-    if encoding in ("rgb8", "8UC3"):
-        return array
-    if encoding == "bgr8":
-        return cv2.cvtColor(array, cv2.COLOR_BGR2RGB)
-    if encoding == "rgba8":
-        return np.ascontiguousarray(array[:, :, :3])
-    if encoding == "bgra8":
-        return cv2.cvtColor(array, cv2.COLOR_BGRA2RGB)
-    return cv2.cvtColor(array, cv2.COLOR_GRAY2RGB)
+    with _adapted():
+        return image.to_rgb(array, encoding)
 
 
 def to_depth_m(msg: Any) -> np.ndarray:
@@ -135,43 +82,39 @@ def to_mask(msg: Any) -> np.ndarray:
     return array
 
 
-def pose7(pose: Any) -> np.ndarray:
-    """geometry_msgs/Pose -> [x, y, z, qx, qy, qz, qw] float64."""
-    p, q = pose.position, pose.orientation
-    return np.array([p.x, p.y, p.z, q.x, q.y, q.z, q.w], dtype=np.float64)
+def _vectors(matrices: np.ndarray) -> np.ndarray:
+    quats = pose.rotations_to_quaternions(matrices[..., :3, :3])
+    return np.concatenate([matrices[..., :3, 3], quats], axis=-1)
 
 
 def posestamped7(msg: Any) -> np.ndarray:
-    """geometry_msgs/PoseStamped -> [x, y, z, qx, qy, qz, qw]."""
-    return pose7(msg.pose)
+    """geometry_msgs/PoseStamped -> [x, y, z, qx, qy, qz, qw] (w >= 0)."""
+    with _adapted():
+        return _vectors(pose.posestamped_to_matrix(msg))
 
 
 def posearray7(msg: Any) -> np.ndarray:
     """geometry_msgs/PoseArray -> (N, 7)."""
-    return np.array([pose7(p) for p in msg.poses], dtype=np.float64).reshape(-1, 7)
+    with _adapted():
+        return _vectors(pose.posearray_to_matrices(msg, allow_empty=True)).reshape(-1, 7)
 
 
 def jointstate_positions(msg: Any) -> dict[str, float]:
     """sensor_msgs/JointState -> {name: position}."""
-    return {str(n): float(p) for n, p in zip(msg.name, msg.position, strict=False)}
+    with _adapted():
+        return joints.jointstate_to_dict(msg)
 
 
 def jointtrajectory(msg: Any) -> tuple[list[str], np.ndarray, np.ndarray]:
     """trajectory_msgs/JointTrajectory -> (names, positions (N, J), time_from_start_s (N,))."""
-    names = [str(n) for n in msg.joint_names]
-    positions = np.array([list(p.positions) for p in msg.points], dtype=np.float64).reshape(
-        -1, len(names)
-    )
-    times = np.array(
-        [p.time_from_start.sec + p.time_from_start.nanosec * 1e-9 for p in msg.points],
-        dtype=np.float64,
-    )
-    return names, positions, times
+    with _adapted():
+        return joints.jointtrajectory_to_arrays(msg)
 
 
 def text(msg: Any) -> str:
-    """std_msgs/String -> str."""
-    return str(msg.data)
+    """std_msgs/String -> the instruction (stripped; empty is an error)."""
+    with _adapted():
+        return textmsg.string_to_instruction(msg)
 
 
 def field_vector(msg: Any, path: str) -> np.ndarray:

@@ -98,9 +98,7 @@ class _Piece:
     stale_frames: int = 0
 
 
-def _value_decoder(
-    kind: str, topic_map: TopicMap, arms: list[str], field_path: str
-) -> Callable[[Any], Any]:
+def _value_decoder(kind: str, topic_map: TopicMap, arms: list[str], field_path: str) -> Callable[[Any], Any]:
     if kind == "pose":
         return decode.posestamped7
     if kind == "grippers":
@@ -110,9 +108,7 @@ def _value_decoder(
             names = [topic_map.joint(a) for a in arms]
             missing = [n for n in names if n not in positions]
             if missing:
-                raise BagError(
-                    f"gripper JointState has names {sorted(positions)}, missing {missing}"
-                )
+                raise BagError(f"gripper JointState has names {sorted(positions)}, missing {missing}")
             return np.array([positions[n] for n in names], dtype=np.float64)
 
         return grippers
@@ -139,9 +135,7 @@ def _open_streams(
             return
         topic = bag.resolve(cfg, label, required=required)
         if topic is not None:
-            streams[label] = _Stream(
-                label=label, kind=kind, cfg=cfg, topic=topic, required=required
-            )
+            streams[label] = _Stream(label=label, kind=kind, cfg=cfg, topic=topic, required=required)
 
     for key, cam, kind in keys:
         camera = topic_map.cameras[cam]
@@ -169,16 +163,13 @@ def _open_streams(
     return streams, fields
 
 
-def _first_pass(
-    bag: Bag, streams: dict[str, _Stream], topic_map: TopicMap, fields: dict[str, str]
-) -> None:
+def _first_pass(bag: Bag, streams: dict[str, _Stream], topic_map: TopicMap, fields: dict[str, str]) -> None:
     arms = list(topic_map.arms)
     by_topic: dict[str, list[_Stream]] = {}
     for s in streams.values():
         by_topic.setdefault(s.topic, []).append(s)
     decoders = {
-        s.label: _value_decoder(s.kind, topic_map, arms, fields.get(s.label, ""))
-        for s in streams.values()
+        s.label: _value_decoder(s.kind, topic_map, arms, fields.get(s.label, "")) for s in streams.values()
     }
     for topic, recv, raw in bag.messages(by_topic):
         group = by_topic[topic]
@@ -288,14 +279,11 @@ def _pieces(
         }
         if not stale.any() or topic_map.on_stale == "fill":
             pieces.append(
-                _Piece(
-                    grid=grid, selections=selections, reports=reports, stale_frames=int(stale.sum())
-                )
+                _Piece(grid=grid, selections=selections, reports=reports, stale_frames=int(stale.sum()))
             )
             continue
         detail = ", ".join(
-            f"{k} {v} frame(s) (max age {reports[k].max_age_s:.3f} s > "
-            f"{streams[k].cfg.max_age(fps):.3f} s)"
+            f"{k} {v} frame(s) (max age {reports[k].max_age_s:.3f} s > {streams[k].cfg.max_age(fps):.3f} s)"
             for k, v in worst.items()
         )
         first = int(np.flatnonzero(stale)[0])
@@ -315,9 +303,7 @@ def _pieces(
                 skipped.append(f"{where}: a {run.size}-frame run between stale frames is too short")
                 continue
             sub = {
-                k: sync.Selection(
-                    lo=v.lo[run], hi=v.hi[run], weight=v.weight[run], age_s=v.age_s[run]
-                )
+                k: sync.Selection(lo=v.lo[run], hi=v.hi[run], weight=v.weight[run], age_s=v.age_s[run])
                 for k, v in selections.items()
             }
             sub_reports = {
@@ -452,9 +438,7 @@ def _numeric(
         s = streams[key]
         sizes = {v.size for v in s.values}
         if len(sizes) > 1:
-            raise BagError(
-                f"{key} on {s.topic}: field length changes between messages {sorted(sizes)}"
-            )
+            raise BagError(f"{key} on {s.topic}: field length changes between messages {sorted(sizes)}")
         out[key] = _resample(s, piece.selections[key]).astype(np.float32)
     tasks: list[str]
     if "task" in streams:
@@ -522,12 +506,15 @@ def _second_pass(
             for job in by_topic[topic]:
                 if job.ptr >= len(job.need) or job.need[job.ptr][0] != ordinal:
                     continue
-                rgb = _to_video_rgb(job.kind, bag.deserialize(raw, topic), topic_map.depth_max_m)
+                try:
+                    rgb = _to_video_rgb(job.kind, bag.deserialize(raw, topic), topic_map.depth_max_m)
+                except BagError as error:
+                    if str(error).startswith(str(bag.path)):
+                        raise
+                    raise BagError(f"{bag.path}: {topic}: message {ordinal}: {error}") from None
                 while job.ptr < len(job.need) and job.need[job.ptr][0] == ordinal:
                     _, e, f = job.need[job.ptr]
-                    _write_frame(
-                        job, e, f, rgb, dirs, pieces, sampled, video, topic_map.fps, bag.path
-                    )
+                    _write_frame(job, e, f, rgb, dirs, pieces, sampled, video, topic_map.fps, bag.path)
                     if f == pieces[e].grid.size - 1 and job.encoder is not None:
                         job.encoder.close()
                         job.encoder = None
@@ -542,9 +529,7 @@ def _second_pass(
                 job.encoder.abort()
     for job in jobs:
         if job.ptr < len(job.need):
-            raise BagError(
-                f"{bag.path}: {job.topic} ended before all frames were read (truncated bag?)"
-            )
+            raise BagError(f"{bag.path}: {job.topic} ended before all frames were read (truncated bag?)")
     return results
 
 

@@ -85,9 +85,7 @@ class ClipReader:
         self.info: dict[str, Any] = json.loads(info_path.read_text(encoding="utf-8"))
         self.version = self.info["codebase_version"]
         if self.version not in ("v2.1", "v3.0"):
-            raise DatasetError(
-                f"{self.root}: codebase_version {self.version!r}, expected v2.1 or v3.0"
-            )
+            raise DatasetError(f"{self.root}: codebase_version {self.version!r}, expected v2.1 or v3.0")
         self.fps = int(self.info["fps"])
         features = self.info["features"]
         videos = [k for k, f in features.items() if f["dtype"] == "video"]
@@ -187,9 +185,7 @@ class ClipReader:
             "action": rows["action"].astype(np.float32),
             "task": self.tasks[int(rows["task_index"][0])],
         }
-        clip["plan.poses"], clip["plan.grippers"] = state_to_plan(
-            rows["observation.state"], self.arms
-        )
+        clip["plan.poses"], clip["plan.grippers"] = state_to_plan(rows["observation.state"], self.arms)
         for key in self.video_keys:
             path, from_ts = self._video(e, key)
             times = [from_ts + float(f) / self.fps for f in frames]

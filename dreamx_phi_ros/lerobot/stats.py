@@ -36,9 +36,7 @@ def sample_indices(data_len: int) -> list[int]:
     return [int(i) for i in np.round(np.linspace(0, data_len - 1, num_samples)).astype(int)]
 
 
-def auto_downsample(
-    img_chw: np.ndarray, target_size: int = 150, max_size_threshold: int = 300
-) -> np.ndarray:
+def auto_downsample(img_chw: np.ndarray, target_size: int = 150, max_size_threshold: int = 300) -> np.ndarray:
     """lerobot's ``auto_downsample_height_width`` on a CxHxW image."""
     _, height, width = img_chw.shape
     if max(width, height) < max_size_threshold:

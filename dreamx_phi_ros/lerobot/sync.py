@@ -146,9 +146,7 @@ def report(
     n = grid_ns.size
     held = int(np.sum((sel.lo[1:] == sel.lo[:-1]) & (sel.weight[1:] == 0))) if n > 1 else 0
     margin = int(max_age_s * 1e9)
-    inside = np.flatnonzero(
-        (stamps_ns >= grid_ns[0] - margin) & (stamps_ns <= grid_ns[-1] + TOLERANCE_NS)
-    )
+    inside = np.flatnonzero((stamps_ns >= grid_ns[0] - margin) & (stamps_ns <= grid_ns[-1] + TOLERANCE_NS))
     finite = sel.age_s[np.isfinite(sel.age_s)]
     return StreamReport(
         topic=topic,

@@ -116,14 +116,10 @@ def image_msg(array: np.ndarray, t_ns: int, *, raw: bool, kind: str = "rgb") -> 
         bgr = cv2.cvtColor(array, cv2.COLOR_RGB2BGR) if kind == "rgb" else array
         _, buf = cv2.imencode(".jpg", bgr, [cv2.IMWRITE_JPEG_QUALITY, 95])
         fmt = "jpeg"
-    return TS.types["sensor_msgs/msg/CompressedImage"](
-        header=header, format=fmt, data=buf.reshape(-1)
-    )
+    return TS.types["sensor_msgs/msg/CompressedImage"](header=header, format=fmt, data=buf.reshape(-1))
 
 
-def write_bag(
-    path: Path, spec: SyntheticBag, *, extra: Sequence[tuple[str, str, float, Any]] = ()
-) -> Path:
+def write_bag(path: Path, spec: SyntheticBag, *, extra: Sequence[tuple[str, str, float, Any]] = ()) -> Path:
     """Write a bag at ``path``; ``extra`` adds (topic, msgtype, time s, message) entries."""
     storage = StoragePlugin.MCAP if spec.storage == "mcap" else StoragePlugin.SQLITE3
     writer = Writer(path, version=9, storage_plugin=storage)
@@ -179,9 +175,7 @@ def write_bag(
         t = k / spec.state_hz
         tn = round((spec.start_s + t) * 1e9)
         for a, arm in enumerate(ARMS):
-            msg = TS.types["geometry_msgs/msg/PoseStamped"](
-                header=_header(tn), pose=_pose(pose_at(t, a))
-            )
+            msg = TS.types["geometry_msgs/msg/PoseStamped"](header=_header(tn), pose=_pose(pose_at(t, a)))
             entries.append((t, f"/observation/{arm}_ee", "geometry_msgs/msg/PoseStamped", msg))
         js = TS.types["sensor_msgs/msg/JointState"](
             header=_header(tn),

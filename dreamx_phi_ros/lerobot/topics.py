@@ -51,20 +51,14 @@ class StreamConfig:
     every input bag has it."""
 
     def __post_init__(self) -> None:
-        if not self.topics or not all(
-            isinstance(t, str) and t.startswith("/") for t in self.topics
-        ):
-            raise ConfigError(
-                f"topics={self.topics!r}: expected a non-empty list of absolute topic names"
-            )
+        if not self.topics or not all(isinstance(t, str) and t.startswith("/") for t in self.topics):
+            raise ConfigError(f"topics={self.topics!r}: expected a non-empty list of absolute topic names")
         if self.stamp not in get_args(StampSource):
             raise ConfigError(f"stamp={self.stamp!r}: expected one of {get_args(StampSource)}")
         if self.policy not in get_args(Policy):
             raise ConfigError(f"policy={self.policy!r}: expected one of {get_args(Policy)}")
         if self.max_age_s is not None and not self.max_age_s > 0:
-            raise ConfigError(
-                f"max_age_s={self.max_age_s!r}: expected a positive number of seconds"
-            )
+            raise ConfigError(f"max_age_s={self.max_age_s!r}: expected a positive number of seconds")
 
     def max_age(self, fps: int) -> float:
         """The staleness limit in seconds at this fps."""
@@ -81,9 +75,7 @@ class CameraConfig:
 
     def __post_init__(self) -> None:
         if self.image.policy == "linear":
-            raise ConfigError(
-                "image.policy='linear': images are not interpolated; use hold or nearest"
-            )
+            raise ConfigError("image.policy='linear': images are not interpolated; use hold or nearest")
         for name, stream in (("depth", self.depth), ("mask", self.mask)):
             if stream is not None and stream.policy == "linear":
                 raise ConfigError(f"{name}.policy='linear': use hold or nearest")
@@ -109,9 +101,7 @@ class ExtraConfig:
 
     def __post_init__(self) -> None:
         if not self.field or not all(part.isidentifier() for part in self.field.split(".")):
-            raise ConfigError(
-                f"field={self.field!r}: expected a dotted attribute path like 'effort'"
-            )
+            raise ConfigError(f"field={self.field!r}: expected a dotted attribute path like 'effort'")
 
 
 @dataclass(frozen=True, kw_only=True, slots=True)
@@ -170,9 +160,7 @@ class TopicMap:
     robot_type: str | None = "bimanual_viperx"
     cameras: dict[str, CameraConfig] = field(default_factory=_default_cameras)
     arms: dict[str, ArmConfig] = field(default_factory=_default_arms)
-    grippers: StreamConfig = field(
-        default_factory=lambda: _stream("/observation/grippers", policy="linear")
-    )
+    grippers: StreamConfig = field(default_factory=lambda: _stream("/observation/grippers", policy="linear"))
     gripper_plan: StreamConfig | None = field(
         default_factory=lambda: _stream("/plan/gripper", policy="hold", required=False)
     )
@@ -210,13 +198,9 @@ class TopicMap:
                     f"{sorted(_RESERVED)}"
                 )
         if self.action_source not in ("plan", "next_state"):
-            raise ConfigError(
-                f"action_source={self.action_source!r}: expected one of ('plan', 'next_state')"
-            )
+            raise ConfigError(f"action_source={self.action_source!r}: expected one of ('plan', 'next_state')")
         if self.on_stale not in ("skip", "split", "fill"):
-            raise ConfigError(
-                f"on_stale={self.on_stale!r}: expected one of ('skip', 'split', 'fill')"
-            )
+            raise ConfigError(f"on_stale={self.on_stale!r}: expected one of ('skip', 'split', 'fill')")
         if self.plan_period_s is not None and not self.plan_period_s > 0:
             raise ConfigError(f"plan_period_s={self.plan_period_s!r}: expected a positive number")
         if not self.depth_max_m > 0:
@@ -278,8 +262,7 @@ def _build(cls: type, data: Any, where: str) -> Any:
             f"{where or 'top level'}: unknown key(s) {unknown}; expected some of {sorted(names)}"
         )
     kwargs = {
-        key: _convert(hints[key], value, f"{where}.{key}" if where else key)
-        for key, value in data.items()
+        key: _convert(hints[key], value, f"{where}.{key}" if where else key) for key, value in data.items()
     }
     try:
         return cls(**kwargs)
@@ -299,11 +282,7 @@ def _convert(hint: Any, value: Any, where: str) -> Any:
     if dataclasses.is_dataclass(hint):
         if hint is StreamConfig and isinstance(value, (str, list)):
             value = {"topics": value}
-        if (
-            hint is StreamConfig
-            and isinstance(value, dict)
-            and isinstance(value.get("topics"), str)
-        ):
+        if hint is StreamConfig and isinstance(value, dict) and isinstance(value.get("topics"), str):
             value = {**value, "topics": [value["topics"]]}
         return _build(typing.cast(type, hint), value, where)
     if origin is dict:

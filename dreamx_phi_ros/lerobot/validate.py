@@ -82,9 +82,7 @@ def _feature_lists(info: dict[str, Any]) -> tuple[list[str], list[str]]:
     return videos, columns
 
 
-def _check_stats(
-    where: str, st: dict[str, Any], info: dict[str, Any], quantiles: bool
-) -> list[str]:
+def _check_stats(where: str, st: dict[str, Any], info: dict[str, Any], quantiles: bool) -> list[str]:
     problems = []
     for key, ft in info["features"].items():
         if ft["dtype"] == "string":
@@ -130,8 +128,7 @@ def _check_frames(
     if err.size and err.max() > TOLERANCE_S:
         k = int(err.argmax())
         problems.append(
-            f"{where}: timestamp of frame {k} is {ts[k]:.6f}, expected "
-            f"{k / fps:.6f} (frame_index / fps)"
+            f"{where}: timestamp of frame {k} is {ts[k]:.6f}, expected {k / fps:.6f} (frame_index / fps)"
         )
     if not np.all(table.column("episode_index").to_numpy() == ep):
         problems.append(f"{where}: episode_index is not {ep} on every row")
@@ -151,9 +148,7 @@ def _check_video(
     if not path.exists():
         return [f"{where}: missing video {path}"]
     all_times = frame_times(path) if times is None else times
-    inside = [
-        t for t in all_times if start_s - TOLERANCE_S <= t < start_s + length / fps - TOLERANCE_S
-    ]
+    inside = [t for t in all_times if start_s - TOLERANCE_S <= t < start_s + length / fps - TOLERANCE_S]
     if len(inside) != length:
         return [
             f"{where}: {path.name} decodes to {len(inside)} frame(s) in "
@@ -162,10 +157,7 @@ def _check_video(
     err = np.abs(np.asarray(inside) - (start_s + np.arange(length) / fps))
     if err.max() > TOLERANCE_S:
         k = int(err.argmax())
-        return [
-            f"{where}: {path.name} frame {k} is at {inside[k]:.6f} s, expected "
-            f"{start_s + k / fps:.6f} s"
-        ]
+        return [f"{where}: {path.name} frame {k} is at {inside[k]:.6f} s, expected {start_s + k / fps:.6f} s"]
     return []
 
 
@@ -178,9 +170,7 @@ def _validate_v21(root: Path, info: dict[str, Any], decode_videos: bool) -> list
         problems.append(f"meta/info.json: fps {fps!r} is not an integer")
     episodes = _jsonl(root / "meta/episodes.jsonl")
     tasks = _jsonl(root / "meta/tasks.jsonl")
-    ep_stats = {
-        row["episode_index"]: row["stats"] for row in _jsonl(root / "meta/episodes_stats.jsonl")
-    }
+    ep_stats = {row["episode_index"]: row["stats"] for row in _jsonl(root / "meta/episodes_stats.jsonl")}
     videos, columns = _feature_lists(info)
     n, total = len(episodes), sum(int(e["length"]) for e in episodes)
     expected = {
@@ -199,14 +189,10 @@ def _validate_v21(root: Path, info: dict[str, Any], decode_videos: bool) -> list
     start = 0
     for e, episode in enumerate(episodes):
         if episode["episode_index"] != e:
-            problems.append(
-                f"meta/episodes.jsonl: line {e} has episode_index {episode['episode_index']}"
-            )
+            problems.append(f"meta/episodes.jsonl: line {e} has episode_index {episode['episode_index']}")
         unknown = set(episode["tasks"]) - task_names
         if unknown:
-            problems.append(
-                f"meta/episodes.jsonl: episode {e} tasks {sorted(unknown)} not in tasks.jsonl"
-            )
+            problems.append(f"meta/episodes.jsonl: episode {e} tasks {sorted(unknown)} not in tasks.jsonl")
         chunk = e // info["chunks_size"]
         length = int(episode["length"])
         path = root / info["data_path"].format(episode_chunk=chunk, episode_index=e)
@@ -225,9 +211,7 @@ def _validate_v21(root: Path, info: dict[str, Any], decode_videos: bool) -> list
                 columns,
             )
         for key in videos:
-            vpath = root / info["video_path"].format(
-                episode_chunk=chunk, video_key=key, episode_index=e
-            )
+            vpath = root / info["video_path"].format(episode_chunk=chunk, video_key=key, episode_index=e)
             referenced.add(vpath)
             if decode_videos:
                 problems += _check_video(f"episode {e} {key}", vpath, 0.0, length, fps)
@@ -236,9 +220,7 @@ def _validate_v21(root: Path, info: dict[str, Any], decode_videos: bool) -> list
         if e not in ep_stats:
             problems.append(f"meta/episodes_stats.jsonl: no statistics for episode {e}")
         else:
-            problems += _check_stats(
-                f"meta/episodes_stats.jsonl episode {e}", ep_stats[e], info, False
-            )
+            problems += _check_stats(f"meta/episodes_stats.jsonl episode {e}", ep_stats[e], info, False)
         start += length
     problems += _unreferenced(root, referenced)
     return problems
@@ -347,9 +329,7 @@ def _validate_v30(root: Path, info: dict[str, Any], decode_videos: bool) -> list
                         f"{where} {key}: from/to_timestamp span {to_ts - from_ts:.6f} s, "
                         f"expected {length / fps:.6f} s"
                     )
-                problems += _check_video(
-                    f"{where} {key}", vpath, from_ts, length, fps, times[vpath]
-                )
+                problems += _check_video(f"{where} {key}", vpath, from_ts, length, fps, times[vpath])
             elif not vpath.exists():
                 problems.append(f"{where} {key}: missing video {vpath.relative_to(root)}")
         ep_stats: dict[str, dict[str, Any]] = {}

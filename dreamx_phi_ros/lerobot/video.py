@@ -71,13 +71,9 @@ class VideoConfig:
 class VideoEncoder:
     """Writes RGB frames one at a time into an mp4; use as a context manager."""
 
-    def __init__(
-        self, path: Path, *, fps: int, width: int, height: int, config: VideoConfig
-    ) -> None:
+    def __init__(self, path: Path, *, fps: int, width: int, height: int, config: VideoConfig) -> None:
         if width % 2 or height % 2:
-            raise ConfigError(
-                f"image size {width}x{height}: yuv420p video needs an even width and height"
-            )
+            raise ConfigError(f"image size {width}x{height}: yuv420p video needs an even width and height")
         self.path = Path(path)
         self.width, self.height, self.fps = width, height, fps
         self.frames = 0
@@ -99,7 +95,7 @@ class VideoEncoder:
                 f"{self.path.name}: frame {self.frames} is {rgb.shape} {rgb.dtype}, expected "
                 f"({self.height}, {self.width}, 3) uint8"
             )
-        frame = av.VideoFrame.from_ndarray(rgb, format="rgb24")
+        frame = av.VideoFrame.from_ndarray(np.ascontiguousarray(rgb), format="rgb24")
         frame.pts = self.frames
         frame.time_base = Fraction(1, self.fps)
         for packet in self._stream.encode(frame):
@@ -199,9 +195,7 @@ def decode_at(
         return
     with av.open(str(path)) as container:
         stream: Any = container.streams.video[0]
-        container.seek(
-            int(timestamps[0] / stream.time_base), stream=stream, backward=True, any_frame=False
-        )
+        container.seek(int(timestamps[0] / stream.time_base), stream=stream, backward=True, any_frame=False)
         wanted = iter(timestamps)
         target: float | None = next(wanted)
         previous: tuple[float, np.ndarray] | None = None

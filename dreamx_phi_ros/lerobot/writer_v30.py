@@ -196,9 +196,7 @@ def write(
             size += mb
             offset += seconds
         if group:
-            concatenate(
-                group, root / VIDEO_PATH.format(video_key=key, chunk_index=chunk, file_index=file)
-            )
+            concatenate(group, root / VIDEO_PATH.format(video_key=key, chunk_index=chunk, file_index=file))
         features[key]["info"] = video_info(
             root / VIDEO_PATH.format(video_key=key, chunk_index=0, file_index=0)
         )

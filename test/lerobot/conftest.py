@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import sys
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -9,6 +10,9 @@ from typing import Any
 import pytest
 
 from dreamx_phi_ros.lerobot.synthetic import SyntheticBag, write_bag
+
+# the test modules import ``convert_helpers`` by name (pytest runs with --import-mode=importlib)
+sys.path.insert(0, str(Path(__file__).parent))
 
 
 @pytest.fixture

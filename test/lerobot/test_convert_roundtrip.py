@@ -65,9 +65,7 @@ def test_round_trip_two_cameras_depth_mask(
     assert info["fps"] == 30
     keys = [k for k, f in info["features"].items() if f["dtype"] == "video"]
     assert keys == [
-        f"observation.{kind}.{cam}"
-        for cam in ("top", "angle")
-        for kind in ("images", "depth", "mask")
+        f"observation.{kind}.{cam}" for cam in ("top", "angle") for kind in ("images", "depth", "mask")
     ]
     assert info["features"]["observation.images.top"]["info"]["video.codec"] == "av1"
     assert info["features"]["observation.state"]["names"][:8] == [
@@ -120,9 +118,7 @@ def test_one_camera_without_optional_streams(
     assert convert(bag, "--out", out, "--config", write_config(ONE_CAMERA), "--vcodec", "h264") == 0
     assert validate(out) == []
     info = json.loads((out / "meta/info.json").read_text())
-    assert [k for k, f in info["features"].items() if f["dtype"] == "video"] == [
-        "observation.images.top"
-    ]
+    assert [k for k, f in info["features"].items() if f["dtype"] == "video"] == ["observation.images.top"]
     assert info["features"]["observation.images.top"]["info"]["video.codec"] == "h264"
     table = pq.read_table(out / "data/chunk-000/file-000.parquet")
     assert table.column_names == [
@@ -171,9 +167,7 @@ def test_v21_layout(
 ) -> None:
     bags = [make_bag(frames=5), make_bag(frames=4)]
     out = tmp_path / "ds"
-    assert (
-        convert(*bags, "--out", out, "--format", "v2.1", "--config", write_config(ONE_CAMERA)) == 0
-    )
+    assert convert(*bags, "--out", out, "--format", "v2.1", "--config", write_config(ONE_CAMERA)) == 0
     info = json.loads((out / "meta/info.json").read_text())
     assert info["data_path"] == "data/chunk-{episode_chunk:03d}/episode_{episode_index:06d}.parquet"
     assert info["total_videos"] == 2
@@ -238,18 +232,14 @@ def test_stale_frames_skip_split_fill(
     assert not out.exists()
 
     out = tmp_path / "split"
-    assert (
-        convert(bag, "--out", out, "--config", write_config(STRICT_TOP + "on_stale: split\n")) == 0
-    )
+    assert convert(bag, "--out", out, "--config", write_config(STRICT_TOP + "on_stale: split\n")) == 0
     report = json.loads((out / "meta/conversion.json").read_text())
     assert [e["length"] for e in report["episodes"]] == [13, 13]
     assert report["episodes"][0]["sync"]["dropped_frames"] == 4
     assert validate(out) == []
 
     out = tmp_path / "fill"
-    assert (
-        convert(bag, "--out", out, "--config", write_config(STRICT_TOP + "on_stale: fill\n")) == 0
-    )
+    assert convert(bag, "--out", out, "--config", write_config(STRICT_TOP + "on_stale: fill\n")) == 0
     report = json.loads((out / "meta/conversion.json").read_text())
     assert [e["length"] for e in report["episodes"]] == [30]
     assert report["episodes"][0]["sync"]["stale_frames"] == 4

@@ -1,0 +1,210 @@
+"""Every error case of the converter ends in a clear message (pinned here), never a traceback."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from pathlib import Path
+
+import pytest
+import yaml
+from convert_helpers import ONE_CAMERA, convert
+from rosbags.rosbag2 import StoragePlugin, Writer
+
+from dreamx_phi_ros.lerobot.episode import convert_bag
+from dreamx_phi_ros.lerobot.errors import BagError, ConfigError
+from dreamx_phi_ros.lerobot.synthetic import TS
+from dreamx_phi_ros.lerobot.topics import load_topic_map, topic_map_from_dict
+from dreamx_phi_ros.lerobot.video import VideoConfig
+
+
+def _convert_one(bag: Path, tmp_path: Path, config: Path | None = None) -> dict[str, object]:
+    topic_map = load_topic_map(config) if config else topic_map_from_dict(yaml.safe_load(ONE_CAMERA))
+    return convert_bag(bag, tmp_path / "stage", topic_map, VideoConfig(), "v3.0", {})
+
+
+def _storage_file(bag: Path) -> Path:
+    return next(p for p in bag.iterdir() if p.suffix in (".mcap", ".db3"))
+
+
+def test_misspelled_topic_lists_what_the_bag_has(
+    tmp_path: Path, make_bag: Callable[..., Path], write_config: Callable[[str], Path]
+) -> None:
+    bag = make_bag(frames=4)
+    cfg = write_config("cameras:\n  top:\n    image: [/observation/top/imag/compressed]\n")
+    with pytest.raises(BagError) as info:
+        _convert_one(bag, tmp_path, cfg)
+    message = str(info.value)
+    assert "observation.images.top needs topic /observation/top/imag/compressed" in message
+    assert "but the bag does not have it (did you mean /observation/top/image/compressed?)." in message
+    assert "The bag has: /instruction, /observation/grippers," in message
+    assert "Fix the topic names with --config topics.yaml." in message
+
+
+def test_missing_required_topic_skips_the_bag_with_exit_status(
+    tmp_path: Path,
+    make_bag: Callable[..., Path],
+    write_config: Callable[[str], Path],
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    good = make_bag(frames=4)
+    bad = make_bag(frames=4, cameras=("angle",))
+    out = tmp_path / "ds"
+    assert convert(good, bad, "--out", out, "--config", write_config(ONE_CAMERA)) == 1
+    err = capsys.readouterr().err
+    assert f"skipped: {bad}: observation.images.top needs topic" in err
+    assert out.exists()
+
+
+@pytest.mark.parametrize("storage", ["mcap", "sqlite3"])
+def test_truncated_bag(tmp_path: Path, make_bag: Callable[..., Path], storage: str) -> None:
+    bag = make_bag(frames=10, storage=storage)
+    data = _storage_file(bag).read_bytes()
+    _storage_file(bag).write_bytes(data[: len(data) // 2])
+    with pytest.raises(BagError, match=r"not a readable rosbag2 recording \(truncated or corrupt"):
+        _convert_one(bag, tmp_path)
+
+
+def test_corrupt_message_data(tmp_path: Path, make_bag: Callable[..., Path]) -> None:
+    bag = make_bag(frames=10)
+    data = bytearray(_storage_file(bag).read_bytes())
+    middle = len(data) // 2
+    data[middle : middle + 3000] = b"\xff" * 3000
+    _storage_file(bag).write_bytes(bytes(data))
+    with pytest.raises(BagError, match=r"corrupt"):
+        _convert_one(bag, tmp_path)
+
+
+def test_empty_bag(tmp_path: Path) -> None:
+    path = tmp_path / "empty"
+    with Writer(path, version=9, storage_plugin=StoragePlugin.MCAP) as writer:
+        writer.add_connection(
+            "/observation/top/image/compressed", "sensor_msgs/msg/CompressedImage", typestore=TS
+        )
+    with pytest.raises(BagError, match=r"empty: the bag is empty \(no messages\)"):
+        _convert_one(path, tmp_path)
+
+
+def test_no_such_bag(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    assert convert(tmp_path / "nope", "--out", tmp_path / "ds") == 2
+    err = capsys.readouterr().err
+    assert "nope: no such bag" in err
+    assert "no episode could be converted" in err
+
+
+def test_non_monotonic_stamps(
+    tmp_path: Path, make_bag: Callable[..., Path], write_config: Callable[[str], Path]
+) -> None:
+    def probe(t_ns: int) -> object:
+        header = TS.types["std_msgs/msg/Header"](
+            stamp=TS.types["builtin_interfaces/msg/Time"](sec=t_ns // 10**9, nanosec=t_ns % 10**9),
+            frame_id="world",
+        )
+        return TS.types["geometry_msgs/msg/PointStamped"](
+            header=header, point=TS.types["geometry_msgs/msg/Point"](x=1.0, y=2.0, z=3.0)
+        )
+
+    stamps = [100.00, 100.05, 100.02, 100.10, 100.15]  # the third goes back in time
+    extra = [  # received in this order, 40 ms apart
+        ("/probe", "geometry_msgs/msg/PointStamped", 0.04 * k, probe(round(s * 1e9)))
+        for k, s in enumerate(stamps)
+    ]
+    bag = make_bag(frames=6, extra=extra)
+    cfg = write_config(ONE_CAMERA + "extras:\n  observation.probe: {stream: [/probe], field: point.x}\n")
+    with pytest.raises(BagError) as info:
+        _convert_one(bag, tmp_path, cfg)
+    assert str(info.value).startswith(
+        "non-monotonic header stamps on /probe: message 2 is stamped 100.020000000 s, before "
+        "message 1 at 100.050000000 s (1 backward step(s)); use stamp: receive"
+    )
+
+
+def test_extra_numeric_topic_is_exported(
+    tmp_path: Path, make_bag: Callable[..., Path], write_config: Callable[[str], Path]
+) -> None:
+    msg = TS.types["std_msgs/msg/Float64MultiArray"](
+        layout=TS.types["std_msgs/msg/MultiArrayLayout"](dim=[], data_offset=0),
+        data=__import__("numpy").array([1.0, 2.0]),
+    )
+    extra = [("/effort", "std_msgs/msg/Float64MultiArray", t / 30, msg) for t in range(-1, 8)]
+    bag = make_bag(frames=6, extra=extra)
+    cfg = write_config(
+        ONE_CAMERA + "extras:\n  observation.effort:\n    stream: {topics: [/effort], stamp: "
+        "receive, policy: hold}\n    field: data\n    names: [a, b]\n"
+    )
+    result = _convert_one(bag, tmp_path, cfg)
+    assert result["skipped"] == []
+
+
+def test_image_size_changes_mid_episode(tmp_path: Path, make_bag: Callable[..., Path]) -> None:
+    bag = make_bag(frames=8, resize_at=5, raw=True)
+    with pytest.raises(
+        BagError,
+        match=r"image size changes mid-episode on /observation/top/image: "
+        r"frame 5 of episode piece 0 is 24x32, the episode started "
+        r"at 48x64",
+    ):
+        _convert_one(bag, tmp_path)
+
+
+def test_unknown_encoding(tmp_path: Path, make_bag: Callable[..., Path]) -> None:
+    bag = make_bag(frames=4, raw=True, raw_encoding="yuv422_yuy2")
+    with pytest.raises(
+        BagError,
+        match=r"bag1: /observation/top/image: message 0: Image.encoding 'yuv422_yuy2' is not "
+        r"supported; expected one of \['16UC1'",
+    ):
+        _convert_one(bag, tmp_path)
+
+
+def test_odd_image_size(tmp_path: Path, make_bag: Callable[..., Path]) -> None:
+    bag = make_bag(frames=4, size=(47, 64))
+    with pytest.raises(ConfigError, match=r"image size 64x47: yuv420p video needs an even width"):
+        _convert_one(bag, tmp_path)
+
+
+@pytest.mark.parametrize(
+    ("data", "message"),
+    [
+        ({"fsp": 30}, r"top level: unknown key\(s\) \['fsp'\]; expected some of \["),
+        ({"fps": 0}, r"fps=0: expected an integer frame rate in \[1, 1000\]"),
+        ({"fps": 2.5}, r"fps=2.5: expected int"),
+        ({"on_stale": "drop"}, r"on_stale='drop': expected one of \('skip', 'split', 'fill'\)"),
+        (
+            {"cameras": {"top": {"image": {"topics": ["/a"], "policy": "cubic"}}}},
+            r"cameras.top.image: policy='cubic': expected one of \('hold', 'nearest', 'linear'\)",
+        ),
+        (
+            {"cameras": {"top": {"image": {"topics": ["/a"], "policy": "linear"}}}},
+            r"image.policy='linear': images are not interpolated",
+        ),
+        (
+            {"cameras": {"top": {"image": ["relative/topic"]}}},
+            r"topics=\('relative/topic',\): expected a non-empty list of absolute topic names",
+        ),
+        ({"episodes": {"split": "time"}}, r"split='time': expected one of"),
+        ({"extras": {"action": {"stream": ["/x"], "field": "data"}}}, r"extras key 'action'"),
+    ],
+)
+def test_topic_map_errors(data: dict[str, object], message: str) -> None:
+    with pytest.raises(ConfigError, match=message):
+        topic_map_from_dict(data)
+
+
+def test_topic_map_file_errors(tmp_path: Path, write_config: Callable[[str], Path]) -> None:
+    with pytest.raises(ConfigError, match=r"topics.yaml: not valid YAML"):
+        load_topic_map(write_config("fps: [30\n"))
+    with pytest.raises(ConfigError, match=r"missing.yaml: cannot read the topic map"):
+        load_topic_map(tmp_path / "missing.yaml")
+    assert load_topic_map(write_config("fps: 15\n")).fps == 15
+
+
+def test_existing_output_needs_resume(
+    tmp_path: Path, make_bag: Callable[..., Path], capsys: pytest.CaptureFixture[str]
+) -> None:
+    out = tmp_path / "ds"
+    out.mkdir()
+    assert convert(make_bag(frames=4), "--out", out) == 2
+    assert (
+        "ds exists; pass --resume to continue a conversion into it, or choose another --out"
+        in capsys.readouterr().err
+    )
