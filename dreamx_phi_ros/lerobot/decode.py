@@ -12,6 +12,8 @@ from collections.abc import Iterator
 from contextlib import contextmanager
 from typing import Any
 
+import av
+import cv2
 import numpy as np
 
 from dreamx_phi_ros.lerobot.errors import BagError
@@ -62,6 +64,40 @@ def to_rgb(msg: Any) -> np.ndarray:
         return image.to_rgb(array, encoding)
 
 
+_Y_LUT = np.round(16 + np.arange(256) * (219 / 255)).astype(np.uint8)
+_C_LUT = np.round(128 + (np.arange(256) - 128) * (224 / 255)).astype(np.uint8)
+_MJPEG: dict[str, Any] = {}
+
+
+def jpeg_yuv420(msg: Any) -> tuple[int, int, np.ndarray] | None:
+    """(height, width, I420 planes in limited range) of a colour JPEG CompressedImage, decoded by
+    FFmpeg's mjpeg decoder straight to the YUV the video encoder takes (no RGB round trip: about
+    twice as fast as decoding to RGB); None for anything else (use ``to_rgb``)."""
+    fmt = str(getattr(msg, "format", "")).lower()
+    if not ("jpeg" in fmt or "jpg" in fmt) or fmt.split(";")[0].strip() in ("mono8", "8uc1"):
+        return None
+    if "ctx" not in _MJPEG:
+        _MJPEG["ctx"] = av.CodecContext.create("mjpeg", "r")
+    try:
+        frames = _MJPEG["ctx"].decode(av.Packet(memoryview(msg.data).cast("B").tobytes()))
+    except av.error.FFmpegError as error:
+        _MJPEG.clear()
+        raise BagError(f"JPEG ({len(msg.data)} bytes) does not decode (corrupt?): {error}") from None
+    if not frames:
+        raise BagError(f"JPEG ({len(msg.data)} bytes) does not decode (corrupt?)")
+    frame = frames[0]
+    height, width = int(frame.height), int(frame.width)
+    if height % 2 or width % 2 or frame.format.name not in ("yuvj420p", "yuv420p"):
+        if frame.format.name.startswith("gray") or height % 2 or width % 2:
+            return None
+        return height, width, frame.reformat(format="yuv420p").to_ndarray()
+    planes = frame.to_ndarray()
+    if frame.format.name == "yuvj420p":  # full range -> limited range, as yuv420p video expects
+        planes[:height] = cv2.LUT(planes[:height], _Y_LUT)
+        planes[height:] = cv2.LUT(planes[height:], _C_LUT)
+    return height, width, planes
+
+
 def to_depth_m(msg: Any) -> np.ndarray:
     """Depth image (16UC1 millimetres or 32FC1 metres) -> HxW float32 metres."""
     array, encoding = image_array(msg)
@@ -88,9 +124,17 @@ def _vectors(matrices: np.ndarray) -> np.ndarray:
 
 
 def posestamped7(msg: Any) -> np.ndarray:
-    """geometry_msgs/PoseStamped -> [x, y, z, qx, qy, qz, qw] (w >= 0)."""
+    """geometry_msgs/PoseStamped -> [x, y, z, qx, qy, qz, qw] as recorded (check a batch with
+    ``checked_poses``; one message at a time is 20x slower)."""
+    p, q = msg.pose.position, msg.pose.orientation
+    return np.array([p.x, p.y, p.z, q.x, q.y, q.z, q.w], dtype=np.float64)
+
+
+def checked_poses(vectors: np.ndarray, what: str) -> np.ndarray:
+    """(N, 7) recorded poses -> the same poses after msg_adapters' checks (finite, unit
+    quaternion within its tolerance), quaternions normalised with w >= 0."""
     with _adapted():
-        return _vectors(pose.posestamped_to_matrix(msg))
+        return _vectors(pose.compose(vectors[:, :3], vectors[:, 3:], what=what))
 
 
 def posearray7(msg: Any) -> np.ndarray:

@@ -33,7 +33,7 @@ from dreamx_phi_ros.lerobot import decode, stats, sync
 from dreamx_phi_ros.lerobot.bag import Bag
 from dreamx_phi_ros.lerobot.errors import BagError
 from dreamx_phi_ros.lerobot.topics import StreamConfig, TopicMap
-from dreamx_phi_ros.lerobot.video import VideoConfig, VideoEncoder
+from dreamx_phi_ros.lerobot.video import Picture, VideoConfig, VideoEncoder
 
 STATE_PARTS = ("x", "y", "z", "qx", "qy", "qz", "qw", "gripper")
 _NS = 1_000_000_000
@@ -85,6 +85,12 @@ class _Stream:
         self.stamps = raw[self.kept]
         if self.values:
             self.values = [self.values[i] for i in self.kept]
+        if self.kind == "pose" and self.values:
+            try:
+                checked = decode.checked_poses(np.stack(self.values), f"{self.topic} pose")
+            except BagError as error:
+                raise BagError(f"{self.topic}: {error}") from None
+            self.values = list(checked)
 
 
 @dataclass(kw_only=True, slots=True)
@@ -450,15 +456,18 @@ def _numeric(
     return out, fallback, tasks
 
 
-def _to_video_rgb(kind: str, msg: Any, depth_max_m: float) -> np.ndarray:
+def _to_picture(kind: str, msg: Any, depth_max_m: float) -> Picture:
     if kind == "image":
-        return decode.to_rgb(msg)
+        planes = decode.jpeg_yuv420(msg)
+        if planes is not None:
+            return Picture(height=planes[0], width=planes[1], yuv=planes[2])
+        return Picture.from_rgb(decode.to_rgb(msg))
     if kind == "depth":
         depth = decode.to_depth_m(msg)
         gray = (np.clip(depth / depth_max_m, 0.0, 1.0) * 255.0 + 0.5).astype(np.uint8)
     else:
         gray = decode.to_mask(msg)
-    return np.repeat(gray[:, :, None], 3, axis=2)
+    return Picture.from_rgb(np.repeat(gray[:, :, None], 3, axis=2))
 
 
 @dataclass(kw_only=True, slots=True)
@@ -471,7 +480,8 @@ class _VideoJob:
     encoder: VideoEncoder | None = None
     episode: int = -1
     shape: tuple[int, int] | None = None
-    samples: dict[int, list[np.ndarray]] = field(default_factory=dict)
+    counts: dict[int, np.ndarray] = field(default_factory=dict)
+    """Per episode: pixel-value counts (3, 256) of the frames sampled for statistics."""
 
 
 def _second_pass(
@@ -507,20 +517,21 @@ def _second_pass(
                 if job.ptr >= len(job.need) or job.need[job.ptr][0] != ordinal:
                     continue
                 try:
-                    rgb = _to_video_rgb(job.kind, bag.deserialize(raw, topic), topic_map.depth_max_m)
+                    picture = _to_picture(job.kind, bag.deserialize(raw, topic), topic_map.depth_max_m)
                 except BagError as error:
                     if str(error).startswith(str(bag.path)):
                         raise
                     raise BagError(f"{bag.path}: {topic}: message {ordinal}: {error}") from None
                 while job.ptr < len(job.need) and job.need[job.ptr][0] == ordinal:
                     _, e, f = job.need[job.ptr]
-                    _write_frame(job, e, f, rgb, dirs, pieces, sampled, video, topic_map.fps, bag.path)
+                    _write_frame(job, e, f, picture, dirs, pieces, sampled, video, topic_map.fps, bag.path)
                     if f == pieces[e].grid.size - 1 and job.encoder is not None:
                         job.encoder.close()
                         job.encoder = None
                         results[e][job.key] = {
                             "shape": job.shape,
-                            "samples": job.samples.pop(e, []),
+                            "counts": job.counts.pop(e),
+                            "sampled": len(sampled[e]),
                         }
                     job.ptr += 1
     finally:
@@ -537,7 +548,7 @@ def _write_frame(
     job: _VideoJob,
     e: int,
     f: int,
-    rgb: np.ndarray,
+    picture: Picture,
     dirs: list[Path],
     pieces: list[_Piece],
     sampled: list[set[int]],
@@ -545,7 +556,7 @@ def _write_frame(
     fps: int,
     bag_path: Path,
 ) -> None:
-    height, width = rgb.shape[:2]
+    height, width = picture.height, picture.width
     if f == 0:
         job.shape = (height, width)
         job.episode = e
@@ -561,9 +572,11 @@ def _write_frame(
         )
     if job.encoder is None:
         raise BagError(f"{bag_path}: {job.topic}: frame {f} before the episode's first frame")
-    job.encoder.write(rgb)
+    job.encoder.write(picture)
     if f in sampled[e]:
-        job.samples.setdefault(e, []).append(stats.auto_downsample(rgb.transpose(2, 0, 1)).copy())
+        chw = stats.auto_downsample(picture.as_rgb().transpose(2, 0, 1))
+        counts = np.stack([np.bincount(chw[c].reshape(-1), minlength=256) for c in range(3)])
+        job.counts[e] = job.counts.get(e, 0) + counts
 
 
 def convert_bag(
@@ -600,7 +613,9 @@ def convert_bag(
         _write_columns(dirs[e] / "data.parquet", columns)
         ep_stats = {k: stats.vector_stats(v, fmt) for k, v in columns.items()}
         for key, _, _ in keys:
-            ep_stats[key] = stats.image_stats(np.stack(videos[e][key]["samples"]), fmt)
+            ep_stats[key] = stats.image_stats_from_counts(
+                videos[e][key]["counts"].astype(np.float64), videos[e][key]["sampled"], fmt
+            )
         unique = list(dict.fromkeys(tasks))
         report = {k: r.to_dict() for k, r in piece.reports.items()}
         for k, count in fallback.items():

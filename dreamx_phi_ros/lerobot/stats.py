@@ -113,31 +113,51 @@ def vector_stats(data: np.ndarray, fmt: Format) -> Stats:
     return stats
 
 
+def _channel_counts(images_nchw: np.ndarray) -> np.ndarray:
+    """(C, 256) pixel-value counts per channel of uint8 images."""
+    if images_nchw.dtype != np.uint8:
+        raise ValueError(f"image statistics need uint8 frames, got {images_nchw.dtype}")
+    channels = images_nchw.shape[1]
+    return np.stack(
+        [np.bincount(images_nchw[:, c].reshape(-1), minlength=256) for c in range(channels)]
+    ).astype(np.float64)
+
+
+def _stats_from_counts(counts: np.ndarray, fmt: Format) -> Stats:
+    """Per-channel statistics of uint8 pixels from their value counts (C, 256): the same numbers
+    as lerobot's computation over the pixels themselves, without converting every pixel to
+    float. (lerobot 0.4.4 squares the uint8 pixels, which wraps around; the std here is the
+    true one.)"""
+    values = np.arange(256, dtype=np.float64)
+    n = counts.sum(axis=1)
+    mean = (counts * values).sum(axis=1) / n
+    std = np.sqrt(np.maximum(0.0, (counts * (values[None] - mean[:, None]) ** 2).sum(axis=1) / n))
+    present = counts > 0
+    vmin = np.array([values[p][0] for p in present])
+    vmax = np.array([values[p][-1] for p in present])
+    stats: Stats = {"min": vmin, "max": vmax, "mean": mean, "std": std}
+    if fmt == "v3.0":
+        quantiles: list[list[float]] = [[] for _ in QUANTILES]
+        for c in range(counts.shape[0]):
+            edges = np.linspace(vmin[c] - 1e-10, vmax[c] + 1e-10, _BINS + 1)
+            hist, _ = np.histogram(values[present[c]], bins=edges, weights=counts[c][present[c]])
+            for j, q in enumerate(QUANTILES):
+                quantiles[j].append(_quantile(hist, edges, q * n[c]))
+        for key, qs in zip(QUANTILE_KEYS, quantiles, strict=True):
+            stats[key] = np.array(qs)
+    return stats
+
+
 def image_stats(images_nchw: np.ndarray, fmt: Format) -> Stats:
     """Statistics of sampled uint8 frames (N, 3, H, W): per channel in [0, 1], shape (3, 1, 1)."""
-    if fmt == "v2.1":
-        raw = {
-            "min": np.min(images_nchw, axis=(0, 2, 3), keepdims=True),
-            "max": np.max(images_nchw, axis=(0, 2, 3), keepdims=True),
-            "mean": np.mean(images_nchw, axis=(0, 2, 3), keepdims=True),
-            "std": np.std(images_nchw, axis=(0, 2, 3), keepdims=True),
-        }
-    else:
-        c = images_nchw.shape[1]
-        pixels = images_nchw.transpose(0, 2, 3, 1).reshape(-1, c)
-        if pixels.shape[0] < 2:
-            computed = {
-                "min": pixels.min(0),
-                "max": pixels.max(0),
-                "mean": pixels.mean(0),
-                "std": pixels.std(0),
-            }
-            computed.update({k: computed["mean"].copy() for k in QUANTILE_KEYS})
-        else:
-            computed = _running_quantile_stats(pixels.astype(np.float64))
-        raw = {k: v.reshape(1, -1, 1, 1) for k, v in computed.items() if k != "count"}
-    stats = {k: np.squeeze(v / 255.0, axis=0) for k, v in raw.items()}
-    stats["count"] = np.array([images_nchw.shape[0]])
+    return image_stats_from_counts(_channel_counts(images_nchw), images_nchw.shape[0], fmt)
+
+
+def image_stats_from_counts(counts: np.ndarray, frames: int, fmt: Format) -> Stats:
+    """``image_stats`` from accumulated per-channel value counts (C, 256) of ``frames`` frames."""
+    computed = _stats_from_counts(counts, fmt)
+    stats = {k: v.reshape(-1, 1, 1) / 255.0 for k, v in computed.items()}
+    stats["count"] = np.array([frames])
     return stats
 
 

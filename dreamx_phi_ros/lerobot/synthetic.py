@@ -43,7 +43,8 @@ class SyntheticBag:
     plan_period: float = 0.1
     start_s: float = 100.0
     textured: bool = False
-    """Random-texture frames (for the benchmark) instead of uniform grey."""
+    """Camera-like frames (smooth colour blobs moving sideways; for the benchmark) instead of
+    uniform grey."""
     drop_frames: tuple[int, ...] = ()
     """Camera frames left out (gaps for staleness and splitting tests)."""
     resize_at: int | None = None
@@ -127,7 +128,10 @@ def write_bag(path: Path, spec: SyntheticBag, *, extra: Sequence[tuple[str, str,
         writer.set_compression(CompressionMode.FILE, CompressionFormat.ZSTD)
     h, w = spec.size
     rng = np.random.default_rng(0)
-    texture = rng.integers(0, 255, size=(h, w, 3), dtype=np.uint8) if spec.textured else None
+    texture = None
+    if spec.textured:  # smooth colour blobs, camera-like rather than noise
+        small = rng.integers(0, 255, size=(h // 16 + 1, w // 16 + 1, 3), dtype=np.uint8)
+        texture = cv2.resize(small, (w, h), interpolation=cv2.INTER_CUBIC)
     entries: list[tuple[float, str, str, Any]] = []
     duration = (spec.frames - 1) / spec.camera_hz
     suffix = "image" if spec.raw else "image/compressed"

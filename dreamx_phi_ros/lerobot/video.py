@@ -16,6 +16,7 @@ from types import TracebackType
 from typing import Any, Literal
 
 import av
+import cv2
 import numpy as np
 
 from dreamx_phi_ros.lerobot.errors import ConfigError, DatasetError
@@ -68,6 +69,35 @@ class VideoConfig:
         return options
 
 
+@dataclass(slots=True)
+class Picture:
+    """One frame on its way to the encoder: RGB (H, W, 3), or I420 planes (3H/2, W) in limited
+    range as a JPEG decodes natively; each form is computed from the other only when needed."""
+
+    height: int
+    width: int
+    rgb: np.ndarray | None = None
+    yuv: np.ndarray | None = None
+
+    @classmethod
+    def from_rgb(cls, rgb: np.ndarray) -> Picture:
+        """A picture holding an RGB array."""
+        return cls(height=rgb.shape[0], width=rgb.shape[1], rgb=rgb)
+
+    def as_rgb(self) -> np.ndarray:
+        """(H, W, 3) uint8 RGB."""
+        if self.rgb is None:
+            self.rgb = cv2.cvtColor(self.as_yuv(), cv2.COLOR_YUV2RGB_I420)
+        return self.rgb
+
+    def as_yuv(self) -> np.ndarray:
+        """(3H/2, W) uint8 I420 planes (BT.601, limited range)."""
+        if self.yuv is None:
+            # OpenCV's conversion: 4x faster than swscale's default path
+            self.yuv = cv2.cvtColor(np.ascontiguousarray(self.as_rgb()), cv2.COLOR_RGB2YUV_I420)
+        return self.yuv
+
+
 class VideoEncoder:
     """Writes RGB frames one at a time into an mp4; use as a context manager."""
 
@@ -88,14 +118,22 @@ class VideoEncoder:
             raise
         self._stream = stream
 
-    def write(self, rgb: np.ndarray) -> None:
-        """Append one HxWx3 uint8 frame (pts = number of frames written so far)."""
-        if rgb.shape != (self.height, self.width, 3) or rgb.dtype != np.uint8:
+    def write(self, image: np.ndarray | Picture) -> None:
+        """Append one frame, an HxWx3 uint8 RGB array or a Picture (pts = frames written)."""
+        picture = Picture.from_rgb(image) if isinstance(image, np.ndarray) else image
+        if picture.rgb is not None and (
+            picture.rgb.shape != (self.height, self.width, 3) or picture.rgb.dtype != np.uint8
+        ):
             raise ConfigError(
-                f"{self.path.name}: frame {self.frames} is {rgb.shape} {rgb.dtype}, expected "
-                f"({self.height}, {self.width}, 3) uint8"
+                f"{self.path.name}: frame {self.frames} is {picture.rgb.shape} "
+                f"{picture.rgb.dtype}, expected ({self.height}, {self.width}, 3) uint8"
             )
-        frame = av.VideoFrame.from_ndarray(np.ascontiguousarray(rgb), format="rgb24")
+        if (picture.height, picture.width) != (self.height, self.width):
+            raise ConfigError(
+                f"{self.path.name}: frame {self.frames} is {picture.height}x{picture.width}, "
+                f"expected {self.height}x{self.width}"
+            )
+        frame = av.VideoFrame.from_ndarray(picture.as_yuv(), format="yuv420p")
         frame.pts = self.frames
         frame.time_base = Fraction(1, self.fps)
         for packet in self._stream.encode(frame):

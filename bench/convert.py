@@ -1,0 +1,148 @@
+"""Converter throughput against its limit: encoding the same frames alone with the same codec.
+
+Run from the repository root: ``.venv/bin/python -m bench.convert`` (``--bags DIR...`` for
+recorded bags; without, contract bags of camera-like 480x640 frames are written to a temporary
+folder first). Prints, for ``dreamx-phi convert --workers N``: frames/s (video frames written,
+all cameras), MB/s of bag read, peak memory of the worker processes; then frames/s of PyAV
+encoding the same decoded frames in one process (same codec, preset, g, crf, pix_fmt), and the
+ratio. The design's goal is >= 0.8x with --workers 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import resource
+import shutil
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from dreamx_phi_ros.lerobot.bag import Bag
+from dreamx_phi_ros.lerobot.decode import to_rgb
+from dreamx_phi_ros.lerobot.synthetic import SyntheticBag, write_bag
+from dreamx_phi_ros.lerobot.video import VideoConfig, VideoEncoder
+
+
+def _scene_bags(root: Path, count: int, frames: int, size: tuple[int, int]) -> list[Path]:
+    """Bags whose frames look like a camera (smooth shapes moving), not like noise."""
+    bags = []
+    for i in range(count):
+        spec = SyntheticBag(
+            cameras=("top", "angle"), size=size, frames=frames, textured=True, start_s=100.0 + i
+        )
+        bags.append(write_bag(root / f"bag{i}", spec))
+    return bags
+
+
+def _image_topics(bag: Path) -> list[str]:
+    with Bag(bag) as b:
+        return sorted(
+            t
+            for t, kind in b.topics.items()
+            if kind.endswith(("/Image", "/CompressedImage")) and "/image" in t
+        )
+
+
+def _cpu_s() -> float:
+    """CPU seconds used so far by this process and its finished children."""
+    own = resource.getrusage(resource.RUSAGE_SELF)
+    kids = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return own.ru_utime + own.ru_stime + kids.ru_utime + kids.ru_stime
+
+
+def _encode_limit(bags: list[Path], video: VideoConfig, fps: int, cap: int) -> tuple[int, float, float]:
+    """Frames/s of encoding the bags' colour frames alone (decoded beforehand, up to ``cap``
+    frames per bag and camera held in memory)."""
+    total, seconds, cpu = 0, 0.0, 0.0
+    with tempfile.TemporaryDirectory() as tmp:
+        for b, bag in enumerate(bags):
+            with Bag(bag) as reader:
+                for topic in _image_topics(bag):
+                    frames = []
+                    for _, _, raw in reader.messages([topic]):
+                        frames.append(np.ascontiguousarray(to_rgb(reader.deserialize(raw, topic))))
+                        if len(frames) >= cap:
+                            break
+                    h, w = frames[0].shape[:2]
+                    start, cpu_start = time.perf_counter(), _cpu_s()
+                    path = Path(tmp) / f"{b}-{topic.replace('/', '_')}.mp4"
+                    with VideoEncoder(path, fps=fps, width=w, height=h, config=video) as enc:
+                        for frame in frames:
+                            enc.write(frame)
+                    seconds += time.perf_counter() - start
+                    cpu += _cpu_s() - cpu_start
+                    total += len(frames)
+    return total, seconds, cpu
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--bags", nargs="*", type=Path, default=None)
+    parser.add_argument("--count", type=int, default=4, help="synthetic bags")
+    parser.add_argument("--frames", type=int, default=150, help="frames per synthetic bag")
+    parser.add_argument("--height", type=int, default=480)
+    parser.add_argument("--width", type=int, default=640)
+    parser.add_argument("--workers", type=int, default=2)
+    parser.add_argument("--vcodec", choices=("libsvtav1", "h264"), default="libsvtav1")
+    parser.add_argument("--format", choices=("v2.1", "v3.0"), default="v3.0")
+    args = parser.parse_args()
+
+    from dreamx_phi_ros.cli import main as cli
+
+    work = Path(tempfile.mkdtemp(prefix="bench-convert-"))
+    try:
+        bags = args.bags or _scene_bags(work / "bags", args.count, args.frames, (args.height, args.width))
+        mb = sum(f.stat().st_size for b in bags for f in b.iterdir()) / 1e6
+        out = work / "dataset"
+        start, cpu_start = time.perf_counter(), _cpu_s()
+        status = cli(
+            [
+                "convert",
+                *map(str, bags),
+                "--out",
+                str(out),
+                "--workers",
+                str(args.workers),
+                "--vcodec",
+                args.vcodec,
+                "--format",
+                args.format,
+            ]
+        )
+        elapsed = time.perf_counter() - start
+        cpu = _cpu_s() - cpu_start
+        if status not in (0, 1):
+            raise SystemExit(f"convert failed with status {status}")
+        info = json.loads((out / "meta/info.json").read_text())
+        keys = [k for k, f in info["features"].items() if f["dtype"] == "video"]
+        frames = info["total_frames"] * len(keys)
+        peak_mb = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024
+        self_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+        print(
+            f"convert --workers {args.workers} ({args.vcodec}, {args.format}): {frames} video "
+            f"frames of {info['features'][keys[0]]['shape'][:2]} from {len(bags)} bag(s), "
+            f"{mb:.1f} MB, in {elapsed:.2f} s -> {frames / elapsed:.1f} frames/s, "
+            f"{mb / elapsed:.1f} MB/s, {cpu / frames * 1e3:.1f} CPU ms/frame; peak RSS: worker "
+            f"{peak_mb:.0f} MB, main {self_mb:.0f} MB"
+        )
+        video = VideoConfig(vcodec=args.vcodec)
+        n, seconds, enc_cpu = _encode_limit(bags, video, int(info["fps"]), cap=10_000)
+        limit = n / seconds
+        print(
+            f"encode only (PyAV, same settings {video.options()}, one process): {n} frames in "
+            f"{seconds:.2f} s -> {limit:.1f} frames/s, {enc_cpu / n * 1e3:.1f} CPU ms/frame"
+        )
+        print(
+            f"ratio convert / encode-only: wall {frames / elapsed / limit:.2f}x, CPU time per frame "
+            f"{enc_cpu / n / (cpu / frames):.2f}x (goal >= 0.8x; on a shared machine the CPU ratio "
+            "is the steadier figure)"
+        )
+    finally:
+        shutil.rmtree(work, ignore_errors=True)
+
+
+if __name__ == "__main__":
+    main()
