@@ -88,6 +88,12 @@ def main() -> None:
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--vcodec", choices=("libsvtav1", "h264"), default="libsvtav1")
     parser.add_argument("--format", choices=("v2.1", "v3.0"), default="v3.0")
+    parser.add_argument(
+        "--encoder-threads",
+        type=int,
+        default=None,
+        help="threads per encoder in the converter (the limit keeps the default)",
+    )
     args = parser.parse_args()
 
     from dreamx_phi_ros.cli import main as cli
@@ -110,6 +116,7 @@ def main() -> None:
                 args.vcodec,
                 "--format",
                 args.format,
+                *(["--encoder-threads", str(args.encoder_threads)] if args.encoder_threads else []),
             ]
         )
         elapsed = time.perf_counter() - start

@@ -43,7 +43,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--encoder-threads",
         type=int,
         default=None,
-        help="threads per video encoder (default: the encoder's choice)",
+        help="threads per video encoder (default: cores / workers when --workers > 1, else "
+        "the encoder's choice)",
     )
     parser.add_argument("--resume", action="store_true", help="continue an interrupted conversion into --out")
     parser.add_argument(
@@ -109,7 +110,10 @@ def run(args: argparse.Namespace) -> int:
         topic_map = topic_map.with_fps(args.fps)
     except ConfigError as error:
         raise ConfigError(f"--fps: {error}") from None
-    video = VideoConfig(vcodec=args.vcodec, preset=args.preset, threads=args.encoder_threads)
+    threads = args.encoder_threads
+    if threads is None and args.workers > 1:  # one encoder per core: no thread oversubscription
+        threads = max(1, (os.cpu_count() or 1) // args.workers)
+    video = VideoConfig(vcodec=args.vcodec, preset=args.preset, threads=threads)
     out: Path = args.out
     parts = out.with_name(out.name + ".parts")
     if out.exists() and not args.resume:
@@ -139,7 +143,7 @@ def run(args: argparse.Namespace) -> int:
     settings = {
         "format": args.format,
         "topic_map": repr(topic_map),
-        "video": asdict(video),
+        "video": {k: v for k, v in asdict(video).items() if k != "threads"},
         "optional": optional,
     }
     parts.mkdir(parents=True, exist_ok=True)
