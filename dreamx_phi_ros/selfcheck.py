@@ -43,33 +43,23 @@ def _checks(rng: np.random.Generator) -> dict[str, Callable[[Flavour], bool]]:
     times = np.arange(16) * 0.1
     return {
         "Image rgb8": lambda f: np.array_equal(
-            image_to_array(_wire(array_to_image(frame, "rgb8", flavour=f), f)), frame
-        ),
+            image_to_array(_wire(array_to_image(frame, "rgb8", flavour=f), f)), frame),
         "Image 16UC1": lambda f: np.array_equal(
-            image_to_array(_wire(array_to_image(depth, "16UC1", flavour=f), f)), depth
-        ),
+            image_to_array(_wire(array_to_image(depth, "16UC1", flavour=f), f)), depth),
         "CompressedImage png": lambda f: np.array_equal(
-            compressed_to_array(_wire(array_to_compressed(frame, "png", flavour=f), f)), frame
-        ),
+            compressed_to_array(_wire(array_to_compressed(frame, "png", flavour=f), f)), frame),
         "CompressedImage png 16-bit": lambda f: np.array_equal(
-            compressed_to_array(_wire(array_to_compressed(depth, "png", flavour=f), f)), depth
-        ),
-        "CompressedImage jpeg": lambda f: (
-            compressed_to_array(_wire(array_to_compressed(frame, "jpeg", flavour=f), f)).shape == frame.shape
-        ),
+            compressed_to_array(_wire(array_to_compressed(depth, "png", flavour=f), f)), depth),
+        "CompressedImage jpeg": lambda f: compressed_to_array(
+            _wire(array_to_compressed(frame, "jpeg", flavour=f), f)).shape == frame.shape,
         "PoseArray": lambda f: np.allclose(
-            posearray_to_matrices(_wire(matrices_to_posearray(poses, flavour=f), f)), poses, atol=1e-12
-        ),
+            posearray_to_matrices(_wire(matrices_to_posearray(poses, flavour=f), f)), poses,
+            atol=1e-12),
         "JointTrajectory": lambda f: np.array_equal(
-            jointtrajectory_to_arrays(
-                _wire(arrays_to_jointtrajectory(["left", "right"], grippers, times, flavour=f), f)
-            )[1],
-            grippers,
-        ),
-        "String": lambda f: (
-            string_to_instruction(_wire(instruction_to_string("transfer the cube", flavour=f), f))
-            == "transfer the cube"
-        ),
+            jointtrajectory_to_arrays(_wire(arrays_to_jointtrajectory(
+                ["left", "right"], grippers, times, flavour=f), f))[1], grippers),
+        "String": lambda f: string_to_instruction(
+            _wire(instruction_to_string("transfer the cube", flavour=f), f)) == "transfer the cube",
     }
 
 
