@@ -141,13 +141,24 @@ def _check_frames(
 
 
 def _check_video(
-    where: str, path: Path, start_s: float, length: int, fps: int, times: list[float] | None = None
+    where: str,
+    path: Path,
+    start_s: float,
+    length: int,
+    fps: int,
+    times: list[float] | None = None,
+    whole: bool = False,
 ) -> list[str]:
     from dreamx_phi_ros.lerobot.video import frame_times
 
     if not path.exists():
         return [f"{where}: missing video {path}"]
-    all_times = frame_times(path) if times is None else times
+    try:
+        all_times = frame_times(path) if times is None else times
+    except DatasetError as error:
+        return [f"{where}: {error}"]
+    if whole and len(all_times) != length:
+        return [f"{where}: {path.name} decodes to {len(all_times)} frame(s), episode length is {length}"]
     inside = [t for t in all_times if start_s - TOLERANCE_S <= t < start_s + length / fps - TOLERANCE_S]
     if len(inside) != length:
         return [
@@ -214,7 +225,7 @@ def _validate_v21(root: Path, info: dict[str, Any], decode_videos: bool) -> list
             vpath = root / info["video_path"].format(episode_chunk=chunk, video_key=key, episode_index=e)
             referenced.add(vpath)
             if decode_videos:
-                problems += _check_video(f"episode {e} {key}", vpath, 0.0, length, fps)
+                problems += _check_video(f"episode {e} {key}", vpath, 0.0, length, fps, whole=True)
             elif not vpath.exists():
                 problems.append(f"episode {e} {key}: missing video {vpath}")
         if e not in ep_stats:
@@ -270,6 +281,7 @@ def _validate_v30(root: Path, info: dict[str, Any], decode_videos: bool) -> list
     referenced: set[Path] = set()
     tables: dict[Path, Any] = {}
     times: dict[Path, list[float]] = {}
+    file_frames: dict[Path, int] = {}
     start = 0
     for e, row in enumerate(rows):
         where = f"episode {e}"
@@ -339,5 +351,11 @@ def _validate_v30(root: Path, info: dict[str, Any], decode_videos: bool) -> list
                 ep_stats.setdefault(feature, {})[stat] = value
         problems += _check_stats(f"meta/episodes episode {e}", ep_stats, info, True)
         start += length
+    for vpath, expected_frames in file_frames.items():
+        if times.get(vpath) and len(times[vpath]) != expected_frames:
+            problems.append(
+                f"{vpath.relative_to(root)}: decodes to {len(times[vpath])} frame(s), "
+                f"its episodes have {expected_frames}"
+            )
     problems += _unreferenced(root, referenced)
     return problems

@@ -218,7 +218,9 @@ def frame_times(path: Path) -> list[float]:
     """Presentation times (s) of every decoded frame, in order."""
     try:
         with av.open(str(path)) as container:
-            return [float(f.time) for f in container.decode(video=0)]
+            if not container.streams.video:
+                raise DatasetError(f"{path}: no video stream (truncated file?)")
+            return [float(f.time) for f in container.decode(video=0) if f.time is not None]
     except av.error.FFmpegError as error:
         raise DatasetError(f"{path}: video does not decode: {error}") from None
 

@@ -1,0 +1,184 @@
+"""Unit tests of the converter's pieces: sync policies, statistics, validation, the clip reader."""
+
+from __future__ import annotations
+
+import json
+import shutil
+from collections.abc import Callable
+from pathlib import Path
+
+import numpy as np
+import pytest
+from convert_helpers import ONE_CAMERA, convert
+
+from dreamx_phi_ros.lerobot import stats, sync
+from dreamx_phi_ros.lerobot.errors import BagError, ConfigError, DatasetError
+from dreamx_phi_ros.lerobot.reader import ClipConfig, ClipReader
+from dreamx_phi_ros.lerobot.validate import validate
+
+S = 1_000_000_000
+
+
+def test_select_policies() -> None:
+    stamps = np.array([0, 100, 200, 300]) * 1_000_000  # 0, 0.1, 0.2, 0.3 s
+    grid = np.array([0, 40, 60, 100, 250, 400]) * 1_000_000
+    hold = sync.select(stamps, grid, "hold")
+    np.testing.assert_array_equal(hold.lo, [0, 0, 0, 1, 2, 3])
+    np.testing.assert_allclose(hold.age_s, [0, 0.04, 0.06, 0, 0.05, 0.1])
+    near = sync.select(stamps, grid, "nearest")
+    np.testing.assert_array_equal(near.lo, [0, 0, 1, 1, 2, 3])
+    lin = sync.select(stamps, grid, "linear")
+    np.testing.assert_array_equal(lin.lo, [0, 0, 0, 1, 2, 3])
+    np.testing.assert_array_equal(lin.hi, [0, 1, 1, 1, 3, 3])
+    np.testing.assert_allclose(lin.weight, [0, 0.4, 0.6, 0, 0.5, 0])
+    values = np.array([[0.0], [1.0], [2.0], [3.0]])
+    np.testing.assert_allclose(sync.apply(values, lin)[:, 0], [0, 0.4, 0.6, 1, 2.5, 3])
+    before = sync.select(stamps + 50_000_000, grid[:1], "hold")
+    assert np.isinf(before.age_s[0])
+
+
+def test_slerp_halfway_and_shortest_path() -> None:
+    q0 = np.array([[0.0, 0.0, 0.0, 1.0]])
+    q1 = np.array([[0.0, 0.0, np.sin(np.pi / 4), np.cos(np.pi / 4)]])  # 90 deg about z
+    mid = sync.slerp(q0, q1, np.array([0.5]))
+    np.testing.assert_allclose(mid, [[0, 0, np.sin(np.pi / 8), np.cos(np.pi / 8)]], atol=1e-12)
+    flipped = sync.slerp(q0, -q1, np.array([0.5]))  # same rotation, other sign
+    np.testing.assert_allclose(np.abs(flipped), np.abs(mid), atol=1e-12)
+
+
+def test_report_counts() -> None:
+    stamps = np.array([0, 10, 20, 30, 40, 50]) * 10_000_000
+    grid = np.array([0, 20, 20, 50]) * 10_000_000
+    sel = sync.select(stamps, grid, "nearest")
+    rep = sync.report("/t", "nearest", stamps, grid, sel, max_age_s=0.2)
+    assert (rep.messages, rep.held, rep.dropped, rep.stale) == (6, 1, 3, 0)
+
+
+def test_non_monotonic_and_duplicates() -> None:
+    keep = sync.check_monotonic(np.array([1, 2, 2, 3]), "/t", "header")
+    np.testing.assert_array_equal(keep, [0, 2, 3])  # the last of equal stamps wins
+    with pytest.raises(BagError, match=r"non-monotonic receive stamps on /t: message 2"):
+        sync.check_monotonic(np.array([1, 3, 2]), "/t", "receive")
+
+
+def test_sample_indices_as_lerobot() -> None:
+    assert stats.estimate_num_samples(50) == 50
+    assert stats.estimate_num_samples(1000) == 177
+    assert stats.estimate_num_samples(20000) == 1681
+    assert stats.sample_indices(5) == [0, 1, 2, 3, 4]
+    idx = stats.sample_indices(1000)
+    assert (len(idx), idx[0], idx[-1]) == (177, 0, 999)
+
+
+def test_image_stats_from_counts_match_pixels() -> None:
+    rng = np.random.default_rng(1)
+    images = rng.integers(0, 256, size=(7, 3, 20, 30), dtype=np.uint8)
+    for fmt in ("v2.1", "v3.0"):
+        got = stats.image_stats(images, fmt)  # type: ignore[arg-type]
+        pixels = images.transpose(0, 2, 3, 1).reshape(-1, 3).astype(np.float64)
+        np.testing.assert_allclose(got["mean"][:, 0, 0], pixels.mean(0) / 255, rtol=1e-12)
+        np.testing.assert_allclose(got["std"][:, 0, 0], pixels.std(0) / 255, rtol=1e-10)
+        np.testing.assert_allclose(got["min"][:, 0, 0], pixels.min(0) / 255)
+        assert got["count"].tolist() == [7]
+        assert all(v.shape == (3, 1, 1) for k, v in got.items() if k != "count")
+    ref = stats._running_quantile_stats(pixels)  # the histogram path over every pixel
+    got = stats.image_stats(images, "v3.0")
+    for key in stats.QUANTILE_KEYS:
+        np.testing.assert_allclose(got[key][:, 0, 0], ref[key] / 255, atol=1e-9)
+    np.testing.assert_allclose(got["q50"][:, 0, 0], np.median(pixels, 0) / 255, atol=2 / 255)
+
+
+def test_vector_stats_shapes_and_aggregate() -> None:
+    a = np.arange(12, dtype=np.float64).reshape(6, 2)
+    b = np.arange(12, 20, dtype=np.float64).reshape(4, 2)
+    sa, sb = stats.vector_stats(a, "v3.0"), stats.vector_stats(b, "v3.0")
+    assert sa["mean"].shape == (2,)
+    assert sorted(sa) == sorted([*stats.QUANTILE_KEYS, "min", "max", "mean", "std", "count"])
+    scalar = stats.vector_stats(np.arange(5.0), "v2.1")
+    assert scalar["mean"].shape == (1,)
+    agg = stats.aggregate([{"x": sa}, {"x": sb}])["x"]
+    both = np.concatenate([a, b])
+    np.testing.assert_allclose(agg["mean"], both.mean(0))
+    np.testing.assert_allclose(agg["std"], both.std(0))
+    assert agg["count"].tolist() == [10]
+    np.testing.assert_allclose(agg["max"], both.max(0))
+
+
+@pytest.fixture
+def dataset(
+    tmp_path: Path, make_bag: Callable[..., Path], write_config: Callable[[str], Path]
+) -> Callable[[str], Path]:
+    def build(fmt: str) -> Path:
+        out = tmp_path / f"ds-{fmt}"
+        bags = [make_bag(frames=6), make_bag(frames=5)]
+        assert convert(*bags, "--out", out, "--format", fmt, "--config", write_config(ONE_CAMERA)) == 0
+        return out
+
+    return build
+
+
+@pytest.mark.parametrize("fmt", ["v2.1", "v3.0"])
+def test_validate_finds_problems(dataset: Callable[[str], Path], fmt: str) -> None:
+    root = dataset(fmt)
+    assert validate(root) == []
+    info_path = root / "meta/info.json"
+    info = json.loads(info_path.read_text())
+    info["total_frames"] = 12
+    info_path.write_text(json.dumps(info))
+    assert validate(root) == ["meta/info.json: total_frames is 12, expected 11"]
+    info["total_frames"] = 11
+    info_path.write_text(json.dumps(info))
+    videos = sorted(root.glob("videos/**/*.mp4"))
+    video = videos[0]
+    other = videos[1] if fmt == "v2.1" else None
+    if other is not None:  # a 5-frame video in place of the 6-frame one
+        shutil.copyfile(other, video)
+        assert any(
+            "episode_000000.mp4 decodes to 5 frame(s), episode length is 6" in p for p in validate(root)
+        )
+    else:
+        video.write_bytes(video.read_bytes()[:200])
+        problems = validate(root)
+        assert problems[0].startswith("episode 0 observation.images.top: ")
+        assert problems[0].endswith("file-000.mp4: no video stream (truncated file?)")
+    (root / "data/extra.parquet").write_bytes(b"")
+    assert "unreferenced file data/extra.parquet" in validate(root, decode_videos=False)
+
+
+def test_validate_cli(dataset: Callable[[str], Path], capsys: pytest.CaptureFixture[str]) -> None:
+    from dreamx_phi_ros.cli import main
+
+    root = dataset("v3.0")
+    assert main(["validate", str(root)]) == 0
+    assert "OK (v3.0, 2 episodes, 11 frames)" in capsys.readouterr().out
+    (root / "meta/stats.json").unlink()
+    assert main(["validate", str(root)]) == 1
+    assert "missing stats.json" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize("fmt", ["v2.1", "v3.0"])
+def test_clip_reader_rules(dataset: Callable[[str], Path], fmt: str) -> None:
+    root = dataset(fmt)
+    reader = ClipReader(root, ClipConfig(frames=2, stride=2))
+    assert len(reader) == (6 - 4) + (5 - 4)  # clips never cross an episode boundary
+    clip = reader[-1]
+    assert clip["episode_index"] == 1
+    np.testing.assert_array_equal(clip["frame_index"], [0, 2, 4])
+    assert clip["observation.images.top"].shape == (3, 48, 64, 3)
+    with pytest.raises(IndexError):
+        reader[len(reader)]
+    with pytest.raises(ConfigError, match=r"video_keys \['observation.images.side'\] not in"):
+        ClipReader(root, ClipConfig(video_keys=("observation.images.side",)))
+    with pytest.raises(DatasetError, match=r"no meta/info.json"):
+        ClipReader(root / "nothing")
+
+
+def test_clip_reader_tolerance(dataset: Callable[[str], Path]) -> None:
+    from dreamx_phi_ros.lerobot.video import decode_at
+
+    root = dataset("v2.1")
+    video = next(root.glob("videos/**/episode_000000.mp4"))
+    frames = list(decode_at(video, [0.0, 2 / 30], tolerance_s=1e-4))
+    assert [t for t, _ in frames] == [0.0, 2 / 30]
+    with pytest.raises(DatasetError, match=r"no frame within 0.0001 s of 0.050000 s"):
+        list(decode_at(video, [0.05], tolerance_s=1e-4))
