@@ -333,7 +333,12 @@ def _validate_v30(root: Path, info: dict[str, Any], decode_videos: bool) -> list
                 if vpath not in times:
                     from dreamx_phi_ros.lerobot.video import frame_times
 
-                    times[vpath] = frame_times(vpath)
+                    try:
+                        times[vpath] = frame_times(vpath)
+                    except DatasetError as error:
+                        problems.append(f"{where} {key}: {error}")
+                        times[vpath] = []
+                file_frames[vpath] = file_frames.get(vpath, 0) + length
                 from_ts = float(row[f"videos/{key}/from_timestamp"])
                 to_ts = float(row[f"videos/{key}/to_timestamp"])
                 if abs(to_ts - from_ts - length / fps) > TOLERANCE_S:
@@ -341,7 +346,8 @@ def _validate_v30(root: Path, info: dict[str, Any], decode_videos: bool) -> list
                         f"{where} {key}: from/to_timestamp span {to_ts - from_ts:.6f} s, "
                         f"expected {length / fps:.6f} s"
                     )
-                problems += _check_video(f"{where} {key}", vpath, from_ts, length, fps, times[vpath])
+                if times[vpath]:
+                    problems += _check_video(f"{where} {key}", vpath, from_ts, length, fps, times[vpath])
             elif not vpath.exists():
                 problems.append(f"{where} {key}: missing video {vpath.relative_to(root)}")
         ep_stats: dict[str, dict[str, Any]] = {}
