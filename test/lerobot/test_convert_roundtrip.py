@@ -299,3 +299,19 @@ def test_interrupted_assembly_leaves_dataset_intact(
     monkeypatch.undo()
     assert convert(*bags, "--out", out, "--config", cfg, "--resume") == 0
     assert json.loads((out / "meta/info.json").read_text())["total_episodes"] == 2
+
+
+SAMPLE_BAGS = sorted(p for p in (Path(__file__).parents[2] / "bags").glob("*") if p.is_dir())
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(not SAMPLE_BAGS, reason="no sample bags in bags/ yet (the simulator writes them)")
+@pytest.mark.parametrize("fmt", ["v2.1", "v3.0"])
+def test_sample_bags_convert_and_validate(tmp_path: Path, fmt: str) -> None:
+    out = tmp_path / "ds"
+    assert convert(*SAMPLE_BAGS, "--out", out, "--format", fmt, "--workers", "2") == 0
+    assert validate(out) == []
+    reader = ClipReader(out, ClipConfig(frames=4))
+    clip = reader[0]
+    assert clip["observation.state"].shape == (5, 16)
+    assert clip["task"]
