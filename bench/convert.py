@@ -18,10 +18,8 @@ import tempfile
 import time
 from pathlib import Path
 
-import numpy as np
-
 from dreamx_phi_ros.lerobot.bag import Bag
-from dreamx_phi_ros.lerobot.decode import to_rgb
+from dreamx_phi_ros.lerobot.episode import _to_picture
 from dreamx_phi_ros.lerobot.synthetic import SyntheticBag, write_bag
 from dreamx_phi_ros.lerobot.video import VideoConfig, VideoEncoder
 
@@ -37,15 +35,6 @@ def _scene_bags(root: Path, count: int, frames: int, size: tuple[int, int]) -> l
     return bags
 
 
-def _image_topics(bag: Path) -> list[str]:
-    with Bag(bag) as b:
-        return sorted(
-            t
-            for t, kind in b.topics.items()
-            if kind.endswith(("/Image", "/CompressedImage")) and "/image" in t
-        )
-
-
 def _cpu_s() -> float:
     """CPU seconds used so far by this process and its finished children."""
     own = resource.getrusage(resource.RUSAGE_SELF)
@@ -53,28 +42,42 @@ def _cpu_s() -> float:
     return own.ru_utime + own.ru_stime + kids.ru_utime + kids.ru_stime
 
 
-def _encode_limit(bags: list[Path], video: VideoConfig, fps: int, cap: int) -> tuple[int, float, float]:
-    """Frames/s of encoding the bags' colour frames alone (decoded beforehand, up to ``cap``
-    frames per bag and camera held in memory)."""
+def _encode_limit(dataset: Path, video: VideoConfig) -> tuple[int, float, float]:
+    """(frames, wall s, CPU s) of encoding alone what the converter encoded: for every episode
+    and video key, as many frames of the same topic, decoded beforehand into the very pictures
+    the converter hands its encoder (I420 planes), so only PyAV encoding is timed."""
+    report = json.loads((dataset / "meta/conversion.json").read_text())
+    fps = int(json.loads((dataset / "meta/info.json").read_text())["fps"])
     total, seconds, cpu = 0, 0.0, 0.0
     with tempfile.TemporaryDirectory() as tmp:
-        for b, bag in enumerate(bags):
-            with Bag(bag) as reader:
-                for topic in _image_topics(bag):
-                    frames = []
+        for e, episode in enumerate(report["episodes"]):
+            length = int(episode["length"])
+            with Bag(Path(episode["bag"])) as reader:
+                for key, stream in episode["sync"]["streams"].items():
+                    kind = key.split(".")[1] if key.startswith("observation.") else ""
+                    if kind not in ("images", "depth", "mask"):
+                        continue
+                    topic = stream["topic"]
+                    pictures = []
                     for _, _, raw in reader.messages([topic]):
-                        frames.append(np.ascontiguousarray(to_rgb(reader.deserialize(raw, topic))))
-                        if len(frames) >= cap:
+                        msg = reader.deserialize(raw, topic)
+                        picture = _to_picture(
+                            "image" if kind == "images" else kind, msg, float(report["depth_max_m"])
+                        )
+                        picture.as_yuv()
+                        pictures.append(picture)
+                        if len(pictures) == length:
                             break
-                    h, w = frames[0].shape[:2]
+                    path = Path(tmp) / f"{e}-{key}.mp4"
                     start, cpu_start = time.perf_counter(), _cpu_s()
-                    path = Path(tmp) / f"{b}-{topic.replace('/', '_')}.mp4"
-                    with VideoEncoder(path, fps=fps, width=w, height=h, config=video) as enc:
-                        for frame in frames:
-                            enc.write(frame)
+                    with VideoEncoder(
+                        path, fps=fps, width=pictures[0].width, height=pictures[0].height, config=video
+                    ) as encoder:
+                        for picture in pictures:
+                            encoder.write(picture)
                     seconds += time.perf_counter() - start
                     cpu += _cpu_s() - cpu_start
-                    total += len(frames)
+                    total += len(pictures)
     return total, seconds, cpu
 
 
@@ -136,7 +139,7 @@ def main() -> None:
             f"{peak_mb:.0f} MB, main {self_mb:.0f} MB"
         )
         video = VideoConfig(vcodec=args.vcodec)
-        n, seconds, enc_cpu = _encode_limit(bags, video, int(info["fps"]), cap=10_000)
+        n, seconds, enc_cpu = _encode_limit(out, video)
         limit = n / seconds
         print(
             f"encode only (PyAV, same settings {video.options()}, one process): {n} frames in "

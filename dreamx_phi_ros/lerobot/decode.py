@@ -41,6 +41,45 @@ def header_stamp_ns(rawdata: bytes | memoryview) -> int:
     return int(sec) * 1_000_000_000 + int(nsec)
 
 
+def _header_end(rawdata: bytes | memoryview) -> int:
+    """Offset (from the start of the CDR body, after the 4-byte encapsulation) just past a
+    ``std_msgs/Header``: stamp (8 bytes), frame_id (uint32 length incl. NUL, then the bytes)."""
+    (length,) = struct.unpack_from("<I", rawdata, 12)
+    return 12 + int(length)
+
+
+def _align(offset: int, size: int) -> int:
+    return (offset + size - 1) // size * size
+
+
+def cdr_posestamped7(rawdata: bytes | memoryview) -> np.ndarray | None:
+    """[x, y, z, qx, qy, qz, qw] read straight from a little-endian CDR geometry_msgs/PoseStamped
+    (20x faster than deserialising); None when the layout does not fit (use ``posestamped7``)."""
+    if len(rawdata) < 16 or rawdata[1] != 1:
+        return None
+    start = 4 + _align(_header_end(rawdata), 8)
+    if start + 56 > len(rawdata):
+        return None
+    return np.frombuffer(rawdata, dtype="<f8", count=7, offset=start).astype(np.float64)
+
+
+def cdr_posearray7(rawdata: bytes | memoryview) -> np.ndarray | None:
+    """(N, 7) poses read straight from a little-endian CDR geometry_msgs/PoseArray; None when the
+    layout does not fit (use ``posearray7``)."""
+    if len(rawdata) < 16 or rawdata[1] != 1:
+        return None
+    at = _align(_header_end(rawdata), 4)
+    if 4 + at + 4 > len(rawdata):
+        return None
+    (count,) = struct.unpack_from("<I", rawdata, 4 + at)
+    start = 4 + _align(at + 4, 8)
+    if count == 0:
+        return np.zeros((0, 7))
+    if start + 56 * count > len(rawdata):
+        return None
+    return np.frombuffer(rawdata, dtype="<f8", count=7 * count, offset=start).reshape(count, 7).copy()
+
+
 def stamp_ns(stamp: Any) -> int:
     """A builtin_interfaces/Time as integer nanoseconds."""
     return int(header.stamp_to_ns(stamp))
@@ -138,9 +177,22 @@ def checked_poses(vectors: np.ndarray, what: str) -> np.ndarray:
 
 
 def posearray7(msg: Any) -> np.ndarray:
-    """geometry_msgs/PoseArray -> (N, 7)."""
-    with _adapted():
-        return _vectors(pose.posearray_to_matrices(msg, allow_empty=True)).reshape(-1, 7)
+    """geometry_msgs/PoseArray -> (N, 7) as recorded (check with ``checked_poses``)."""
+    return np.array(
+        [
+            [
+                p.position.x,
+                p.position.y,
+                p.position.z,
+                p.orientation.x,
+                p.orientation.y,
+                p.orientation.z,
+                p.orientation.w,
+            ]
+            for p in msg.poses
+        ],
+        dtype=np.float64,
+    ).reshape(-1, 7)
 
 
 def jointstate_positions(msg: Any) -> dict[str, float]:

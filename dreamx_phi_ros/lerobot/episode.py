@@ -91,6 +91,16 @@ class _Stream:
             except BagError as error:
                 raise BagError(f"{self.topic}: {error}") from None
             self.values = list(checked)
+        if self.kind == "plan" and self.values:  # one batched check for every planned pose
+            sizes = [len(poses) for _, poses in self.values]
+            try:
+                flat = decode.checked_poses(
+                    np.concatenate([poses for _, poses in self.values]), f"{self.topic} plan"
+                )
+            except BagError as error:
+                raise BagError(f"{self.topic}: {error}") from None
+            parts = np.split(flat, np.cumsum(sizes)[:-1])
+            self.values = [(start, part) for (start, _), part in zip(self.values, parts, strict=True)]
 
 
 @dataclass(kw_only=True, slots=True)
@@ -169,6 +179,14 @@ def _open_streams(
     return streams, fields
 
 
+_FAST: dict[str, tuple[str, Callable[[bytes], np.ndarray | None]]] = {
+    "pose": ("geometry_msgs/msg/PoseStamped", decode.cdr_posestamped7),
+    "plan": ("geometry_msgs/msg/PoseArray", decode.cdr_posearray7),
+}
+"""Kinds whose values are read straight from the CDR bytes (poses are checked in one batch by
+``msg_adapters`` afterwards, in ``_Stream.finish``)."""
+
+
 def _first_pass(bag: Bag, streams: dict[str, _Stream], topic_map: TopicMap, fields: dict[str, str]) -> None:
     arms = list(topic_map.arms)
     by_topic: dict[str, list[_Stream]] = {}
@@ -185,6 +203,15 @@ def _first_pass(bag: Bag, streams: dict[str, _Stream], topic_map: TopicMap, fiel
                 s.recv.append(recv)
                 s.head.append(head)
             continue
+        if len(group) == 1 and group[0].kind in _FAST:
+            s = group[0]
+            if bag.topics[topic] == _FAST[s.kind][0]:
+                value = _FAST[s.kind][1](raw)
+                if value is not None:
+                    s.recv.append(recv)
+                    s.head.append(decode.header_stamp_ns(raw))
+                    s.values.append(value if s.kind == "pose" else (s.head[-1], value))
+                    continue
         msg = bag.deserialize(raw, topic)
         for s in group:
             s.recv.append(recv)
@@ -467,7 +494,7 @@ def _to_picture(kind: str, msg: Any, depth_max_m: float) -> Picture:
         gray = (np.clip(depth / depth_max_m, 0.0, 1.0) * 255.0 + 0.5).astype(np.uint8)
     else:
         gray = decode.to_mask(msg)
-    return Picture.from_rgb(np.repeat(gray[:, :, None], 3, axis=2))
+    return Picture.from_gray(np.ascontiguousarray(gray))
 
 
 @dataclass(kw_only=True, slots=True)

@@ -69,6 +69,10 @@ class VideoConfig:
         return options
 
 
+GRAY_TO_Y = np.round(16 + np.arange(256) * (219 / 255)).astype(np.uint8)
+"""Full-range grey (or JPEG luma) -> limited-range Y."""
+
+
 @dataclass(slots=True)
 class Picture:
     """One frame on its way to the encoder: RGB (H, W, 3), or I420 planes (3H/2, W) in limited
@@ -78,16 +82,30 @@ class Picture:
     width: int
     rgb: np.ndarray | None = None
     yuv: np.ndarray | None = None
+    gray: np.ndarray | None = None
 
     @classmethod
     def from_rgb(cls, rgb: np.ndarray) -> Picture:
         """A picture holding an RGB array."""
         return cls(height=rgb.shape[0], width=rgb.shape[1], rgb=rgb)
 
+    @classmethod
+    def from_gray(cls, gray: np.ndarray) -> Picture:
+        """A grey picture (R = G = B = gray): its I420 planes are Y = 16 + 219 g / 255, U = V = 128,
+        made without an RGB image."""
+        h, w = gray.shape
+        yuv = np.empty((h * 3 // 2, w), dtype=np.uint8)
+        yuv[:h] = cv2.LUT(gray, GRAY_TO_Y)
+        yuv[h:] = 128
+        return cls(height=h, width=w, yuv=yuv, gray=gray)
+
     def as_rgb(self) -> np.ndarray:
         """(H, W, 3) uint8 RGB."""
         if self.rgb is None:
-            self.rgb = cv2.cvtColor(self.as_yuv(), cv2.COLOR_YUV2RGB_I420)
+            if self.gray is not None:
+                self.rgb = np.repeat(self.gray[:, :, None], 3, axis=2)
+            else:
+                self.rgb = cv2.cvtColor(self.as_yuv(), cv2.COLOR_YUV2RGB_I420)
         return self.rgb
 
     def as_yuv(self) -> np.ndarray:
