@@ -315,3 +315,49 @@ def test_sample_bags_convert_and_validate(tmp_path: Path, fmt: str) -> None:
     clip = reader[0]
     assert clip["observation.state"].shape == (5, 16)
     assert clip["task"]
+
+
+def test_action_falls_back_to_next_state_without_plans(
+    tmp_path: Path, make_bag: Callable[..., Path], write_config: Callable[[str], Path]
+) -> None:
+    bag = make_bag(frames=8, plans=False)
+    out = tmp_path / "ds"
+    assert convert(bag, "--out", out, "--config", write_config(ONE_CAMERA + "plan_period_s: 0.1\n")) == 0
+    report = json.loads((out / "meta/conversion.json").read_text())
+    streams = report["episodes"][0]["sync"]["streams"]
+    assert streams["action.left.pose"]["fallback"] == 8
+    assert streams["action.right.gripper"]["fallback"] == 8
+    table = pq.read_table(out / "data/chunk-000/file-000.parquet")
+    state = np.asarray(table.column("observation.state").to_pylist())
+    action = np.asarray(table.column("action").to_pylist())
+    np.testing.assert_allclose(action[:-1], state[1:], atol=1e-6)  # the next state
+    np.testing.assert_allclose(action[-1], state[-1], atol=1e-6)  # the last frame: its own
+
+
+def test_extra_numeric_feature_values(
+    tmp_path: Path, make_bag: Callable[..., Path], write_config: Callable[[str], Path]
+) -> None:
+    from dreamx_phi_ros.lerobot.synthetic import TS
+
+    def effort(k: int) -> object:
+        return TS.types["std_msgs/msg/Float64MultiArray"](
+            layout=TS.types["std_msgs/msg/MultiArrayLayout"](dim=[], data_offset=0),
+            data=np.array([float(k), 10.0 * k]),
+        )
+
+    extra = [("/effort", "std_msgs/msg/Float64MultiArray", k / 30, effort(k)) for k in range(8)]
+    cfg = write_config(
+        ONE_CAMERA + "extras:\n  observation.effort:\n    stream: {topics: [/effort], stamp: receive, "
+        "policy: hold}\n    field: data\n    names: [a, b]\n"
+    )
+    out = tmp_path / "ds"
+    assert convert(make_bag(frames=8, extra=extra), "--out", out, "--config", cfg) == 0
+    info = json.loads((out / "meta/info.json").read_text())
+    assert info["features"]["observation.effort"] == {"dtype": "float32", "shape": [2], "names": ["a", "b"]}
+    table = pq.read_table(out / "data/chunk-000/file-000.parquet")
+    values = np.asarray(table.column("observation.effort").to_pylist())
+    # the effort stream (received 1 ms after each camera frame) is required, so the grid starts at
+    # its first message: frame k holds message k, and the 8th camera frame is past the grid end
+    np.testing.assert_allclose(values[:, 0], np.arange(7))
+    np.testing.assert_allclose(values[:, 1], 10 * values[:, 0])
+    assert validate(out) == []
