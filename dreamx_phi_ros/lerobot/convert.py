@@ -182,7 +182,15 @@ def run(args: argparse.Namespace) -> int:
             while pending:
                 finished, pending = wait(pending, return_when=FIRST_COMPLETED)
                 for future in finished:
-                    results[futures[future]] = future.result()
+                    try:
+                        results[futures[future]] = future.result()
+                    except Exception as error:  # a worker died (killed, out of memory, crash)
+                        bag = futures[future]
+                        results[bag] = {
+                            "bag": str(bag),
+                            "error": f"{bag}: the worker converting it "
+                            f"died ({type(error).__name__}: {error})",
+                        }
                     bar.update(1)
     bar.close()
 
