@@ -3,7 +3,8 @@
 Checked: the file set (every referenced file exists, no unreferenced parquet/mp4), totals in
 info.json, per-frame columns (frame_index from 0, timestamp = frame_index / fps, episode_index,
 contiguous index, valid task_index), decoded video frame counts and their times, statistics keys
-and shapes. Every problem is printed; the exit status is 1 when there is any.
+and shapes (v3.0 quantiles q01..q99 are optional, as for lerobot's loader, but all or none).
+Every problem is printed; the exit status is 1 when there is any.
 """
 
 from __future__ import annotations
@@ -90,7 +91,10 @@ def _check_stats(where: str, st: dict[str, Any], info: dict[str, Any], quantiles
         if key not in st:
             problems.append(f"{where}: statistics lack feature {key!r}")
             continue
-        wanted = (*_BASIC, *(_QUANTILES if quantiles else ()))
+        # quantiles: written by lerobot 0.4's recorder and by this converter, but not by lerobot's
+        # own v2.1 -> v3.0 converter, and optional for its loader: all five or none
+        present = [q for q in _QUANTILES if q in st[key]]
+        wanted = (*_BASIC, *(_QUANTILES if quantiles and present else ()))
         missing = [k for k in wanted if k not in st[key]]
         if missing:
             problems.append(f"{where}: statistics of {key!r} lack {missing}")

@@ -145,6 +145,24 @@ def test_validate_finds_problems(dataset: Callable[[str], Path], fmt: str) -> No
     assert "unreferenced file data/extra.parquet" in validate(root, decode_videos=False)
 
 
+def test_validate_v30_quantiles_optional_but_complete(dataset: Callable[[str], Path]) -> None:
+    root = dataset("v3.0")
+    path = root / "meta/stats.json"
+    data = json.loads(path.read_text())
+    for feature in data.values():  # as lerobot's own v2.1 -> v3.0 converter writes it
+        for q in ("q01", "q10", "q50", "q90", "q99"):
+            feature.pop(q)
+    path.write_text(json.dumps(data))
+    assert validate(root) == []
+    data["action"]["q50"] = [0.0] * 16
+    path.write_text(json.dumps(data))
+    assert validate(root) == ["meta/stats.json: statistics of 'action' lack ['q01', 'q10', 'q90', 'q99']"]
+    data["action"]["q50"] = [0.0] * 3
+    data["action"].update({q: [0.0] * 16 for q in ("q01", "q10", "q90", "q99")})
+    path.write_text(json.dumps(data))
+    assert validate(root) == ["meta/stats.json: action/q50 has shape (3,), expected (16,)"]
+
+
 def test_validate_cli(dataset: Callable[[str], Path], capsys: pytest.CaptureFixture[str]) -> None:
     from dreamx_phi_ros.cli import main
 
