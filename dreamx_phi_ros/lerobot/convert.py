@@ -215,9 +215,14 @@ def run(args: argparse.Namespace) -> int:
     kept: list[layout.Staged] = []
     for s in staged:
         if s.meta["shapes"] != first.meta["shapes"]:
+            diff = ", ".join(
+                f"{k} {v[0]}x{v[1]} (dataset: {first.meta['shapes'][k][0]}x{first.meta['shapes'][k][1]})"
+                for k, v in s.meta["shapes"].items()
+                if first.meta["shapes"].get(k) != v
+            )
             skipped.append(
-                f"{s.bag} ({s.dir.name}): image sizes {s.meta['shapes']} differ from "
-                f"the dataset's {first.meta['shapes']} (from {first.bag})"
+                f"{s.bag} ({s.dir.name}): image size differs from the dataset's (set by {first.bag}): "
+                f"{diff}; convert bags of another size into another dataset"
             )
             continue
         kept.append(s)

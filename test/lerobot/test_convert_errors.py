@@ -208,3 +208,18 @@ def test_existing_output_needs_resume(
         "ds exists; pass --resume to continue a conversion into it, or choose another --out"
         in capsys.readouterr().err
     )
+
+
+def test_bag_of_another_image_size_is_skipped(
+    tmp_path: Path,
+    make_bag: Callable[..., Path],
+    write_config: Callable[[str], Path],
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    small, big = make_bag(frames=4), make_bag(frames=4, size=(96, 128))
+    assert convert(small, big, "--out", tmp_path / "ds", "--config", write_config(ONE_CAMERA)) == 1
+    assert (
+        f"skipped: {big} (episode-000): image size differs from the dataset's (set by {small}): "
+        "observation.images.top 96x128 (dataset: 48x64); convert bags of another size into another "
+        "dataset" in capsys.readouterr().err
+    )

@@ -361,3 +361,26 @@ def test_extra_numeric_feature_values(
     np.testing.assert_allclose(values[:, 0], np.arange(7))
     np.testing.assert_allclose(values[:, 1], 10 * values[:, 0])
     assert validate(out) == []
+
+
+def test_v30_file_rollover(
+    tmp_path: Path,
+    make_bag: Callable[..., Path],
+    write_config: Callable[[str], Path],
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    from dreamx_phi_ros.lerobot import writer_v30
+
+    monkeypatch.setattr(writer_v30, "DATA_FILE_MB", 1e-6)  # every episode starts a new file
+    monkeypatch.setattr(writer_v30, "VIDEO_FILE_MB", 1e-6)
+    bags = [make_bag(frames=5), make_bag(frames=6), make_bag(frames=4)]
+    out = tmp_path / "ds"
+    assert convert(*bags, "--out", out, "--config", write_config(ONE_CAMERA)) == 0
+    assert validate(out) == []
+    rows = pq.read_table(out / "meta/episodes/chunk-000/file-000.parquet").to_pylist()
+    assert [r["data/file_index"] for r in rows] == [0, 1, 2]
+    assert [r["videos/observation.images.top/file_index"] for r in rows] == [0, 1, 2]
+    assert [r["videos/observation.images.top/from_timestamp"] for r in rows] == [0.0, 0.0, 0.0]
+    clip = ClipReader(out, ClipConfig(frames=2))[-1]
+    grey = clip["observation.images.top"].reshape(3, -1).mean(axis=1)
+    np.testing.assert_allclose(grey, [frame_value(int(f), 0) for f in clip["frame_index"]], atol=3)
