@@ -20,6 +20,8 @@ from dreamx_phi_ros.errors import DreamXError
 COMMANDS: dict[str, tuple[str, str]] = {
     "selfcheck": ("dreamx_phi_ros.selfcheck", "round-trip every message adapter on real messages"),
     "sim": ("dreamx_phi_ros.sim.cli", "record demonstrations and candidate plans in the simulator"),
+    "convert": ("dreamx_phi_ros.lerobot.convert", "rosbag2 recordings -> a LeRobot dataset"),
+    "validate": ("dreamx_phi_ros.lerobot.validate", "check a LeRobot dataset against its format"),
 }
 
 
