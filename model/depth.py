@@ -1,4 +1,5 @@
 """The auxiliary depth branch (paper, section 3.3).
+
 For an RGB transformer with N blocks, the last M blocks are replicated (`DepthBranch.blocks`, each
 initialised from its RGB counterpart by `init_from_rgb`), the first N - M blocks stay a shared
 trunk, and the trunk output initialises both pathways. At every adapted layer j the depth block
@@ -13,7 +14,8 @@ plain attention, so the depth head starts out predicting what the RGB head predi
 
 A dedicated head (`norm_out`, `proj_out`, `scale_shift_table`, as Wan's output head) maps the final
 depth tokens to the depth latent z^d = E(depth replicated to 3 channels) of the same frozen VAE; the
-latent-space MSE of section 3.3 is the training code's job."""
+latent-space MSE of section 3.3 is the training code's job.
+"""
 
 from __future__ import annotations
 
