@@ -22,7 +22,7 @@ from __future__ import annotations
 import itertools
 import json
 import math
-from dataclasses import asdict, dataclass, field, fields
+from dataclasses import MISSING, asdict, dataclass, field, fields
 from pathlib import Path
 from typing import Any, Literal
 
@@ -398,7 +398,7 @@ class ModelConfig:
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> ModelConfig:
-        """Rebuild from `to_dict()` output; unknown keys raise ModelConfigError by name."""
+        """Rebuild from `to_dict()` output; unknown or missing keys raise ModelConfigError."""
         if not isinstance(data, dict):
             raise ModelConfigError(
                 f"model config: expected a JSON object, got {type(data).__name__}")
@@ -438,6 +438,11 @@ def _checked_keys(cls: type, data: dict[str, Any], where: str) -> dict[str, Any]
     if unknown:
         raise ModelConfigError(
             f"{where}: unknown key(s) {unknown}; expected a subset of {sorted(names)}")
+    required = {f.name for f in fields(cls) if f.default is MISSING
+                and f.default_factory is MISSING}
+    missing = sorted(required - set(data))
+    if missing:
+        raise ModelConfigError(f"{where}: missing required key(s) {missing}")
     return data
 
 

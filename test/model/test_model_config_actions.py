@@ -198,3 +198,10 @@ def test_alignment_holds_last_pose_for_padding() -> None:
     np.testing.assert_array_equal(g[:, 3], seq.g[:, 9])
     lat = latent_actions(poses, grips)
     np.testing.assert_array_equal(lat.A, A)
+
+
+def test_from_dict_rejects_missing_required_keys() -> None:
+    data = preset("tiny").to_dict()
+    del data["height"]
+    with pytest.raises(ModelConfigError, match=r"missing required key\(s\) \[.height.\]"):
+        ModelConfig.from_dict(data)
