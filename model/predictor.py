@@ -31,7 +31,6 @@ import torch
 import torch.nn.functional as F
 from numpy.typing import NDArray
 
-from model.actions import latent_actions, missing_arms
 from model.checkpoint import ModelParts, build_model, load_checkpoint, load_diffusers_wan
 from model.config import ModelConfig
 from model.errors import ModelInputError
@@ -192,13 +191,9 @@ class Predictor:
     def actions_for(self, poses: NDArray[np.float64], grippers: NDArray[np.float64]
                     ) -> ActionInputs:
         """Latent-aligned ActionInputs for plans (K, arms, T, 4, 4), (K, arms, T)."""
-        eps = self.config.action.epsilon
-        ft = self.config.vae.scale_factor_temporal
-        seqs = [latent_actions(p, g, present=missing_arms(p, g), epsilon=eps, temporal_factor=ft)
-                for p, g in zip(poses, grippers, strict=True)]
-        return ActionInputs.from_arrays(np.stack([s.A for s in seqs]),
-                                        np.stack([s.g for s in seqs]),
-                                        device=self.device, dtype=self.dtype)
+        return ActionInputs.from_plans(poses, grippers, epsilon=self.config.action.epsilon,
+                                       temporal_factor=self.config.vae.scale_factor_temporal,
+                                       device=self.device, dtype=self.dtype)
 
     # -- rollout --------------------------------------------------------------------------------
     def _denoiser(self, text: torch.Tensor, actions: ActionInputs, frames: int

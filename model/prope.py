@@ -31,6 +31,7 @@ import torch.nn.functional as F
 from numpy.typing import NDArray
 from torch import nn
 
+from model.actions import latent_actions, missing_arms
 from model.errors import ModelInputError
 
 __all__ = ["ActionInputs", "PRoPEBranch"]
@@ -69,6 +70,28 @@ class ActionInputs:
         inv = torch.linalg.inv(a64)
         return cls(A=a64.to(device=device, dtype=dtype), A_inv=inv.to(device=device, dtype=dtype),
                    g=g64.to(device=device, dtype=dtype))
+
+    @classmethod
+    def from_plans(
+        cls,
+        poses: NDArray[np.floating],
+        grippers: NDArray[np.floating],
+        *,
+        epsilon: float = 1e-6,
+        temporal_factor: int = 4,
+        device: torch.device | str = "cpu",
+        dtype: torch.dtype = torch.float32,
+    ) -> ActionInputs:
+        """From world-frame plans (B, arms, T, 4, 4) and grippers (B, arms, T): eq. 1-2 per plan,
+        missing arms (identity poses with g = 0) detected, aligned with the latent frames."""
+        seqs = [
+            latent_actions(p, g, present=missing_arms(p, g), epsilon=epsilon,
+                           temporal_factor=temporal_factor)
+            for p, g in zip(np.asarray(poses, dtype=np.float64),
+                            np.asarray(grippers, dtype=np.float64), strict=True)
+        ]
+        return cls.from_arrays(np.stack([s.A for s in seqs]), np.stack([s.g for s in seqs]),
+                               device=device, dtype=dtype)
 
     @property
     def num_frames(self) -> int:

@@ -28,6 +28,8 @@ import torch
 
 __all__ = [
     "Denoiser",
+    "add_noise",
+    "clean_from_velocity",
     "sample_student",
     "sample_teacher",
     "shift_sigmas",
@@ -42,6 +44,20 @@ Denoiser = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
 def shift_sigmas(u: torch.Tensor, shift: float) -> torch.Tensor:
     """sigma = s u / (1 + (s - 1) u)."""
     return shift * u / (1.0 + (shift - 1.0) * u)
+
+
+def add_noise(x0: torch.Tensor, noise: torch.Tensor, sigma: torch.Tensor) -> torch.Tensor:
+    """x_sigma = (1 - sigma) x0 + sigma eps; sigma broadcasts from (B,). The velocity target is
+    eps - x0 (for TI2V training, keep frame 0 clean and exclude it from the loss)."""
+    s = sigma.reshape(-1, *([1] * (x0.ndim - 1))).to(x0)
+    return (1.0 - s) * x0 + s * noise
+
+
+def clean_from_velocity(x: torch.Tensor, velocity: torch.Tensor, sigma: torch.Tensor
+                        ) -> torch.Tensor:
+    """x0 = x_sigma - sigma v (the clean estimate DMD2 uses)."""
+    s = sigma.reshape(-1, *([1] * (x.ndim - 1))).to(x)
+    return x - s * velocity
 
 
 def teacher_sigmas(steps: int, shift: float) -> torch.Tensor:

@@ -197,3 +197,14 @@ def test_input_validation(predictor: Predictor) -> None:
         predictor.predict(frame, 3, poses, grips)  # type: ignore[arg-type]
     with pytest.raises(ModelInputError, match="steps = 0"):
         predictor.predict(frame, "x", poses, grips, steps=0)
+
+
+def test_add_noise_and_clean_estimate_invert() -> None:
+    from model.sampler import add_noise, clean_from_velocity
+
+    g = torch.Generator().manual_seed(0)
+    x0, eps = torch.randn(3, 2, 2, 2, 2, generator=g), torch.randn(3, 2, 2, 2, 2, generator=g)
+    sigma = torch.tensor([0.1, 0.5, 1.0])
+    x = add_noise(x0, eps, sigma)
+    torch.testing.assert_close(x[2], eps[2])
+    torch.testing.assert_close(clean_from_velocity(x, eps - x0, sigma), x0)
