@@ -303,32 +303,46 @@ class JepaAlignment(nn.Module):
     def teacher(self) -> VideoTeacher:
         return self._teacher[0]
 
+    @torch.no_grad()
+    def teacher_targets(self, video: torch.Tensor, mask: torch.Tensor
+                        ) -> tuple[torch.Tensor, torch.Tensor]:
+        """The frozen teacher's tokens of the T future frames and which lie inside the mask.
+
+        video ``(B, T + 1, 3, H, W)`` in [0, 1], mask ``(B, T + 1, H, W)`` ->
+        tokens ``(B, Tt, Ht, Wt, Dt)`` and inside ``(B, Tt, Ht, Wt)`` bool. Both depend on the
+        clip only, so the trainer computes them once and caches them with the latents.
+        """
+        if video.ndim != 5 or mask.ndim != 4:
+            raise TrainingInputError(
+                f"video {tuple(video.shape)}, mask {tuple(mask.shape)}: expected "
+                "(B, T + 1, 3, H, W) and (B, T + 1, H, W)"
+            )
+        tokens = self.teacher.encode(video[:, 1:])
+        inside = teacher_mask(mask[:, 1:], tuple(tokens.shape[1:4]),  # type: ignore[arg-type]
+                              self.teacher.tubelet, self.config.mask_threshold)
+        return tokens, inside
+
     def forward(
-        self, hidden: torch.Tensor, video: torch.Tensor, mask: torch.Tensor, sigma: torch.Tensor,
-        *, step: int, temporal_stride: int = 4, has_mask: torch.Tensor | None = None,
-        generator: torch.Generator | None = None,
+        self, hidden: torch.Tensor, tokens: torch.Tensor, inside: torch.Tensor,
+        sigma: torch.Tensor, *, step: int, temporal_stride: int = 4,
+        has_mask: torch.Tensor | None = None, generator: torch.Generator | None = None,
     ) -> tuple[torch.Tensor, dict[str, float]]:
         """L_JEPA of eq. 9 and diagnostics.
 
         hidden ``(B, F, Hq, Wq, D)``: the model's hidden tokens on the latent token grid;
-        video ``(B, T + 1, 3, H, W)`` in [0, 1] and mask ``(B, T + 1, H, W)``: the clip (the
-        teacher sees the T future frames); sigma ``(B,)``: each sample's noise level.
+        tokens, inside: from :meth:`teacher_targets`; sigma ``(B,)``: each sample's noise level.
         """
-        if hidden.ndim != 5 or video.ndim != 5 or mask.ndim != 4:
+        if hidden.ndim != 5 or tokens.ndim != 5 or inside.shape != tokens.shape[:4]:
             raise TrainingInputError(
-                f"hidden {tuple(hidden.shape)}, video {tuple(video.shape)}, mask "
-                f"{tuple(mask.shape)}: expected (B, F, Hq, Wq, D), (B, T+1, 3, H, W), "
-                "(B, T+1, H, W)"
+                f"hidden {tuple(hidden.shape)}, tokens {tuple(tokens.shape)}, inside "
+                f"{tuple(inside.shape)}: expected (B, F, Hq, Wq, D), (B, Tt, Ht, Wt, Dt) and "
+                "(B, Tt, Ht, Wt)"
             )
         cfg = self.config
         a = hidden_gradient_scale(step, cfg)
         hidden = hidden.detach() if a == 0.0 else a * hidden + (1.0 - a) * hidden.detach()
-        future = video[:, 1:]
-        with torch.no_grad():
-            tokens = self.teacher.encode(future)  # (B, Tt, Ht, Wt, Dt)
         b, tt, ht, wt, _ = tokens.shape
         tub = self.teacher.tubelet
-        inside = teacher_mask(mask[:, 1:], (tt, ht, wt), tub, cfg.mask_threshold)
         losses, gates, counts = [], [], []
         for i in range(b):
             if has_mask is not None and not bool(has_mask[i]):

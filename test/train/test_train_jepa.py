@@ -72,12 +72,33 @@ def _batch(b: int = 2, seed: int = 0) -> tuple[torch.Tensor, ...]:
     return video, mask, hidden
 
 
-def _align(**kw: object) -> JepaAlignment:
+class _Bound:
+    """Calls the alignment on a raw clip (teacher targets computed on the fly)."""
+
+    def __init__(self, align: JepaAlignment) -> None:
+        self.align = align
+        self.config = align.config
+        self.projector = align.projector
+        self.teacher = align.teacher
+
+    def __call__(self, hidden: torch.Tensor, video: torch.Tensor, mask: torch.Tensor,
+                 sigma: torch.Tensor, *, step: int) -> tuple[torch.Tensor, dict[str, float]]:
+        tokens, inside = self.align.teacher_targets(video, mask)
+        return self.align(hidden, tokens, inside, sigma, step=step)
+
+    def zero_grad(self) -> None:
+        self.align.zero_grad()
+
+    def state_dict(self) -> dict[str, torch.Tensor]:
+        return self.align.state_dict()
+
+
+def _align(**kw: object) -> _Bound:
     cfg = JepaConfig(max_tokens=32, min_tokens=4, sigma_max=0.5, warmup_steps=10, open_steps=10,
                      projector_hidden=16, **kw)  # type: ignore[arg-type]
     teacher = TinyVideoTeacher(dim=8, patch=8, tubelet=2, input_size=(32, 32))
     torch.manual_seed(0)
-    return JepaAlignment(cfg, hidden_dim=16, teacher=teacher)
+    return _Bound(JepaAlignment(cfg, hidden_dim=16, teacher=teacher))
 
 
 def test_gates_zero_a_sample() -> None:

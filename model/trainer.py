@@ -1,0 +1,1032 @@
+"""The trainer: `vae`, `teacher` and `distill` stages on one process or many (torchrun).
+
+Reads top to bottom: configs and recipes; the velocity adapter around our transformer; the
+latent cache (the VAE encode is the slowest part on a CPU, so each clip is encoded once); the
+stage objectives; the loop with EMA, clipping, evaluation and checkpoints; resume.
+
+Determinism: the clip order of epoch e is a permutation seeded by (seed, e), and the noise of
+step s on rank r comes from a generator seeded by (seed, s, r). A resumed run therefore draws
+exactly what an uninterrupted one would, given the restored weights, optimizer and EMA (tested).
+
+Scale-out: under torchrun (``WORLD_SIZE > 1``) the process group is gloo on a CPU and nccl on
+GPUs; the global batch is split evenly over ranks. The teacher stage wraps its objective in
+``DistributedDataParallel``. The distillation stage runs three networks with several forwards per
+backward, so it averages gradients with one all-reduce per optimizer step instead (the same
+arithmetic; DDP's bucketed overlap is not needed there on a CPU). FSDP for the 5B preset is not
+implemented here.
+
+Checkpoints (no pickle): ``OUT/checkpoints/step-NNNNNNN/`` holds ``state.json`` (step, config,
+optimizer hyper-parameters) and safetensors of the trainable weights, EMA, optimizer moments and
+the torch RNG state; ``OUT/checkpoints/latest`` names the newest. ``OUT/model/`` is a model
+checkpoint (``model.checkpoint`` format, EMA weights) the Predictor loads.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import math
+import os
+import shutil
+import time
+import uuid
+from collections.abc import Callable, Iterator, Sequence
+from contextlib import contextmanager, nullcontext
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+import torch
+import torch.distributed as dist
+import torch.nn.functional as F
+from safetensors.torch import load_file, save_file
+from torch import nn
+
+from model.data import Clip, ClipSource, split_by_episode
+from model.distill import DMD2, DistillConfig, capture_output, euler_sample
+from model.jepa import JepaAlignment, JepaConfig, TinyVideoTeacher, VideoTeacher, load_vjepa2_teacher
+from model.losses import (
+    FlowMatchingConfig,
+    add_noise,
+    depth_latent_loss,
+    flow_matching_loss,
+    flow_target,
+    future_token_mask,
+    object_token_weights,
+    per_token_error,
+    project_mask_to_tokens,
+    sample_sigmas,
+)
+from model.train_errors import CheckpointError, DatasetError, TrainingConfigError
+
+__all__ = [
+    "TrainConfig",
+    "TrainResult",
+    "VelocityNet",
+    "recipe",
+    "train",
+]
+
+Stage = Literal["vae", "teacher", "distill"]
+
+
+# 1. Configs ----------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True, kw_only=True, slots=True)
+class OptimConfig:
+    """AdamW, warm-up then constant learning rate."""
+
+    lr: float = 1e-4
+    """Learning rate of the trained network (the student, in distillation)."""
+    lr_fake: float = 4e-4
+    """Learning rate of the fake score and GAN head (distillation)."""
+    betas: tuple[float, float] = (0.9, 0.999)
+    """AdamW betas (DMD2 uses (0, 0.99) for both players)."""
+    weight_decay: float = 0.0
+    warmup_steps: int = 0
+    """Linear learning-rate warm-up."""
+    grad_clip: float = 1.0
+    """Clip the global gradient norm to this (0 = no clipping)."""
+    ema_decay: float = 0.999
+    """EMA of the trained weights (0 = EMA equals the weights)."""
+
+    def __post_init__(self) -> None:
+        checks = (
+            ("lr", self.lr > 0, "> 0"), ("lr_fake", self.lr_fake > 0, "> 0"),
+            ("betas", all(0 <= b < 1 for b in self.betas) and len(self.betas) == 2,
+             "two values in [0, 1)"),
+            ("weight_decay", self.weight_decay >= 0, ">= 0"),
+            ("warmup_steps", self.warmup_steps >= 0, ">= 0"),
+            ("grad_clip", self.grad_clip >= 0, ">= 0"),
+            ("ema_decay", 0 <= self.ema_decay < 1, "in [0, 1)"),
+        )
+        for name, ok, expected in checks:
+            if not ok:
+                raise TrainingConfigError(
+                    f"OptimConfig.{name} = {getattr(self, name)!r}; expected {expected}"
+                )
+
+
+@dataclass(frozen=True, kw_only=True, slots=True)
+class TrainConfig:
+    """One training run; every hyper-parameter is saved with its checkpoints (``run.json``)."""
+
+    stage: Stage
+    """vae: the video autoencoder; teacher: flow matching; distill: DMD2 into the student."""
+    model: str = "tiny"
+    """Model preset (``model.config.preset``) when training from scratch."""
+    steps: int = 100
+    """Optimizer steps of the trained network (generator steps in distillation)."""
+    batch_size: int = 2
+    """Global batch (split evenly over ranks)."""
+    seed: int = 0
+    log_every: int = 10
+    eval_every: int = 0
+    """Evaluate (PSNR on held-out episodes) every N steps and at the end (0 = only at the end)."""
+    eval_clips: int = 2
+    """Held-out clips evaluated."""
+    eval_teacher_steps: int = 20
+    """Euler steps of the teacher's rollouts in evaluation."""
+    held_out_episodes: int = 1
+    """The last N episodes are held out for evaluation (not trained on)."""
+    checkpoint_every: int = 0
+    """Write a resumable checkpoint every N steps and at the end (0 = only at the end)."""
+    keep_checkpoints: int = 2
+    """Resumable checkpoints kept (the oldest are removed)."""
+    precision: Literal["fp32", "bf16"] = "fp32"
+    """bf16 autocast where the device supports it; the master weights stay float32."""
+    motion_threshold: float = 0.0
+    """Drop clips whose mean frame-to-frame change (0-255) is at most this (0 = keep all)."""
+    action_agnostic: bool = False
+    """Train without actions (identity poses, g = 0): the action-agnostic pretraining pool."""
+    depth_max_m: float = 2.0
+    """Depth maps are scaled from [0, depth_max_m] metres to [-1, 1] before the VAE."""
+    jepa_teacher: str = "tiny"
+    """'tiny' (a seeded frozen encoder) or the path of a local V-JEPA 2 folder."""
+    vae_kl_weight: float = 1e-6
+    """KL weight of the autoencoder stage."""
+    fm: FlowMatchingConfig = field(default_factory=FlowMatchingConfig)
+    jepa: JepaConfig = field(default_factory=JepaConfig)
+    distill: DistillConfig = field(default_factory=DistillConfig)
+    optim: OptimConfig = field(default_factory=OptimConfig)
+
+    def __post_init__(self) -> None:
+        if self.stage not in ("vae", "teacher", "distill"):
+            raise TrainingConfigError(
+                f"TrainConfig.stage = {self.stage!r}; expected 'vae', 'teacher' or 'distill'"
+            )
+        for name in ("steps", "batch_size", "log_every", "keep_checkpoints", "eval_teacher_steps"):
+            if getattr(self, name) < 1:
+                raise TrainingConfigError(
+                    f"TrainConfig.{name} = {getattr(self, name)}; expected >= 1"
+                )
+        for name in ("eval_every", "checkpoint_every", "eval_clips", "held_out_episodes"):
+            if getattr(self, name) < 0:
+                raise TrainingConfigError(
+                    f"TrainConfig.{name} = {getattr(self, name)}; expected >= 0"
+                )
+        if self.precision not in ("fp32", "bf16"):
+            raise TrainingConfigError(
+                f"TrainConfig.precision = {self.precision!r}; expected 'fp32' or 'bf16'"
+            )
+        if not self.depth_max_m > 0:
+            raise TrainingConfigError(f"TrainConfig.depth_max_m = {self.depth_max_m}; expected > 0")
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> TrainConfig:
+        nested = {"fm": FlowMatchingConfig, "jepa": JepaConfig, "distill": DistillConfig,
+                  "optim": OptimConfig}
+        known = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(data) - known)
+        if unknown:
+            raise TrainingConfigError(f"run config has unknown keys {unknown}")
+        kwargs: dict[str, Any] = {}
+        for key, value in data.items():
+            if key in nested:
+                sub = nested[key]
+                sub_known = {f.name for f in dataclasses.fields(sub)}
+                bad = sorted(set(value) - sub_known)
+                if bad:
+                    raise TrainingConfigError(f"run config {key!r} has unknown keys {bad}")
+                value = sub(**{k: tuple(v) if isinstance(v, list) else v
+                               for k, v in value.items()})
+            kwargs[key] = value
+        return cls(**kwargs)
+
+
+def recipe(stage: Stage, model: str = "tiny", **overrides: Any) -> TrainConfig:
+    """The default run for a stage and model preset; keyword overrides replace fields.
+
+    ``tiny``: seconds-long debug runs (tests). ``sim-small``: the shipped model trained on our
+    simulator's datasets. The V-JEPA teacher of the default runs is the seeded tiny encoder,
+    because no V-JEPA 2 weights ship with the package and nothing is downloaded; pass
+    ``jepa_teacher=<folder>`` to align with a local V-JEPA 2 instead.
+    """
+    if model == "tiny":
+        base: dict[str, Any] = dict(
+            steps=60, batch_size=2, log_every=5, eval_teacher_steps=8,
+            jepa=JepaConfig(max_tokens=32, min_tokens=4, warmup_steps=10, open_steps=10,
+                            projector_hidden=32),
+            optim=OptimConfig(lr=2e-3, lr_fake=2e-3, ema_decay=0.9),
+            distill=DistillConfig(fake_updates_per_generator=2),
+        )
+    else:
+        base = dict(
+            steps=20000, batch_size=8, log_every=50, eval_every=1000, checkpoint_every=1000,
+            eval_teacher_steps=25,
+            jepa=JepaConfig(),
+            optim=OptimConfig(lr=2e-4, lr_fake=4e-4, warmup_steps=500, ema_decay=0.999),
+            distill=DistillConfig(fake_updates_per_generator=5),
+        )
+    if stage == "distill":
+        base["optim"] = dataclasses.replace(base["optim"], betas=(0.0, 0.99),
+                                            lr=base["optim"].lr / 4)
+    if stage == "vae":
+        base["optim"] = dataclasses.replace(base["optim"], lr=base["optim"].lr * 2)
+    base.update(overrides)
+    return TrainConfig(stage=stage, model=model, **base)
+
+
+# 2. Distributed helpers ----------------------------------------------------------------------------
+
+
+@dataclass(frozen=True, slots=True)
+class DistInfo:
+    rank: int
+    world: int
+    device: torch.device
+
+    @property
+    def main(self) -> bool:
+        return self.rank == 0
+
+
+def init_distributed(device: str | None = None) -> DistInfo:
+    """Join the torchrun process group when ``WORLD_SIZE > 1`` (gloo on CPU, nccl on CUDA)."""
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    want_cuda = device is None and torch.cuda.is_available() or (device or "").startswith("cuda")
+    if world > 1:
+        local = int(os.environ.get("LOCAL_RANK", "0"))
+        if not dist.is_initialized():
+            dist.init_process_group("nccl" if want_cuda else "gloo")
+        dev = torch.device(f"cuda:{local}") if want_cuda else torch.device("cpu")
+        if want_cuda:
+            torch.cuda.set_device(dev)
+        return DistInfo(dist.get_rank(), dist.get_world_size(), dev)
+    return DistInfo(0, 1, torch.device(device or ("cuda" if want_cuda else "cpu")))
+
+
+def _all_reduce_grads(params: Sequence[nn.Parameter], world: int) -> None:
+    if world == 1:
+        return
+    for p in params:
+        if p.grad is None:
+            p.grad = torch.zeros_like(p)
+        dist.all_reduce(p.grad)
+        p.grad /= world
+
+
+def _barrier(info: DistInfo) -> None:
+    if info.world > 1:
+        dist.barrier()
+
+
+# 3. The velocity adapter ---------------------------------------------------------------------------
+
+
+class VelocityNet(nn.Module):
+    """``net(latents, sigma, cond) -> velocity`` around our transformer (TI2V per-token timesteps).
+
+    ``cond`` is a dict with ``text`` (B, S, D) and the latent-aligned actions ``A``, ``A_inv``
+    (B, arms, F, 4, 4) and ``g`` (B, arms, F).
+    """
+
+    def __init__(self, transformer: nn.Module) -> None:
+        super().__init__()
+        self.transformer = transformer
+
+    @property
+    def blocks(self) -> nn.ModuleList:
+        blocks = self.transformer.blocks
+        if not isinstance(blocks, nn.ModuleList):
+            raise TrainingConfigError("the transformer's `blocks` is not a ModuleList")
+        return blocks
+
+    def full(self, latents: torch.Tensor, sigma: torch.Tensor, cond: dict[str, torch.Tensor],
+             *, depth: bool = False) -> Any:
+        from model.prope import ActionInputs
+        from model.transformer import ti2v_timesteps
+
+        _, _, f, h, w = latents.shape
+        p_t, p_h, p_w = self.transformer.patch_size
+        timestep = ti2v_timesteps(sigma * 1000.0, f // p_t, (h // p_h) * (w // p_w))
+        actions = ActionInputs(A=cond["A"], A_inv=cond["A_inv"], g=cond["g"])
+        return self.transformer(latents, timestep.to(latents.dtype), cond["text"], actions,
+                                depth=depth)
+
+    def forward(self, latents: torch.Tensor, sigma: torch.Tensor,
+                cond: dict[str, torch.Tensor]) -> torch.Tensor:
+        return self.full(latents, sigma, cond).sample
+
+
+# 4. Latent cache -----------------------------------------------------------------------------------
+
+
+def _frames_to_video(frames: np.ndarray, device: torch.device) -> torch.Tensor:
+    """uint8 (T, H, W, 3) -> (1, 3, T, H, W) in [-1, 1]."""
+    x = torch.from_numpy(np.ascontiguousarray(frames)).to(device).float() / 127.5 - 1.0
+    return x.permute(3, 0, 1, 2).unsqueeze(0)
+
+
+def _identity_actions(arms: int, t: int) -> tuple[np.ndarray, np.ndarray]:
+    return np.tile(np.eye(4), (arms, t, 1, 1)), np.zeros((arms, t))
+
+
+@dataclass
+class LatentCache:
+    """Per-clip tensors the objectives need, stacked along dim 0 (index = position in `clips`)."""
+
+    clips: list[int]
+    latents: torch.Tensor
+    depth: torch.Tensor
+    has_depth: torch.Tensor
+    text: torch.Tensor
+    A: torch.Tensor
+    A_inv: torch.Tensor
+    g: torch.Tensor
+    mask_tokens: torch.Tensor
+    has_mask: torch.Tensor
+    jepa_tokens: torch.Tensor | None = None
+    jepa_inside: torch.Tensor | None = None
+
+    def tensors(self) -> dict[str, torch.Tensor]:
+        out = {k: v for k, v in dataclasses.asdict(self).items()
+               if isinstance(v, torch.Tensor)}
+        out["clips"] = torch.tensor(self.clips, dtype=torch.int64)
+        return out
+
+    @classmethod
+    def from_tensors(cls, t: dict[str, torch.Tensor]) -> LatentCache:
+        kw: dict[str, Any] = dict(t)
+        kw["clips"] = [int(i) for i in t["clips"].tolist()]
+        kw.setdefault("jepa_tokens", None)
+        kw.setdefault("jepa_inside", None)
+        return cls(**kw)
+
+    def batch(self, rows: Sequence[int], device: torch.device) -> dict[str, torch.Tensor]:
+        idx = torch.as_tensor(list(rows), dtype=torch.long)
+        out = {k: v[idx].to(device) for k, v in self.tensors().items() if k != "clips"}
+        return out
+
+
+def _fingerprint(parts: Any, source_len: int, config: TrainConfig, clips: Sequence[int],
+                 jepa: bool) -> str:
+    h = hashlib.sha256()
+    h.update(json.dumps([parts.config.to_dict(), source_len, list(clips), config.action_agnostic,
+                         config.depth_max_m, config.fm.mask_threshold, config.jepa_teacher,
+                         jepa]).encode())
+    for v in parts.vae.vae.state_dict().values():
+        h.update(v.detach().float().cpu().numpy().tobytes()[:4096])
+    return h.hexdigest()[:16]
+
+
+@torch.no_grad()
+def build_cache(parts: Any, source: ClipSource, clips: Sequence[int], config: TrainConfig,
+                device: torch.device, *, jepa: JepaAlignment | None = None,
+                show: bool = True) -> LatentCache:
+    """Encode every clip once: VAE latents of frames and depth, text states, actions, mask tokens."""
+    from tqdm import tqdm
+
+    from model.actions import latent_actions
+
+    mc = parts.config
+    vae, text_encoder = parts.vae.to(device), parts.text_encoder.to(device)
+    arms = mc.action.num_arms
+    p_t, p_h, p_w = mc.transformer.patch_size
+    rows: dict[str, list[torch.Tensor]] = {k: [] for k in (
+        "latents", "depth", "has_depth", "text", "A", "A_inv", "g", "mask_tokens", "has_mask",
+        "jepa_tokens", "jepa_inside")}
+    texts: dict[str, torch.Tensor] = {}
+    for i in tqdm(clips, desc="latent cache", unit="clip", disable=not show, leave=False):
+        clip: Clip = source[i]
+        t = clip.num_frames
+        if (t - 1) % vae.temporal_factor:
+            raise DatasetError(
+                f"clip {i} has {t} frames; expected 1 + k * {vae.temporal_factor} (clips of T + 1 "
+                "frames with T a multiple of the VAE's temporal factor)"
+            )
+        h, w = clip.frames.shape[1:3]
+        if (h, w) != (mc.height, mc.width):
+            raise DatasetError(
+                f"clip {i} frames are {h}x{w}; model {mc.name!r} expects {mc.height}x{mc.width}"
+            )
+        z = vae.encode(_frames_to_video(clip.frames, device))[0]  # (C, F, h, w)
+        rows["latents"].append(z.cpu())
+        if clip.depth is not None:
+            d = torch.from_numpy(clip.depth).to(device).float().clamp(0, config.depth_max_m)
+            d = (d / config.depth_max_m * 2.0 - 1.0)[None, None]  # (1, 1, T, H, W)
+            rows["depth"].append(vae.encode_depth(d)[0].cpu())
+            rows["has_depth"].append(torch.tensor(True))
+        else:
+            rows["depth"].append(torch.zeros_like(z).cpu())
+            rows["has_depth"].append(torch.tensor(False))
+        if clip.instruction not in texts:
+            texts[clip.instruction] = text_encoder.encode([clip.instruction])[0].float().cpu()
+        rows["text"].append(texts[clip.instruction])
+        if clip.poses is None or clip.grippers is None or config.action_agnostic:
+            poses, grippers = _identity_actions(arms, t)
+        else:
+            poses, grippers = clip.poses, clip.grippers
+        if poses.shape[0] != arms:
+            raise DatasetError(f"clip {i} has {poses.shape[0]} arms; the model has {arms}")
+        seq = latent_actions(poses, grippers, epsilon=mc.action.epsilon,
+                             temporal_factor=vae.temporal_factor)
+        a64 = torch.from_numpy(seq.A)
+        rows["A"].append(a64.float())
+        rows["A_inv"].append(torch.linalg.inv(a64).float())
+        rows["g"].append(torch.from_numpy(seq.g).float())
+        f, lh, lw = z.shape[1:]
+        grid = (f // p_t, lh // p_h, lw // p_w)
+        if clip.mask is not None:
+            m = torch.from_numpy(clip.mask).float()[None]
+            rows["mask_tokens"].append(project_mask_to_tokens(
+                m, grid, temporal_stride=vae.temporal_factor,
+                threshold=config.fm.mask_threshold)[0])
+            rows["has_mask"].append(torch.tensor(True))
+        else:
+            rows["mask_tokens"].append(torch.zeros(grid))
+            rows["has_mask"].append(torch.tensor(False))
+        if jepa is not None:
+            video = torch.from_numpy(clip.frames).to(device).float().permute(0, 3, 1, 2)[None] / 255
+            mask = torch.from_numpy(clip.mask if clip.mask is not None
+                                    else np.zeros(clip.frames.shape[:3], bool)).to(device)[None]
+            tokens, inside = jepa.teacher_targets(video, mask)
+            rows["jepa_tokens"].append(tokens[0].float().cpu())
+            rows["jepa_inside"].append(inside[0].cpu())
+    stacked = {k: torch.stack(v) for k, v in rows.items() if v}
+    return LatentCache(clips=list(clips), **stacked)
+
+
+def load_or_build_cache(path: Path, parts: Any, source: ClipSource, clips: Sequence[int],
+                        config: TrainConfig, info: DistInfo, *, jepa: JepaAlignment | None,
+                        show: bool) -> tuple[LatentCache, bool]:
+    """The cache at ``path`` if its fingerprint matches, else encode (rank 0) and save atomically."""
+    key = _fingerprint(parts, len(source), config, clips, jepa is not None)
+    file = path / f"latents-{key}.safetensors"
+    if not file.exists():
+        if info.main:
+            cache = build_cache(parts, source, clips, config, info.device, jepa=jepa, show=show)
+            path.mkdir(parents=True, exist_ok=True)
+            tmp = path / f".{file.name}.tmp-{uuid.uuid4().hex[:8]}"
+            save_file({k: v.contiguous() for k, v in cache.tensors().items()}, str(tmp))
+            os.replace(tmp, file)
+        _barrier(info)
+        if info.main:
+            return cache, False
+    return LatentCache.from_tensors(load_file(str(file))), True
+
+
+# 5. EMA, optimizer and checkpoint state ------------------------------------------------------------
+
+
+class EMA:
+    """Exponential moving average of a module's floating-point parameters."""
+
+    def __init__(self, module: nn.Module, decay: float) -> None:
+        self.decay = decay
+        self.shadow = {k: p.detach().clone() for k, p in module.named_parameters()}
+
+    @torch.no_grad()
+    def update(self, module: nn.Module) -> None:
+        for k, p in module.named_parameters():
+            self.shadow[k].mul_(self.decay).add_(p.detach(), alpha=1.0 - self.decay)
+
+    @torch.no_grad()
+    def copy_to(self, module: nn.Module) -> None:
+        for k, p in module.named_parameters():
+            p.copy_(self.shadow[k])
+
+
+def _optimizer_tensors(opt: torch.optim.Optimizer) -> tuple[dict[str, torch.Tensor],
+                                                            dict[str, Any]]:
+    sd = opt.state_dict()
+    tensors: dict[str, torch.Tensor] = {}
+    scalars: dict[str, dict[str, Any]] = {}
+    for pid, st in sd["state"].items():
+        for k, v in st.items():
+            if torch.is_tensor(v):
+                tensors[f"{pid}.{k}"] = v.detach().cpu().contiguous()
+            else:
+                scalars.setdefault(str(pid), {})[k] = v
+    return tensors, {"param_groups": sd["param_groups"], "scalars": scalars}
+
+
+def _load_optimizer(opt: torch.optim.Optimizer, tensors: dict[str, torch.Tensor],
+                    meta: dict[str, Any]) -> None:
+    state: dict[int, dict[str, Any]] = {}
+    for key, v in tensors.items():
+        pid, name = key.split(".", 1)
+        state.setdefault(int(pid), {})[name] = v
+    for pid, st in meta["scalars"].items():
+        state.setdefault(int(pid), {}).update(st)
+    groups = meta["param_groups"]
+    for g in groups:
+        if "betas" in g:
+            g["betas"] = tuple(g["betas"])
+    opt.load_state_dict({"state": state, "param_groups": groups})
+
+
+def _atomic_dir(target: Path) -> Iterator[Path]:
+    target.parent.mkdir(parents=True, exist_ok=True)
+    tmp = target.parent / f".{target.name}.tmp-{uuid.uuid4().hex[:8]}"
+    tmp.mkdir()
+    try:
+        yield tmp
+        if target.exists():
+            shutil.rmtree(target)
+        tmp.rename(target)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+
+
+atomic_dir = contextmanager(_atomic_dir)
+
+
+def _write_text_atomic(path: Path, text: str) -> None:
+    tmp = path.parent / f".{path.name}.tmp-{uuid.uuid4().hex[:8]}"
+    tmp.write_text(text, encoding="utf-8")
+    os.replace(tmp, path)
+
+
+# 6. Stage objectives -------------------------------------------------------------------------------
+
+
+def _step_generator(seed: int, step: int, rank: int, salt: int = 0) -> torch.Generator:
+    return torch.Generator().manual_seed(((seed * 1_000_003 + step) * 131 + rank) * 7 + salt)
+
+
+def _epoch_order(n: int, seed: int, epoch: int) -> list[int]:
+    g = torch.Generator().manual_seed(seed * 9_176 + epoch)
+    return torch.randperm(n, generator=g).tolist()
+
+
+def _batch_rows(n: int, batch: int, step: int, seed: int) -> list[int]:
+    """Rows of the global batch of ``step``: consecutive slices of per-epoch permutations."""
+    rows: list[int] = []
+    pos = step * batch
+    while len(rows) < batch:
+        epoch, offset = divmod(pos, n)
+        order = _epoch_order(n, seed, epoch)
+        take = min(batch - len(rows), n - offset)
+        rows += order[offset:offset + take]
+        pos += take
+    return rows
+
+
+def _cond(b: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+    return {"text": b["text"], "A": b["A"], "A_inv": b["A_inv"], "g": b["g"]}
+
+
+class TeacherObjective(nn.Module):
+    """Eq. 7 flow matching + depth latent MSE + V-JEPA alignment on one batch (one forward)."""
+
+    def __init__(self, net: VelocityNet, config: TrainConfig, jepa: JepaAlignment | None,
+                 has_depth_branch: bool) -> None:
+        super().__init__()
+        self.net = net
+        self.jepa = jepa
+        self.config = config
+        self.use_depth = has_depth_branch and config.fm.depth_weight > 0
+
+    def forward(self, batch: dict[str, torch.Tensor], step: int, seed: int, rank: int
+                ) -> tuple[torch.Tensor, dict[str, float]]:
+        cfg = self.config
+        gen = _step_generator(seed, step, rank)
+        x0 = batch["latents"]
+        b, _, f, h, w = x0.shape
+        p = tuple(self.net.transformer.patch_size)
+        grid = (f // p[0], h // p[1], w // p[2])
+        sigma = sample_sigmas(b, cfg.fm, generator=gen).to(x0.device)
+        noise = torch.randn(x0.shape, generator=gen).to(x0.device)
+        xt = add_noise(x0, noise, sigma)
+        block = self.net.blocks[cfg.jepa.hidden_block % len(self.net.blocks)]
+        tap = capture_output(block) if self.jepa is not None else nullcontext([])
+        with tap as seen:
+            out = self.net.full(xt, sigma, _cond(batch), depth=self.use_depth)
+        err = per_token_error(out.sample, flow_target(x0, noise), p)  # type: ignore[arg-type]
+        valid = future_token_mask(b, grid, x0.device)
+        weights = object_token_weights(batch["mask_tokens"], valid,
+                                       lambda_mask=cfg.fm.lambda_mask, has_mask=batch["has_mask"])
+        fm = flow_matching_loss(err, weights)
+        loss = fm
+        stats = {"fm": float(fm.detach())}
+        if self.use_depth and out.depth is not None:
+            depth = depth_latent_loss(out.depth, batch["depth"], batch["has_depth"])
+            loss = loss + cfg.fm.depth_weight * depth
+            stats["depth"] = float(depth.detach())
+        if self.jepa is not None and seen:
+            hidden = seen[-1].view(b, *grid, -1)  # (B, L, D) -> (B, F, Hq, Wq, D)
+            jl, js = self.jepa(hidden, batch["jepa_tokens"], batch["jepa_inside"], sigma,
+                               step=step, has_mask=batch["has_mask"], generator=gen)
+            loss = loss + cfg.jepa.weight * jl
+            stats["jepa"] = float(jl.detach())
+            stats["jepa_gated_in"] = js["jepa_gated_in"]
+        stats["loss"] = float(loss.detach())
+        return loss, stats
+
+
+# 7. Evaluation ---------------------------------------------------------------------------------------
+
+
+def psnr(pred: torch.Tensor, ref: torch.Tensor) -> float:
+    """PSNR in dB of videos in [-1, 1] (peak-to-peak 2)."""
+    mse = float(F.mse_loss(pred.float().clamp(-1, 1), ref.float()))
+    return float("inf") if mse == 0 else 10.0 * math.log10(4.0 / mse)
+
+
+@torch.no_grad()
+def evaluate(parts: Any, cache: LatentCache, rows: Sequence[int], *, teacher: nn.Module,
+             student: DMD2 | None, config: TrainConfig, device: torch.device) -> dict[str, float]:
+    """PSNR of decoded teacher (and student) rollouts against the real future frames."""
+    if not rows:
+        return {}
+    b = cache.batch(rows, device)
+    x0 = b["latents"]
+    real = parts.vae.decode(x0)[:, :, 1:]  # the VAE's reconstruction bounds what a model can reach
+    g = torch.Generator().manual_seed(config.seed + 17)
+    noise = torch.randn(x0.shape, generator=g).to(device)
+    out: dict[str, float] = {}
+    t = euler_sample(teacher, noise, x0[:, :, :1], _cond(b), steps=config.eval_teacher_steps,
+                     shift=config.fm.shift)
+    out["psnr_teacher"] = psnr(parts.vae.decode(t)[:, :, 1:], real)
+    if student is not None:
+        s = student.sample(x0[:, :, :1], _cond(b), shape=x0.shape, generator=g)
+        out["psnr_student"] = psnr(parts.vae.decode(s)[:, :, 1:], real)
+        out["psnr_student_vs_teacher"] = psnr(parts.vae.decode(s)[:, :, 1:],
+                                              parts.vae.decode(t)[:, :, 1:])
+    return out
+
+
+# 8. The loop -----------------------------------------------------------------------------------------
+
+
+@dataclass
+class TrainResult:
+    """What a run did: the per-step losses of this process's run, final eval, paths."""
+
+    steps_done: int
+    start_step: int
+    losses: list[float]
+    evals: list[dict[str, float]]
+    model_dir: Path | None
+    seconds: float
+    cache_hit: bool
+    stats: list[dict[str, float]] = field(default_factory=list)
+
+
+def _jepa_teacher(config: TrainConfig) -> VideoTeacher:
+    if config.jepa_teacher == "tiny":
+        return TinyVideoTeacher(dim=64, patch=8, tubelet=2, input_size=(64, 64), seed=0)
+    return load_vjepa2_teacher(config.jepa_teacher)
+
+
+def _autocast(config: TrainConfig, device: torch.device) -> Any:
+    if config.precision == "bf16":
+        return torch.autocast(device_type=device.type, dtype=torch.bfloat16)
+    return nullcontext()
+
+
+def _lr_scale(step: int, config: TrainConfig) -> float:
+    w = config.optim.warmup_steps
+    return 1.0 if w == 0 else min(1.0, (step + 1) / w)
+
+
+def _latest_checkpoint(out: Path) -> Path | None:
+    pointer = out / "checkpoints" / "latest"
+    if not pointer.exists():
+        return None
+    folder = out / "checkpoints" / pointer.read_text(encoding="utf-8").strip()
+    if not (folder / "state.json").exists():
+        raise CheckpointError(f"{pointer} names {folder}, which has no state.json")
+    return folder
+
+
+def train(config: TrainConfig, source: ClipSource, out: str | Path, *,
+          init: str | Path | None = None, resume: bool = False, device: str | None = None,
+          stop_after: int | None = None, show_progress: bool = True,
+          episodes: Sequence[int] | None = None,
+          log: Callable[[str], None] = print) -> TrainResult:
+    """Run one stage; returns what it did. ``stop_after`` ends early after that many steps (tests)."""
+    from tqdm import tqdm
+
+    from model.checkpoint import build_model, load_checkpoint, save_checkpoint
+    from model.config import preset
+
+    t_start = time.perf_counter()
+    info = init_distributed(device)
+    out = Path(out)
+    if config.batch_size % info.world:
+        raise TrainingConfigError(
+            f"batch_size = {config.batch_size} does not split over {info.world} ranks"
+        )
+    torch.manual_seed(config.seed)
+    # 8.1 Model parts: from a checkpoint (the teacher for distillation) or freshly built.
+    if init is not None:
+        parts = load_checkpoint(init, device="cpu")
+    elif config.stage == "distill":
+        raise TrainingConfigError("distillation needs --init: the teacher's model checkpoint")
+    else:
+        parts = build_model(preset(config.model), seed=config.seed)
+    mc = parts.config
+    dev = info.device
+    for module in (parts.vae, parts.text_encoder):
+        module.to(dev).eval().requires_grad_(False)
+
+    # 8.2 Clips, held-out split by episode, latent cache.
+    ids = list(episodes) if episodes is not None else [source[i].episode
+                                                       for i in range(len(source))]
+    train_rows_all, eval_rows_all = split_by_episode(source, ids, config.held_out_episodes)
+    if config.motion_threshold > 0:
+        from model.data import motion_energy
+
+        train_rows_all = [i for i in train_rows_all
+                          if motion_energy(source[i].frames) > config.motion_threshold]
+        if not train_rows_all:
+            raise DatasetError(
+                f"no clip moves more than motion_threshold = {config.motion_threshold}"
+            )
+    clip_ids = sorted(set(train_rows_all) | set(eval_rows_all[: config.eval_clips]))
+    position = {c: k for k, c in enumerate(clip_ids)}
+    train_rows = [position[c] for c in train_rows_all]
+    eval_rows = [position[c] for c in eval_rows_all[: config.eval_clips]]
+
+    use_jepa = config.stage == "teacher" and config.jepa.weight > 0
+    jepa: JepaAlignment | None = None
+    if use_jepa:
+        torch.manual_seed(config.seed + 1)
+        jepa = JepaAlignment(config.jepa, hidden_dim=mc.transformer.inner_dim,
+                             teacher=_jepa_teacher(config))
+        teacher_module = jepa.teacher
+        if isinstance(teacher_module, nn.Module):
+            teacher_module.to(dev)
+    cache_hit = False
+    if config.stage != "vae":
+        cache, cache_hit = load_or_build_cache(out / "cache", parts, source, clip_ids, config,
+                                               info, jepa=jepa, show=show_progress and info.main)
+
+    # 8.3 What is trained, its optimizers, EMA.
+    net: nn.Module
+    dmd: DMD2 | None = None
+    objective: nn.Module | None = None
+    opt_fake: torch.optim.Optimizer | None = None
+    oc = config.optim
+    if config.stage == "vae":
+        net = parts.vae.vae.to(dev).train().requires_grad_(True)
+        trained: nn.Module = net
+        params = list(net.parameters())
+    elif config.stage == "teacher":
+        parts.transformer.to(dev).train().requires_grad_(True)
+        net = VelocityNet(parts.transformer)
+        objective = TeacherObjective(net, config, jepa, parts.transformer.depth is not None).to(dev)
+        trained = net
+        params = [p for p in objective.parameters() if p.requires_grad]
+    else:
+        parts.transformer.to(dev).eval()
+        teacher_net = VelocityNet(parts.transformer)
+        torch.manual_seed(config.seed + 2)
+        dmd = DMD2(teacher_net, config.distill, feature_dim=mc.transformer.inner_dim).to(dev)
+        dmd.real_score.to(dev)
+        dmd.student.train().requires_grad_(True)
+        dmd.fake_score.train().requires_grad_(True)
+        net = dmd.student
+        trained = dmd.student
+        params = list(dmd.student.parameters())
+        fake_params = [*dmd.fake_score.parameters(), *dmd.gan_head.parameters()]
+        opt_fake = torch.optim.AdamW(fake_params, lr=oc.lr_fake, betas=oc.betas,
+                                     weight_decay=oc.weight_decay)
+    opt = torch.optim.AdamW(params, lr=oc.lr, betas=oc.betas, weight_decay=oc.weight_decay)
+    ema = EMA(trained, oc.ema_decay)
+    ddp_objective: nn.Module | None = objective
+    if objective is not None and info.world > 1:
+        from torch.nn.parallel import DistributedDataParallel
+
+        ddp_objective = DistributedDataParallel(objective, device_ids=None if dev.type == "cpu"
+                                                else [dev.index])
+
+    # 8.4 Resume.
+    start = 0
+    if resume:
+        folder = _latest_checkpoint(out)
+        if folder is None:
+            raise CheckpointError(f"--resume: {out / 'checkpoints'} holds no checkpoint")
+        state = json.loads((folder / "state.json").read_text(encoding="utf-8"))
+        saved = TrainConfig.from_dict(state["config"])
+        if saved.stage != config.stage:
+            raise CheckpointError(
+                f"{folder}: a {saved.stage!r} checkpoint; this run is {config.stage!r}"
+            )
+        resumable = _resumable_modules(config.stage, trained, objective, dmd)
+        weights = load_file(str(folder / "weights.safetensors"))
+        for name, module in resumable.items():
+            sub = {k[len(name) + 1:]: v for k, v in weights.items() if k.startswith(name + ".")}
+            missing = module.load_state_dict(sub, strict=True)
+            del missing
+        ema.shadow = {k: v.to(dev) for k, v in
+                      load_file(str(folder / "ema.safetensors")).items()}
+        _load_optimizer(opt, load_file(str(folder / "optim.safetensors")), state["optim"])
+        if opt_fake is not None:
+            _load_optimizer(opt_fake, load_file(str(folder / "optim_fake.safetensors")),
+                            state["optim_fake"])
+        rng = load_file(str(folder / "rng.safetensors"))
+        torch.set_rng_state(rng["torch"])
+        start = int(state["step"])
+        if info.main:
+            log(f"resumed from {folder} at step {start}")
+
+    if info.main:
+        out.mkdir(parents=True, exist_ok=True)
+        _write_text_atomic(out / "run.json", json.dumps(
+            {"train": config.to_dict(), "model": mc.to_dict(), "world_size": info.world},
+            indent=2))
+
+    # 8.5 Steps.
+    losses: list[float] = []
+    all_stats: list[dict[str, float]] = []
+    evals: list[dict[str, float]] = []
+    end = config.steps if stop_after is None else min(config.steps, start + stop_after)
+    per_rank = config.batch_size // info.world
+    bar = tqdm(range(start, end), desc=f"train {config.stage}", unit="step",
+               disable=not (show_progress and info.main), initial=start, total=config.steps)
+    for step in bar:
+        for group in opt.param_groups:
+            group["lr"] = oc.lr * _lr_scale(step, config)
+        rows_global = (_batch_rows(len(train_rows), config.batch_size, step, config.seed)
+                       if config.stage != "vae" else
+                       _batch_rows(len(train_rows_all), config.batch_size, step, config.seed))
+        mine = rows_global[info.rank * per_rank:(info.rank + 1) * per_rank]
+        with _autocast(config, dev):
+            if config.stage == "vae":
+                loss, stats = _vae_loss(net, source, [train_rows_all[r] for r in mine], config,
+                                        dev, step, info.rank)
+            elif config.stage == "teacher":
+                run_objective = ddp_objective
+                if run_objective is None:
+                    raise TrainingConfigError("internal: teacher objective missing")
+                batch = cache.batch([train_rows[r] for r in mine], dev)
+                loss, stats = run_objective(batch, step, config.seed, info.rank)
+            else:
+                if dmd is None or opt_fake is None:
+                    raise TrainingConfigError("internal: distillation players missing")
+                batch = cache.batch([train_rows[r] for r in mine], dev)
+                stats = _distill_fake_updates(dmd, opt_fake, batch, config, step, info)
+                gen = _step_generator(config.seed, step, info.rank, salt=1)
+                loss, gstats = dmd.generator_loss(batch["latents"], _cond(batch), generator=gen)
+                stats.update(gstats)
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        if config.stage != "teacher":
+            _all_reduce_grads(params, info.world)
+        if oc.grad_clip > 0:
+            stats["grad_norm"] = float(torch.nn.utils.clip_grad_norm_(params, oc.grad_clip))
+        opt.step()
+        ema.update(trained)
+        value = float(loss.detach())
+        if info.world > 1:
+            t = torch.tensor([value], device=dev)
+            dist.all_reduce(t)
+            value = float(t) / info.world
+        losses.append(value)
+        stats["loss"] = value
+        all_stats.append(stats)
+        done = step + 1
+        if info.main and (done % config.log_every == 0 or done == end):
+            bar.set_postfix({k: f"{v:.4g}" for k, v in stats.items()
+                             if k in ("loss", "fm", "depth", "jepa", "dmd", "fake_fm", "adv_d",
+                                      "recon")})
+            with (out / "log.jsonl").open("a", encoding="utf-8") as fh:
+                fh.write(json.dumps({"step": done, **stats}) + "\n")
+        final = done == config.steps
+        if config.stage != "vae" and (
+                (config.eval_every and done % config.eval_every == 0) or final):
+            if info.main:
+                evals.append({"step": float(done), **_run_eval(parts, cache, eval_rows, net, dmd,
+                                                              config, dev, ema)})
+                log(f"eval at step {done}: " + ", ".join(
+                    f"{k} {v:.2f}" for k, v in evals[-1].items() if k != "step"))
+            _barrier(info)
+        if (config.checkpoint_every and done % config.checkpoint_every == 0) or done == end:
+            _save_train_state(out, done, config, trained, objective, dmd, ema, opt, opt_fake,
+                              info)
+    bar.close()
+
+    # 8.6 Export the EMA model for the Predictor (after the last step only).
+    model_dir: Path | None = None
+    if end == config.steps and info.main:
+        model_dir = out / "model"
+        ema.copy_to(trained)
+        export = parts
+        if config.stage == "distill" and dmd is not None:
+            student = dmd.student
+            if isinstance(student, VelocityNet):
+                export = dataclasses.replace(parts, transformer=student.transformer)
+        save_checkpoint(model_dir, export, overwrite=True)
+    _barrier(info)
+    seconds = time.perf_counter() - t_start
+    if info.main:
+        tail = f", final loss {losses[-1]:.4g}" if losses else ""
+        log(f"train {config.stage}: steps {start}->{end} of {config.steps} in {seconds:.1f} s"
+            f"{tail}" + (f"; model -> {model_dir}" if model_dir else ""))
+    return TrainResult(steps_done=end, start_step=start, losses=losses, evals=evals,
+                       model_dir=model_dir, seconds=seconds, cache_hit=cache_hit,
+                       stats=all_stats)
+
+
+def _run_eval(parts: Any, cache: LatentCache, rows: Sequence[int], net: nn.Module,
+              dmd: DMD2 | None, config: TrainConfig, dev: torch.device, ema: EMA
+              ) -> dict[str, float]:
+    # Evaluate the EMA weights, then put the live weights back.
+    live = {k: p.detach().clone() for k, p in net.named_parameters()}
+    ema.copy_to(net)
+    was_training = net.training
+    net.eval()
+    try:
+        if config.stage == "teacher":
+            return evaluate(parts, cache, rows, teacher=net, student=None, config=config,
+                            device=dev)
+        if dmd is None:
+            return {}
+        return evaluate(parts, cache, rows, teacher=dmd.real_score, student=dmd, config=config,
+                        device=dev)
+    finally:
+        with torch.no_grad():
+            for k, p in net.named_parameters():
+                p.copy_(live[k])
+        net.train(was_training)
+
+
+def _distill_fake_updates(dmd: DMD2, opt_fake: torch.optim.Optimizer,
+                          batch: dict[str, torch.Tensor], config: TrainConfig, step: int,
+                          info: DistInfo) -> dict[str, float]:
+    """Two time-scales: ``fake_updates_per_generator`` fake-score / GAN-head steps."""
+    stats: dict[str, float] = {}
+    fake_params = [p for g in opt_fake.param_groups for p in g["params"]]
+    for j in range(config.distill.fake_updates_per_generator):
+        gen = _step_generator(config.seed, step, info.rank, salt=100 + j)
+        loss, stats = dmd.fake_score_loss(batch["latents"], _cond(batch), generator=gen)
+        opt_fake.zero_grad(set_to_none=True)
+        loss.backward()
+        _all_reduce_grads(fake_params, info.world)
+        if config.optim.grad_clip > 0:
+            torch.nn.utils.clip_grad_norm_(fake_params, config.optim.grad_clip)
+        opt_fake.step()
+    return dict(stats)
+
+
+def _vae_loss(vae: nn.Module, source: ClipSource, clips: Sequence[int], config: TrainConfig,
+              dev: torch.device, step: int, rank: int) -> tuple[torch.Tensor, dict[str, float]]:
+    """Autoencoder stage: L1 + MSE reconstruction of the clip and a small KL (section 3.1 VAE)."""
+    gen = _step_generator(config.seed, step, rank)
+    video = torch.cat([_frames_to_video(source[i].frames, dev) for i in clips])
+    posterior = vae.encode(video).latent_dist  # type: ignore[operator]
+    eps = torch.randn(posterior.mean.shape, generator=gen).to(dev)
+    z = posterior.mean + posterior.std * eps
+    recon = vae.decode(z, return_dict=False)[0]  # type: ignore[operator]
+    l1 = (recon - video).abs().mean()
+    mse = F.mse_loss(recon, video)
+    kl = posterior.kl().mean() / posterior.mean[0].numel()
+    loss = l1 + mse + config.vae_kl_weight * kl
+    return loss, {"recon": float(l1.detach()), "mse": float(mse.detach()),
+                  "kl": float(kl.detach())}
+
+
+def _resumable_modules(stage: Stage, trained: nn.Module, objective: nn.Module | None,
+                       dmd: DMD2 | None) -> dict[str, nn.Module]:
+    if stage == "distill" and dmd is not None:
+        return {"student": dmd.student, "fake_score": dmd.fake_score, "gan_head": dmd.gan_head}
+    if stage == "teacher" and objective is not None:
+        modules: dict[str, nn.Module] = {"net": trained}
+        jepa = getattr(objective, "jepa", None)
+        if isinstance(jepa, nn.Module):
+            modules["jepa"] = jepa
+        return modules
+    return {"vae": trained}
+
+
+def _save_train_state(out: Path, step: int, config: TrainConfig, trained: nn.Module,
+                      objective: nn.Module | None, dmd: DMD2 | None, ema: EMA,
+                      opt: torch.optim.Optimizer, opt_fake: torch.optim.Optimizer | None,
+                      info: DistInfo) -> None:
+    if info.main:
+        root = out / "checkpoints"
+        name = f"step-{step:07d}"
+        with atomic_dir(root / name) as tmp:
+            weights: dict[str, torch.Tensor] = {}
+            for prefix, module in _resumable_modules(config.stage, trained, objective,
+                                                     dmd).items():
+                for k, v in module.state_dict().items():
+                    weights[f"{prefix}.{k}"] = v.detach().cpu().contiguous()
+            save_file(weights, str(tmp / "weights.safetensors"))
+            save_file({k: v.cpu().contiguous() for k, v in ema.shadow.items()},
+                      str(tmp / "ema.safetensors"))
+            tensors, meta = _optimizer_tensors(opt)
+            save_file(tensors, str(tmp / "optim.safetensors"))
+            state: dict[str, Any] = {"step": step, "config": config.to_dict(), "optim": meta}
+            if opt_fake is not None:
+                tensors, meta = _optimizer_tensors(opt_fake)
+                save_file(tensors, str(tmp / "optim_fake.safetensors"))
+                state["optim_fake"] = meta
+            rng = {"torch": torch.get_rng_state()}
+            save_file(rng, str(tmp / "rng.safetensors"))
+            (tmp / "state.json").write_text(json.dumps(state, indent=1), encoding="utf-8")
+        _write_text_atomic(root / "latest", name)
+        kept = sorted(p for p in root.glob("step-*") if p.is_dir())
+        for old in kept[: max(0, len(kept) - config.keep_checkpoints)]:
+            shutil.rmtree(old, ignore_errors=True)
+    _barrier(info)
