@@ -341,7 +341,7 @@ class JepaAlignment(nn.Module):
         cfg = self.config
         a = hidden_gradient_scale(step, cfg)
         hidden = hidden.detach() if a == 0.0 else a * hidden + (1.0 - a) * hidden.detach()
-        b, tt, ht, wt, _ = tokens.shape
+        b, _tt, ht, wt, _ = tokens.shape
         tub = self.teacher.tubelet
         losses, gates, counts = [], [], []
         for i in range(b):

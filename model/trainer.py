@@ -32,7 +32,7 @@ import shutil
 import time
 import uuid
 from collections.abc import Callable, Iterator, Sequence
-from contextlib import contextmanager, nullcontext
+from contextlib import AbstractContextManager, contextmanager, nullcontext
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
@@ -46,7 +46,13 @@ from torch import nn
 
 from model.data import Clip, ClipSource, split_by_episode
 from model.distill import DMD2, DistillConfig, capture_output, euler_sample
-from model.jepa import JepaAlignment, JepaConfig, TinyVideoTeacher, VideoTeacher, load_vjepa2_teacher
+from model.jepa import (
+    JepaAlignment,
+    JepaConfig,
+    TinyVideoTeacher,
+    VideoTeacher,
+    load_vjepa2_teacher,
+)
 from model.losses import (
     FlowMatchingConfig,
     add_noise,
@@ -59,7 +65,9 @@ from model.losses import (
     project_mask_to_tokens,
     sample_sigmas,
 )
+from model.prope import ActionInputs
 from model.train_errors import CheckpointError, DatasetError, TrainingConfigError
+from model.transformer import DreamXTransformer, ti2v_timesteps
 
 __all__ = [
     "TrainConfig",
@@ -72,7 +80,7 @@ __all__ = [
 Stage = Literal["vae", "teacher", "distill"]
 
 
-# 1. Configs ----------------------------------------------------------------------------------------
+# 1. Configs ---------------------------------------------------------------------------------------
 
 
 @dataclass(frozen=True, kw_only=True, slots=True)
@@ -233,7 +241,7 @@ def recipe(stage: Stage, model: str = "tiny", **overrides: Any) -> TrainConfig:
     return TrainConfig(stage=stage, model=model, **base)
 
 
-# 2. Distributed helpers ----------------------------------------------------------------------------
+# 2. Distributed helpers ---------------------------------------------------------------------------
 
 
 @dataclass(frozen=True, slots=True)
@@ -250,7 +258,7 @@ class DistInfo:
 def init_distributed(device: str | None = None) -> DistInfo:
     """Join the torchrun process group when ``WORLD_SIZE > 1`` (gloo on CPU, nccl on CUDA)."""
     world = int(os.environ.get("WORLD_SIZE", "1"))
-    want_cuda = device is None and torch.cuda.is_available() or (device or "").startswith("cuda")
+    want_cuda = (device is None and torch.cuda.is_available()) or (device or "").startswith("cuda")
     if world > 1:
         local = int(os.environ.get("LOCAL_RANK", "0"))
         if not dist.is_initialized():
@@ -277,7 +285,7 @@ def _barrier(info: DistInfo) -> None:
         dist.barrier()
 
 
-# 3. The velocity adapter ---------------------------------------------------------------------------
+# 3. The velocity adapter --------------------------------------------------------------------------
 
 
 class VelocityNet(nn.Module):
@@ -287,7 +295,7 @@ class VelocityNet(nn.Module):
     (B, arms, F, 4, 4) and ``g`` (B, arms, F).
     """
 
-    def __init__(self, transformer: nn.Module) -> None:
+    def __init__(self, transformer: DreamXTransformer) -> None:
         super().__init__()
         self.transformer = transformer
 
@@ -300,9 +308,6 @@ class VelocityNet(nn.Module):
 
     def full(self, latents: torch.Tensor, sigma: torch.Tensor, cond: dict[str, torch.Tensor],
              *, depth: bool = False) -> Any:
-        from model.prope import ActionInputs
-        from model.transformer import ti2v_timesteps
-
         _, _, f, h, w = latents.shape
         p_t, p_h, p_w = self.transformer.patch_size
         timestep = ti2v_timesteps(sigma * 1000.0, f // p_t, (h // p_h) * (w // p_w))
@@ -315,7 +320,7 @@ class VelocityNet(nn.Module):
         return self.full(latents, sigma, cond).sample
 
 
-# 4. Latent cache -----------------------------------------------------------------------------------
+# 4. Latent cache ----------------------------------------------------------------------------------
 
 
 def _frames_to_video(frames: np.ndarray, device: torch.device) -> torch.Tensor:
@@ -380,7 +385,7 @@ def _fingerprint(parts: Any, source_len: int, config: TrainConfig, clips: Sequen
 def build_cache(parts: Any, source: ClipSource, clips: Sequence[int], config: TrainConfig,
                 device: torch.device, *, jepa: JepaAlignment | None = None,
                 show: bool = True) -> LatentCache:
-    """Encode every clip once: VAE latents of frames and depth, text states, actions, mask tokens."""
+    """Encode every clip once: VAE latents of frames and depth, text, actions, mask tokens."""
     from tqdm import tqdm
 
     from model.actions import latent_actions
@@ -456,7 +461,7 @@ def build_cache(parts: Any, source: ClipSource, clips: Sequence[int], config: Tr
 def load_or_build_cache(path: Path, parts: Any, source: ClipSource, clips: Sequence[int],
                         config: TrainConfig, info: DistInfo, *, jepa: JepaAlignment | None,
                         show: bool) -> tuple[LatentCache, bool]:
-    """The cache at ``path`` if its fingerprint matches, else encode (rank 0) and save atomically."""
+    """The cache at ``path`` if its fingerprint matches, else encode (rank 0), save atomically."""
     key = _fingerprint(parts, len(source), config, clips, jepa is not None)
     file = path / f"latents-{key}.safetensors"
     if not file.exists():
@@ -472,7 +477,7 @@ def load_or_build_cache(path: Path, parts: Any, source: ClipSource, clips: Seque
     return LatentCache.from_tensors(load_file(str(file))), True
 
 
-# 5. EMA, optimizer and checkpoint state ------------------------------------------------------------
+# 5. EMA, optimizer and checkpoint state -----------------------------------------------------------
 
 
 class EMA:
@@ -545,7 +550,7 @@ def _write_text_atomic(path: Path, text: str) -> None:
     os.replace(tmp, path)
 
 
-# 6. Stage objectives -------------------------------------------------------------------------------
+# 6. Stage objectives ------------------------------------------------------------------------------
 
 
 def _step_generator(seed: int, step: int, rank: int, salt: int = 0) -> torch.Generator:
@@ -597,7 +602,8 @@ class TeacherObjective(nn.Module):
         noise = torch.randn(x0.shape, generator=gen).to(x0.device)
         xt = add_noise(x0, noise, sigma)
         block = self.net.blocks[cfg.jepa.hidden_block % len(self.net.blocks)]
-        tap = capture_output(block) if self.jepa is not None else nullcontext([])
+        tap: AbstractContextManager[list[torch.Tensor]] = (
+            capture_output(block) if self.jepa is not None else nullcontext([]))
         with tap as seen:
             out = self.net.full(xt, sigma, _cond(batch), depth=self.use_depth)
         err = per_token_error(out.sample, flow_target(x0, noise), p)  # type: ignore[arg-type]
@@ -622,7 +628,7 @@ class TeacherObjective(nn.Module):
         return loss, stats
 
 
-# 7. Evaluation ---------------------------------------------------------------------------------------
+# 7. Evaluation ------------------------------------------------------------------------------------
 
 
 def psnr(pred: torch.Tensor, ref: torch.Tensor) -> float:
@@ -654,7 +660,7 @@ def evaluate(parts: Any, cache: LatentCache, rows: Sequence[int], *, teacher: nn
     return out
 
 
-# 8. The loop -----------------------------------------------------------------------------------------
+# 8. The loop --------------------------------------------------------------------------------------
 
 
 @dataclass
@@ -703,7 +709,7 @@ def train(config: TrainConfig, source: ClipSource, out: str | Path, *,
           stop_after: int | None = None, show_progress: bool = True,
           episodes: Sequence[int] | None = None,
           log: Callable[[str], None] = print) -> TrainResult:
-    """Run one stage; returns what it did. ``stop_after`` ends early after that many steps (tests)."""
+    """Run one stage and return what it did; ``stop_after`` ends early after that many steps."""
     from tqdm import tqdm
 
     from model.checkpoint import build_model, load_checkpoint, save_checkpoint
@@ -726,8 +732,8 @@ def train(config: TrainConfig, source: ClipSource, out: str | Path, *,
         parts = build_model(preset(config.model), seed=config.seed)
     mc = parts.config
     dev = info.device
-    for module in (parts.vae, parts.text_encoder):
-        module.to(dev).eval().requires_grad_(False)
+    parts.vae.to(dev).eval().requires_grad_(False)
+    parts.text_encoder.to(dev).eval().requires_grad_(False)
 
     # 8.2 Clips, held-out split by episode, latent cache.
     ids = list(episodes) if episodes is not None else [source[i].episode
