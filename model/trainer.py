@@ -489,8 +489,10 @@ class EMA:
 
     @torch.no_grad()
     def update(self, module: nn.Module) -> None:
-        for k, p in module.named_parameters():
-            self.shadow[k].mul_(self.decay).add_(p.detach(), alpha=1.0 - self.decay)
+        names = [k for k, _ in module.named_parameters()]
+        shadow = [self.shadow[k] for k in names]
+        live = [p.detach() for _, p in module.named_parameters()]
+        torch._foreach_lerp_(shadow, live, 1.0 - self.decay)
 
     @torch.no_grad()
     def copy_to(self, module: nn.Module) -> None:
@@ -675,6 +677,8 @@ class TrainResult:
     seconds: float
     cache_hit: bool
     stats: list[dict[str, float]] = field(default_factory=list)
+    modules: dict[str, nn.Module] = field(default_factory=dict)
+    """The trained modules (live weights, not EMA), by checkpoint prefix."""
 
 
 def _jepa_teacher(config: TrainConfig) -> VideoTeacher:
@@ -796,8 +800,9 @@ def train(config: TrainConfig, source: ClipSource, out: str | Path, *,
         params = list(dmd.student.parameters())
         fake_params = [*dmd.fake_score.parameters(), *dmd.gan_head.parameters()]
         opt_fake = torch.optim.AdamW(fake_params, lr=oc.lr_fake, betas=oc.betas,
-                                     weight_decay=oc.weight_decay)
-    opt = torch.optim.AdamW(params, lr=oc.lr, betas=oc.betas, weight_decay=oc.weight_decay)
+                                     weight_decay=oc.weight_decay, foreach=True)
+    opt = torch.optim.AdamW(params, lr=oc.lr, betas=oc.betas, weight_decay=oc.weight_decay,
+                            foreach=True)
     ema = EMA(trained, oc.ema_decay)
     ddp_objective: nn.Module | None = objective
     if objective is not None and info.world > 1:
@@ -901,7 +906,7 @@ def train(config: TrainConfig, source: ClipSource, out: str | Path, *,
         final = done == config.steps
         if config.stage != "vae" and (
                 (config.eval_every and done % config.eval_every == 0) or final):
-            if info.main:
+            if info.main and eval_rows:
                 evals.append({"step": float(done), **_run_eval(parts, cache, eval_rows, net, dmd,
                                                               config, dev, ema)})
                 log(f"eval at step {done}: " + ", ".join(
@@ -916,6 +921,7 @@ def train(config: TrainConfig, source: ClipSource, out: str | Path, *,
     model_dir: Path | None = None
     if end == config.steps and info.main:
         model_dir = out / "model"
+        live = {k: p.detach().clone() for k, p in trained.named_parameters()}
         ema.copy_to(trained)
         export = parts
         if config.stage == "distill" and dmd is not None:
@@ -923,6 +929,9 @@ def train(config: TrainConfig, source: ClipSource, out: str | Path, *,
             if isinstance(student, VelocityNet):
                 export = dataclasses.replace(parts, transformer=student.transformer)
         save_checkpoint(model_dir, export, overwrite=True)
+        with torch.no_grad():
+            for k, p in trained.named_parameters():
+                p.copy_(live[k])
     _barrier(info)
     seconds = time.perf_counter() - t_start
     if info.main:
@@ -931,7 +940,8 @@ def train(config: TrainConfig, source: ClipSource, out: str | Path, *,
             f"{tail}" + (f"; model -> {model_dir}" if model_dir else ""))
     return TrainResult(steps_done=end, start_step=start, losses=losses, evals=evals,
                        model_dir=model_dir, seconds=seconds, cache_hit=cache_hit,
-                       stats=all_stats)
+                       stats=all_stats,
+                       modules=_resumable_modules(config.stage, trained, objective, dmd))
 
 
 def _run_eval(parts: Any, cache: LatentCache, rows: Sequence[int], net: nn.Module,

@@ -1,0 +1,165 @@
+"""The trainer on the tiny preset: overfitting, exact resume, cache reuse, checkpoints, DDP."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from collections.abc import Iterator
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from safetensors.torch import load_file
+
+from model.data import Clip, SyntheticClips, split_by_episode
+from model.train_errors import CheckpointError, DatasetError, TrainingConfigError
+from model.trainer import OptimConfig, TrainConfig, recipe, train
+
+
+@pytest.fixture(autouse=True)
+def _one_thread() -> Iterator[None]:
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
+def _clips(n: int = 3) -> SyntheticClips:
+    return SyntheticClips(n, frames=9, height=32, width=32)
+
+
+def _quiet(_: str) -> None:
+    pass
+
+
+def test_tiny_teacher_overfits_two_clips(tmp_path: Path) -> None:
+    cfg = recipe("teacher", "tiny", steps=40, held_out_episodes=0,
+                 optim=OptimConfig(lr=3e-3, ema_decay=0.9))
+    result = train(cfg, _clips(2), tmp_path, show_progress=False, log=_quiet)
+    fm = [s["fm"] for s in result.stats]
+    first, last = float(np.mean(fm[:10])), float(np.mean(fm[-10:]))
+    # Measured on this CPU: 1.12 -> ~0.4 in 40 steps (0.15 after 100).
+    assert last < 0.5 * first, (first, last)
+    assert {"depth", "jepa"} <= set(result.stats[-1])
+
+
+def test_resume_continues_the_exact_loss_trajectory(tmp_path: Path) -> None:
+    cfg = recipe("teacher", "tiny", steps=6, checkpoint_every=3)
+    full = train(cfg, _clips(), tmp_path / "full", show_progress=False, log=_quiet)
+    part = train(cfg, _clips(), tmp_path / "part", stop_after=3, show_progress=False, log=_quiet)
+    assert part.model_dir is None  # not finished: no exported model yet
+    rest = train(cfg, _clips(), tmp_path / "part", resume=True, show_progress=False, log=_quiet)
+    assert rest.start_step == 3
+    assert part.losses + rest.losses == full.losses  # bit for bit
+    a = load_file(str(tmp_path / "full" / "model" / "transformer.safetensors"))
+    b = load_file(str(tmp_path / "part" / "model" / "transformer.safetensors"))
+    assert all(torch.equal(a[k], b[k]) for k in a)
+
+
+def test_distillation_resume_is_exact_and_exports_the_student(tmp_path: Path) -> None:
+    clips = _clips()
+    teacher = train(recipe("teacher", "tiny", steps=2), clips, tmp_path / "t",
+                    show_progress=False, log=_quiet)
+    assert teacher.model_dir is not None
+    cfg = recipe("distill", "tiny", steps=4, checkpoint_every=2)
+    full = train(cfg, clips, tmp_path / "full", init=teacher.model_dir, show_progress=False,
+                 log=_quiet)
+    part = train(cfg, clips, tmp_path / "part", init=teacher.model_dir, stop_after=2,
+                 show_progress=False, log=_quiet)
+    rest = train(cfg, clips, tmp_path / "part", init=teacher.model_dir, resume=True,
+                 show_progress=False, log=_quiet)
+    assert part.losses + rest.losses == full.losses
+    assert {"dmd", "adv_g", "fake_fm", "adv_d"} <= set(full.stats[-1])
+    assert full.evals[-1]["psnr_student"] > 0
+    from model.predictor import Predictor
+
+    predictor = Predictor.from_checkpoint(full.model_dir)  # type: ignore[arg-type]
+    assert predictor.image_size == (32, 32)
+
+
+def test_latent_cache_is_reused_and_gives_the_same_run(tmp_path: Path) -> None:
+    cfg = recipe("teacher", "tiny", steps=2)
+    first = train(cfg, _clips(), tmp_path, show_progress=False, log=_quiet)
+    again = train(cfg, _clips(), tmp_path, show_progress=False, log=_quiet)
+    assert not first.cache_hit
+    assert again.cache_hit
+    assert again.losses == first.losses
+    assert len(list((tmp_path / "cache").glob("latents-*.safetensors"))) == 1
+
+
+def test_checkpoint_folder_has_every_hyper_parameter_and_no_pickle(tmp_path: Path) -> None:
+    cfg = recipe("teacher", "tiny", steps=2)
+    train(cfg, _clips(), tmp_path, show_progress=False, log=_quiet)
+    run = json.loads((tmp_path / "run.json").read_text())
+    assert TrainConfig.from_dict(run["train"]) == cfg
+    assert run["model"]["name"] == "tiny"
+    latest = (tmp_path / "checkpoints" / "latest").read_text().strip()
+    files = {p.name for p in (tmp_path / "checkpoints" / latest).iterdir()}
+    assert files == {"state.json", "weights.safetensors", "ema.safetensors",
+                     "optim.safetensors", "rng.safetensors"}
+    assert not list(tmp_path.rglob("*.pt")) and not list(tmp_path.rglob("*.bin"))
+
+
+def test_action_agnostic_and_maskless_clips_train(tmp_path: Path) -> None:
+    clips = SyntheticClips(2, frames=9, height=32, width=32, with_mask=False, with_depth=False,
+                           with_actions=False)
+    result = train(recipe("teacher", "tiny", steps=2), clips, tmp_path, show_progress=False,
+                   log=_quiet)
+    assert result.stats[-1]["jepa_gated_in"] == 0  # no mask: the relational loss is gated out
+    assert result.stats[-1]["depth"] == 0
+
+
+def test_vae_stage_lowers_reconstruction_error(tmp_path: Path) -> None:
+    result = train(recipe("vae", "tiny", steps=12, held_out_episodes=0), _clips(2), tmp_path,
+                   show_progress=False, log=_quiet)
+    recon = [s["recon"] for s in result.stats]
+    assert np.mean(recon[-3:]) < 0.8 * np.mean(recon[:3])
+    assert (tmp_path / "model" / "vae.safetensors").exists()
+
+
+def test_errors_name_the_problem(tmp_path: Path) -> None:
+    with pytest.raises(CheckpointError, match="holds no checkpoint"):
+        train(recipe("teacher", "tiny", steps=2), _clips(), tmp_path, resume=True,
+              show_progress=False, log=_quiet)
+    with pytest.raises(TrainingConfigError, match="needs --init"):
+        train(recipe("distill", "tiny", steps=2), _clips(), tmp_path, show_progress=False,
+              log=_quiet)
+    with pytest.raises(DatasetError, match="expects 32x32"):
+        train(recipe("teacher", "tiny", steps=2), SyntheticClips(2, frames=9, height=16,
+                                                                 width=16), tmp_path / "x",
+              show_progress=False, log=_quiet)
+    with pytest.raises(TrainingConfigError, match=r"TrainConfig\.steps = 0"):
+        recipe("teacher", "tiny", steps=0)
+    with pytest.raises(DatasetError, match=r"Clip\.mask has shape"):
+        Clip(frames=np.zeros((9, 8, 8, 3), np.uint8), instruction="x", episode=0,
+             mask=np.zeros((9, 4, 4), bool))
+
+
+def test_held_out_split_is_by_episode() -> None:
+    clips = _clips(4)
+    train_rows, eval_rows = split_by_episode(clips, [0, 0, 1, 2], 1)
+    assert train_rows == [0, 1, 2]
+    assert eval_rows == [3]
+
+
+@pytest.mark.slow
+def test_torchrun_two_processes_give_identical_weights(tmp_path: Path) -> None:
+    root = Path(__file__).resolve().parents[2]
+    torchrun = Path(sys.executable).with_name("torchrun")
+    env = dict(os.environ, PYTHONPATH=str(root), OMP_NUM_THREADS="1")
+    proc = subprocess.run(
+        [str(torchrun), "--nproc_per_node", "2", "--master_port", str(29500 + os.getpid() % 400),
+         str(root / "test" / "train" / "ddp_driver.py"), str(tmp_path)],
+        env=env, cwd=root, capture_output=True, text=True, timeout=300, check=False,
+    )
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    a = load_file(str(tmp_path / "rank0.safetensors"))
+    b = load_file(str(tmp_path / "rank1.safetensors"))
+    assert a.keys() == b.keys()
+    assert any(k.startswith("teacher.net.") for k in a)
+    assert any(k.startswith("distill.student.") for k in a)
+    for k in a:
+        assert torch.equal(a[k], b[k]), k
