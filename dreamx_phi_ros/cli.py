@@ -19,6 +19,7 @@ from dreamx_phi_ros.errors import DreamXError
 # name -> (module, one-line help). Add a line here to add a subcommand.
 COMMANDS: dict[str, tuple[str, str]] = {
     "selfcheck": ("dreamx_phi_ros.selfcheck", "round-trip every message adapter on real messages"),
+    "train": ("dreamx_phi_ros.train", "train the VAE, the teacher or the distilled student"),
 }
 
 

@@ -856,6 +856,7 @@ def train(config: TrainConfig, source: ClipSource, out: str | Path, *,
     bar = tqdm(range(start, end), desc=f"train {config.stage}", unit="step",
                disable=not (show_progress and info.main), initial=start, total=config.steps)
     for step in bar:
+        t_step = time.perf_counter()
         for group in opt.param_groups:
             group["lr"] = oc.lr * _lr_scale(step, config)
         rows_global = (_batch_rows(len(train_rows), config.batch_size, step, config.seed)
@@ -895,6 +896,7 @@ def train(config: TrainConfig, source: ClipSource, out: str | Path, *,
             value = float(t) / info.world
         losses.append(value)
         stats["loss"] = value
+        stats["step_s"] = time.perf_counter() - t_step
         all_stats.append(stats)
         done = step + 1
         if info.main and (done % config.log_every == 0 or done == end):

@@ -1,0 +1,180 @@
+"""`dreamx-phi train vae|teacher|distill`: train the world model on our LeRobot datasets.
+
+    dreamx-phi train vae     --dataset DATA --config sim-small --out runs/vae
+    dreamx-phi train teacher --dataset DATA --config sim-small --out runs/teacher \
+        --init runs/vae/model
+    dreamx-phi train distill --dataset DATA --config sim-small --out runs/student \
+        --init runs/teacher/model
+    torchrun --nproc_per_node 2 -m dreamx_phi_ros.cli train teacher ...   # data-parallel
+
+`--dataset synthetic:N` trains on N procedural clips instead (a smoke test of the pipeline).
+Each run folder holds `run.json` (every hyper-parameter), `log.jsonl`, `cache/` (VAE latents,
+encoded once), `checkpoints/` (resumable with `--resume`) and `model/`, the EMA weights as a
+model checkpoint that `Predictor.from_checkpoint` and the node load.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from dreamx_phi_ros.errors import DreamXError
+
+STAGES = ("vae", "teacher", "distill")
+
+
+class TrainCommandError(DreamXError):
+    """The training command cannot run with these arguments or this dataset."""
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("stage", choices=STAGES, help="what to train")
+    parser.add_argument("--dataset", required=True,
+                        help="LeRobot dataset folder (v2.1 or v3.0), or synthetic:N")
+    parser.add_argument("--config", default="sim-small",
+                        help="model preset and its training recipe: tiny or sim-small")
+    parser.add_argument("--out", required=True, type=Path, help="run folder (created)")
+    parser.add_argument("--init", type=Path, default=None,
+                        help="model checkpoint to start from (required for distill: the teacher)")
+    parser.add_argument("--resume", action="store_true",
+                        help="continue exactly from the newest checkpoint in --out")
+    parser.add_argument("--steps", type=int, default=None)
+    parser.add_argument("--batch-size", type=int, default=None, help="global batch")
+    parser.add_argument("--lr", type=float, default=None)
+    parser.add_argument("--seed", type=int, default=None)
+    parser.add_argument("--checkpoint-every", type=int, default=None)
+    parser.add_argument("--eval-every", type=int, default=None)
+    parser.add_argument("--precision", choices=("fp32", "bf16"), default=None)
+    parser.add_argument("--device", default=None, help="cpu, cuda, cuda:1 (default: cuda if any)")
+    parser.add_argument("--jepa-teacher", default=None,
+                        help="'tiny' (default) or a local V-JEPA 2 folder (Hugging Face format)")
+    parser.add_argument("--cameras", nargs="+", default=["angle"],
+                        help="camera(s); several are concatenated side by side (multi-view)")
+    parser.add_argument("--stride", type=int, default=1, help="dataset frames between clip frames")
+    parser.add_argument("--motion-threshold", type=float, default=None,
+                        help="drop clips whose mean frame change (0-255) is at most this")
+    parser.add_argument("--action-agnostic", action="store_true",
+                        help="ignore the plans (identity poses, g = 0): the pretraining pool")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bars")
+
+
+def _resize(array: np.ndarray, size: tuple[int, int], nearest: bool) -> np.ndarray:
+    import cv2
+
+    h, w = size
+    if array.shape[1:3] == (h, w):
+        return array
+    interp = cv2.INTER_NEAREST if nearest else cv2.INTER_AREA
+    frames = [cv2.resize(f, (w, h), interpolation=interp) for f in array]
+    return np.stack(frames)
+
+
+class LeRobotClips:
+    """Our LeRobot reader's clips as the trainer's `Clip`s, resized to the model's frame size."""
+
+    def __init__(self, root: Path, *, frames: int, stride: int, cameras: list[str],
+                 size: tuple[int, int]) -> None:
+        try:
+            from dreamx_phi_ros.lerobot.reader import ClipConfig, ClipReader
+        except ImportError as exc:
+            raise TrainCommandError(
+                "this build has no LeRobot clip reader (dreamx_phi_ros.lerobot.reader); use "
+                "--dataset synthetic:N or install the converter"
+            ) from exc
+        self.reader: Any = ClipReader(root, ClipConfig(frames=frames, stride=stride))
+        self.cameras, self.size = cameras, size
+        have = set(self.reader.video_keys)
+        missing = [c for c in cameras if f"observation.images.{c}" not in have]
+        if missing:
+            raise TrainCommandError(
+                f"{root}: no RGB video for camera(s) {missing}; the dataset has {sorted(have)}"
+            )
+
+    def __len__(self) -> int:
+        return len(self.reader)
+
+    def episodes(self) -> list[int]:
+        starts = getattr(self.reader, "_starts", None)
+        if starts is not None:
+            return [int(e) for e, _ in starts]
+        return [int(self.reader[i]["episode_index"]) for i in range(len(self))]
+
+    def __getitem__(self, index: int) -> Any:
+        from model.data import Clip, concat_views
+
+        raw = self.reader[index]
+
+        def views(kind: str) -> list[np.ndarray] | None:
+            keys = [f"observation.{kind}.{c}" for c in self.cameras]
+            if not all(k in raw for k in keys):
+                return None
+            return [raw[k] for k in keys]
+
+        rgb = views("images")
+        if rgb is None:
+            raise TrainCommandError(f"clip {index} has no RGB frames for {self.cameras}")
+        frames = _resize(concat_views(rgb), self.size, nearest=False)
+        mask_views, depth_views = views("mask"), views("depth")
+        mask = depth = None
+        if mask_views is not None:
+            joined = np.concatenate(mask_views, axis=2).astype(np.uint8)
+            mask = _resize(joined, self.size, nearest=True).astype(bool)
+        if depth_views is not None:
+            joined_d = np.concatenate(depth_views, axis=2).astype(np.float32)
+            depth = _resize(joined_d, self.size, nearest=True)
+        return Clip(frames=np.ascontiguousarray(frames), instruction=str(raw["task"]),
+                    episode=int(raw["episode_index"]), poses=raw["plan.poses"],
+                    grippers=raw["plan.grippers"], mask=mask, depth=depth)
+
+
+def run(args: argparse.Namespace) -> int:
+    from model.config import preset
+    from model.data import SyntheticClips
+    from model.errors import ModelError
+    from model.train_errors import TrainingError
+    from model.trainer import recipe, train
+
+    try:
+        mc = preset(args.config)
+        overrides: dict[str, Any] = {}
+        for name in ("steps", "batch_size", "seed", "checkpoint_every", "eval_every",
+                     "precision", "jepa_teacher", "motion_threshold"):
+            value = getattr(args, name)
+            if value is not None:
+                overrides[name] = value
+        if args.action_agnostic:
+            overrides["action_agnostic"] = True
+        config = recipe(args.stage, args.config, **overrides)
+        if args.lr is not None:
+            config = dataclasses.replace(config,
+                                         optim=dataclasses.replace(config.optim, lr=args.lr))
+        episodes = None
+        if str(args.dataset).startswith("synthetic:"):
+            tail = str(args.dataset).split(":", 1)[1]
+            if not tail.isdigit() or int(tail) < 1:
+                raise TrainCommandError(
+                    f"--dataset {args.dataset}: expected synthetic:N with N >= 1 clips")
+            count = int(tail)
+            source: Any = SyntheticClips(count, frames=mc.max_frames, height=mc.height,
+                                         width=mc.width)
+        else:
+            root = Path(args.dataset)
+            if not (root / "meta" / "info.json").exists():
+                raise TrainCommandError(
+                    f"--dataset {root}: no meta/info.json; expected a LeRobot dataset folder "
+                    "written by `dreamx-phi convert`, or synthetic:N"
+                )
+            source = LeRobotClips(root, frames=mc.max_frames - 1, stride=args.stride,
+                                  cameras=list(args.cameras), size=(mc.height, mc.width))
+            episodes = source.episodes()
+            if not len(source):
+                raise TrainCommandError(f"--dataset {root}: no clip of {mc.max_frames} frames")
+        train(config, source, args.out, init=args.init, resume=args.resume, device=args.device,
+              show_progress=not args.no_progress, episodes=episodes)
+    except (TrainingError, ModelError) as exc:
+        raise TrainCommandError(str(exc)) from exc
+    return 0

@@ -1,0 +1,37 @@
+"""`dreamx-phi train`: the command end to end on synthetic clips, and its error messages."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+import torch
+
+from dreamx_phi_ros.cli import main
+
+
+def test_train_teacher_then_distill_from_the_command_line(tmp_path: Path,
+                                                          capsys: pytest.CaptureFixture[str]
+                                                          ) -> None:
+    torch.set_num_threads(1)
+    base = ["--dataset", "synthetic:3", "--config", "tiny", "--no-progress"]
+    assert main(["train", "teacher", *base, "--out", str(tmp_path / "t"), "--steps", "2"]) == 0
+    assert (tmp_path / "t" / "model" / "transformer.safetensors").exists()
+    assert main(["train", "distill", *base, "--out", str(tmp_path / "s"), "--steps", "1",
+                 "--init", str(tmp_path / "t" / "model")]) == 0
+    assert (tmp_path / "s" / "model" / "transformer.safetensors").exists()
+    out = capsys.readouterr().out
+    assert "train teacher: steps 0->2 of 2" in out
+    assert "train distill: steps 0->1 of 1" in out
+
+
+def test_train_errors_are_one_line(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["train", "teacher", "--dataset", str(tmp_path), "--config", "tiny",
+                 "--out", str(tmp_path / "o")]) == 2
+    assert "no meta/info.json" in capsys.readouterr().err
+    assert main(["train", "distill", "--dataset", "synthetic:2", "--config", "tiny",
+                 "--out", str(tmp_path / "o"), "--no-progress"]) == 2
+    assert "needs --init" in capsys.readouterr().err
+    assert main(["train", "teacher", "--dataset", "synthetic:x", "--config", "tiny",
+                 "--out", str(tmp_path / "o")]) == 2
+    assert "expected synthetic:N" in capsys.readouterr().err
