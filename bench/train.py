@@ -33,11 +33,11 @@ def bench(name: str, steps: int, batch: int, clips: int, root: Path) -> None:
     common = dict(batch_size=batch, held_out_episodes=0, eval_clips=0, log_every=1)
     # Cold cache build, timed alone (one teacher step on top of it, subtracted below).
     t0 = time.perf_counter()
-    first = train(recipe("teacher", name, steps=1, **common), source, root / "t",  # type: ignore[arg-type]
+    first = train(recipe("teacher", name, steps=1, **common), source, root / "t",
                   show_progress=False, log=_quiet)
     cold = time.perf_counter() - t0
     t0 = time.perf_counter()
-    warm = train(recipe("teacher", name, steps=1, **common), source, root / "t",  # type: ignore[arg-type]
+    warm = train(recipe("teacher", name, steps=1, **common), source, root / "t",
                  show_progress=False, log=_quiet)
     warm_s = time.perf_counter() - t0
     if not warm.cache_hit or first.cache_hit:
@@ -48,7 +48,7 @@ def bench(name: str, steps: int, batch: int, clips: int, root: Path) -> None:
     for stage in ("teacher", "distill"):
         init = root / "t" / "model" if stage == "distill" else None
         out = root / f"{stage}-run"
-        cfg = recipe(stage, name, steps=steps + 1, checkpoint_every=10**9, **common)  # type: ignore[arg-type]
+        cfg = recipe(stage, name, steps=steps + 1, checkpoint_every=10**9, **common)
         result = train(cfg, source, out, init=init, show_progress=False, log=_quiet)
         per_step = _step_times(out)
         timed = per_step[1:] if len(per_step) > 1 else per_step

@@ -249,10 +249,7 @@ def interpolate_tokens(hidden: torch.Tensor, coords: torch.Tensor, *, temporal_s
     t = coords[:, 0].clamp(float(centres[0]), float(centres[-1]))
     hi = torch.searchsorted(centres, t.contiguous(), right=False).clamp(1, max(f - 1, 1))
     lo = hi - 1
-    if f == 1:
-        t_idx = torch.zeros_like(t)
-    else:
-        t_idx = lo.float() + (t - centres[lo]) / (centres[hi] - centres[lo])
+    t_idx = torch.zeros_like(t) if f == 1 else lo.float() + (t - centres[lo]) / (centres[hi] - centres[lo])
     y_idx = coords[:, 1] * hq - 0.5
     x_idx = coords[:, 2] * wq - 0.5
 

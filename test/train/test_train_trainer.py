@@ -100,7 +100,8 @@ def test_checkpoint_folder_has_every_hyper_parameter_and_no_pickle(tmp_path: Pat
     files = {p.name for p in (tmp_path / "checkpoints" / latest).iterdir()}
     assert files == {"state.json", "weights.safetensors", "ema.safetensors",
                      "optim.safetensors", "rng.safetensors"}
-    assert not list(tmp_path.rglob("*.pt")) and not list(tmp_path.rglob("*.bin"))
+    assert not list(tmp_path.rglob("*.pt"))
+    assert not list(tmp_path.rglob("*.bin"))
 
 
 def test_action_agnostic_and_maskless_clips_train(tmp_path: Path) -> None:
