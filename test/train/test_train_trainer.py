@@ -164,3 +164,12 @@ def test_torchrun_two_processes_give_identical_weights(tmp_path: Path) -> None:
     assert any(k.startswith("distill.student.") for k in a)
     for k in a:
         assert torch.equal(a[k], b[k]), k
+
+
+def test_bf16_autocast_runs_and_stays_close_to_fp32(tmp_path: Path) -> None:
+    fp32 = train(recipe("teacher", "tiny", steps=2), _clips(), tmp_path / "a",
+                 show_progress=False, log=_quiet)
+    bf16 = train(recipe("teacher", "tiny", steps=2, precision="bf16"), _clips(), tmp_path / "b",
+                 show_progress=False, log=_quiet)
+    assert all(np.isfinite(bf16.losses))
+    assert bf16.losses[0] == pytest.approx(fp32.losses[0], rel=0.05)
