@@ -1,0 +1,35 @@
+"""`dreamx-phi train` on a LeRobot dataset converted from a synthetic bag (needs the converter)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+import torch
+
+from dreamx_phi_ros.cli import main
+
+reader = pytest.importorskip("dreamx_phi_ros.lerobot.reader")
+synthetic = pytest.importorskip("dreamx_phi_ros.lerobot.synthetic")
+
+
+def test_teacher_trains_on_a_converted_dataset(tmp_path: Path) -> None:
+    torch.set_num_threads(1)
+    bag = synthetic.write_bag(tmp_path / "bag", synthetic.SyntheticBag(
+        cameras=("top", "angle"), frames=14, depth=True, mask=True, textured=True))
+    data = tmp_path / "data"
+    assert main(["convert", str(bag), "--out", str(data)]) == 0
+    from dreamx_phi_ros.train import LeRobotClips
+
+    clips = LeRobotClips(data, frames=8, stride=1, cameras=["top", "angle"], size=(32, 32))
+    assert len(clips) > 0
+    clip = clips[0]
+    assert clip.frames.shape == (9, 32, 32, 3)  # two views side by side, resized
+    assert clip.mask is not None
+    assert clip.depth is not None
+    assert clip.poses is not None
+    assert clip.poses.shape == (2, 9, 4, 4)
+    out = tmp_path / "run"
+    assert main(["train", "teacher", "--dataset", str(data), "--config", "tiny",
+                 "--out", str(out), "--steps", "2", "--no-progress"]) == 0
+    assert (out / "model" / "transformer.safetensors").exists()
