@@ -1,7 +1,7 @@
 """Training throughput on this machine: optimizer steps per second and latent-cache throughput.
 
-    python bench/train.py                       # tiny and sim-small
-    python bench/train.py --presets tiny --steps 10 --batch-size 2
+    python -m bench.train                       # tiny and sim-small
+    python -m bench.train --presets tiny --steps 10 --batch-size 2
 
 For each preset: the latent cache (clips encoded per second: VAE of frames and depth, text,
 teacher tokens of the V-JEPA stand-in), teacher steps per second and distillation generator steps

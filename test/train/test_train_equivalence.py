@@ -1,0 +1,38 @@
+"""The training-time student rollout is the inference sampler (one clip, same noise)."""
+
+from __future__ import annotations
+
+import torch
+
+from model.checkpoint import build_model
+from model.config import preset
+from model.distill import DMD2, DistillConfig
+from model.sampler import sample_student
+from model.trainer import VelocityNet
+
+
+def test_dmd2_student_rollout_matches_model_sampler() -> None:
+    torch.set_num_threads(1)
+    parts = build_model(preset("tiny"), seed=0)
+    net = VelocityNet(parts.transformer).eval()
+    dmd = DMD2(net, DistillConfig(), feature_dim=parts.config.transformer.inner_dim)
+    g = torch.Generator().manual_seed(0)
+    # Non-zero branch outputs so the actions matter in the comparison.
+    with torch.no_grad():
+        for p in dmd.student.parameters():
+            p.add_(0.01 * torch.randn(p.shape, generator=g))
+    shape = torch.Size((1, 4, 3, 4, 4))
+    first = torch.randn(1, 4, 1, 4, 4, generator=g)
+    eye = torch.eye(4).expand(1, 2, 3, 4, 4).clone()
+    eye[..., 0, 3] = torch.linspace(0, 1, 3)
+    cond = {"text": torch.randn(1, 8, 16, generator=g), "A": eye, "A_inv": torch.linalg.inv(eye),
+            "g": torch.rand(1, 2, 3, generator=g)}
+    ours = dmd.sample(first, cond, shape=shape, generator=torch.Generator().manual_seed(5))
+    with torch.no_grad():
+        ref = sample_student(lambda x, t: dmd.student(x, t / 1000.0, cond), first, shape,
+                             timesteps=(1000, 750, 500, 250), shift=5.0,
+                             generator=torch.Generator().manual_seed(5))
+    diff = (ours - ref).abs()
+    print(f"max {float(diff.max()):.3g} mean {float(diff.mean()):.3g}")
+    assert float(diff.max()) < 1e-4, (float(diff.max()), float(diff.mean()))
+    assert float(ours[:, :, 1:].abs().mean()) > 0.1  # a real rollout, not zeros
