@@ -156,14 +156,16 @@ def split_by_episode(source: ClipSource, episodes: Sequence[int], held_out: int
                      ) -> tuple[list[int], list[int]]:
     """Clip indices for training and for evaluation: the last ``held_out`` episodes are held out.
 
-    ``episodes[i]`` is clip i's episode. With one episode only, it is used for both.
+    ``episodes[i]`` is clip i's episode. With ``held_out = 0``, or no more episodes than that,
+    every clip is used for both.
     """
     if len(episodes) != len(source):
         raise DatasetError(f"{len(episodes)} episode ids for {len(source)} clips")
     distinct = sorted(set(episodes))
     if held_out <= 0 or len(distinct) <= held_out:
+        # Nothing to hold out (or too few episodes): evaluate on the training clips themselves.
         every = list(range(len(source)))
-        return every, every[: max(1, min(len(every), 2))] if held_out > 0 else []
+        return every, every
     evaluation = set(distinct[-held_out:])
     train = [i for i, e in enumerate(episodes) if e not in evaluation]
     held = [i for i, e in enumerate(episodes) if e in evaluation]

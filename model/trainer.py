@@ -133,13 +133,14 @@ class TrainConfig:
     seed: int = 0
     log_every: int = 10
     eval_every: int = 0
-    """Evaluate (PSNR on held-out episodes) every N steps and at the end (0 = only at the end)."""
+    """Evaluate (PSNR on held-out episodes) at step 0, every N steps and at the end (0 = only at
+    the end)."""
     eval_clips: int = 2
     """Held-out clips evaluated."""
     eval_teacher_steps: int = 20
     """Euler steps of the teacher's rollouts in evaluation."""
     held_out_episodes: int = 1
-    """The last N episodes are held out for evaluation (not trained on)."""
+    """The last N episodes are held out for evaluation (0: evaluate on the first training clips)."""
     checkpoint_every: int = 0
     """Write a resumable checkpoint every N steps and at the end (0 = only at the end)."""
     keep_checkpoints: int = 2
@@ -855,6 +856,9 @@ def train(config: TrainConfig, source: ClipSource, out: str | Path, *,
     per_rank = config.batch_size // info.world
     bar = tqdm(range(start, end), desc=f"train {config.stage}", unit="step",
                disable=not (show_progress and info.main), initial=start, total=config.steps)
+    if config.stage != "vae" and config.eval_every and start == 0 and info.main and eval_rows:
+        evals.append({"step": 0.0, **_run_eval(parts, cache, eval_rows, net, dmd, config, dev,
+                                                ema)})
     for step in bar:
         t_step = time.perf_counter()
         for group in opt.param_groups:
