@@ -934,6 +934,8 @@ def train(config: TrainConfig, source: ClipSource, out: str | Path, *,
             student = dmd.student
             if isinstance(student, VelocityNet):
                 export = dataclasses.replace(parts, transformer=student.transformer)
+        if config.stage == "vae":
+            export = _with_latent_stats(parts, source, train_rows_all[:16], dev)
         save_checkpoint(model_dir, export, overwrite=True)
         with torch.no_grad():
             for k, p in trained.named_parameters():
@@ -989,6 +991,28 @@ def _distill_fake_updates(dmd: DMD2, opt_fake: torch.optim.Optimizer,
             torch.nn.utils.clip_grad_norm_(fake_params, config.optim.grad_clip)
         opt_fake.step()
     return dict(stats)
+
+
+@torch.no_grad()
+def _with_latent_stats(parts: Any, source: ClipSource, clips: Sequence[int],
+                       dev: torch.device) -> Any:
+    """Parts whose VAE config carries the per-channel latent mean and std of these clips.
+
+    A VAE trained from scratch has latents of arbitrary scale; flow matching assumes roughly unit
+    variance (the Wan VAEs ship such statistics), so the exported config normalises with them.
+    """
+    from model.vae import VideoVAE
+
+    vae = parts.vae
+    vae.eval()
+    raw = VideoVAE(dataclasses.replace(vae.config, latents_mean=None, latents_std=None), vae.vae)
+    z = torch.cat([raw.to(dev).encode(_frames_to_video(source[i].frames, dev)) for i in clips])
+    mean = z.mean(dim=(0, 2, 3, 4)).double()
+    std = z.std(dim=(0, 2, 3, 4)).double().clamp_min(1e-4)
+    vae_cfg = dataclasses.replace(vae.config, latents_mean=tuple(float(v) for v in mean),
+                                  latents_std=tuple(float(v) for v in std))
+    config = dataclasses.replace(parts.config, vae=vae_cfg)
+    return dataclasses.replace(parts, config=config, vae=VideoVAE(vae_cfg, vae.vae))
 
 
 def _vae_loss(vae: nn.Module, source: ClipSource, clips: Sequence[int], config: TrainConfig,

@@ -119,6 +119,16 @@ def test_vae_stage_lowers_reconstruction_error(tmp_path: Path) -> None:
     recon = [s["recon"] for s in result.stats]
     assert np.mean(recon[-3:]) < 0.8 * np.mean(recon[:3])
     assert (tmp_path / "model" / "vae.safetensors").exists()
+    # The exported config normalises the latents with their statistics (about unit variance).
+    from model.checkpoint import load_checkpoint
+    from model.trainer import _frames_to_video
+
+    parts = load_checkpoint(tmp_path / "model")
+    assert parts.config.vae.latents_std is not None
+    z = torch.cat([parts.vae.encode(_frames_to_video(_clips(2)[i].frames, torch.device("cpu")))
+                   for i in range(2)])
+    assert float(z.std()) == pytest.approx(1.0, abs=0.35)
+    assert abs(float(z.mean())) < 0.35
 
 
 def test_errors_name_the_problem(tmp_path: Path) -> None:
