@@ -22,6 +22,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "sim": ("dreamx_phi_ros.sim.cli", "record demonstrations and candidate plans in the simulator"),
     "convert": ("dreamx_phi_ros.lerobot.convert", "rosbag2 recordings -> a LeRobot dataset"),
     "validate": ("dreamx_phi_ros.lerobot.validate", "check a LeRobot dataset against its format"),
+    "train": ("dreamx_phi_ros.train", "train the VAE, the teacher or the distilled student"),
 }
 
 
