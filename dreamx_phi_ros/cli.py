@@ -22,7 +22,10 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "sim": ("dreamx_phi_ros.sim.cli", "record demonstrations and candidate plans in the simulator"),
     "convert": ("dreamx_phi_ros.lerobot.convert", "rosbag2 recordings -> a LeRobot dataset"),
     "validate": ("dreamx_phi_ros.lerobot.validate", "check a LeRobot dataset against its format"),
+    "dataset": ("dreamx_phi_ros.sim.dataset_cli", "record training episodes (scripted and perturbed plans)"),
     "train": ("dreamx_phi_ros.train", "train the VAE, the teacher or the distilled student"),
+    "eval": ("dreamx_phi_ros.evaluation", "PSNR/SSIM, action faithfulness and plan choice on held-out seeds"),
+    "train-subset": ("dreamx_phi_ros.train_subset", "train on every N-th clip start of a dataset"),
 }
 
 

@@ -1,0 +1,578 @@
+"""`dreamx-phi eval`: how well a world model predicts held-out simulator rollouts, and follows plans.
+
+Three measurements against the simulator's ground truth (seeds the training never saw):
+
+1. **Frame quality** on clips of a held-out LeRobot dataset (``--dataset``, converted from
+   ``dreamx-phi dataset --held-out`` bags): PSNR and SSIM of every predicted frame k = 0..T against
+   the true frame k, for the student (its own few-step sampler), the teacher (``--teacher``,
+   ``--teacher-steps`` Euler steps, 50 by default), the copy-observation baseline (frame 0
+   repeated) and the action-blind baseline (the student with every PRoPE branch's output
+   projection and gripper adapter zeroed, so the plan cannot reach the prediction). The clip's
+   plan is its measured TCP trajectory (the reader's ``plan.poses`` / ``plan.grippers``).
+2. **Action faithfulness** on candidate sets (``--candidates``, bags of ``dreamx-phi sim
+   candidates``): every candidate of a set starts from the same physics state; for each ordered
+   pair (i, j) of candidates whose true futures differ (mean absolute difference over frames
+   1..T above ``--min-true-diff`` grey levels), the prediction for plan i counts as faithful when
+   its mean PSNR over frames 1..T against i's true rollout is higher than against j's.
+3. **Plan choice**: per candidate set the goal image is the true frame T of a successful
+   candidate (the nominal one when it succeeded); the model's choice is the candidate whose
+   predicted frame T has the highest PSNR against the goal; its simulated success is compared with
+   the expected success of a uniformly random choice (the set's success rate).
+
+Outputs (``--out``, written atomically): ``results.json`` (every figure, per frame and per
+clip), ``results.md`` (the table), ``psnr_vs_horizon.png`` and ``contact_sheet.png`` (true frames
+over the four predictions of the first clip).
+"""
+
+from __future__ import annotations
+
+import argparse
+import copy
+import json
+import math
+import os
+import shutil
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from dreamx_phi_ros.errors import DreamXError
+
+METHODS = ("student", "teacher", "copy", "blind")
+LABELS = {"student": "student (few-step)", "teacher": "teacher (N-step)",
+          "copy": "copy observation", "blind": "action-blind student"}
+COLOURS = {"student": (40, 110, 230), "teacher": (60, 170, 60), "copy": (128, 128, 128),
+           "blind": (220, 60, 60)}
+
+
+class EvalError(DreamXError):
+    """The evaluation cannot run with these inputs."""
+
+
+@dataclass(frozen=True, kw_only=True, slots=True)
+class EvalConfig:
+    """What is evaluated and how."""
+
+    clips: int = 8
+    """Held-out clips for the frame-quality figures (spread evenly over the dataset's clips)."""
+    clip_every: int = 32
+    """Clips start at frames 0, N, 2N, ... of each held-out episode."""
+    teacher_steps: int = 50
+    """Euler steps of the teacher's rollouts."""
+    seed: int = 0
+    """Noise seed of every rollout (the same for all methods: common random numbers)."""
+    camera: str = "angle"
+    min_true_diff: float = 2.0
+    """Grey levels (0-255): a candidate pair counts for faithfulness when its true futures differ
+    by more than this (mean absolute difference over frames 1..T)."""
+
+    def __post_init__(self) -> None:
+        for name in ("clips", "clip_every", "teacher_steps"):
+            value = getattr(self, name)
+            if not isinstance(value, int) or value < 1:
+                raise EvalError(f"EvalConfig.{name}={value!r} is not valid; expected an int >= 1")
+        if not isinstance(self.seed, int) or self.seed < 0:
+            raise EvalError(f"EvalConfig.seed={self.seed!r} is not valid; expected an int >= 0")
+        if not self.camera:
+            raise EvalError("EvalConfig.camera='' is not valid; expected a camera name")
+        if not (math.isfinite(self.min_true_diff) and self.min_true_diff >= 0):
+            raise EvalError(
+                f"EvalConfig.min_true_diff={self.min_true_diff!r} is not valid; expected >= 0")
+
+
+# 1. Metrics ---------------------------------------------------------------------------------------
+
+
+def psnr(pred: NDArray[np.uint8], true: NDArray[np.uint8]) -> NDArray[np.float64]:
+    """PSNR in dB per frame of (T, H, W, 3) uint8 videos (peak 255; identical frames give 100)."""
+    if pred.shape != true.shape:
+        raise EvalError(f"psnr: shapes differ, {pred.shape} vs {true.shape}")
+    err = (pred.astype(np.float64) - true.astype(np.float64)) ** 2
+    mse = err.reshape(err.shape[0], -1).mean(axis=1)
+    with np.errstate(divide="ignore"):
+        out = 10.0 * np.log10(255.0 ** 2 / np.maximum(mse, 1e-10))
+    return np.minimum(out, 100.0)
+
+
+def ssim(pred: NDArray[np.uint8], true: NDArray[np.uint8]) -> NDArray[np.float64]:
+    """SSIM per frame (Wang et al. 2004: 11x11 Gaussian window, sigma 1.5, K = 0.01, 0.03),
+    computed per channel and averaged."""
+    import cv2
+
+    if pred.shape != true.shape:
+        raise EvalError(f"ssim: shapes differ, {pred.shape} vs {true.shape}")
+    c1, c2 = (0.01 * 255) ** 2, (0.03 * 255) ** 2
+    out = np.empty(pred.shape[0])
+
+    def blur(a: NDArray[np.float64]) -> NDArray[np.float64]:
+        return np.asarray(cv2.GaussianBlur(a, (11, 11), 1.5, borderType=cv2.BORDER_REFLECT))
+
+    for k in range(pred.shape[0]):
+        x = pred[k].astype(np.float64)
+        y = true[k].astype(np.float64)
+        mx, my = blur(x), blur(y)
+        vx, vy, cxy = blur(x * x) - mx * mx, blur(y * y) - my * my, blur(x * y) - mx * my
+        s = ((2 * mx * my + c1) * (2 * cxy + c2)) / ((mx * mx + my * my + c1) * (vx + vy + c2))
+        out[k] = float(s.mean())
+    return out
+
+
+# 2. Models ----------------------------------------------------------------------------------------
+
+
+def action_blind(predictor: Any) -> Any:
+    """A copy of ``predictor`` whose PRoPE branches output zero (the plan cannot reach it)."""
+    import torch
+
+    blind = copy.deepcopy(predictor)
+    zeroed = 0
+    with torch.no_grad():
+        for name, module in blind.transformer.named_modules():
+            if name.endswith("action_branch"):
+                for layer in (module.to_out, module.gripper):
+                    layer.weight.zero_()
+                    layer.bias.zero_()
+                zeroed += 1
+    if zeroed == 0:
+        raise EvalError("the model has no action branch to zero (no '*.action_branch' module)")
+    return blind
+
+
+def _load(path: Path) -> Any:
+    from model.errors import ModelError
+    from model.predictor import Predictor
+
+    try:
+        return Predictor.from_checkpoint(path, device="cpu", dtype="float32")
+    except ModelError as exc:
+        raise EvalError(f"{path}: {exc}") from exc
+
+
+def _fit(frames: NDArray[np.uint8], size: tuple[int, int]) -> NDArray[np.uint8]:
+    import cv2
+
+    h, w = size
+    if frames.shape[1:3] == (h, w):
+        return frames
+    return np.stack([cv2.resize(f, (w, h), interpolation=cv2.INTER_AREA) for f in frames])
+
+
+# 3. Frame quality on held-out clips ---------------------------------------------------------------
+
+
+@dataclass(frozen=True, slots=True)
+class HeldOutClip:
+    frames: NDArray[np.uint8]
+    """(T + 1, H, W, 3) true frames."""
+    poses: NDArray[np.float64]
+    grippers: NDArray[np.float64]
+    instruction: str
+    episode: int
+    start: int
+
+
+def held_out_clips(dataset: Path, config: EvalConfig, frames: int) -> list[HeldOutClip]:
+    """``config.clips`` clips of ``frames`` frames, spread evenly over the dataset."""
+    from dreamx_phi_ros.lerobot.reader import ClipConfig, ClipReader
+
+    key = f"observation.images.{config.camera}"
+    reader: Any = ClipReader(dataset, ClipConfig(frames=frames - 1, video_keys=(key,)))
+    if key not in reader.video_keys:
+        raise EvalError(f"{dataset}: no video {key}; the dataset has {sorted(reader.video_keys)}")
+    rows = [i for i, (_, s) in enumerate(reader._starts) if s % config.clip_every == 0]
+    if not rows:
+        raise EvalError(f"{dataset}: no clip of {frames} frames")
+    pick = [rows[round(j)] for j in np.linspace(0, len(rows) - 1, min(config.clips, len(rows)))]
+    out = []
+    for i in dict.fromkeys(pick):
+        raw = reader[i]
+        e, s = reader._starts[i]
+        out.append(HeldOutClip(frames=np.asarray(raw[key]), poses=np.asarray(raw["plan.poses"]),
+                               grippers=np.asarray(raw["plan.grippers"]),
+                               instruction=str(raw["task"]), episode=int(e), start=int(s)))
+    return out
+
+
+def frame_quality(student: Any, teacher: Any | None, blind: Any, clips: list[HeldOutClip],
+                  config: EvalConfig, show_progress: bool = True
+                  ) -> tuple[dict[str, Any], dict[str, NDArray[np.uint8]]]:
+    """Per-frame PSNR/SSIM of every method on every clip, and the first clip's videos."""
+    from tqdm import tqdm
+
+    size = student.image_size
+    per: dict[str, dict[str, list[list[float]]]] = {
+        m: {"psnr": [], "ssim": []} for m in METHODS if m != "teacher" or teacher is not None}
+    seconds: dict[str, float] = {m: 0.0 for m in per}
+    sheet: dict[str, NDArray[np.uint8]] = {}
+    for n, clip in enumerate(tqdm(clips, desc="eval clips", unit="clip", disable=not show_progress)):
+        true = _fit(clip.frames, size)
+        videos: dict[str, NDArray[np.uint8]] = {}
+        for method in per:
+            t0 = time.perf_counter()
+            if method == "copy":
+                videos[method] = np.repeat(true[:1], len(true), axis=0)
+            else:
+                model = {"student": student, "teacher": teacher, "blind": blind}[method]
+                steps = config.teacher_steps if method == "teacher" else None
+                videos[method] = model.predict(true[0], clip.instruction, clip.poses,
+                                               clip.grippers, seed=config.seed, steps=steps)
+            seconds[method] += time.perf_counter() - t0
+            per[method]["psnr"].append(psnr(videos[method], true).tolist())
+            per[method]["ssim"].append(ssim(videos[method], true).tolist())
+        if n == 0:
+            sheet = {"true": true, **videos}
+    result: dict[str, Any] = {}
+    for method, metrics in per.items():
+        p = np.array(metrics["psnr"])
+        s = np.array(metrics["ssim"])
+        result[method] = {
+            "psnr_per_frame": p.mean(axis=0).tolist(), "ssim_per_frame": s.mean(axis=0).tolist(),
+            "psnr_future_mean": float(p[:, 1:].mean()), "ssim_future_mean": float(s[:, 1:].mean()),
+            "psnr_per_clip": p[:, 1:].mean(axis=1).tolist(),
+            "seconds_per_clip": seconds[method] / len(clips),
+        }
+    result["clips"] = [{"episode": c.episode, "start": c.start, "instruction": c.instruction}
+                       for c in clips]
+    return result, sheet
+
+
+# 4. Candidate sets: faithfulness and plan choice --------------------------------------------------
+
+
+@dataclass(frozen=True, slots=True)
+class CandidateSet:
+    name: str
+    frame: NDArray[np.uint8]
+    instruction: str
+    kinds: list[str]
+    success: NDArray[np.bool_]
+    poses: NDArray[np.float64]
+    """(K, 2, N, 4, 4), arms [left, right]."""
+    grippers: NDArray[np.float64]
+    """(K, 2, N)."""
+    frames: NDArray[np.uint8]
+    """(K, N, H, W, 3) true frames."""
+
+
+def read_candidate_set(bag: Path, camera: str) -> CandidateSet:
+    """A candidate-set bag of ``dreamx-phi sim candidates`` (storage scheme: docs/sim.md)."""
+    from rosbags.rosbag2 import Reader
+    from rosbags.typesys import Stores, get_typestore
+
+    from msg_adapters.compressed import compressed_to_array
+    from msg_adapters.joints import jointtrajectory_to_arrays
+    from msg_adapters.pose import posearray_to_matrices
+
+    store = get_typestore(Stores.ROS2_JAZZY)
+    index: dict[str, Any] | None = None
+    start: NDArray[np.uint8] | None = None
+    instruction = ""
+    plans: dict[tuple[str, str], Any] = {}
+    frames: dict[str, list[tuple[int, NDArray[np.uint8]]]] = {}
+    try:
+        with Reader(bag) as reader:
+            for conn, stamp, raw in reader.messages():
+                topic = conn.topic
+                if topic == "/candidates/index":
+                    index = json.loads(store.deserialize_cdr(raw, conn.msgtype).data)
+                elif topic == f"/observation/{camera}/image/compressed":
+                    start = compressed_to_array(store.deserialize_cdr(raw, conn.msgtype))
+                elif topic == "/instruction":
+                    instruction = str(store.deserialize_cdr(raw, conn.msgtype).data)
+                elif topic.startswith("/candidates/c"):
+                    cid, rest = topic.split("/")[2], "/".join(topic.split("/")[3:])
+                    if rest in ("plan/left", "plan/right", "plan/gripper"):
+                        plans[(cid, rest)] = store.deserialize_cdr(raw, conn.msgtype)
+                    elif rest == f"{camera}/image/compressed":
+                        img = compressed_to_array(store.deserialize_cdr(raw, conn.msgtype))
+                        frames.setdefault(cid, []).append((stamp, img))
+    except Exception as exc:  # rosbags raises several unrelated types for unreadable bags
+        raise EvalError(f"{bag}: not a readable candidate-set bag ({exc})") from exc
+    if index is None or start is None:
+        raise EvalError(f"{bag}: no /candidates/index or no /observation/{camera}/image/compressed "
+                        "message; expected a bag of `dreamx-phi sim candidates` with that camera")
+    cands = index["candidates"]
+    poses, grips, videos = [], [], []
+    for c in cands:
+        cid = c["id"]
+        left = posearray_to_matrices(plans[(cid, "plan/left")])
+        right = posearray_to_matrices(plans[(cid, "plan/right")])
+        names, pos, _ = jointtrajectory_to_arrays(plans[(cid, "plan/gripper")])
+        order = [names.index("left"), names.index("right")]
+        poses.append(np.stack([left, right]))
+        grips.append(pos[:, order].T)
+        videos.append(np.stack([f for _, f in sorted(frames[cid], key=lambda t: t[0])]))
+    return CandidateSet(name=bag.name, frame=start, instruction=instruction,
+                        kinds=[c["kind"] for c in cands],
+                        success=np.array([bool(c["success"]) for c in cands]),
+                        poses=np.stack(poses), grippers=np.stack(grips), frames=np.stack(videos))
+
+
+def candidate_figures(student: Any, sets: list[CandidateSet], config: EvalConfig,
+                      show_progress: bool = True) -> dict[str, Any]:
+    """Action faithfulness over candidate pairs and plan-choice success vs random choice."""
+    from tqdm import tqdm
+
+    T = student.max_frames
+    size = student.image_size
+    faithful = counted = skipped = 0
+    choice_success: list[float] = []
+    random_success: list[float] = []
+    per_set = []
+    for cs in tqdm(sets, desc="eval candidates", unit="set", disable=not show_progress):
+        n = min(T, cs.poses.shape[2], cs.frames.shape[1])
+        true = np.stack([_fit(v[:n], size) for v in cs.frames])
+        pred = student.predict_many(_fit(cs.frame[None], size)[0], cs.instruction,
+                                    cs.poses[:, :, :n], cs.grippers[:, :, :n], seed=config.seed)
+        K = len(cs.kinds)
+        pairs = []
+        for i in range(K):
+            for j in range(K):
+                if i == j:
+                    continue
+                diff = float(np.abs(true[i, 1:].astype(np.float64) - true[j, 1:]).mean())
+                if diff <= config.min_true_diff:
+                    skipped += 1
+                    continue
+                own = float(psnr(pred[i, 1:], true[i, 1:]).mean())
+                other = float(psnr(pred[i, 1:], true[j, 1:]).mean())
+                counted += 1
+                faithful += own > other
+                pairs.append({"i": cs.kinds[i], "j": cs.kinds[j], "own_psnr": own,
+                              "other_psnr": other, "true_diff": diff})
+        entry: dict[str, Any] = {"set": cs.name, "kinds": cs.kinds,
+                                 "success": cs.success.tolist(), "pairs": pairs}
+        if cs.success.any():
+            goal_idx = cs.kinds.index("nominal") if ("nominal" in cs.kinds and
+                                                      cs.success[cs.kinds.index("nominal")]) \
+                else int(np.flatnonzero(cs.success)[0])
+            goal = true[goal_idx, n - 1:n]
+            scores = [float(psnr(pred[k, n - 1:n], goal)[0]) for k in range(K)]
+            chosen = int(np.argmax(scores))
+            choice_success.append(float(cs.success[chosen]))
+            random_success.append(float(cs.success.mean()))
+            entry.update(goal=cs.kinds[goal_idx], scores=scores, chosen=cs.kinds[chosen],
+                         chosen_success=bool(cs.success[chosen]))
+        per_set.append(entry)
+    return {
+        "faithfulness": faithful / counted if counted else None,
+        "faithful_pairs": faithful, "pairs": counted, "pairs_skipped_similar_truth": skipped,
+        "plan_choice_success": float(np.mean(choice_success)) if choice_success else None,
+        "random_choice_success": float(np.mean(random_success)) if random_success else None,
+        "sets_with_a_success": len(choice_success), "sets": per_set, "horizon": T,
+    }
+
+
+# 5. Figures and reports ---------------------------------------------------------------------------
+
+
+def plot_psnr(quality: dict[str, Any], path: Path) -> None:
+    """PSNR vs predicted frame index for every method (a PNG drawn with OpenCV)."""
+    import cv2
+
+    methods = [m for m in METHODS if m in quality]
+    curves = {m: np.array(quality[m]["psnr_per_frame"][1:]) for m in methods}
+    lo = math.floor(min(c.min() for c in curves.values()) - 1)
+    hi = math.ceil(max(c.max() for c in curves.values()) + 1)
+    W, H, L, R, TOP, B = 720, 440, 70, 20, 30, 130
+    img = np.full((H, W, 3), 255, np.uint8)
+    n = len(next(iter(curves.values())))
+    def xy(k: int, v: float) -> tuple[int, int]:
+        x = L + (W - L - R) * (k / max(n - 1, 1))
+        y = TOP + (H - TOP - B) * (1 - (v - lo) / max(hi - lo, 1e-6))
+        return int(round(x)), int(round(y))
+    cv2.rectangle(img, (L, TOP), (W - R, H - B), (0, 0, 0), 1)
+    for v in range(lo, hi + 1, max(1, (hi - lo) // 8)):
+        _, y = xy(0, v)
+        cv2.line(img, (L - 4, y), (L, y), (0, 0, 0), 1)
+        cv2.putText(img, f"{v}", (L - 40, y + 4), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (0, 0, 0), 1)
+    for k in range(n):
+        x, _ = xy(k, lo)
+        cv2.putText(img, f"{k + 1}", (x - 5, H - B + 15), cv2.FONT_HERSHEY_SIMPLEX, 0.35,
+                    (0, 0, 0), 1)
+    cv2.putText(img, "predicted frame k (0.1 s per frame)", (L + 180, H - B + 35),
+                cv2.FONT_HERSHEY_SIMPLEX, 0.45, (0, 0, 0), 1)
+    cv2.putText(img, "PSNR (dB) vs horizon, held-out clips", (L, 20), cv2.FONT_HERSHEY_SIMPLEX,
+                0.5, (0, 0, 0), 1)
+    for r, m in enumerate(methods):
+        colour = COLOURS[m][::-1]
+        pts = [xy(k, float(v)) for k, v in enumerate(curves[m])]
+        for a, b in zip(pts, pts[1:], strict=False):
+            cv2.line(img, a, b, colour, 2, cv2.LINE_AA)
+        y = H - B + 55 + 18 * r
+        cv2.line(img, (L, y - 4), (L + 30, y - 4), colour, 2)
+        cv2.putText(img, f"{LABELS[m]}: mean {quality[m]['psnr_future_mean']:.2f} dB",
+                    (L + 40, y), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (0, 0, 0), 1)
+    _write_png(path, img)
+
+
+def contact_sheet(videos: dict[str, NDArray[np.uint8]], path: Path, every: int = 4) -> None:
+    """Rows: true frames, then each method; columns: frames 0, every, 2 * every, ..."""
+    import cv2
+
+    rows = [r for r in ("true", *METHODS) if r in videos]
+    T = len(videos["true"])
+    cols = list(range(0, T, every)) + ([T - 1] if (T - 1) % every else [])
+    h, w = videos["true"].shape[1:3]
+    label_w = 150
+    img = np.full((len(rows) * (h + 4) + 20, label_w + len(cols) * (w + 4), 3), 255, np.uint8)
+    for c, k in enumerate(cols):
+        cv2.putText(img, f"k={k}", (label_w + c * (w + 4) + 4, 14), cv2.FONT_HERSHEY_SIMPLEX,
+                    0.4, (0, 0, 0), 1)
+    for r, name in enumerate(rows):
+        y = 20 + r * (h + 4)
+        cv2.putText(img, LABELS.get(name, "ground truth"), (4, y + h // 2),
+                    cv2.FONT_HERSHEY_SIMPLEX, 0.38, (0, 0, 0), 1)
+        for c, k in enumerate(cols):
+            x = label_w + c * (w + 4)
+            img[y:y + h, x:x + w] = videos[name][k][..., ::-1]
+    _write_png(path, img)
+
+
+def _write_png(path: Path, bgr: NDArray[np.uint8]) -> None:
+    import cv2
+
+    tmp = path.with_name(f".{path.name}.partial-{os.getpid()}.png")
+    if not cv2.imwrite(str(tmp), bgr):
+        raise EvalError(f"could not write {path}")
+    os.replace(tmp, path)
+
+
+def markdown(results: dict[str, Any]) -> str:
+    q = results.get("frame_quality", {})
+    lines = ["| method | mean PSNR frames 1..T (dB) | mean SSIM frames 1..T | s per clip |",
+             "|---|---|---|---|"]
+    for m in METHODS:
+        if m in q:
+            lines.append(f"| {LABELS[m]} | {q[m]['psnr_future_mean']:.2f} | "
+                         f"{q[m]['ssim_future_mean']:.3f} | {q[m]['seconds_per_clip']:.1f} |")
+    c = results.get("candidates")
+    if c:
+        f = c["faithfulness"]
+        lines += ["", "| candidate figure | value |", "|---|---|",
+                  f"| action faithfulness | {'n/a' if f is None else f'{100 * f:.1f} %'} "
+                  f"({c['faithful_pairs']}/{c['pairs']} pairs) |"]
+        if c["plan_choice_success"] is not None:
+            lines.append(f"| plan choice success (model's first) | "
+                         f"{100 * c['plan_choice_success']:.1f} % ({c['sets_with_a_success']} sets) |")
+            lines.append(f"| plan choice success (random) | {100 * c['random_choice_success']:.1f} % |")
+    bars = results.get("bars", {})
+    if bars:
+        lines += ["", "| bar | required | measured | met |", "|---|---|---|---|"]
+        for name, b in bars.items():
+            lines.append(f"| {name} | {b['required']} | {b['measured']} | "
+                         f"{'yes' if b['met'] else 'no'} |")
+    return "\n".join(lines) + "\n"
+
+
+def bars(results: dict[str, Any]) -> dict[str, Any]:
+    """The issue's bars, checked against the measured figures (never adjusted)."""
+    out: dict[str, Any] = {}
+    q = results.get("frame_quality", {})
+    if "student" in q:
+        s = q["student"]["psnr_future_mean"]
+        for base in ("copy", "blind"):
+            if base in q:
+                gain = s - q[base]["psnr_future_mean"]
+                out[f"student PSNR - {base} PSNR"] = {"required": ">= 2.0 dB",
+                                                       "measured": f"{gain:+.2f} dB",
+                                                       "met": bool(gain >= 2.0)}
+    c = results.get("candidates")
+    if c and c["faithfulness"] is not None:
+        out["action faithfulness"] = {"required": ">= 90 %",
+                                      "measured": f"{100 * c['faithfulness']:.1f} %",
+                                      "met": bool(c["faithfulness"] >= 0.9)}
+    if c and c["plan_choice_success"] is not None:
+        ratio = (c["plan_choice_success"] / c["random_choice_success"]
+                 if c["random_choice_success"] else float("inf"))
+        out["plan choice vs random"] = {"required": ">= 2x", "measured": f"{ratio:.2f}x",
+                                        "met": bool(ratio >= 2.0)}
+    return out
+
+
+def evaluate(student_path: Path, out: Path, config: EvalConfig, *, teacher_path: Path | None,
+             dataset: Path | None, candidates: list[Path], show_progress: bool = True
+             ) -> dict[str, Any]:
+    """Run every evaluation that has inputs and write the outputs into ``out`` atomically."""
+    import torch
+
+    if dataset is None and not candidates:
+        raise EvalError("nothing to evaluate: give --dataset (held-out clips) and/or --candidates")
+    torch.manual_seed(config.seed)
+    started = time.perf_counter()
+    student = _load(student_path)
+    teacher = _load(teacher_path) if teacher_path is not None else None
+    results: dict[str, Any] = {"config": asdict(config), "student": str(student_path),
+                               "teacher": str(teacher_path) if teacher_path else None,
+                               "dataset": str(dataset) if dataset else None,
+                               "candidates_bags": [str(c) for c in candidates],
+                               "torch_threads": torch.get_num_threads()}
+    tmp = out.with_name(f".{out.name}.partial-{os.getpid()}")
+    if tmp.exists():
+        shutil.rmtree(tmp)
+    tmp.mkdir(parents=True)
+    if dataset is not None:
+        clips = held_out_clips(dataset, config, student.max_frames)
+        quality, sheet = frame_quality(student, teacher, action_blind(student), clips, config,
+                                       show_progress)
+        results["frame_quality"] = quality
+        plot_psnr(quality, tmp / "psnr_vs_horizon.png")
+        contact_sheet(sheet, tmp / "contact_sheet.png")
+    if candidates:
+        sets = [read_candidate_set(b, config.camera) for b in candidates]
+        results["candidates"] = candidate_figures(student, sets, config, show_progress)
+    results["bars"] = bars(results)
+    results["seconds"] = time.perf_counter() - started
+    (tmp / "results.json").write_text(json.dumps(results, indent=2) + "\n", encoding="utf-8")
+    (tmp / "results.md").write_text(markdown(results), encoding="utf-8")
+    if out.exists():
+        shutil.rmtree(out)
+    os.replace(tmp, out)
+    return results
+
+
+# 6. Command ---------------------------------------------------------------------------------------
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--student", type=Path, required=True, help="student checkpoint folder")
+    parser.add_argument("--teacher", type=Path, default=None, help="teacher checkpoint folder")
+    parser.add_argument("--dataset", type=Path, default=None,
+                        help="held-out LeRobot dataset (frame-quality figures)")
+    parser.add_argument("--candidates", type=Path, nargs="*", default=[],
+                        help="held-out candidate-set bags (faithfulness and plan choice)")
+    parser.add_argument("--out", type=Path, required=True, help="output folder (replaced)")
+    parser.add_argument("--clips", type=int, default=8)
+    parser.add_argument("--clip-every", type=int, default=32)
+    parser.add_argument("--teacher-steps", type=int, default=50)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--camera", default="angle")
+    parser.add_argument("--min-true-diff", type=float, default=2.0)
+    parser.add_argument("--no-progress", action="store_true")
+
+
+def run(args: argparse.Namespace) -> int:
+    config = EvalConfig(clips=args.clips, clip_every=args.clip_every,
+                        teacher_steps=args.teacher_steps, seed=args.seed, camera=args.camera,
+                        min_true_diff=args.min_true_diff)
+    for p in [args.student, args.teacher, args.dataset, *args.candidates]:
+        if p is not None and not Path(p).exists():
+            raise EvalError(f"{p} does not exist")
+    results = evaluate(args.student, args.out, config, teacher_path=args.teacher,
+                       dataset=args.dataset, candidates=list(args.candidates),
+                       show_progress=not args.no_progress)
+    print(markdown(results), end="")
+    q = results.get("frame_quality", {})
+    c = results.get("candidates", {})
+    summary = [f"eval -> {args.out}"]
+    if "student" in q:
+        summary.append(f"student PSNR {q['student']['psnr_future_mean']:.2f} dB")
+    if c and c.get("faithfulness") is not None:
+        summary.append(f"faithfulness {100 * c['faithfulness']:.1f} %")
+    summary.append(f"{results['seconds']:.0f} s")
+    print(", ".join(summary))
+    return 0

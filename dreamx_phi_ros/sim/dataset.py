@@ -1,0 +1,282 @@
+"""Training data for the world model: episodes of both tasks under scripted and perturbed plans.
+
+A scripted task's motion is predictable from the scene alone, so a model trained only on scripted
+episodes can ignore its action input. This module records, per seed, one episode whose plan is
+drawn from a mix of plan kinds (``PLAN_KINDS``):
+
+- ``scripted``: the task's scripted plan;
+- the candidate generator's perturbations (:func:`dreamx_phi_ros.sim.candidates.build_plan`):
+  ``grasp_offset``, ``early_close``, ``late_close``, ``wrong_arm``, ``high_meet``,
+  ``stop_short``, ``no_receive`` (transfer cube only);
+- ``waypoint_noise``: every waypoint of the scripted plan after t = 0 moved by a random offset
+  (each axis uniform in +-``waypoint_noise_m``);
+- ``idle_left`` / ``idle_right``: the scripted plan with one arm holding its start pose, gripper
+  closed;
+- ``random_motion``: both arms move through random waypoints inside a safe box above the table
+  on their own side (no arm crosses x = 0 by more than 5 cm, the TCP stays >= 8 cm above the
+  table), with random gripper openings.
+
+Everything is drawn from ``numpy.random.default_rng([seed, 2])``, so a seed always gives the same
+episode. Bags are named ``<task>_<variant>_seed<NNNNN>_<kind>`` and written atomically by the
+simulator's bag writer; :func:`record_dataset` skips every bag that exists already, so an
+interrupted run resumes where it stopped. Train and held-out seeds are disjoint ranges
+(``TRAIN_SEEDS``, ``HELD_OUT_SEEDS``): training never sees a held-out start state.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from collections.abc import Iterator
+from dataclasses import asdict, dataclass, replace
+from pathlib import Path
+
+import numpy as np
+
+from dreamx_phi_ros.sim import geometry as geo
+from dreamx_phi_ros.sim.bag import BagWriter, write_json_atomic
+from dreamx_phi_ros.sim.candidates import build_plan
+from dreamx_phi_ros.sim.config import (
+    TASKS,
+    VARIANTS,
+    BagConfig,
+    RecordConfig,
+    RenderConfig,
+    SceneConfig,
+    Task,
+    Variant,
+)
+from dreamx_phi_ros.sim.episode import run_episode
+from dreamx_phi_ros.sim.errors import SimError
+from dreamx_phi_ros.sim.policies import ArmTrajectory, Plan, Waypoint, scripted_plan
+from dreamx_phi_ros.sim.record import ROSBAGS, config_json
+from dreamx_phi_ros.sim.render import SceneRenderer
+from dreamx_phi_ros.sim.scene import load_scene
+from dreamx_phi_ros.sim.tasks import outcome
+from dreamx_phi_ros.sim.topics import observation_topics, step_messages
+from dreamx_phi_ros.sim.world import World
+
+PLAN_KINDS: tuple[str, ...] = (
+    "scripted", "grasp_offset", "early_close", "late_close", "wrong_arm", "high_meet",
+    "stop_short", "no_receive", "waypoint_noise", "idle_left", "idle_right", "random_motion",
+)
+CANDIDATE_KINDS = ("grasp_offset", "early_close", "late_close", "wrong_arm", "high_meet",
+                   "stop_short", "no_receive")
+DEFAULT_WEIGHTS: dict[str, float] = {
+    "scripted": 0.25, "grasp_offset": 0.06, "early_close": 0.05, "late_close": 0.05,
+    "wrong_arm": 0.06, "high_meet": 0.05, "stop_short": 0.06, "no_receive": 0.04,
+    "waypoint_noise": 0.18, "idle_left": 0.05, "idle_right": 0.05, "random_motion": 0.10,
+}
+TRAIN_SEEDS = range(10_000, 90_000)
+"""Seeds of training episodes."""
+HELD_OUT_SEEDS = range(90_000, 100_000)
+"""Seeds reserved for evaluation; never recorded into a training set."""
+TABLE_Z = 0.0
+SAFE_BOX = {"left": ((-0.25, 0.05), (0.38, 0.65), (0.08, 0.32)),
+            "right": ((-0.05, 0.25), (0.38, 0.65), (0.08, 0.32))}
+"""Per arm (x, y, z) ranges of random-motion waypoints (metres, world frame)."""
+
+
+@dataclass(frozen=True, kw_only=True, slots=True)
+class DatasetConfig:
+    """Which episodes to record: tasks x variants x seeds, and the plan-kind mix."""
+
+    tasks: tuple[Task, ...] = TASKS
+    variants: tuple[Variant, ...] = VARIANTS
+    first_seed: int = TRAIN_SEEDS.start
+    episodes: int = 100
+    """Seeds per (task, variant) pair: seeds first_seed .. first_seed + episodes - 1."""
+    weights: tuple[tuple[str, float], ...] = tuple(DEFAULT_WEIGHTS.items())
+    """(plan kind, probability weight) pairs; normalised over the kinds that apply to a task."""
+    waypoint_noise_m: float = 0.04
+    """Half-width of the uniform offset per axis of ``waypoint_noise`` plans."""
+    held_out: bool = False
+    """True: the seeds must lie in HELD_OUT_SEEDS; False: in TRAIN_SEEDS."""
+
+    def __post_init__(self) -> None:
+        if not self.tasks:
+            raise SimError("DatasetConfig.tasks=() is not valid; expected at least one task")
+        for t in self.tasks:
+            if t not in TASKS:
+                raise SimError(f"DatasetConfig.tasks has {t!r}; expected names from {list(TASKS)}")
+        for v in self.variants:
+            if v not in VARIANTS:
+                raise SimError(
+                    f"DatasetConfig.variants has {v!r}; expected names from {list(VARIANTS)}")
+        if not self.variants:
+            raise SimError("DatasetConfig.variants=() is not valid; expected at least one variant")
+        if not isinstance(self.episodes, int) or self.episodes < 1:
+            raise SimError(f"DatasetConfig.episodes={self.episodes!r}; expected an int >= 1")
+        seeds = HELD_OUT_SEEDS if self.held_out else TRAIN_SEEDS
+        last = self.first_seed + self.episodes - 1
+        if self.first_seed not in seeds or last not in seeds:
+            name = "HELD_OUT_SEEDS" if self.held_out else "TRAIN_SEEDS"
+            raise SimError(
+                f"DatasetConfig seeds {self.first_seed}..{last} are not inside {name} "
+                f"[{seeds.start}, {seeds.stop}); held-out and training seeds must not mix"
+            )
+        for kind, w in self.weights:
+            if kind not in PLAN_KINDS:
+                raise SimError(f"DatasetConfig.weights has kind {kind!r}; expected one of "
+                               f"{list(PLAN_KINDS)}")
+            if not w >= 0:
+                raise SimError(f"DatasetConfig.weights[{kind!r}]={w}; expected a weight >= 0")
+        if not sum(w for _, w in self.weights) > 0:
+            raise SimError("DatasetConfig.weights sum to 0; expected a positive total")
+        if not 0 < self.waypoint_noise_m <= 0.1:
+            raise SimError(
+                f"DatasetConfig.waypoint_noise_m={self.waypoint_noise_m}; expected (0, 0.1] m")
+
+    def kind_for(self, task: str, seed: int) -> str:
+        """The plan kind of ``seed`` (deterministic)."""
+        kinds = [(k, w) for k, w in self.weights if not (k == "no_receive" and task != "transfer_cube")]
+        total = sum(w for _, w in kinds)
+        rng = np.random.default_rng([seed, 3, TASKS.index(task)])  # type: ignore[arg-type]
+        u = rng.uniform(0.0, total)
+        acc = 0.0
+        for k, w in kinds:
+            acc += w
+            if u < acc:
+                return k
+        return kinds[-1][0]
+
+
+def _idle(traj: ArmTrajectory) -> ArmTrajectory:
+    w = traj.waypoints[0]
+    return ArmTrajectory((Waypoint(0.0, w.pos, w.quat, 0.0),))
+
+
+def _noisy(traj: ArmTrajectory, rng: np.random.Generator, half_width: float) -> ArmTrajectory:
+    out = [traj.waypoints[0]]
+    for w in traj.waypoints[1:]:
+        d = rng.uniform(-half_width, half_width, 3)
+        pos = np.array(w.pos) + d
+        pos[2] = max(pos[2], TABLE_Z + 0.02)
+        out.append(replace(w, pos=(float(pos[0]), float(pos[1]), float(pos[2]))))
+    return ArmTrajectory(tuple(out))
+
+
+def _random_motion(traj: ArmTrajectory, arm: str, rng: np.random.Generator,
+                   duration: float) -> ArmTrajectory:
+    start = traj.waypoints[0]
+    (x0, x1), (y0, y1), (z0, z1) = SAFE_BOX[arm]
+    count = int(rng.integers(3, 6))
+    times = np.sort(rng.uniform(0.8, duration, count))
+    times = np.maximum.accumulate(times + np.arange(count) * 1e-3)
+    wps = [replace(start, t=0.0, gripper=0.0)]
+    for t in times:
+        pos = (float(rng.uniform(x0, x1)), float(rng.uniform(y0, y1)), float(rng.uniform(z0, z1)))
+        axis = rng.normal(size=3)
+        tilt = geo.quat_from_axis_angle(tuple(axis / np.linalg.norm(axis)),
+                                        float(rng.uniform(-35, 35)))
+        quat = geo.quat_mul(np.array(start.quat), tilt)
+        wps.append(Waypoint(float(t), pos, (float(quat[0]), float(quat[1]), float(quat[2]),
+                                            float(quat[3])), float(rng.choice([0.0, 1.0]))))
+    return ArmTrajectory(tuple(wps))
+
+
+def make_plan(world: World, kind: str, seed: int, config: DatasetConfig) -> tuple[Plan, dict]:
+    """The plan of ``kind`` for the freshly reset ``world`` of ``seed``, with its parameters."""
+    rng = np.random.default_rng([seed, 2])
+    if kind in CANDIDATE_KINDS:
+        plan, params = build_plan(world, kind, rng)
+        return replace(plan, name=kind), dict(params)
+    base = scripted_plan(world)
+    if kind == "scripted":
+        return replace(base, name=kind), {}
+    if kind == "waypoint_noise":
+        return replace(base, left=_noisy(base.left, rng, config.waypoint_noise_m),
+                       right=_noisy(base.right, rng, config.waypoint_noise_m), name=kind), {
+            "half_width_m": config.waypoint_noise_m}
+    if kind == "idle_left":
+        return replace(base, left=_idle(base.left), name=kind), {}
+    if kind == "idle_right":
+        return replace(base, right=_idle(base.right), name=kind), {}
+    if kind == "random_motion":
+        d = world.config.episode_duration
+        return replace(base, left=_random_motion(base.left, "left", rng, d),
+                       right=_random_motion(base.right, "right", rng, d), name=kind), {}
+    raise SimError(f"unknown plan kind {kind!r}; expected one of {list(PLAN_KINDS)}")
+
+
+def episode_name(task: str, variant: str, seed: int, kind: str) -> str:
+    return f"{task}_{variant}_seed{seed:05d}_{kind}"
+
+
+@dataclass(frozen=True, slots=True)
+class DatasetEpisode:
+    path: Path
+    task: str
+    variant: str
+    seed: int
+    kind: str
+    success: bool | None
+    """None when the bag existed already (skipped)."""
+    seconds: float
+
+
+def planned_episodes(config: DatasetConfig) -> Iterator[tuple[str, str, int, str]]:
+    """(task, variant, seed, kind) of every episode, interleaved so a partial run is balanced."""
+    for i in range(config.episodes):
+        seed = config.first_seed + i
+        for task in config.tasks:
+            for variant in config.variants:
+                yield task, variant, seed, config.kind_for(task, seed)
+
+
+def record_one(out: Path, task: Task, variant: Variant, seed: int, kind: str,
+               config: DatasetConfig, render: RenderConfig, record: RecordConfig,
+               bag: BagConfig) -> bool:
+    """Record one episode of ``kind`` into the bag ``out``; returns its success flag."""
+    scene = SceneConfig(task=task, variant=variant)
+    world = World(load_scene(scene, seed), scene)
+    world.reset(seed)
+    plan, params = make_plan(world, kind, seed, config)
+    topics = observation_topics(render, bag)
+    metadata = {"dreamx.task": task, "dreamx.variant": variant, "dreamx.seed": str(seed),
+                "dreamx.plan_kind": kind, "dreamx.plan_params": json.dumps(params, sort_keys=True),
+                "dreamx.config": config_json(scene, render, record, bag)}
+    with SceneRenderer(world, render) as renderer, BagWriter(
+            out, bag.storage, metadata, compress=bag.mcap_compression == "zstd") as writer:
+        for step in run_episode(world, plan, renderer, scene, record):
+            for topic, msg in step_messages(step, bag, ROSBAGS):
+                writer.write(topic, topics[topic], step.stamp_ns, msg)
+        result = outcome(world)
+        writer.metadata["dreamx.success"] = str(result.success).lower()
+        writer.metadata["dreamx.stage"] = str(result.stage)
+    return result.success
+
+
+def record_dataset(out: Path, config: DatasetConfig, render: RenderConfig,
+                   record: RecordConfig, bag: BagConfig, *,
+                   show_progress: bool = True) -> list[DatasetEpisode]:
+    """Record every planned episode into ``out`` (one bag each), skipping bags that exist."""
+    from tqdm import tqdm
+
+    out.mkdir(parents=True, exist_ok=True)
+    manifest = out / "dataset.json"
+    settings = json.loads(json.dumps({"render": asdict(render), "record": asdict(record),
+                                      "bag": asdict(bag)}))
+    if manifest.exists():
+        previous = json.loads(manifest.read_text(encoding="utf-8"))
+        if previous.get("settings") != settings:
+            raise SimError(
+                f"{out} holds episodes recorded with other settings ({manifest}); use a new "
+                f"folder or the same --cameras/--height/--width/--record-every options"
+            )
+    runs = json.loads(manifest.read_text(encoding="utf-8")).get("runs", []) if manifest.exists() else []
+    write_json_atomic(manifest, {"settings": settings, "runs": [*runs, asdict(config)]})
+    done: list[DatasetEpisode] = []
+    jobs = list(planned_episodes(config))
+    for task, variant, seed, kind in tqdm(jobs, desc="sim dataset", unit="episode",
+                                          disable=not show_progress):
+        path = out / episode_name(task, variant, seed, kind)
+        started = time.perf_counter()
+        if path.exists():
+            done.append(DatasetEpisode(path, task, variant, seed, kind, None, 0.0))
+            continue
+        ok = record_one(path, task, variant, seed, kind, config, render, record,  # type: ignore[arg-type]
+                        bag)
+        done.append(DatasetEpisode(path, task, variant, seed, kind, ok,
+                                   time.perf_counter() - started))
+    return done

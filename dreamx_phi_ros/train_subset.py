@@ -1,0 +1,82 @@
+"""`dreamx-phi train-subset`: `dreamx-phi train` on every N-th clip of a dataset.
+
+Our reader cuts a clip at every frame of an episode (an 8 s episode at 10 fps gives 65 clips of 17
+frames, overlapping by up to 16 frames). Encoding all of them into the latent cache dominates a CPU
+run, so this command keeps the clips that start at frames 0, N, 2N, ... of each episode and then
+runs the trainer exactly as `dreamx-phi train` does (same options, same run folder, `--resume`).
+
+    dreamx-phi train-subset teacher --clip-every 16 --dataset DATA --config sim-small --out RUN
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+from pathlib import Path
+from typing import Any
+
+from dreamx_phi_ros.train import LeRobotClips, TrainCommandError
+from dreamx_phi_ros.train import add_arguments as _train_arguments
+
+
+class EveryNthClip:
+    """The clips of ``source`` whose start frame within their episode is a multiple of ``every``."""
+
+    def __init__(self, source: LeRobotClips, every: int) -> None:
+        starts = source.reader._starts
+        self.source = source
+        self.rows = [i for i, (_, start) in enumerate(starts) if start % every == 0]
+        self.episode_ids = [int(starts[i][0]) for i in self.rows]
+
+    def __len__(self) -> int:
+        return len(self.rows)
+
+    def __getitem__(self, index: int) -> Any:
+        return self.source[self.rows[index]]
+
+    def episodes(self) -> list[int]:
+        return list(self.episode_ids)
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    _train_arguments(parser)
+    parser.add_argument("--clip-every", type=int, default=16,
+                        help="keep clips starting at every N-th frame of an episode (default 16)")
+
+
+def run(args: argparse.Namespace) -> int:
+    from model.config import preset
+    from model.errors import ModelError
+    from model.train_errors import TrainingError
+    from model.trainer import recipe, train
+
+    if args.clip_every < 1:
+        raise TrainCommandError(f"--clip-every {args.clip_every}: expected an int >= 1")
+    root = Path(args.dataset)
+    if not (root / "meta" / "info.json").exists():
+        raise TrainCommandError(f"--dataset {root}: no meta/info.json; expected a LeRobot dataset")
+    try:
+        mc = preset(args.config)
+        overrides: dict[str, Any] = {}
+        for name in ("steps", "batch_size", "seed", "checkpoint_every", "eval_every",
+                     "precision", "jepa_teacher", "motion_threshold"):
+            value = getattr(args, name)
+            if value is not None:
+                overrides[name] = value
+        if args.action_agnostic:
+            overrides["action_agnostic"] = True
+        config = recipe(args.stage, args.config, **overrides)
+        if args.lr is not None:
+            config = dataclasses.replace(config,
+                                         optim=dataclasses.replace(config.optim, lr=args.lr))
+        full = LeRobotClips(root, frames=mc.max_frames - 1, stride=args.stride,
+                            cameras=list(args.cameras), size=(mc.height, mc.width))
+        source = EveryNthClip(full, args.clip_every)
+        if not len(source):
+            raise TrainCommandError(f"--dataset {root}: no clip of {mc.max_frames} frames")
+        print(f"train-subset: {len(source)} of {len(full)} clips (every {args.clip_every}th start)")
+        train(config, source, args.out, init=args.init, resume=args.resume, device=args.device,
+              show_progress=not args.no_progress, episodes=source.episodes())
+    except (TrainingError, ModelError) as exc:
+        raise TrainCommandError(str(exc)) from exc
+    return 0
