@@ -1,0 +1,68 @@
+"""The part of the model's Predictor API that the node and the scorer rely on.
+
+``model.Predictor`` satisfies this Protocol structurally; tests use a deterministic double that
+does too. Keeping the seam this narrow lets the application be tested without torch.
+"""
+
+from __future__ import annotations
+
+from typing import Protocol, runtime_checkable
+
+import numpy as np
+import numpy.typing as npt
+
+#: Arm order of every (arms, ...) array, as in the model API.
+ARM_NAMES: tuple[str, str] = ("left", "right")
+
+
+@runtime_checkable
+class PredictorLike(Protocol):
+    """What the node needs from a world model (see ``model.Predictor``)."""
+
+    @property
+    def image_size(self) -> tuple[int, int]:
+        """(H, W) of the frames the model takes and returns."""
+        ...
+
+    @property
+    def max_frames(self) -> int:
+        """The longest horizon T (frames, pose 0 included) the model predicts."""
+        ...
+
+    @property
+    def name(self) -> str:
+        """A short human-readable model name (shown in diagnostics)."""
+        ...
+
+    def predict(
+        self,
+        frame: npt.NDArray[np.uint8],
+        instruction: str,
+        poses: npt.NDArray[np.float64],
+        grippers: npt.NDArray[np.float64],
+        *,
+        seed: int = 0,
+        steps: int | None = None,
+    ) -> npt.NDArray[np.uint8]:
+        """frame (H, W, 3), poses (arms, T, 4, 4), grippers (arms, T) -> frames (T, H, W, 3)."""
+        ...
+
+    def predict_many(
+        self,
+        frame: npt.NDArray[np.uint8],
+        instruction: str,
+        poses: npt.NDArray[np.float64],
+        grippers: npt.NDArray[np.float64],
+        *,
+        seed: int = 0,
+    ) -> npt.NDArray[np.uint8]:
+        """poses (K, arms, T, 4, 4), grippers (K, arms, T) -> frames (K, T, H, W, 3)."""
+        ...
+
+
+def load_predictor(checkpoint: str, *, device: str, dtype: str) -> PredictorLike:
+    """Load ``model.Predictor`` from a checkpoint folder (torch is imported only here)."""
+    from model import Predictor  # type: ignore[attr-defined]  # lands with the model package
+
+    predictor: PredictorLike = Predictor.from_checkpoint(checkpoint, device=device, dtype=dtype)
+    return predictor

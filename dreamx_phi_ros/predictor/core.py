@@ -1,0 +1,335 @@
+"""The node's pure core: plan assembly, plan validation, the batching queue, counters.
+
+A plan arrives in parts on separate topics: one ``PoseArray`` per configured arm and one
+``JointTrajectory`` for the grippers, all carrying the same ``header.stamp`` (the time of planned
+pose 0). :class:`PlanAssembler` matches the parts by stamp, times out plans whose parts do not all
+arrive, and validates a complete plan into a :class:`Plan` of model-ready arrays (arms ordered
+``[left, right]``; an arm that is not configured gets identity poses and gripper 0, as the paper's
+single-arm convention says). :class:`PlanQueue` holds complete plans until the model is free,
+drops plans that waited too long and hands out batches of plans that share a horizon.
+"""
+
+from __future__ import annotations
+
+import threading
+from collections import OrderedDict, deque
+from dataclasses import dataclass, field
+import numpy as np
+import numpy.typing as npt
+
+from dreamx_phi_ros.predictor.api import ARM_NAMES
+from dreamx_phi_ros.predictor.convert import InputError
+
+#: Relative tolerance on the plan period (spacing of ``time_from_start``) against the parameter.
+PERIOD_TOLERANCE = 0.01
+#: Gripper openings may overshoot [0, 1] by this much (then they are clipped); beyond, rejected.
+GRIPPER_TOLERANCE = 1e-3
+
+#: How many refused plan stamps are remembered (so their other parts are ignored, not timed out).
+REJECTED_MEMORY = 1024
+
+
+@dataclass(frozen=True, slots=True)
+class ArmPart:
+    """One arm's planned TCP poses in the world frame."""
+
+    frame_id: str
+    poses: npt.NDArray[np.float64]  # (T, 4, 4)
+
+
+@dataclass(frozen=True, slots=True)
+class GripperPart:
+    """The gripper trajectory: joint names, openings (T, J) and time_from_start (T,)."""
+
+    names: tuple[str, ...]
+    positions: npt.NDArray[np.float64]
+    times_s: npt.NDArray[np.float64]
+
+
+@dataclass(frozen=True, slots=True)
+class Plan:
+    """A complete, validated plan, ready for the model."""
+
+    stamp_ns: int
+    """Time of planned pose 0 (the observation's time)."""
+    period_ns: int
+    """Spacing of the planned poses; predicted frame k is at ``stamp_ns + k * period_ns``."""
+    poses: npt.NDArray[np.float64]
+    """(arms, T, 4, 4) world-frame TCP poses, arms ordered [left, right]."""
+    grippers: npt.NDArray[np.float64]
+    """(arms, T) openings in [0, 1]."""
+    received_s: float
+    """Monotonic time at which the last part arrived (plan age is measured from here)."""
+
+    @property
+    def horizon(self) -> int:
+        return int(self.poses.shape[1])
+
+    def frame_stamps_ns(self) -> list[int]:
+        """The predicted time of each frame: plan stamp + k * period."""
+        return [self.stamp_ns + k * self.period_ns for k in range(self.horizon)]
+
+
+@dataclass(frozen=True, kw_only=True, slots=True)
+class AssemblyConfig:
+    """Rules a plan must follow to be served."""
+
+    arms: tuple[str, ...] = ARM_NAMES
+    """Arms whose PoseArray is part of a plan (a subset of [left, right])."""
+    period_s: float = 0.1
+    """Expected spacing of planned poses (the model's frame period)."""
+    max_frames: int = 17
+    """Longest horizon T accepted (the model's ``max_frames``)."""
+    min_frames: int = 2
+    """Shortest horizon T accepted (pose 0 plus at least one future pose)."""
+    frame_id: str = "world"
+    """Required ``header.frame_id`` of the plans; empty accepts any, if all parts agree."""
+    timeout_s: float = 0.5
+    """A partial plan whose first part is older than this is dropped."""
+    max_pending: int = 64
+    """Most partial plans kept at once; beyond, the oldest is dropped."""
+
+    def __post_init__(self) -> None:
+        if not self.arms or len(set(self.arms)) != len(self.arms) or any(
+            a not in ARM_NAMES for a in self.arms
+        ):
+            raise ValueError(
+                f"AssemblyConfig.arms={self.arms!r}: expected distinct names from {ARM_NAMES}"
+            )
+        if not self.period_s > 0:
+            raise ValueError(f"AssemblyConfig.period_s={self.period_s}: expected > 0")
+        if not 1 <= self.min_frames <= self.max_frames:
+            raise ValueError(
+                f"AssemblyConfig.min_frames={self.min_frames}, max_frames={self.max_frames}: "
+                "expected 1 <= min_frames <= max_frames"
+            )
+        if not self.timeout_s > 0:
+            raise ValueError(f"AssemblyConfig.timeout_s={self.timeout_s}: expected > 0")
+        if self.max_pending < 1:
+            raise ValueError(f"AssemblyConfig.max_pending={self.max_pending}: expected >= 1")
+
+
+@dataclass(slots=True)
+class _Pending:
+    first_s: float
+    arms: dict[str, ArmPart] = field(default_factory=dict)
+    gripper: GripperPart | None = None
+
+
+class PlanAssembler:
+    """Matches plan parts by ``header.stamp``; not thread-safe (the node holds a lock)."""
+
+    def __init__(self, config: AssemblyConfig) -> None:
+        self.config = config
+        self._pending: dict[int, _Pending] = {}
+        self._rejected: OrderedDict[int, None] = OrderedDict()
+
+    @property
+    def pending(self) -> int:
+        return len(self._pending)
+
+    def add_arm(self, arm: str, stamp: int, part: ArmPart, now_s: float) -> Plan | None:
+        """Add one arm's poses; returns the plan when this part completed it.
+
+        Raises :class:`InputError` when the part is refused or completes an invalid plan.
+        """
+        if arm not in self.config.arms:
+            raise InputError("unexpected_arm", f"plan for arm {arm!r}, configured arms are "
+                             f"{list(self.config.arms)}")
+        if stamp in self._rejected:
+            return None
+        pending = self._slot(stamp, now_s)
+        pending.arms[arm] = part
+        return self._complete(stamp, now_s)
+
+    def add_gripper(self, stamp: int, part: GripperPart, now_s: float) -> Plan | None:
+        """Add the gripper trajectory; returns the plan when this part completed it."""
+        if stamp in self._rejected:
+            return None
+        pending = self._slot(stamp, now_s)
+        pending.gripper = part
+        return self._complete(stamp, now_s)
+
+    def reject(self, stamp: int) -> None:
+        """Forget a plan with a refused part; its other parts will be ignored."""
+        self._pending.pop(stamp, None)
+        self._rejected[stamp] = None
+        while len(self._rejected) > REJECTED_MEMORY:
+            self._rejected.popitem(last=False)
+
+    def expire(self, now_s: float) -> list[int]:
+        """Drop partial plans older than the timeout (and the oldest beyond ``max_pending``)."""
+        expired = [s for s, p in self._pending.items() if now_s - p.first_s > self.config.timeout_s]
+        overflow = len(self._pending) - len(expired) - self.config.max_pending
+        if overflow > 0:
+            rest = sorted(
+                (p.first_s, s) for s, p in self._pending.items() if s not in set(expired)
+            )
+            expired += [s for _, s in rest[:overflow]]
+        for stamp in expired:
+            del self._pending[stamp]
+        return expired
+
+    def _slot(self, stamp: int, now_s: float) -> _Pending:
+        if stamp not in self._pending:
+            self._pending[stamp] = _Pending(first_s=now_s)
+        return self._pending[stamp]
+
+    def _complete(self, stamp: int, now_s: float) -> Plan | None:
+        pending = self._pending[stamp]
+        if pending.gripper is None or len(pending.arms) < len(self.config.arms):
+            return None
+        del self._pending[stamp]
+        return validate_plan(self.config, stamp, pending.arms, pending.gripper, now_s)
+
+
+def validate_plan(
+    config: AssemblyConfig,
+    stamp: int,
+    arms: dict[str, ArmPart],
+    gripper: GripperPart,
+    received_s: float,
+) -> Plan:
+    """Check a complete set of parts against the rules and build the model's arrays."""
+    frame_ids = {part.frame_id for part in arms.values()}
+    if len(frame_ids) > 1:
+        raise InputError("mixed_frames", f"plan {stamp}: arms are in different frames "
+                         f"{sorted(frame_ids)}; expected one frame")
+    frame_id = frame_ids.pop()
+    if config.frame_id and frame_id != config.frame_id:
+        raise InputError("wrong_frame", f"plan {stamp}: poses are in frame {frame_id!r}, "
+                         f"expected {config.frame_id!r}")
+    lengths = {arm: int(part.poses.shape[0]) for arm, part in arms.items()}
+    if len(set(lengths.values())) > 1:
+        raise InputError("length_mismatch", f"plan {stamp}: arms have different lengths "
+                         f"{lengths}; expected the same number of poses")
+    horizon = next(iter(lengths.values()))
+    if not config.min_frames <= horizon <= config.max_frames:
+        reason = "too_long" if horizon > config.max_frames else "too_short"
+        raise InputError(reason, f"plan {stamp}: horizon of {horizon} poses; expected "
+                         f"{config.min_frames} to {config.max_frames} (the model's max_frames)")
+    if gripper.positions.shape[0] != horizon:
+        raise InputError("length_mismatch", f"plan {stamp}: gripper trajectory has "
+                         f"{gripper.positions.shape[0]} points for {horizon} poses")
+    missing = [a for a in config.arms if a not in gripper.names]
+    if missing:
+        raise InputError("bad_gripper", f"plan {stamp}: gripper joint_names {list(gripper.names)}"
+                         f" lack the arms {missing}")
+    expected = np.arange(horizon) * config.period_s
+    tolerance = PERIOD_TOLERANCE * config.period_s
+    if not np.allclose(gripper.times_s, expected, rtol=0.0, atol=tolerance):
+        raise InputError(
+            "bad_period",
+            f"plan {stamp}: gripper time_from_start {np.round(gripper.times_s, 4).tolist()}; "
+            f"expected k * {config.period_s} s (the plan_period parameter)",
+        )
+    poses = np.tile(np.eye(4), (len(ARM_NAMES), horizon, 1, 1))
+    grippers = np.zeros((len(ARM_NAMES), horizon), dtype=np.float64)
+    for index, arm in enumerate(ARM_NAMES):
+        if arm not in config.arms:
+            continue
+        poses[index] = arms[arm].poses
+        opening = gripper.positions[:, gripper.names.index(arm)]
+        if (opening < -GRIPPER_TOLERANCE).any() or (opening > 1 + GRIPPER_TOLERANCE).any():
+            raise InputError("bad_gripper", f"plan {stamp}: {arm} gripper openings span "
+                             f"[{opening.min():.3f}, {opening.max():.3f}]; expected [0, 1]")
+        grippers[index] = np.clip(opening, 0.0, 1.0)
+    period_ns = round(config.period_s * 1e9)
+    return Plan(stamp_ns=stamp, period_ns=period_ns, poses=poses, grippers=grippers,
+                received_s=received_s)
+
+
+class PlanQueue:
+    """Complete plans waiting for the model; thread-safe.
+
+    ``take`` returns the oldest plans that are still fresh, up to ``max_batch`` of them that share
+    the first one's horizon (``predict_many`` needs one T), and the plans it dropped as stale.
+    """
+
+    def __init__(self, depth: int) -> None:
+        if depth < 1:
+            raise ValueError(f"PlanQueue depth={depth}: expected >= 1")
+        self._plans: deque[Plan] = deque()
+        self._depth = depth
+        self._lock = threading.Lock()
+
+    def __len__(self) -> int:
+        with self._lock:
+            return len(self._plans)
+
+    def push(self, plan: Plan) -> Plan | None:
+        """Queue a plan; returns the oldest plan when it had to be dropped to make room."""
+        with self._lock:
+            dropped = self._plans.popleft() if len(self._plans) >= self._depth else None
+            self._plans.append(plan)
+            return dropped
+
+    def take(self, now_s: float, max_age_s: float, max_batch: int) -> tuple[list[Plan], list[Plan]]:
+        with self._lock:
+            stale = [p for p in self._plans if now_s - p.received_s > max_age_s]
+            fresh = [p for p in self._plans if now_s - p.received_s <= max_age_s]
+            batch: list[Plan] = []
+            rest: list[Plan] = []
+            for plan in fresh:
+                if len(batch) < max_batch and (not batch or plan.horizon == batch[0].horizon):
+                    batch.append(plan)
+                else:
+                    rest.append(plan)
+            self._plans = deque(rest)
+            return batch, stale
+
+
+class Counters:
+    """Named event counters, thread-safe, for /diagnostics."""
+
+    def __init__(self) -> None:
+        self._counts: dict[str, int] = {}
+        self._lock = threading.Lock()
+
+    def add(self, name: str, n: int = 1) -> None:
+        with self._lock:
+            self._counts[name] = self._counts.get(name, 0) + n
+
+    def get(self, name: str) -> int:
+        with self._lock:
+            return self._counts.get(name, 0)
+
+    def snapshot(self) -> dict[str, int]:
+        with self._lock:
+            return dict(sorted(self._counts.items()))
+
+
+class RateLimiter:
+    """Lets one event per key through every ``period_s``; counts what it held back."""
+
+    def __init__(self, period_s: float) -> None:
+        self._period_s = period_s
+        self._last: dict[str, float] = {}
+        self._held: dict[str, int] = {}
+        self._lock = threading.Lock()
+
+    def allow(self, key: str, now_s: float) -> int | None:
+        """None when suppressed, else the number of events suppressed since the last one."""
+        with self._lock:
+            last = self._last.get(key)
+            if last is not None and now_s - last < self._period_s:
+                self._held[key] = self._held.get(key, 0) + 1
+                return None
+            self._last[key] = now_s
+            return self._held.pop(key, 0)
+
+
+@dataclass(slots=True)
+class LatencyWindow:
+    """The last ``size`` latencies (seconds), for percentiles in diagnostics."""
+
+    size: int = 256
+    values: deque[float] = field(default_factory=deque)
+
+    def add(self, value: float) -> None:
+        self.values.append(value)
+        while len(self.values) > self.size:
+            self.values.popleft()
+
+    def percentile(self, q: float) -> float:
+        return float(np.percentile(np.fromiter(self.values, float), q)) if self.values else 0.0

@@ -1,0 +1,448 @@
+"""`ros2 run dreamx_phi_ros predictor`: the world model on a ROS 2 graph (contract: docs/node.md).
+
+A thin rclpy shell: messages are converted by :mod:`.convert`, plans assembled, validated and
+queued by :mod:`.core`, outputs built by :mod:`.output`. Threads: the input subscriptions and the
+partial-plan timer share one mutually exclusive callback group; inference runs in a second group,
+woken by a guard condition when a plan completes, so a slow rollout never blocks the camera; the
+diagnostics timer has a third. A :class:`MultiThreadedExecutor` with three threads spins them.
+"""
+
+from __future__ import annotations
+
+import functools
+import sys
+import threading
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+import rclpy
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
+from geometry_msgs.msg import PoseArray
+from rcl_interfaces.msg import (
+    FloatingPointRange,
+    IntegerRange,
+    ParameterDescriptor,
+    ParameterType,
+)
+from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
+from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
+from rclpy.node import Node
+from rclpy.qos import (
+    DurabilityPolicy,
+    HistoryPolicy,
+    QoSProfile,
+    ReliabilityPolicy,
+    qos_profile_sensor_data,
+)
+from sensor_msgs.msg import CompressedImage, Image
+from std_msgs.msg import String
+from trajectory_msgs.msg import JointTrajectory
+
+from dreamx_phi_ros.errors import DreamXError
+from dreamx_phi_ros.predictor import output
+from dreamx_phi_ros.predictor.api import ARM_NAMES, PredictorLike, load_predictor
+from dreamx_phi_ros.predictor.config import PARAMETERS, ConfigError, NodeConfig, ParameterSpec
+from dreamx_phi_ros.predictor.convert import (
+    InputError,
+    compressed_to_rgb,
+    fit_frame,
+    image_to_rgb,
+    poses_to_matrices,
+    stamp_ns,
+    trajectory_to_arrays,
+)
+from dreamx_phi_ros.predictor.core import (
+    ArmPart,
+    AssemblyConfig,
+    Counters,
+    GripperPart,
+    LatencyWindow,
+    Plan,
+    PlanAssembler,
+    PlanQueue,
+    RateLimiter,
+)
+
+DIAGNOSTIC_NAME = "dreamx_phi/predictor"
+
+
+def qos_profile(name: str, depth: int) -> QoSProfile:
+    """A QoS parameter value -> profile (``sensor_data`` is best effort, volatile)."""
+    if name == "sensor_data":
+        profile = QoSProfile(depth=depth)
+        profile.reliability = qos_profile_sensor_data.reliability
+        profile.durability = qos_profile_sensor_data.durability
+        return profile
+    reliability = (
+        ReliabilityPolicy.RELIABLE if name == "reliable" else ReliabilityPolicy.BEST_EFFORT
+    )
+    return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=depth, reliability=reliability,
+                      durability=DurabilityPolicy.VOLATILE)
+
+
+def instruction_qos() -> QoSProfile:
+    """Transient-local, so a node started late still gets the last instruction."""
+    return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1,
+                      reliability=ReliabilityPolicy.RELIABLE,
+                      durability=DurabilityPolicy.TRANSIENT_LOCAL)
+
+
+def _descriptor(spec: ParameterSpec) -> ParameterDescriptor:
+    text = spec.description + (f" (one of {list(spec.choices)})" if spec.choices else "")
+    descriptor = ParameterDescriptor(description=text, read_only=True)
+    if spec.low is not None and spec.high is not None:
+        if isinstance(spec.default, int) and not isinstance(spec.default, bool):
+            descriptor.integer_range = [IntegerRange(from_value=int(spec.low),
+                                                     to_value=int(spec.high), step=1)]
+        else:
+            descriptor.floating_point_range = [FloatingPointRange(from_value=float(spec.low),
+                                                                  to_value=float(spec.high))]
+    if isinstance(spec.default, list):
+        descriptor.type = ParameterType.PARAMETER_STRING_ARRAY
+    return descriptor
+
+
+@dataclass(frozen=True, slots=True)
+class Observation:
+    frame: npt.NDArray[np.uint8]  # model-sized (H, W, 3) RGB
+    stamp_ns: int
+    frame_id: str
+
+
+class PredictorNode(Node):
+    """Serves ``predictor`` on the topics of docs/node.md.
+
+    ``predictor`` injects a model (tests, the scorer's in-process use); without it the node loads
+    the ``checkpoint`` parameter's folder on ``device`` in ``dtype``.
+    """
+
+    def __init__(
+        self,
+        *,
+        predictor: PredictorLike | None = None,
+        node_name: str = "predictor",
+        **node_kwargs: Any,
+    ) -> None:
+        super().__init__(node_name, **node_kwargs)
+        for spec in PARAMETERS:
+            self.declare_parameter(spec.name, spec.default, _descriptor(spec))
+        values = {spec.name: self.get_parameter(spec.name).value for spec in PARAMETERS}
+        self.config = NodeConfig.from_values(values)
+        cfg = self.config
+        if predictor is None:
+            if not cfg.checkpoint:
+                raise ConfigError("parameter checkpoint is empty: pass -p checkpoint:=FOLDER or "
+                                  "--ros-args --params-file config/predictor.yaml")
+            predictor = load_predictor(cfg.checkpoint, device=cfg.device, dtype=cfg.dtype)
+        self.predictor = predictor
+        self.model_name = str(predictor.name)
+        self.counters = Counters()
+        self.latency = LatencyWindow()
+        self.model_time = LatencyWindow()
+        self._limiter = RateLimiter(cfg.warn_period)
+        self._lock = threading.Lock()
+        self._assembler = PlanAssembler(AssemblyConfig(
+            arms=cfg.arms, period_s=cfg.plan_period, max_frames=int(predictor.max_frames),
+            frame_id=cfg.plan_frame, timeout_s=cfg.plan_timeout,
+        ))
+        self._queue = PlanQueue(cfg.plan_queue_depth)
+        self._observation: Observation | None = None
+        self._camera_shape: tuple[int, ...] | None = None
+        self._instruction: str | None = None
+        self._started = time.monotonic()
+
+        if cfg.warmup:
+            self._warm_up()
+
+        input_group = MutuallyExclusiveCallbackGroup()
+        model_group = MutuallyExclusiveCallbackGroup()
+        diagnostics_group = MutuallyExclusiveCallbackGroup()
+        out_qos = qos_profile(cfg.output_qos, cfg.output_qos_depth)
+        self._frame_pub = self.create_publisher(Image, "prediction/image", out_qos)
+        self._strip_pub = self.create_publisher(Image, "prediction/filmstrip", out_qos)
+        self._rollout_pub = self.create_publisher(DiagnosticStatus, "prediction/rollout",
+                                                  qos_profile("reliable", cfg.output_qos_depth))
+        self._diag_pub = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
+
+        image_qos = qos_profile(cfg.image_qos, cfg.image_qos_depth)
+        if cfg.image_transport == "compressed":
+            self.create_subscription(CompressedImage, "observation/image/compressed",
+                                     self._on_compressed, image_qos, callback_group=input_group)
+        else:
+            self.create_subscription(Image, "observation/image", self._on_image, image_qos,
+                                     callback_group=input_group)
+        self.create_subscription(String, "instruction", self._on_instruction, instruction_qos(),
+                                 callback_group=input_group)
+        plan_qos = qos_profile(cfg.plan_qos, cfg.plan_qos_depth)
+        for arm in cfg.arms:
+            self.create_subscription(PoseArray, f"plan/{arm}", functools.partial(self._on_arm, arm),
+                                     plan_qos, callback_group=input_group)
+        self.create_subscription(JointTrajectory, "plan/gripper", self._on_gripper, plan_qos,
+                                 callback_group=input_group)
+        self._wake = self.create_guard_condition(self._serve, callback_group=model_group)
+        self.create_timer(min(cfg.plan_timeout / 4, 0.05), self._expire, input_group)
+        self.create_timer(cfg.diagnostics_period, self._publish_diagnostics, diagnostics_group)
+        self.get_logger().info(
+            f"serving {self.model_name} ({predictor.image_size[0]}x{predictor.image_size[1]}, "
+            f"up to {predictor.max_frames} frames) for arms {list(cfg.arms)}, "
+            f"{cfg.image_transport} camera"
+        )
+
+    # -- inputs (input group) --------------------------------------------------------------
+
+    def _on_image(self, msg: Image) -> None:
+        self._take_frame(msg, image_to_rgb)
+
+    def _on_compressed(self, msg: CompressedImage) -> None:
+        self._take_frame(msg, compressed_to_rgb)
+
+    def _take_frame(self, msg: Any, decode: Any) -> None:
+        self.counters.add("images_received")
+        try:
+            frame = decode(msg)
+        except InputError as error:
+            self._bad_input(f"image_{error.reason}", str(error))
+            return
+        if self._camera_shape is not None and frame.shape != self._camera_shape:
+            self._bad_input("image_size_changed", f"camera image size changed from "
+                            f"{self._camera_shape[1]}x{self._camera_shape[0]} to "
+                            f"{frame.shape[1]}x{frame.shape[0]}; using the new size")
+        self._camera_shape = frame.shape
+        fitted = fit_frame(frame, tuple(self.predictor.image_size))  # type: ignore[arg-type]
+        observation = Observation(fitted, stamp_ns(msg.header.stamp), str(msg.header.frame_id))
+        with self._lock:
+            self._observation = observation
+
+    def _on_instruction(self, msg: String) -> None:
+        text = str(msg.data).strip()
+        if not text:
+            self._bad_input("instruction_empty", "empty instruction ignored; keeping "
+                            f"{self._instruction!r}")
+            return
+        with self._lock:
+            self._instruction = text
+
+    def _on_arm(self, arm: str, msg: PoseArray) -> None:
+        self.counters.add("plan_parts_received")
+        stamp = stamp_ns(msg.header.stamp)
+        try:
+            part = ArmPart(frame_id=str(msg.header.frame_id),
+                           poses=poses_to_matrices(msg.poses, where=f"plan/{arm} {stamp}"))
+            plan = self._assembler.add_arm(arm, stamp, part, time.monotonic())
+        except InputError as error:
+            self._invalid(stamp, error)
+            return
+        self._enqueue(plan)
+
+    def _on_gripper(self, msg: JointTrajectory) -> None:
+        self.counters.add("plan_parts_received")
+        stamp = stamp_ns(msg.header.stamp)
+        try:
+            names, positions, times = trajectory_to_arrays(msg)
+            part = GripperPart(names=tuple(names), positions=positions, times_s=times)
+            plan = self._assembler.add_gripper(stamp, part, time.monotonic())
+        except InputError as error:
+            self._invalid(stamp, error)
+            return
+        self._enqueue(plan)
+
+    def _enqueue(self, plan: Plan | None) -> None:
+        if plan is None:
+            return
+        self.counters.add("plans_received")
+        dropped = self._queue.push(plan)
+        if dropped is not None:
+            self._drop(dropped.stamp_ns, "overflow", "plan queue full; dropped the oldest plan")
+        self._wake.trigger()
+
+    def _expire(self) -> None:
+        for stamp in self._assembler.expire(time.monotonic()):
+            self._drop(stamp, "partial", f"plan {stamp} timed out waiting for its other parts")
+
+    # -- inference (model group) -----------------------------------------------------------
+
+    def _serve(self) -> None:
+        cfg = self.config
+        while True:
+            batch, stale = self._queue.take(time.monotonic(), cfg.max_plan_age, cfg.max_batch)
+            for plan in stale:
+                self._drop(plan.stamp_ns, "stale", f"plan {plan.stamp_ns} waited more than "
+                           f"max_plan_age={cfg.max_plan_age} s")
+            if not batch:
+                return
+            with self._lock:
+                observation, instruction = self._observation, self._instruction
+            if observation is None:
+                for plan in batch:
+                    self._drop(plan.stamp_ns, "no_image", "plan arrived before any camera image")
+                continue
+            if instruction is None:
+                instruction = cfg.default_instruction
+                if not instruction:
+                    self._bad_input("instruction_missing", "no instruction yet; predicting with "
+                                    "an empty one (set default_instruction)")
+            self._run(batch, observation, instruction)
+
+    def _run(self, batch: list[Plan], observation: Observation, instruction: str) -> None:
+        started = time.monotonic()
+        try:
+            frames = self._predict(batch, observation.frame, instruction)
+        except Exception as error:  # a model failure must not kill the node
+            self.get_logger().error(f"model failed on {len(batch)} plan(s): {error!r}")
+            for plan in batch:
+                self._drop(plan.stamp_ns, "model_error", f"model error: {error}")
+            return
+        model_s = time.monotonic() - started
+        self.model_time.add(model_s)
+        self.counters.add("predict_calls")
+        for plan, rollout in zip(batch, frames, strict=True):
+            stamps = plan.frame_stamps_ns()
+            if self.config.publish_frames:
+                for msg in output.frame_messages(rollout, stamps, observation.frame_id):
+                    self._frame_pub.publish(msg)
+            if self.config.publish_filmstrip:
+                self._strip_pub.publish(
+                    output.filmstrip_message(rollout, plan.stamp_ns, observation.frame_id))
+            done = time.monotonic()
+            latency = done - plan.received_s
+            self.latency.add(latency)
+            self.counters.add("rollouts_served")
+            self._rollout_pub.publish(output.rollout_status(
+                plan.stamp_ns, ok=True, message="complete", model=self.model_name,
+                values={
+                    "frames": plan.horizon, "period_ns": plan.period_ns,
+                    "first_stamp_ns": stamps[0], "last_stamp_ns": stamps[-1],
+                    "height": rollout.shape[1], "width": rollout.shape[2],
+                    "frame_id": observation.frame_id,
+                    "observation_stamp_ns": observation.stamp_ns, "batch_size": len(batch),
+                    "queue_ms": f"{(started - plan.received_s) * 1e3:.3f}",
+                    "model_ms": f"{model_s * 1e3:.3f}", "latency_ms": f"{latency * 1e3:.3f}",
+                },
+            ))
+
+    def _predict(
+        self, batch: list[Plan], frame: npt.NDArray[np.uint8], instruction: str
+    ) -> npt.NDArray[np.uint8]:
+        cfg = self.config
+        height, width = self.predictor.image_size
+        horizon = batch[0].horizon
+        if len(batch) == 1:
+            plan = batch[0]
+            single = self.predictor.predict(frame, instruction, plan.poses, plan.grippers,
+                                            seed=cfg.seed, steps=cfg.steps or None)
+            frames = np.asarray(single)[None]
+        else:
+            poses = np.stack([p.poses for p in batch])
+            grippers = np.stack([p.grippers for p in batch])
+            frames = np.asarray(self.predictor.predict_many(frame, instruction, poses, grippers,
+                                                            seed=cfg.seed))
+        expected = (len(batch), horizon, height, width, 3)
+        if frames.shape != expected or frames.dtype != np.uint8:
+            raise DreamXError(f"model returned {frames.dtype} {frames.shape}, expected uint8 "
+                              f"{expected}")
+        return frames
+
+    def _warm_up(self) -> None:
+        height, width = self.predictor.image_size
+        horizon = int(self.predictor.max_frames)
+        started = time.monotonic()
+        self.predictor.predict(
+            np.full((height, width, 3), 128, np.uint8), self.config.default_instruction,
+            np.tile(np.eye(4), (len(ARM_NAMES), horizon, 1, 1)),
+            np.zeros((len(ARM_NAMES), horizon)), seed=self.config.seed,
+            steps=self.config.steps or None,
+        )
+        self.get_logger().info(f"warm-up rollout of {horizon} frames took "
+                               f"{time.monotonic() - started:.3f} s")
+
+    # -- bookkeeping -----------------------------------------------------------------------
+
+    def _bad_input(self, counter: str, message: str) -> None:
+        self.counters.add(counter)
+        held = self._limiter.allow(counter, time.monotonic())
+        if held is not None:
+            suffix = f" ({held} more like this since the last warning)" if held else ""
+            self.get_logger().warning(message + suffix)
+
+    def _invalid(self, stamp: int, error: InputError) -> None:
+        self._assembler.reject(stamp)
+        self._drop(stamp, f"invalid_{error.reason}", str(error))
+
+    def _drop(self, stamp: int, reason: str, message: str) -> None:
+        self._bad_input(f"dropped_{reason}", message)
+        self._rollout_pub.publish(output.rollout_status(
+            stamp, ok=False, message=f"dropped: {reason}", model=self.model_name,
+            values={"reason": reason, "detail": message},
+        ))
+
+    def diagnostics_values(self) -> dict[str, object]:
+        counts = self.counters.snapshot()
+        invalid = sum(v for k, v in counts.items() if k.startswith("dropped_invalid_"))
+        values: dict[str, object] = {
+            "model": self.model_name,
+            "image_size": "x".join(str(v) for v in self.predictor.image_size),
+            "max_frames": self.predictor.max_frames,
+            "device": self.config.device, "dtype": self.config.dtype,
+            "rollouts_served": counts.get("rollouts_served", 0),
+            "plans_received": counts.get("plans_received", 0),
+            "plans_dropped_stale": counts.get("dropped_stale", 0),
+            "plans_dropped_partial": counts.get("dropped_partial", 0),
+            "plans_dropped_invalid": invalid,
+            "plans_dropped_overflow": counts.get("dropped_overflow", 0),
+            "plans_dropped_no_image": counts.get("dropped_no_image", 0),
+            "latency_p50_ms": f"{self.latency.percentile(50) * 1e3:.2f}",
+            "latency_p99_ms": f"{self.latency.percentile(99) * 1e3:.2f}",
+            "model_p50_ms": f"{self.model_time.percentile(50) * 1e3:.2f}",
+            "queued_plans": len(self._queue), "partial_plans": self._assembler.pending,
+            "uptime_s": f"{time.monotonic() - self._started:.1f}",
+        }
+        values.update({f"count.{k}": v for k, v in counts.items()})
+        return values
+
+    def _publish_diagnostics(self) -> None:
+        values = self.diagnostics_values()
+        with self._lock:
+            waiting = self._observation is None
+        level = DiagnosticStatus.WARN if waiting else DiagnosticStatus.OK
+        message = "waiting for a camera image" if waiting else "serving"
+        self._diag_pub.publish(output.diagnostics_array(
+            self.get_clock().now().nanoseconds, name=f"{DIAGNOSTIC_NAME}: {self.get_name()}",
+            level=level, message=message, model=self.model_name, values=values,
+        ))
+
+
+def spin(node: Node, threads: int = 3) -> None:
+    """Spin ``node`` on a multi-threaded executor until shutdown (SIGINT/SIGTERM), then clean up."""
+    executor = MultiThreadedExecutor(num_threads=threads, context=node.context)
+    executor.add_node(node)
+    try:
+        executor.spin()
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        executor.shutdown()
+        node.destroy_node()
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point: ``python -m dreamx_phi_ros.predictor.node [--ros-args ...]``."""
+    rclpy.init(args=list(sys.argv if argv is None else argv))
+    try:
+        try:
+            node = PredictorNode()
+        except DreamXError as error:
+            print(f"predictor: error: {error}", file=sys.stderr)
+            return 2
+        spin(node)
+        print("predictor: shut down cleanly", file=sys.stderr)
+        return 0
+    finally:
+        rclpy.try_shutdown()
+
+
+if __name__ == "__main__":
+    sys.exit(main())

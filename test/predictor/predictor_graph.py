@@ -1,0 +1,88 @@
+"""Helpers for predictor tests: plan and image messages, and a small ROS 2 graph harness."""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
+from typing import Any
+
+import numpy as np
+import rclpy
+from builtin_interfaces.msg import Duration
+from geometry_msgs.msg import Pose, PoseArray
+from rclpy.context import Context
+from rclpy.executors import MultiThreadedExecutor
+from rclpy.node import Node
+from sensor_msgs.msg import Image
+from std_msgs.msg import Header
+from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
+
+from dreamx_phi_ros.predictor.output import make_time
+
+PERIOD_S = 0.1
+
+
+def pose_array(stamp_ns: int, xs: list[float], frame_id: str = "world") -> PoseArray:
+    msg = PoseArray(header=Header(stamp=make_time(stamp_ns), frame_id=frame_id))
+    for x in xs:
+        pose = Pose()
+        pose.position.x = float(x)
+        pose.orientation.w = 1.0
+        msg.poses.append(pose)
+    return msg
+
+
+def trajectory(stamp_ns: int, horizon: int, period_s: float = PERIOD_S,
+               names: tuple[str, ...] = ("left", "right"), value: float = 0.5) -> JointTrajectory:
+    msg = JointTrajectory(header=Header(stamp=make_time(stamp_ns)), joint_names=list(names))
+    for k in range(horizon):
+        t = k * period_s
+        sec = int(t)
+        msg.points.append(JointTrajectoryPoint(
+            positions=[value] * len(names),
+            time_from_start=Duration(sec=sec, nanosec=round((t - sec) * 1e9))))
+    return msg
+
+
+def rgb_message(stamp_ns: int, value: int, height: int = 24, width: int = 32,
+                encoding: str = "rgb8", frame_id: str = "top_optical") -> Image:
+    channels = 1 if encoding == "mono8" else 3
+    msg = Image(header=Header(stamp=make_time(stamp_ns), frame_id=frame_id), height=height,
+                width=width, encoding=encoding, step=width * channels)
+    msg.data = np.full((height, width, channels), value, np.uint8).tobytes()
+    return msg
+
+
+def wait_for(condition: Callable[[], bool], timeout_s: float = 10.0,
+             what: str | Callable[[], str] = "") -> None:
+    deadline = time.monotonic() + timeout_s
+    while not condition():
+        if time.monotonic() > deadline:
+            text = what() if callable(what) else what
+            raise TimeoutError(f"timed out after {timeout_s} s waiting for {text}")
+        time.sleep(0.005)
+
+
+@contextmanager
+def ros_graph(*nodes_factories: Callable[[Context], Node]) -> Iterator[list[Any]]:
+    """A private rclpy context with the given nodes spun by a multi-threaded executor."""
+    context = Context()
+    rclpy.init(context=context)
+    nodes: list[Any] = []
+    executor = MultiThreadedExecutor(num_threads=4, context=context)
+    thread = threading.Thread(target=executor.spin, daemon=True)
+    try:
+        for factory in nodes_factories:
+            node = factory(context)
+            nodes.append(node)
+            executor.add_node(node)
+        thread.start()
+        yield nodes
+    finally:
+        executor.shutdown(timeout_sec=5.0)
+        thread.join(timeout=5.0)
+        for node in nodes:
+            node.destroy_node()
+        rclpy.try_shutdown(context=context)

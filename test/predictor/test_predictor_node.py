@@ -1,0 +1,253 @@
+"""The predictor node on a real ROS 2 graph (in-process rclpy, localhost, random domain)."""
+
+from __future__ import annotations
+
+import threading
+from typing import Any
+
+import numpy as np
+import pytest
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
+from geometry_msgs.msg import PoseArray
+from rclpy.context import Context
+from rclpy.node import Node
+from rclpy.parameter import Parameter
+from sensor_msgs.msg import Image
+from std_msgs.msg import String
+from trajectory_msgs.msg import JointTrajectory
+
+from dreamx_phi_ros.predictor import output
+from dreamx_phi_ros.predictor.node import PredictorNode, instruction_qos, qos_profile
+from predictor_doubles import EncodingPredictor
+from predictor_graph import (
+    PERIOD_S,
+    pose_array,
+    rgb_message,
+    ros_graph,
+    trajectory,
+    wait_for,
+)
+
+PERIOD_NS = round(PERIOD_S * 1e9)
+
+
+class Probe(Node):
+    """Plays camera, instructor and planner; records everything the predictor publishes."""
+
+    def __init__(self, context: Context) -> None:
+        super().__init__("probe", context=context)
+        self.lock = threading.Lock()
+        self.frames: list[Image] = []
+        self.strips: list[Image] = []
+        self.rollouts: list[DiagnosticStatus] = []
+        self.diagnostics: list[DiagnosticArray] = []
+        out = qos_profile("reliable", 500)
+        self.create_subscription(Image, "prediction/image", self._keep(self.frames), out)
+        self.create_subscription(Image, "prediction/filmstrip", self._keep(self.strips), out)
+        self.create_subscription(DiagnosticStatus, "prediction/rollout",
+                                 self._keep(self.rollouts), out)
+        self.create_subscription(DiagnosticArray, "/diagnostics", self._keep(self.diagnostics), 10)
+        self.camera = self.create_publisher(Image, "observation/image", qos_profile("reliable", 5))
+        self.instruction = self.create_publisher(String, "instruction", instruction_qos())
+        plan = qos_profile("reliable", 64)
+        self.left = self.create_publisher(PoseArray, "plan/left", plan)
+        self.right = self.create_publisher(PoseArray, "plan/right", plan)
+        self.gripper = self.create_publisher(JointTrajectory, "plan/gripper", plan)
+
+    def _keep(self, into: list[Any]) -> Any:
+        def callback(msg: Any) -> None:
+            with self.lock:
+                into.append(msg)
+        return callback
+
+    def send_plan(self, stamp_ns: int, xs: list[float], **kwargs: Any) -> None:
+        self.left.publish(pose_array(stamp_ns, xs, **kwargs))
+        self.right.publish(pose_array(stamp_ns, [0.0] * len(xs), **kwargs))
+        self.gripper.publish(trajectory(stamp_ns, len(xs)))
+
+    def completed(self) -> list[dict[str, str]]:
+        with self.lock:
+            return [output.status_values(s) for s in self.rollouts if s.message == "complete"]
+
+    def dropped(self) -> list[str]:
+        with self.lock:
+            return [s.message for s in self.rollouts if s.message.startswith("dropped")]
+
+
+def start(predictor: EncodingPredictor, **parameters: Any) -> Any:
+    overrides = [Parameter("image_qos", value="reliable"), Parameter("diagnostics_period",
+                                                                     value=0.2)]
+    overrides += [Parameter(k, value=v) for k, v in parameters.items()]
+
+    def factory(context: Context) -> PredictorNode:
+        return PredictorNode(predictor=predictor, context=context, parameter_overrides=overrides)
+
+    return ros_graph(factory, Probe)
+
+
+def connect(probe: Probe) -> None:
+    wait_for(lambda: probe.left.get_subscription_count() > 0
+             and probe.gripper.get_subscription_count() > 0
+             and probe.camera.get_subscription_count() > 0
+             and probe.count_publishers("prediction/rollout") > 0, what="discovery")
+
+
+def send_image(probe: Probe, node: PredictorNode, stamp_ns: int, value: int) -> None:
+    before = node.counters.get("images_received")
+    probe.camera.publish(rgb_message(stamp_ns, value))
+    wait_for(lambda: node.counters.get("images_received") > before, what="the image")
+
+
+def test_one_plan_gives_exactly_T_frames_with_stamps_order_and_completion() -> None:
+    predictor = EncodingPredictor(max_frames=9)
+    with start(predictor) as (node, probe):
+        connect(probe)
+        probe.instruction.publish(String(data="put the cube in the box"))
+        send_image(probe, node, 5_000_000_000, value=77)
+        stamp = 5_000_000_000
+        xs = [0.01 * k for k in range(7)]
+        probe.send_plan(stamp, xs)
+        wait_for(lambda: len(probe.completed()) == 1, what="the completion")
+        wait_for(lambda: len(probe.frames) == 7 and len(probe.strips) == 1, what="the frames")
+        with probe.lock:
+            frames, strip = list(probe.frames), probe.strips[0]
+        assert [output.stamp_ns_of(f) for f in frames] == [stamp + k * PERIOD_NS for k in range(7)]
+        for k, msg in enumerate(frames):
+            assert msg.header.frame_id == "top_optical"
+            assert (msg.height, msg.width, msg.encoding) == (12, 16, "rgb8")
+            pixels = np.frombuffer(bytes(msg.data), np.uint8).reshape(12, 16, 3)
+            assert tuple(pixels[0, 0]) == (k, round(xs[k] * 100), 77)
+        assert output.stamp_ns_of(strip) == stamp
+        strip_frames = output.filmstrip_frames(strip, 7)
+        assert strip_frames[:, 0, 0, 0].tolist() == list(range(7))
+        done = probe.completed()[0]
+        assert done["plan_stamp_ns"] == str(stamp)
+        assert done["frames"] == "7"
+        assert done["period_ns"] == str(PERIOD_NS)
+        assert done["last_stamp_ns"] == str(stamp + 6 * PERIOD_NS)
+        assert done["frame_id"] == "top_optical"
+        assert predictor.instructions[-1] == "put the cube in the box"
+        # Nothing more arrives: exactly T frames for one plan.
+        wait_for(lambda: len(probe.diagnostics) >= 2, what="diagnostics")
+        assert len(probe.frames) == 7
+        values = {kv.key: kv.value for kv in probe.diagnostics[-1].status[0].values}
+        assert values["rollouts_served"] == "1"
+        assert values["model"] == "encoding-double"
+
+
+def test_bad_input_is_counted_and_the_node_keeps_serving() -> None:
+    predictor = EncodingPredictor(max_frames=5)
+    with start(predictor, plan_timeout=1.5, warn_period=60.0) as (node, probe):
+        connect(probe)
+        # A plan before any image is dropped and counted.
+        probe.send_plan(1_000, [0.0, 0.01, 0.02])
+        wait_for(lambda: node.counters.get("dropped_no_image") == 1, what="no_image drop")
+        send_image(probe, node, 2_000, value=9)
+        # Wrong encoding: counted, the last good image stays.
+        before = node.counters.get("images_received")
+        probe.camera.publish(rgb_message(3_000, 1, encoding="32FC1"))
+        wait_for(lambda: node.counters.get("images_received") > before, what="bad image")
+        assert node.counters.get("image_bad_encoding") == 1
+        # Size change: counted, the new frame is used.
+        probe.camera.publish(rgb_message(3_500, 10, height=48, width=64))
+        wait_for(lambda: node.counters.get("image_size_changed") == 1, what="size change")
+        probe.instruction.publish(String(data="  "))
+        wait_for(lambda: node.counters.get("instruction_empty") == 1, what="empty instruction")
+        # NaN pose, non-unit quaternion, mixed frames, different lengths, too long a horizon.
+        nan = pose_array(10_000, [0.0, float("nan"), 0.0])
+        probe.left.publish(nan)
+        probe.right.publish(pose_array(10_000, [0.0] * 3))
+        probe.gripper.publish(trajectory(10_000, 3))
+        skewed = pose_array(11_000, [0.0, 0.0, 0.0])
+        skewed.poses[1].orientation.w = 0.5
+        probe.left.publish(skewed)
+        probe.left.publish(pose_array(12_000, [0.0] * 3))
+        probe.right.publish(pose_array(12_000, [0.0] * 3, frame_id="table"))
+        probe.gripper.publish(trajectory(12_000, 3))
+        probe.left.publish(pose_array(13_000, [0.0] * 3))
+        probe.right.publish(pose_array(13_000, [0.0] * 4))
+        probe.gripper.publish(trajectory(13_000, 3))
+        probe.send_plan(14_000, [0.0] * 6)
+        # A partial plan (no gripper) times out.
+        probe.left.publish(pose_array(15_000, [0.0] * 3))
+        probe.right.publish(pose_array(15_000, [0.0] * 3))
+        expected = {
+            "dropped_invalid_non_finite": 1, "dropped_invalid_bad_quaternion": 1,
+            "dropped_invalid_mixed_frames": 1, "dropped_invalid_length_mismatch": 1,
+            "dropped_invalid_too_long": 1, "dropped_partial": 1,
+        }
+        wait_for(lambda: all(node.counters.get(k) >= v for k, v in expected.items()),
+                 what=lambda: f"counters {expected}, have {node.counters.snapshot()}")
+        # Still serving: a good plan gets its frames, made from the resized new image.
+        probe.send_plan(20_000, [0.0, 0.01, 0.02, 0.03])
+        wait_for(lambda: len(probe.completed()) == 1, what="the good plan")
+        assert probe.completed()[0]["plan_stamp_ns"] == "20000"
+        wait_for(lambda: len(probe.frames) == 4, what="the four frames")
+        with probe.lock:
+            assert [f.data[2] for f in probe.frames] == [10] * 4
+        snapshot = node.counters.snapshot()
+        assert {k: snapshot[k] for k in expected} == expected
+        assert node.counters.get("rollouts_served") == 1
+        assert len(probe.dropped()) == 7  # no_image + five invalid + one partial
+        values = node.diagnostics_values()
+        assert values["plans_dropped_invalid"] == 5
+        assert values["plans_dropped_partial"] == 1
+
+
+def test_a_burst_of_plans_is_batched_into_one_predict_many_call() -> None:
+    predictor = EncodingPredictor(max_frames=5, delay_s=1.0)
+    with start(predictor, max_batch=8, warmup=False) as (node, probe):
+        connect(probe)
+        send_image(probe, node, 1_000_000, value=3)
+        probe.send_plan(1_000_000, [0.0] * 5)  # occupies the model for 1 s
+        wait_for(lambda: len(predictor.calls) == 1, what="the first call")
+        for i in range(1, 6):
+            probe.send_plan(1_000_000 + i, [0.01 * i] * 5)
+        wait_for(lambda: len(probe.completed()) == 6, timeout_s=15.0, what="six rollouts")
+        assert predictor.calls == [("predict", 1), ("predict_many", 5)]
+        batched = {int(d["plan_stamp_ns"]): d for d in probe.completed()[1:]}
+        assert sorted(batched) == [1_000_000 + i for i in range(1, 6)]
+        assert {d["batch_size"] for d in batched.values()} == {"5"}
+        with probe.lock:
+            strips = {output.stamp_ns_of(s): output.filmstrip_frames(s, 5) for s in probe.strips}
+        for i in range(1, 6):  # each filmstrip is its own plan's rollout
+            assert strips[1_000_000 + i][0, 0, 0, 1] == i
+
+
+def test_stale_plans_are_dropped_when_their_turn_comes() -> None:
+    predictor = EncodingPredictor(max_frames=5, delay_s=0.5)
+    with start(predictor, max_plan_age=0.2, warmup=False) as (node, probe):
+        connect(probe)
+        send_image(probe, node, 1_000, value=3)
+        probe.send_plan(1_000, [0.0] * 3)
+        wait_for(lambda: len(predictor.calls) == 1, what="the first call")
+        probe.send_plan(2_000, [0.0] * 3)  # waits 0.5 s > max_plan_age
+        wait_for(lambda: node.counters.get("dropped_stale") == 1, what="the stale drop")
+        wait_for(lambda: probe.dropped() == ["dropped: stale"], what="the stale notice")
+        assert node.counters.get("rollouts_served") == 1
+
+
+@pytest.mark.parametrize("arms", [["left"]])
+def test_single_arm_robot_gets_identity_for_the_other_arm(arms: list[str]) -> None:
+    seen: list[Any] = []
+
+    class Recording(EncodingPredictor):
+        def predict(self, frame: Any, instruction: str, poses: Any, grippers: Any, *,
+                    seed: int = 0, steps: int | None = None) -> Any:
+            seen.append((poses.copy(), grippers.copy()))
+            return super().predict(frame, instruction, poses, grippers, seed=seed, steps=steps)
+
+    predictor = Recording(max_frames=5)
+    with start(predictor, arms=arms, warmup=False) as (node, probe):
+        wait_for(lambda: probe.left.get_subscription_count() > 0
+                 and probe.camera.get_subscription_count() > 0, what="discovery")
+        assert probe.right.get_subscription_count() == 0
+        send_image(probe, node, 1_000, value=3)
+        probe.left.publish(pose_array(1_000, [0.1, 0.2, 0.3]))
+        probe.gripper.publish(trajectory(1_000, 3, names=("left",), value=0.25))
+        wait_for(lambda: len(probe.completed()) == 1, what="the rollout")
+    poses, grippers = seen[0]
+    assert poses.shape == (2, 3, 4, 4)
+    assert np.allclose(poses[0, :, 0, 3], [0.1, 0.2, 0.3])
+    assert np.allclose(poses[1], np.eye(4))
+    assert np.allclose(grippers, [[0.25] * 3, [0.0] * 3])
