@@ -14,6 +14,7 @@ from __future__ import annotations
 import threading
 from collections import OrderedDict, deque
 from dataclasses import dataclass, field
+
 import numpy as np
 import numpy.typing as npt
 

@@ -9,15 +9,6 @@ import numpy as np
 import pytest
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from geometry_msgs.msg import PoseArray
-from rclpy.context import Context
-from rclpy.node import Node
-from rclpy.parameter import Parameter
-from sensor_msgs.msg import Image
-from std_msgs.msg import String
-from trajectory_msgs.msg import JointTrajectory
-
-from dreamx_phi_ros.predictor import output
-from dreamx_phi_ros.predictor.node import PredictorNode, instruction_qos, qos_profile
 from predictor_doubles import EncodingPredictor
 from predictor_graph import (
     PERIOD_S,
@@ -27,6 +18,15 @@ from predictor_graph import (
     trajectory,
     wait_for,
 )
+from rclpy.context import Context
+from rclpy.node import Node
+from rclpy.parameter import Parameter
+from sensor_msgs.msg import Image
+from std_msgs.msg import String
+from trajectory_msgs.msg import JointTrajectory
+
+from dreamx_phi_ros.predictor import output
+from dreamx_phi_ros.predictor.node import PredictorNode, instruction_qos, qos_profile
 
 PERIOD_NS = round(PERIOD_S * 1e9)
 
@@ -98,7 +98,7 @@ def send_image(probe: Probe, node: PredictorNode, stamp_ns: int, value: int) -> 
     wait_for(lambda: node.counters.get("images_received") > before, what="the image")
 
 
-def test_one_plan_gives_exactly_T_frames_with_stamps_order_and_completion() -> None:
+def test_one_plan_gives_exactly_t_frames_with_stamps_order_and_completion() -> None:
     predictor = EncodingPredictor(max_frames=9)
     with start(predictor) as (node, probe):
         connect(probe)
