@@ -428,12 +428,16 @@ def spin(node: Node, threads: int = 3) -> None:
         node.destroy_node()
 
 
-def main(argv: Sequence[str] | None = None) -> int:
-    """Entry point: ``python -m dreamx_phi_ros.predictor.node [--ros-args ...]``."""
+def main(argv: Sequence[str] | None = None, *, predictor: PredictorLike | None = None) -> int:
+    """Entry point: ``python -m dreamx_phi_ros.predictor.node [--ros-args ...]``.
+
+    rclpy's signal handlers turn SIGINT and SIGTERM into a context shutdown: the executor stops,
+    the running rollout (if any) finishes, the node is destroyed and the process exits with 0.
+    """
     rclpy.init(args=list(sys.argv if argv is None else argv))
     try:
         try:
-            node = PredictorNode()
+            node = PredictorNode(predictor=predictor)
         except DreamXError as error:
             print(f"predictor: error: {error}", file=sys.stderr)
             return 2

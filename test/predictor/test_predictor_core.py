@@ -1,0 +1,183 @@
+"""The predictor's pure core: conversion rules, plan assembly and validation, the batching queue."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from predictor_graph import pose_array, rgb_message, trajectory
+
+from dreamx_phi_ros.predictor.convert import (
+    InputError,
+    compressed_to_rgb,
+    fit_frame,
+    image_to_rgb,
+    poses_to_matrices,
+    trajectory_to_arrays,
+)
+from dreamx_phi_ros.predictor.core import (
+    ArmPart,
+    AssemblyConfig,
+    GripperPart,
+    Plan,
+    PlanAssembler,
+    PlanQueue,
+    RateLimiter,
+)
+
+
+def arm(xs: list[float], frame_id: str = "world") -> ArmPart:
+    return ArmPart(frame_id=frame_id, poses=poses_to_matrices(pose_array(0, xs).poses, where="t"))
+
+
+def gripper(horizon: int, names: tuple[str, ...] = ("left", "right"), value: float = 0.5,
+            period: float = 0.1) -> GripperPart:
+    names_, positions, times = trajectory_to_arrays(trajectory(0, horizon, period, names, value))
+    return GripperPart(names=tuple(names_), positions=positions, times_s=times)
+
+
+def test_parts_are_matched_by_stamp_in_any_order() -> None:
+    assembler = PlanAssembler(AssemblyConfig(max_frames=5))
+    assert assembler.add_gripper(7, gripper(3), now_s=0.0) is None
+    assert assembler.add_arm("right", 8, arm([0.0] * 3), now_s=0.0) is None
+    assert assembler.add_arm("left", 7, arm([0.1, 0.2, 0.3]), now_s=0.1) is None
+    plan = assembler.add_arm("right", 7, arm([0.4] * 3), now_s=0.2)
+    assert plan is not None
+    assert plan.stamp_ns == 7
+    assert plan.received_s == 0.2
+    assert plan.poses.shape == (2, 3, 4, 4)
+    assert plan.poses[0, :, 0, 3].tolist() == pytest.approx([0.1, 0.2, 0.3])
+    assert plan.poses[1, :, 0, 3].tolist() == pytest.approx([0.4] * 3)
+    assert plan.frame_stamps_ns() == [7, 7 + 100_000_000, 7 + 200_000_000]
+    assert assembler.pending == 1  # stamp 8 still waits
+
+
+def test_partial_plans_time_out_and_the_pending_set_is_bounded() -> None:
+    assembler = PlanAssembler(AssemblyConfig(timeout_s=0.5, max_pending=2))
+    assembler.add_arm("left", 1, arm([0.0] * 3), now_s=0.0)
+    assembler.add_arm("left", 2, arm([0.0] * 3), now_s=0.4)
+    assert assembler.expire(now_s=0.6) == [1]
+    for stamp in (3, 4):
+        assembler.add_arm("left", stamp, arm([0.0] * 3), now_s=0.7)
+    assert assembler.expire(now_s=0.7) == [2]
+    assert assembler.pending == 2
+
+
+def test_rejected_plan_ignores_its_later_parts() -> None:
+    assembler = PlanAssembler(AssemblyConfig())
+    assembler.reject(5)
+    assert assembler.add_arm("left", 5, arm([0.0] * 3), now_s=0.0) is None
+    assert assembler.pending == 0
+
+
+@pytest.mark.parametrize(
+    ("left", "right", "grip", "reason"),
+    [
+        (arm([0.0] * 3), arm([0.0] * 3, "table"), gripper(3), "mixed_frames"),
+        (arm([0.0] * 3, "table"), arm([0.0] * 3, "table"), gripper(3), "wrong_frame"),
+        (arm([0.0] * 3), arm([0.0] * 4), gripper(3), "length_mismatch"),
+        (arm([0.0] * 3), arm([0.0] * 3), gripper(4), "length_mismatch"),
+        (arm([0.0] * 6), arm([0.0] * 6), gripper(6), "too_long"),
+        (arm([0.0]), arm([0.0]), gripper(1), "too_short"),
+        (arm([0.0] * 3), arm([0.0] * 3), gripper(3, names=("left",)), "bad_gripper"),
+        (arm([0.0] * 3), arm([0.0] * 3), gripper(3, value=1.5), "bad_gripper"),
+        (arm([0.0] * 3), arm([0.0] * 3), gripper(3, period=0.2), "bad_period"),
+    ],
+)
+def test_invalid_plans_are_refused_with_their_reason(
+    left: ArmPart, right: ArmPart, grip: GripperPart, reason: str
+) -> None:
+    assembler = PlanAssembler(AssemblyConfig(max_frames=5))
+    assembler.add_arm("left", 1, left, now_s=0.0)
+    assembler.add_arm("right", 1, right, now_s=0.0)
+    with pytest.raises(InputError) as caught:
+        assembler.add_gripper(1, grip, now_s=0.0)
+    assert caught.value.reason == reason
+    assert "plan 1" in str(caught.value)
+
+
+def test_pose_conversion_refuses_nan_and_non_unit_quaternions() -> None:
+    msg = pose_array(0, [0.0, float("nan")])
+    with pytest.raises(InputError, match="pose 1 has a NaN") as caught:
+        poses_to_matrices(msg.poses, where="plan/left")
+    assert caught.value.reason == "non_finite"
+    msg = pose_array(0, [0.0, 0.0])
+    msg.poses[0].orientation.z = 1.0  # norm sqrt(2)
+    with pytest.raises(InputError, match=r"pose 0 has a quaternion of norm 1.414214"):
+        poses_to_matrices(msg.poses, where="plan/left")
+    msg.poses[0].orientation.w = 0.0  # 180 degrees about z: a unit quaternion
+    matrix = poses_to_matrices(msg.poses, where="plan/left")[0]
+    assert np.allclose(matrix[:3, :3], np.diag([-1.0, -1.0, 1.0]))
+
+
+def test_image_conversion_handles_encodings_and_refuses_the_rest() -> None:
+    bgr = rgb_message(0, 0, height=2, width=3, encoding="bgr8")
+    pixels = np.zeros((2, 3, 3), np.uint8)
+    pixels[..., 0] = 200  # blue in bgr8
+    bgr.data = pixels.tobytes()
+    assert image_to_rgb(bgr)[0, 0].tolist() == [0, 0, 200]
+    mono = rgb_message(0, 42, height=2, width=3, encoding="mono8")
+    assert image_to_rgb(mono).shape == (2, 3, 3)
+    with pytest.raises(InputError, match="encoding '16UC1' is not supported") as caught:
+        image_to_rgb(rgb_message(0, 0, encoding="16UC1"))
+    assert caught.value.reason == "bad_encoding"
+    short = rgb_message(0, 0, height=4, width=4)
+    short.data = bytes(10)
+    with pytest.raises(InputError, match="carries 10 bytes"):
+        image_to_rgb(short)
+    assert fit_frame(np.zeros((48, 64, 3), np.uint8), (12, 16)).shape == (12, 16, 3)
+
+
+def test_compressed_images_decode_to_rgb_and_garbage_is_refused() -> None:
+    import cv2
+    from sensor_msgs.msg import CompressedImage
+
+    bgr = np.zeros((8, 8, 3), np.uint8)
+    bgr[..., 2] = 255  # red
+    ok, png = cv2.imencode(".png", bgr)
+    assert ok
+    msg = CompressedImage(format="png", data=png.tobytes())
+    assert compressed_to_rgb(msg)[0, 0].tolist() == [255, 0, 0]
+    with pytest.raises(InputError, match="does not decode"):
+        compressed_to_rgb(CompressedImage(format="jpeg", data=b"not an image"))
+    with pytest.raises(InputError, match="is depth"):
+        compressed_to_rgb(CompressedImage(format="16UC1; png compressed", data=png.tobytes()))
+
+
+def _plan(stamp: int, received_s: float, horizon: int = 3) -> Plan:
+    return Plan(stamp_ns=stamp, period_ns=1, poses=np.zeros((2, horizon, 4, 4)),
+                grippers=np.zeros((2, horizon)), received_s=received_s)
+
+
+def test_queue_drops_stale_plans_and_batches_plans_of_one_horizon() -> None:
+    queue = PlanQueue(depth=8)
+    queue.push(_plan(1, 0.0))
+    queue.push(_plan(2, 0.9))
+    queue.push(_plan(3, 1.0, horizon=5))
+    queue.push(_plan(4, 1.0))
+    queue.push(_plan(5, 1.0))
+    batch, stale = queue.take(now_s=1.5, max_age_s=1.0, max_batch=2)
+    assert [p.stamp_ns for p in stale] == [1]
+    assert [p.stamp_ns for p in batch] == [2, 4]
+    batch, stale = queue.take(now_s=1.5, max_age_s=1.0, max_batch=8)
+    assert ([p.stamp_ns for p in batch], stale) == ([3], [])
+    batch, _ = queue.take(now_s=1.5, max_age_s=1.0, max_batch=8)
+    assert [p.stamp_ns for p in batch] == [5]
+    assert len(queue) == 0
+
+
+def test_queue_overflow_drops_the_oldest() -> None:
+    queue = PlanQueue(depth=2)
+    assert queue.push(_plan(1, 0.0)) is None
+    assert queue.push(_plan(2, 0.0)) is None
+    dropped = queue.push(_plan(3, 0.0))
+    assert dropped is not None
+    assert dropped.stamp_ns == 1
+
+
+def test_rate_limiter_lets_one_warning_through_per_period_and_counts_the_rest() -> None:
+    limiter = RateLimiter(period_s=1.0)
+    assert limiter.allow("x", 0.0) == 0
+    assert limiter.allow("x", 0.5) is None
+    assert limiter.allow("x", 0.6) is None
+    assert limiter.allow("y", 0.6) == 0
+    assert limiter.allow("x", 1.1) == 2

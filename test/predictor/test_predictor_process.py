@@ -1,0 +1,112 @@
+"""The predictor as a process: params file, missing checkpoint, clean SIGINT/SIGTERM shutdown."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import rclpy
+import yaml
+from predictor_doubles import EncodingPredictor
+from rclpy.context import Context
+from rclpy.exceptions import InvalidParameterValueException
+
+from dreamx_phi_ros.predictor.config import PARAMETERS, NodeConfig
+from dreamx_phi_ros.predictor.node import PredictorNode
+
+ROOT = Path(__file__).resolve().parents[2]
+CONFIG = ROOT / "config" / "predictor.yaml"
+
+
+def test_shipped_params_file_lists_every_parameter_with_its_default() -> None:
+    values = yaml.safe_load(CONFIG.read_text())["/**"]["ros__parameters"]
+    assert sorted(values) == sorted(spec.name for spec in PARAMETERS)
+    for spec in PARAMETERS:
+        assert values[spec.name] == spec.default, spec.name
+
+
+def test_params_file_is_loaded_with_ros_args(tmp_path: Path) -> None:
+    values = yaml.safe_load(CONFIG.read_text())
+    values["/**"]["ros__parameters"].update(max_batch=3, arms=["right"], plan_period=0.05)
+    path = tmp_path / "predictor.yaml"
+    path.write_text(yaml.safe_dump(values))
+    context = Context()
+    rclpy.init(args=["--ros-args", "--params-file", str(path)], context=context)
+    try:
+        node = PredictorNode(predictor=EncodingPredictor(), context=context)
+        try:
+            assert node.config.max_batch == 3
+            assert node.config.arms == ("right",)
+            assert node.config.plan_period == pytest.approx(0.05)
+            descriptor = node.describe_parameter("max_batch")
+            assert (descriptor.integer_range[0].from_value,
+                    descriptor.integer_range[0].to_value) == (1, 64)
+            assert descriptor.read_only
+        finally:
+            node.destroy_node()
+    finally:
+        rclpy.try_shutdown(context=context)
+
+
+def test_out_of_range_parameter_is_refused() -> None:
+    context = Context()
+    rclpy.init(args=["--ros-args", "-p", "max_batch:=500"], context=context)
+    try:
+        with pytest.raises(InvalidParameterValueException, match="max_batch"):
+            PredictorNode(predictor=EncodingPredictor(), context=context)
+    finally:
+        rclpy.try_shutdown(context=context)
+
+
+def test_config_errors_name_field_value_and_expectation() -> None:
+    from dreamx_phi_ros.predictor.config import ConfigError
+
+    with pytest.raises(ConfigError, match=r"parameter dtype='float8': expected one of"):
+        NodeConfig(dtype="float8")
+    with pytest.raises(ConfigError, match=r"parameter arms=\['left', 'left'\]"):
+        NodeConfig(arms=("left", "left"))
+    with pytest.raises(ConfigError, match=r"unknown predictor parameters \['max_btach'\]"):
+        NodeConfig.from_values({"max_btach": 2})
+
+
+def _env() -> dict[str, str]:
+    env = dict(os.environ)
+    env["PYTHONPATH"] = os.pathsep.join([str(ROOT), str(ROOT / "test" / "predictor")])
+    return env
+
+
+def test_missing_checkpoint_is_a_clear_error() -> None:
+    result = subprocess.run(
+        [sys.executable, "-m", "dreamx_phi_ros.predictor.node"], capture_output=True,
+        text=True, timeout=60, env=_env(), cwd=ROOT,
+    )
+    assert result.returncode == 2
+    assert "parameter checkpoint is empty" in result.stderr
+
+
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
+def test_signal_shuts_the_node_down_cleanly(sig: signal.Signals) -> None:
+    process = subprocess.Popen(
+        [sys.executable, str(ROOT / "test" / "predictor" / "predictor_double_main.py")],
+        stderr=subprocess.PIPE, text=True, env=_env(), cwd=ROOT,
+    )
+    try:
+        assert process.stderr is not None
+        deadline = time.monotonic() + 60
+        for line in process.stderr:
+            if "serving encoding-double" in line or time.monotonic() > deadline:
+                break
+        time.sleep(0.3)
+        process.send_signal(sig)
+        _, rest = process.communicate(timeout=30)
+    finally:
+        if process.poll() is None:
+            process.kill()
+    assert process.returncode == 0, rest
+    assert "shut down cleanly" in rest
+    assert "Traceback" not in rest
