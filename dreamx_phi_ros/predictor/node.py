@@ -51,7 +51,7 @@ from dreamx_phi_ros.predictor.convert import (
     compressed_to_rgb,
     fit_frame,
     image_to_rgb,
-    poses_to_matrices,
+    posearray_to_poses,
     stamp_ns,
     trajectory_to_arrays,
 )
@@ -231,7 +231,7 @@ class PredictorNode(Node):
         stamp = stamp_ns(msg.header.stamp)
         try:
             part = ArmPart(frame_id=str(msg.header.frame_id),
-                           poses=poses_to_matrices(msg.poses, where=f"plan/{arm} {stamp}"))
+                           poses=posearray_to_poses(msg, where=f"plan/{arm} {stamp}"))
             plan = self._assembler.add_arm(arm, stamp, part, time.monotonic())
         except InputError as error:
             self._invalid(stamp, error)
@@ -242,7 +242,7 @@ class PredictorNode(Node):
         self.counters.add("plan_parts_received")
         stamp = stamp_ns(msg.header.stamp)
         try:
-            names, positions, times = trajectory_to_arrays(msg)
+            names, positions, times = trajectory_to_arrays(msg, where=f"plan/gripper {stamp}")
             part = GripperPart(names=tuple(names), positions=positions, times_s=times)
             plan = self._assembler.add_gripper(stamp, part, time.monotonic())
         except InputError as error:

@@ -11,7 +11,7 @@ from dreamx_phi_ros.predictor.convert import (
     compressed_to_rgb,
     fit_frame,
     image_to_rgb,
-    poses_to_matrices,
+    posearray_to_poses,
     trajectory_to_arrays,
 )
 from dreamx_phi_ros.predictor.core import (
@@ -26,7 +26,7 @@ from dreamx_phi_ros.predictor.core import (
 
 
 def arm(xs: list[float], frame_id: str = "world") -> ArmPart:
-    return ArmPart(frame_id=frame_id, poses=poses_to_matrices(pose_array(0, xs).poses, where="t"))
+    return ArmPart(frame_id=frame_id, poses=posearray_to_poses(pose_array(0, xs), where="t"))
 
 
 def gripper(horizon: int, names: tuple[str, ...] = ("left", "right"), value: float = 0.5,
@@ -97,15 +97,16 @@ def test_invalid_plans_are_refused_with_their_reason(
 
 def test_pose_conversion_refuses_nan_and_non_unit_quaternions() -> None:
     msg = pose_array(0, [0.0, float("nan")])
-    with pytest.raises(InputError, match="pose 1 has a NaN") as caught:
-        poses_to_matrices(msg.poses, where="plan/left")
-    assert caught.value.reason == "non_finite"
+    with pytest.raises(InputError, match="plan/left 7: .*NaN") as caught:
+        posearray_to_poses(msg, where="plan/left 7")
+    assert caught.value.reason == "bad_pose"
     msg = pose_array(0, [0.0, 0.0])
     msg.poses[0].orientation.z = 1.0  # norm sqrt(2)
-    with pytest.raises(InputError, match=r"pose 0 has a quaternion of norm 1.414214"):
-        poses_to_matrices(msg.poses, where="plan/left")
+    with pytest.raises(InputError, match=r"has norm 1.41421") as caught:
+        posearray_to_poses(msg, where="plan/left")
+    assert caught.value.reason == "bad_pose"
     msg.poses[0].orientation.w = 0.0  # 180 degrees about z: a unit quaternion
-    matrix = poses_to_matrices(msg.poses, where="plan/left")[0]
+    matrix = posearray_to_poses(msg, where="plan/left")[0]
     assert np.allclose(matrix[:3, :3], np.diag([-1.0, -1.0, 1.0]))
 
 
@@ -117,13 +118,14 @@ def test_image_conversion_handles_encodings_and_refuses_the_rest() -> None:
     assert image_to_rgb(bgr)[0, 0].tolist() == [0, 0, 200]
     mono = rgb_message(0, 42, height=2, width=3, encoding="mono8")
     assert image_to_rgb(mono).shape == (2, 3, 3)
-    with pytest.raises(InputError, match="encoding '16UC1' is not supported") as caught:
+    with pytest.raises(InputError, match="16UC1") as caught:
         image_to_rgb(rgb_message(0, 0, encoding="16UC1"))
     assert caught.value.reason == "bad_encoding"
     short = rgb_message(0, 0, height=4, width=4)
     short.data = bytes(10)
-    with pytest.raises(InputError, match="carries 10 bytes"):
+    with pytest.raises(InputError, match="camera image: ") as caught:
         image_to_rgb(short)
+    assert caught.value.reason == "bad_image"
     assert fit_frame(np.zeros((48, 64, 3), np.uint8), (12, 16)).shape == (12, 16, 3)
 
 
@@ -137,10 +139,12 @@ def test_compressed_images_decode_to_rgb_and_garbage_is_refused() -> None:
     assert ok
     msg = CompressedImage(format="png", data=png.tobytes())
     assert compressed_to_rgb(msg)[0, 0].tolist() == [255, 0, 0]
-    with pytest.raises(InputError, match="does not decode"):
+    with pytest.raises(InputError, match="could not be decoded"):
         compressed_to_rgb(CompressedImage(format="jpeg", data=b"not an image"))
-    with pytest.raises(InputError, match="is depth"):
-        compressed_to_rgb(CompressedImage(format="16UC1; png compressed", data=png.tobytes()))
+    ok, depth = cv2.imencode(".png", np.full((4, 4), 1000, np.uint16))
+    with pytest.raises(InputError, match="decodes to uint16") as caught:
+        compressed_to_rgb(CompressedImage(format="16UC1; png compressed", data=depth.tobytes()))
+    assert caught.value.reason == "bad_encoding"
 
 
 def _plan(stamp: int, received_s: float, horizon: int = 3) -> Plan:

@@ -145,7 +145,9 @@ def test_bad_input_is_counted_and_the_node_keeps_serving() -> None:
         send_image(probe, node, 2_000, value=9)
         # Wrong encoding: counted, the last good image stays.
         before = node.counters.get("images_received")
-        probe.camera.publish(rgb_message(3_000, 1, encoding="32FC1"))
+        depth = rgb_message(3_000, 1, height=4, width=4)
+        depth.encoding, depth.step, depth.data = "32FC1", 16, bytes(64)
+        probe.camera.publish(depth)
         wait_for(lambda: node.counters.get("images_received") > before, what="bad image")
         assert node.counters.get("image_bad_encoding") == 1
         # Size change: counted, the new frame is used.
@@ -172,7 +174,7 @@ def test_bad_input_is_counted_and_the_node_keeps_serving() -> None:
         probe.left.publish(pose_array(15_000, [0.0] * 3))
         probe.right.publish(pose_array(15_000, [0.0] * 3))
         expected = {
-            "dropped_invalid_non_finite": 1, "dropped_invalid_bad_quaternion": 1,
+            "dropped_invalid_bad_pose": 2,
             "dropped_invalid_mixed_frames": 1, "dropped_invalid_length_mismatch": 1,
             "dropped_invalid_too_long": 1, "dropped_partial": 1,
         }
