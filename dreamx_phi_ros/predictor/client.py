@@ -1,0 +1,278 @@
+"""`PredictorClient`: ask a running predictor node what the camera will see for a plan.
+
+A planner calls :meth:`PredictorClient.predict` (one plan) or :meth:`~PredictorClient.predict_many`
+(candidates, served by the node in one batched model call) and gets :class:`Rollout` objects back.
+Built on the node's topics only (docs/node.md): the client publishes the plan parts and waits for
+the rollout's filmstrip and its completion notice on ``prediction/rollout``, matched by the plan's
+stamp. Plans are identified by stamp, so candidates sharing an observation time are given stamps
+1 ns apart (far below any plan period).
+
+The client owns a private rclpy context and a spinning thread; use it as a context manager::
+
+    with PredictorClient() as client:
+        client.wait_for_predictor()
+        client.set_instruction("put the cube in the box")
+        rollouts = client.predict_many([plan_a, plan_b])
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from types import TracebackType
+
+import numpy as np
+import numpy.typing as npt
+import rclpy
+from diagnostic_msgs.msg import DiagnosticStatus
+from geometry_msgs.msg import PoseArray
+from rclpy.context import Context
+from rclpy.executors import SingleThreadedExecutor
+from rclpy.node import Node
+from sensor_msgs.msg import Image
+from std_msgs.msg import String
+from trajectory_msgs.msg import JointTrajectory
+
+from dreamx_phi_ros.errors import DreamXError
+from dreamx_phi_ros.predictor import output
+from dreamx_phi_ros.predictor.api import ARM_NAMES
+from dreamx_phi_ros.predictor.node import instruction_qos, qos_profile
+from msg_adapters.header import make_header
+from msg_adapters.joints import arrays_to_jointtrajectory
+from msg_adapters.pose import matrices_to_posearray
+
+
+class PredictorError(DreamXError):
+    """The predictor did not serve a plan."""
+
+
+class PredictorTimeoutError(PredictorError):
+    """No rollout arrived in time (node not running, not discovered, or too slow)."""
+
+
+class PlanDroppedError(PredictorError):
+    """The node refused or dropped the plan; ``reason`` is its diagnostics reason."""
+
+    def __init__(self, stamp_ns: int, reason: str, detail: str) -> None:
+        super().__init__(f"plan {stamp_ns} was dropped by the predictor ({reason}): {detail}")
+        self.stamp_ns = stamp_ns
+        self.reason = reason
+
+
+@dataclass(frozen=True, kw_only=True, slots=True)
+class PlanRequest:
+    """One candidate plan: per-arm world-frame TCP poses and gripper openings."""
+
+    poses: Mapping[str, npt.NDArray[np.float64]]
+    """arm name -> (T, 4, 4); pose 0 is the current state."""
+    grippers: Mapping[str, npt.NDArray[np.float64]]
+    """arm name -> (T,) openings in [0, 1]; same arms as ``poses``."""
+    period_s: float = 0.1
+    """Seconds between planned poses (the node's ``plan_period``)."""
+    stamp_ns: int | None = None
+    """Time of pose 0 (the observation's time); None = the client's clock now."""
+    frame_id: str = "world"
+
+    def __post_init__(self) -> None:
+        arms = set(self.poses)
+        if not arms or not arms <= set(ARM_NAMES) or arms != set(self.grippers):
+            raise PredictorError(f"PlanRequest arms: poses for {sorted(self.poses)}, grippers for "
+                                 f"{sorted(self.grippers)}; expected the same arms from "
+                                 f"{list(ARM_NAMES)}")
+        lengths = {a: np.shape(self.poses[a]) for a in sorted(arms)}
+        horizon = next(iter(lengths.values()))[0] if lengths else 0
+        for arm in sorted(arms):
+            if np.shape(self.poses[arm]) != (horizon, 4, 4) or np.shape(self.grippers[arm]) != (
+                horizon,
+            ):
+                raise PredictorError(
+                    f"PlanRequest arm {arm!r}: poses {np.shape(self.poses[arm])}, grippers "
+                    f"{np.shape(self.grippers[arm])}; expected ({horizon}, 4, 4) and ({horizon},) "
+                    "like the other arms"
+                )
+        if not self.period_s > 0:
+            raise PredictorError(f"PlanRequest.period_s={self.period_s}: expected > 0")
+
+    @property
+    def horizon(self) -> int:
+        return int(np.shape(next(iter(self.poses.values())))[0])
+
+
+@dataclass(frozen=True, slots=True)
+class Rollout:
+    """The predicted frames of one plan."""
+
+    plan_stamp_ns: int
+    frames: npt.NDArray[np.uint8]
+    """(T, H, W, 3) RGB; frame k shows the scene at ``stamps_ns[k]``."""
+    stamps_ns: list[int]
+    frame_id: str
+    info: dict[str, str] = field(default_factory=dict)
+    """The completion notice's values (latency_ms, model_ms, batch_size, ...)."""
+
+
+@dataclass(slots=True)
+class _Waiter:
+    done: threading.Event = field(default_factory=threading.Event)
+    strip: Image | None = None
+    status: DiagnosticStatus | None = None
+
+
+class PredictorClient:
+    """Talks to a predictor node under ``namespace`` (see the module docstring)."""
+
+    def __init__(self, *, namespace: str = "", node_name: str = "predictor_client",
+                 timeout_s: float = 30.0, domain_id: int | None = None) -> None:
+        self.timeout_s = timeout_s
+        self._context = Context()
+        rclpy.init(context=self._context, domain_id=domain_id)
+        self._node = Node(node_name, namespace=namespace, context=self._context)
+        plan_qos = qos_profile("reliable", 64)
+        self._arm_pubs = {arm: self._node.create_publisher(PoseArray, f"plan/{arm}", plan_qos)
+                          for arm in ARM_NAMES}
+        self._gripper_pub = self._node.create_publisher(JointTrajectory, "plan/gripper", plan_qos)
+        self._instruction_pub = self._node.create_publisher(String, "instruction",
+                                                            instruction_qos())
+        out_qos = qos_profile("reliable", 256)
+        self._node.create_subscription(Image, "prediction/filmstrip", self._on_strip, out_qos)
+        self._node.create_subscription(DiagnosticStatus, "prediction/rollout", self._on_status,
+                                       out_qos)
+        self._lock = threading.Lock()
+        self._waiters: dict[int, _Waiter] = {}
+        self._last_stamp = -1
+        self._executor = SingleThreadedExecutor(context=self._context)
+        self._executor.add_node(self._node)
+        self._thread = threading.Thread(target=self._executor.spin, daemon=True,
+                                        name="predictor-client")
+        self._thread.start()
+
+    def __enter__(self) -> PredictorClient:
+        return self
+
+    def __exit__(self, kind: type[BaseException] | None, error: BaseException | None,
+                 trace: TracebackType | None) -> None:
+        self.close()
+
+    def close(self) -> None:
+        self._executor.shutdown(timeout_sec=5.0)
+        self._thread.join(timeout=5.0)
+        self._node.destroy_node()
+        rclpy.try_shutdown(context=self._context)
+
+    def wait_for_predictor(self, timeout_s: float | None = None, arms: Sequence[str] = ("left",)
+                           ) -> None:
+        """Block until a predictor subscribes to our plans and publishes rollouts."""
+        deadline = time.monotonic() + (self.timeout_s if timeout_s is None else timeout_s)
+        while time.monotonic() < deadline:
+            if (all(self._arm_pubs[a].get_subscription_count() > 0 for a in arms)
+                    and self._gripper_pub.get_subscription_count() > 0
+                    and self._node.count_publishers(self._resolve("prediction/rollout")) > 0
+                    and self._node.count_publishers(self._resolve("prediction/filmstrip")) > 0):
+                return
+            time.sleep(0.01)
+        raise PredictorTimeoutError(f"no predictor node found on {self._resolve('plan/gripper')} "
+                               f"within {timeout_s or self.timeout_s} s; is it running in this "
+                               "ROS_DOMAIN_ID and namespace?")
+
+    def set_instruction(self, text: str) -> None:
+        """Publish the instruction (transient-local: the node keeps the last one)."""
+        self._instruction_pub.publish(String(data=text))
+
+    def predict(self, plan: PlanRequest, timeout_s: float | None = None) -> Rollout:
+        return self.predict_many([plan], timeout_s)[0]
+
+    def predict_many(self, plans: Sequence[PlanRequest], timeout_s: float | None = None
+                     ) -> list[Rollout]:
+        """Send all plans at once (the node batches them) and wait for every rollout."""
+        if not plans:
+            return []
+        stamps = self._stamps(plans)
+        waiters = {stamp: _Waiter() for stamp in stamps}
+        with self._lock:
+            self._waiters.update(waiters)
+        try:
+            for stamp, plan in zip(stamps, plans, strict=True):
+                self._publish(stamp, plan)
+            deadline = time.monotonic() + (self.timeout_s if timeout_s is None else timeout_s)
+            for stamp in stamps:
+                if not waiters[stamp].done.wait(max(0.0, deadline - time.monotonic())):
+                    missing = [s for s in stamps if not waiters[s].done.is_set()]
+                    raise PredictorTimeoutError(f"no rollout for plans {missing} within "
+                                           f"{timeout_s or self.timeout_s} s")
+            return [self._rollout(stamp, waiters[stamp]) for stamp in stamps]
+        finally:
+            with self._lock:
+                for stamp in stamps:
+                    self._waiters.pop(stamp, None)
+
+    # -- internals -------------------------------------------------------------------------
+
+    def _resolve(self, name: str) -> str:
+        namespace = self._node.get_namespace().rstrip("/")
+        return f"{namespace}/{name}"
+
+    def _stamps(self, plans: Sequence[PlanRequest]) -> list[int]:
+        now = self._node.get_clock().now().nanoseconds
+        stamps: list[int] = []
+        with self._lock:
+            for plan in plans:
+                stamp = now if plan.stamp_ns is None else plan.stamp_ns
+                while stamp in stamps or stamp in self._waiters:
+                    stamp += 1
+                stamps.append(stamp)
+        return stamps
+
+    def _publish(self, stamp: int, plan: PlanRequest) -> None:
+        arms = [a for a in ARM_NAMES if a in plan.poses]
+        for arm in arms:
+            self._arm_pubs[arm].publish(matrices_to_posearray(
+                np.asarray(plan.poses[arm], dtype=np.float64),
+                header=make_header(stamp, plan.frame_id, "rclpy"), flavour="rclpy"))
+        positions = np.stack([np.asarray(plan.grippers[a], dtype=np.float64) for a in arms], 1)
+        times = np.arange(plan.horizon) * plan.period_s
+        self._gripper_pub.publish(arrays_to_jointtrajectory(
+            arms, positions, times, stamp_ns=stamp, frame_id=plan.frame_id, flavour="rclpy"))
+
+    def _on_strip(self, msg: Image) -> None:
+        stamp = output.stamp_ns_of(msg)
+        with self._lock:
+            waiter = self._waiters.get(stamp)
+            if waiter is None:
+                return
+            waiter.strip = msg
+            self._check(waiter)
+
+    def _on_status(self, msg: DiagnosticStatus) -> None:
+        values = output.status_values(msg)
+        try:
+            stamp = int(values.get("plan_stamp_ns", ""))
+        except ValueError:
+            return
+        with self._lock:
+            waiter = self._waiters.get(stamp)
+            if waiter is None:
+                return
+            waiter.status = msg
+            self._check(waiter)
+
+    @staticmethod
+    def _check(waiter: _Waiter) -> None:
+        if waiter.status is None:
+            return
+        if waiter.status.message != "complete" or waiter.strip is not None:
+            waiter.done.set()
+
+    def _rollout(self, stamp: int, waiter: _Waiter) -> Rollout:
+        status = waiter.status
+        if status is None or waiter.strip is None or status.message != "complete":
+            values = output.status_values(status) if status is not None else {}
+            raise PlanDroppedError(stamp, values.get("reason", "unknown"), values.get("detail", ""))
+        values = output.status_values(status)
+        count = int(values["frames"])
+        frames = np.array(output.filmstrip_frames(waiter.strip, count))
+        period = int(values["period_ns"])
+        return Rollout(plan_stamp_ns=stamp, frames=frames,
+                       stamps_ns=[stamp + k * period for k in range(count)],
+                       frame_id=str(waiter.strip.header.frame_id), info=values)

@@ -1,0 +1,86 @@
+"""PredictorClient against a running predictor node (real graph, separate participants)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from predictor_doubles import EncodingPredictor
+from predictor_graph import rgb_message, ros_graph, wait_for
+from rclpy.context import Context
+from rclpy.node import Node
+from rclpy.parameter import Parameter
+from sensor_msgs.msg import Image
+
+from dreamx_phi_ros.predictor.client import (
+    PlanDroppedError,
+    PlanRequest,
+    PredictorClient,
+    PredictorError,
+    PredictorTimeoutError,
+)
+from dreamx_phi_ros.predictor.node import PredictorNode, qos_profile
+
+
+def plan(x: float, horizon: int = 4, stamp_ns: int | None = 1_000) -> PlanRequest:
+    poses = np.tile(np.eye(4), (horizon, 1, 1))
+    poses[:, 0, 3] = x
+    return PlanRequest(poses={"left": poses, "right": np.tile(np.eye(4), (horizon, 1, 1))},
+                       grippers={"left": np.full(horizon, 0.5), "right": np.zeros(horizon)},
+                       stamp_ns=stamp_ns)
+
+
+def test_client_predicts_one_and_many_plans_and_reports_drops() -> None:
+    predictor = EncodingPredictor(max_frames=6, delay_s=0.3)
+
+    def node_factory(context: Context) -> PredictorNode:
+        return PredictorNode(predictor=predictor, context=context, parameter_overrides=[
+            Parameter("image_qos", value="reliable"), Parameter("warmup", value=False)])
+
+    def camera_factory(context: Context) -> Node:
+        return Node("camera", context=context)
+
+    with ros_graph(node_factory, camera_factory) as (node, camera), PredictorClient(
+        timeout_s=20.0
+    ) as client:
+        publisher = camera.create_publisher(Image, "observation/image", qos_profile("reliable", 5))
+        client.wait_for_predictor(arms=("left", "right"))
+        wait_for(lambda: publisher.get_subscription_count() > 0, what="camera discovery")
+        publisher.publish(rgb_message(1_000, 40))
+        wait_for(lambda: node.counters.get("images_received") == 1, what="the image")
+        client.set_instruction("stack the blocks")
+
+        rollout = client.predict(plan(0.02))
+        assert rollout.frames.shape == (4, 12, 16, 3)
+        assert rollout.frames[:, 0, 0, 0].tolist() == [0, 1, 2, 3]
+        assert rollout.frames[0, 0, 0, 1] == 2
+        assert rollout.frames[0, 0, 0, 2] == 40
+        assert rollout.stamps_ns == [1_000 + k * 100_000_000 for k in range(4)]
+        assert rollout.frame_id == "top_optical"
+
+        # Candidates from one observation share a stamp: the client separates them by 1 ns.
+        rollouts = client.predict_many([plan(0.01 * i) for i in range(1, 5)])
+        assert [r.plan_stamp_ns for r in rollouts] == [1_000, 1_001, 1_002, 1_003]
+        assert [int(r.frames[0, 0, 0, 1]) for r in rollouts] == [1, 2, 3, 4]
+        assert sum(int(r.info["batch_size"]) for r in rollouts) >= 4
+        assert predictor.instructions[-1] == "stack the blocks"
+
+        with pytest.raises(PlanDroppedError, match="too_long") as caught:
+            client.predict(plan(0.0, horizon=9))
+        assert caught.value.reason == "invalid_too_long"
+
+
+def test_client_times_out_without_a_predictor() -> None:
+    with PredictorClient(namespace="/nobody_here") as client:
+        with pytest.raises(PredictorTimeoutError, match="no predictor node found"):
+            client.wait_for_predictor(timeout_s=0.3)
+        with pytest.raises(PredictorTimeoutError, match="no rollout for plans"):
+            client.predict(plan(0.0), timeout_s=0.3)
+
+
+def test_plan_request_is_validated() -> None:
+    with pytest.raises(PredictorError, match="expected the same arms"):
+        PlanRequest(poses={"left": np.tile(np.eye(4), (3, 1, 1))}, grippers={})
+    with pytest.raises(PredictorError, match=r"expected \(3, 4, 4\)"):
+        PlanRequest(poses={"left": np.tile(np.eye(4), (3, 1, 1)),
+                           "right": np.tile(np.eye(4), (2, 1, 1))},
+                    grippers={"left": np.zeros(3), "right": np.zeros(2)})
