@@ -19,6 +19,7 @@ from dreamx_phi_ros.errors import DreamXError
 # name -> (module, one-line help). Add a line here to add a subcommand.
 COMMANDS: dict[str, tuple[str, str]] = {
     "selfcheck": ("dreamx_phi_ros.selfcheck", "round-trip every message adapter on real messages"),
+    "score": ("dreamx_phi_ros.scoring.score", "predict and rank candidate plans on a bag; HTML report"),
 }
 
 

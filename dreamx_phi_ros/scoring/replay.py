@@ -1,0 +1,194 @@
+"""Reading what the scorer needs from a rosbag2 bag (MCAP or sqlite3) with ``rosbags``.
+
+From the topic contract: one camera's images (``/observation/CAM/image`` or
+``/observation/CAM/image/compressed``), ``/instruction`` and the plans. Plans are read from every
+group of ``<prefix>plan/left``, ``<prefix>plan/right``, ``<prefix>plan/gripper`` topics: the
+prefix ``/`` is the recorded plan (``recorded``); any other prefix (e.g. ``/candidates/3/``) is a
+candidate set named after it (``candidates_3``). Frames are kept resized to the model's size, so
+memory grows with the bag's length at about H * W * 3 bytes per camera frame.
+"""
+
+from __future__ import annotations
+
+import bisect
+import re
+from collections import defaultdict
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+from tqdm import tqdm
+
+from dreamx_phi_ros.errors import DreamXError
+from dreamx_phi_ros.predictor.convert import (
+    InputError,
+    compressed_to_rgb,
+    fit_frame,
+    image_to_rgb,
+    posearray_to_poses,
+    stamp_ns,
+    trajectory_to_arrays,
+)
+from dreamx_phi_ros.predictor.core import (
+    ArmPart,
+    AssemblyConfig,
+    GripperPart,
+    Plan,
+    validate_plan,
+)
+
+PLAN_TOPIC = re.compile(r"^(?P<prefix>(/[^/]+)*/)plan/(?P<part>left|right|gripper)$")
+
+
+class ReplayError(DreamXError):
+    """A bag the scorer cannot use."""
+
+
+@dataclass(frozen=True, slots=True)
+class Candidate:
+    """A named plan at an observation time."""
+
+    name: str
+    plan: Plan
+
+
+@dataclass(slots=True)
+class Recording:
+    """What the scorer read from a bag."""
+
+    camera_topic: str
+    stamps_ns: list[int] = field(default_factory=list)
+    frames: list[npt.NDArray[np.uint8]] = field(default_factory=list)
+    frame_id: str = ""
+    instructions: list[tuple[int, str]] = field(default_factory=list)
+    plans: dict[int, list[Candidate]] = field(default_factory=dict)
+    """plan stamp -> candidates (bag plan groups) at that stamp."""
+    refused: list[dict[str, object]] = field(default_factory=list)
+    """Plans in the bag that did not validate: group, stamp, reason, detail."""
+
+    def frame_near(self, stamp: int, tolerance_ns: int) -> npt.NDArray[np.uint8] | None:
+        """The camera frame closest to ``stamp`` if it is within ``tolerance_ns``."""
+        index = bisect.bisect_left(self.stamps_ns, stamp)
+        best: int | None = None
+        for i in (index - 1, index):
+            if 0 <= i < len(self.stamps_ns) and abs(self.stamps_ns[i] - stamp) <= tolerance_ns and (
+                best is None or abs(self.stamps_ns[i] - stamp) < abs(self.stamps_ns[best] - stamp)
+            ):
+                best = i
+        return None if best is None else self.frames[best]
+
+    def instruction_at(self, stamp: int) -> str:
+        """The last instruction logged at or before ``stamp`` (else the first one, else '')."""
+        before = [text for t, text in self.instructions if t <= stamp]
+        if before:
+            return before[-1]
+        return self.instructions[0][1] if self.instructions else ""
+
+
+def group_name(prefix: str) -> str:
+    """``/`` -> ``recorded``; ``/candidates/3/`` -> ``candidates_3``."""
+    return "recorded" if prefix == "/" else prefix.strip("/").replace("/", "_")
+
+
+def read_recording(
+    path: Path, *, camera: str, image_size: tuple[int, int], max_frames: int,
+    arms: tuple[str, ...] = ("left", "right"), frame_id: str = "world",
+) -> Recording:
+    """Read one camera, the instructions and every plan group of the bag at ``path``."""
+    from rosbags.highlevel import AnyReader
+    from rosbags.typesys import Stores, get_typestore
+
+    if not path.exists():
+        raise ReplayError(f"bag {path} does not exist")
+    try:
+        reader = AnyReader([path], default_typestore=get_typestore(Stores.ROS2_JAZZY))
+        reader.open()
+    except Exception as error:  # rosbags raises several unrelated types for unreadable bags
+        raise ReplayError(f"bag {path} cannot be opened: {error}") from error
+    try:
+        topics = {c.topic: c.msgtype for c in reader.connections}
+        raw, compressed = f"/observation/{camera}/image", f"/observation/{camera}/image/compressed"
+        camera_topic = compressed if compressed in topics else raw
+        groups: dict[str, set[str]] = defaultdict(set)
+        for topic in topics:
+            match = PLAN_TOPIC.match(topic)
+            if match:
+                groups[match["prefix"]].add(match["part"])
+        needed = {*arms, "gripper"}
+        complete = sorted(p for p, parts in groups.items() if needed <= parts)
+        if camera_topic not in topics or not complete:
+            cameras = sorted({t.split("/")[2] for t in topics if t.startswith("/observation/")
+                              and t.split("/")[3:4] == ["image"]})
+            missing = [] if camera_topic in topics else [f"{raw} (or {compressed})"]
+            if not complete:
+                missing.append(f"/plan/{{{','.join(sorted(needed))}}}")
+            raise ReplayError(
+                f"bag {path} lacks {' and '.join(missing)}; it has cameras {cameras} and topics "
+                f"{sorted(topics)}. Choose --camera among the cameras, or record plans"
+            )
+        wanted = {camera_topic, "/instruction"} | {
+            f"{p}plan/{part}" for p in complete for part in needed
+        }
+        connections = [c for c in reader.connections if c.topic in wanted]
+        recording = Recording(camera_topic=camera_topic)
+        parts: dict[tuple[str, int], dict[str, Any]] = defaultdict(dict)
+        total = sum(c.msgcount for c in connections)
+        for connection, log_ns, data in tqdm(reader.messages(connections=connections),
+                                             total=total, desc=f"reading {path.name}",
+                                             unit="msg", leave=False):
+            msg: Any = reader.deserialize(data, connection.msgtype)
+            topic = connection.topic
+            if topic == camera_topic:
+                decode = compressed_to_rgb if topic.endswith("compressed") else image_to_rgb
+                try:
+                    frame = fit_frame(decode(msg), image_size)
+                except InputError as error:
+                    raise ReplayError(f"bag {path}: {topic} at {log_ns} ns: {error}") from error
+                recording.stamps_ns.append(stamp_ns(msg.header.stamp))
+                recording.frames.append(frame)
+                recording.frame_id = str(msg.header.frame_id)
+            elif topic == "/instruction":
+                recording.instructions.append((log_ns, str(msg.data)))
+            else:
+                match = PLAN_TOPIC.match(topic)
+                if match:
+                    parts[(match["prefix"], stamp_ns(msg.header.stamp))][match["part"]] = msg
+    finally:
+        reader.close()
+    order = np.argsort(recording.stamps_ns, kind="stable")
+    recording.stamps_ns = [recording.stamps_ns[i] for i in order]
+    recording.frames = [recording.frames[i] for i in order]
+    for (prefix, stamp), found in sorted(parts.items(), key=lambda item: item[0][1]):
+        name = group_name(prefix)
+        try:
+            plan = _plan(found, stamp, arms=arms, max_frames=max_frames, frame_id=frame_id)
+        except InputError as error:
+            recording.refused.append({"group": name, "stamp_ns": stamp, "reason": error.reason,
+                                      "detail": str(error)})
+            continue
+        recording.plans.setdefault(stamp, []).append(Candidate(name=name, plan=plan))
+    return recording
+
+
+def _plan(found: dict[str, Any], stamp: int, *, arms: tuple[str, ...], max_frames: int,
+          frame_id: str) -> Plan:
+    missing = sorted({*arms, "gripper"} - set(found))
+    if missing:
+        raise InputError("partial", f"plan {stamp} lacks its {missing} parts in the bag")
+    names, positions, times = trajectory_to_arrays(found["gripper"], where=f"plan {stamp}")
+    period_s = float(times[1] - times[0]) if len(times) > 1 else 0.0
+    if period_s <= 0:
+        raise InputError("bad_period", f"plan {stamp}: cannot derive a period from "
+                         f"time_from_start {times.tolist()}")
+    config = AssemblyConfig(arms=arms, period_s=period_s, max_frames=max_frames,
+                            frame_id=frame_id)
+    # The scorer predicts the first max_frames poses of a longer plan rather than refusing it.
+    arm_parts = {arm: ArmPart(frame_id=str(found[arm].header.frame_id),
+                              poses=posearray_to_poses(found[arm], where=f"plan/{arm} {stamp}")
+                              [:max_frames])
+                 for arm in arms}
+    gripper = GripperPart(names=tuple(names), positions=positions[:max_frames],
+                          times_s=times[:max_frames])
+    return validate_plan(config, stamp, arm_parts, gripper, received_s=0.0)

@@ -1,0 +1,280 @@
+"""`dreamx-phi score BAG`: predict and rank candidate plans on a recorded bag; write a report.
+
+For each chosen observation time (by default evenly spaced plan stamps, ``--limit`` of them; or
+``--at`` times in seconds from the bag's first camera frame) the candidates are the bag's plans
+at that stamp (the recorded one and any candidate sets, see :mod:`.replay`) plus the plans of a
+``--candidates`` file. Each is predicted from the camera frame at that time (one ``predict_many``
+call per horizon) and scored against the recorded future (the camera at ``stamp + k * period``:
+PSNR and SSIM over k >= 1) and, with ``--goal``, by the distance of its final frame to the goal
+image. Candidates are ranked by goal distance when there is a goal, else by PSNR.
+
+The report folder holds ``index.html``, ``sheets/*.png``, ``videos/*.mp4``, ``results.json`` and
+``predictions/`` (an MCAP rosbag2 bag). It is built in a temporary folder and renamed into place.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import shutil
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+
+from dreamx_phi_ros.errors import DreamXError
+from dreamx_phi_ros.predictor.api import ARM_NAMES, PredictorLike
+from dreamx_phi_ros.predictor.core import Plan
+from dreamx_phi_ros.scoring import metrics, report
+from dreamx_phi_ros.scoring.replay import Candidate, Recording, read_recording
+
+
+class ScoreError(DreamXError):
+    """Scoring cannot proceed (bad arguments, missing inputs, an existing report)."""
+
+
+@dataclass(frozen=True, kw_only=True, slots=True)
+class ScoreConfig:
+    """One scoring run."""
+
+    bag: Path
+    out: Path
+    """Report folder to create (must not exist)."""
+    camera: str = "angle"
+    """Camera whose images are the observations (``/observation/CAM/image[/compressed]``)."""
+    limit: int = 4
+    """How many observation times (evenly spaced plan stamps); 0 = every plan in the bag."""
+    at_s: tuple[float, ...] = ()
+    """Observation times in seconds from the first camera frame (overrides ``limit``)."""
+    candidates_file: Path | None = None
+    """``.npz`` with ``poses`` (K, 2, T, 4, 4), ``grippers`` (K, 2, T), optional ``names``."""
+    goal: Path | None = None
+    """Goal image (PNG/JPEG), resized to the model's size."""
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        if self.limit < 0:
+            raise ScoreError(f"--limit {self.limit}: expected 0 (every plan) or more")
+        if self.out.exists():
+            raise ScoreError(f"report folder {self.out} exists already; choose another --out or "
+                             "delete it")
+        for name, path in (("--candidates", self.candidates_file), ("--goal", self.goal)):
+            if path is not None and not path.is_file():
+                raise ScoreError(f"{name} {path}: no such file")
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("bag", type=Path, help="rosbag2 folder (MCAP or sqlite3)")
+    parser.add_argument("--checkpoint", type=Path, required=True, help="model checkpoint folder")
+    parser.add_argument("--out", type=Path, default=None,
+                        help="report folder to create (default out/score-<bag name>)")
+    parser.add_argument("--camera", default="angle", help="observation camera (default angle)")
+    parser.add_argument("--limit", type=int, default=4,
+                        help="observation times, evenly spaced over the plans (0 = all)")
+    parser.add_argument("--at", type=float, nargs="+", default=(), metavar="SECONDS",
+                        help="observation times in s from the first camera frame")
+    parser.add_argument("--candidates", type=Path, default=None,
+                        help=".npz of extra candidate plans: poses (K,2,T,4,4), grippers (K,2,T)")
+    parser.add_argument("--goal", type=Path, default=None, help="goal image to rank against")
+    parser.add_argument("--device", default="cpu")
+    parser.add_argument("--dtype", default="float32")
+    parser.add_argument("--seed", type=int, default=0)
+
+
+def run(args: argparse.Namespace) -> int:
+    from dreamx_phi_ros.predictor.api import load_predictor
+
+    out = args.out or Path("out") / f"score-{Path(args.bag).name}"
+    config = ScoreConfig(bag=Path(args.bag), out=Path(out), camera=args.camera,
+                         limit=args.limit, at_s=tuple(args.at), candidates_file=args.candidates,
+                         goal=args.goal, seed=args.seed)
+    if not Path(args.checkpoint).is_dir():
+        raise ScoreError(f"--checkpoint {args.checkpoint}: no such folder")
+    predictor = load_predictor(str(args.checkpoint), device=args.device, dtype=args.dtype)
+    results = score_bag(config, predictor)
+    best = [o["candidates"][0]["name"] for o in results["observations"] if o["candidates"]]
+    print(f"scored {results['scored']} candidates at {len(results['observations'])} observation "
+          f"times (best: {', '.join(best) or 'none'}) in {results['seconds']:.1f} s; report: "
+          f"{config.out / 'index.html'}")
+    return 0
+
+
+def score_bag(config: ScoreConfig, predictor: PredictorLike) -> dict[str, Any]:
+    """Predict, score and rank; write the report folder; return what results.json holds."""
+    from tqdm import tqdm
+
+    started = time.monotonic()
+    size = tuple(predictor.image_size)
+    recording = read_recording(config.bag, camera=config.camera, image_size=size,  # type: ignore[arg-type]
+                               max_frames=int(predictor.max_frames))
+    if not recording.frames:
+        raise ScoreError(f"bag {config.bag}: {recording.camera_topic} has no images")
+    goal = _goal(config.goal, size) if config.goal else None
+    extra = _file_candidates(config.candidates_file, int(predictor.max_frames))
+    chosen = _choose(recording, config)
+    if not chosen:
+        raise ScoreError(f"bag {config.bag}: no plan stamp matches the chosen times; plans span "
+                         f"{_span(recording)}")
+    t0 = recording.stamps_ns[0]
+    tmp = config.out.parent / f".{config.out.name}.partial-{os.getpid()}"
+    config.out.parent.mkdir(parents=True, exist_ok=True)
+    shutil.rmtree(tmp, ignore_errors=True)
+    (tmp / "sheets").mkdir(parents=True)
+    (tmp / "videos").mkdir()
+    observations: list[dict[str, Any]] = []
+    total = sum(len(recording.plans[s]) + len(extra) for s in chosen)
+    try:
+        bag = report.PredictionBag(tmp / "predictions")
+        try:
+            with tqdm(total=total, desc="predicting", unit="plan") as progress:
+                for index, stamp in enumerate(chosen):
+                    candidates = list(recording.plans[stamp]) + [
+                        Candidate(name=c.name, plan=_restamp(c.plan, stamp, recording))
+                        for c in extra
+                    ]
+                    observations.append(_score_time(index, stamp, t0, candidates, recording,
+                                                    predictor, goal, config.seed, tmp, bag))
+                    progress.update(len(candidates))
+        finally:
+            bag.close()
+        ranked_by = "goal distance (lower is better)" if goal is not None else (
+            "PSNR vs the recorded future (higher is better)")
+        results: dict[str, Any] = {
+            "bag": str(config.bag), "camera": config.camera, "model": predictor.name,
+            "image_size": list(size), "ranked_by": ranked_by, "seed": config.seed,
+            "goal": str(config.goal) if config.goal else None,
+            "observations": observations, "refused_plans": recording.refused,
+            "scored": sum(len(o["candidates"]) for o in observations),
+            "seconds": round(time.monotonic() - started, 3),
+        }
+        report.write_json(tmp / "results.json", results)
+        (tmp / "index.html").write_text(report.index_html(results), encoding="utf-8")
+        os.replace(tmp, config.out)
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+    return results
+
+
+def _score_time(index: int, stamp: int, t0: int, candidates: list[Candidate],
+                recording: Recording, predictor: PredictorLike,
+                goal: npt.NDArray[np.uint8] | None, seed: int, folder: Path,
+                bag: report.PredictionBag) -> dict[str, Any]:
+    period = candidates[0].plan.period_ns
+    frame = recording.frame_near(stamp, period // 2)
+    if frame is None:
+        raise ScoreError(f"no {recording.camera_topic} frame within {period / 2e9:.3f} s of the "
+                         f"plan stamp {stamp}")
+    instruction = recording.instruction_at(stamp)
+    rollouts: dict[str, npt.NDArray[np.uint8]] = {}
+    for horizon in sorted({c.plan.horizon for c in candidates}):
+        group = [c for c in candidates if c.plan.horizon == horizon]
+        poses = np.stack([c.plan.poses for c in group])
+        grippers = np.stack([c.plan.grippers for c in group])
+        frames = np.asarray(predictor.predict_many(frame, instruction, poses, grippers, seed=seed))
+        for c, rollout in zip(group, frames, strict=True):
+            rollouts[c.name] = rollout
+    scored: list[dict[str, Any]] = []
+    for c in candidates:
+        predicted = rollouts[c.name]
+        stamps = c.plan.frame_stamps_ns()
+        recorded = [recording.frame_near(s, c.plan.period_ns // 2) for s in stamps]
+        pairs = [(p, r) for k, (p, r) in enumerate(zip(predicted, recorded, strict=True))
+                 if k > 0 and r is not None]
+        entry: dict[str, Any] = {
+            "name": c.name, "frames": c.plan.horizon, "period_s": c.plan.period_ns / 1e9,
+            "recorded_frames": len(pairs),
+            "psnr_db": float(np.mean([metrics.psnr(p, r) for p, r in pairs])) if pairs else None,
+            "ssim": float(np.mean([metrics.ssim(p, r) for p, r in pairs])) if pairs else None,
+            "goal_distance": metrics.goal_distance(predicted[-1], goal) if goal is not None
+            else None,
+        }
+        base = f"t{index:03d}_{c.name}"
+        report.write_png(folder / "sheets" / f"{base}.png",
+                         report.contact_sheet(predicted, recorded))
+        report.write_mp4(folder / "videos" / f"{base}.mp4", predicted, 1e9 / c.plan.period_ns)
+        bag.write(f"/prediction/{c.name}/image", predicted, stamps, recording.frame_id)
+        entry.update(sheet=f"sheets/{base}.png", video=f"videos/{base}.mp4")
+        scored.append(entry)
+    if goal is not None:
+        scored.sort(key=lambda e: e["goal_distance"])
+    elif any(e["psnr_db"] is not None for e in scored):
+        scored.sort(key=lambda e: -(e["psnr_db"] if e["psnr_db"] is not None else -np.inf))
+    for rank, entry in enumerate(scored, start=1):
+        entry["rank"] = rank
+    return {"stamp_ns": stamp, "time_s": (stamp - t0) / 1e9, "instruction": instruction,
+            "candidates": scored}
+
+
+def _choose(recording: Recording, config: ScoreConfig) -> list[int]:
+    stamps = sorted(s for s in recording.plans
+                    if recording.frame_near(s, recording.plans[s][0].plan.period_ns // 2)
+                    is not None)
+    if config.at_s:
+        t0 = recording.stamps_ns[0]
+        chosen = []
+        for t in config.at_s:
+            target = t0 + round(t * 1e9)
+            later = [s for s in stamps if s >= target]
+            if not later:
+                raise ScoreError(f"--at {t}: no plan at or after {t} s; plans span "
+                                 f"{_span(recording)}")
+            chosen.append(later[0])
+        return sorted(set(chosen))
+    if config.limit == 0 or len(stamps) <= config.limit:
+        return stamps
+    picks = np.linspace(0, len(stamps) - 1, config.limit).round().astype(int)
+    return [stamps[i] for i in sorted(set(picks.tolist()))]
+
+
+def _span(recording: Recording) -> str:
+    if not recording.plans or not recording.stamps_ns:
+        return "nothing"
+    t0 = recording.stamps_ns[0]
+    return (f"{(min(recording.plans) - t0) / 1e9:.3f} s to {(max(recording.plans) - t0) / 1e9:.3f}"
+            " s")
+
+
+def _goal(path: Path, size: tuple[int, ...]) -> npt.NDArray[np.uint8]:
+    import cv2
+
+    from dreamx_phi_ros.predictor.convert import fit_frame
+
+    image = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    if image is None:
+        raise ScoreError(f"--goal {path}: not a readable image")
+    return fit_frame(np.ascontiguousarray(image[:, :, ::-1]), (int(size[0]), int(size[1])))
+
+
+def _file_candidates(path: Path | None, max_frames: int) -> list[Candidate]:
+    if path is None:
+        return []
+    try:
+        data = np.load(path, allow_pickle=False)
+        poses, grippers = np.asarray(data["poses"], np.float64), np.asarray(data["grippers"])
+        names = [str(n) for n in data["names"]] if "names" in data else None
+        period_s = float(data["period_s"]) if "period_s" in data else 0.1
+    except (OSError, KeyError, ValueError) as error:
+        raise ScoreError(f"--candidates {path}: expected an .npz with poses and grippers "
+                         f"({error})") from error
+    arms = len(ARM_NAMES)
+    if poses.ndim != 5 or poses.shape[1:2] != (arms,) or poses.shape[3:] != (4, 4) or (
+        grippers.shape != poses.shape[:3]
+    ):
+        raise ScoreError(f"--candidates {path}: poses {poses.shape}, grippers {grippers.shape}; "
+                         f"expected (K, {arms}, T, 4, 4) and (K, {arms}, T)")
+    if poses.shape[2] > max_frames:
+        raise ScoreError(f"--candidates {path}: horizon {poses.shape[2]} exceeds the model's "
+                         f"max_frames {max_frames}")
+    names = names or [f"file_{k}" for k in range(poses.shape[0])]
+    return [Candidate(name=names[k], plan=Plan(stamp_ns=0, period_ns=round(period_s * 1e9),
+                                               poses=poses[k], grippers=grippers[k],
+                                               received_s=0.0))
+            for k in range(poses.shape[0])]
+
+
+def _restamp(plan: Plan, stamp: int, recording: Recording) -> Plan:
+    return Plan(stamp_ns=stamp, period_ns=plan.period_ns, poses=plan.poses,
+                grippers=plan.grippers, received_s=0.0)

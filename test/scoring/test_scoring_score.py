@@ -1,0 +1,181 @@
+"""`dreamx-phi score`: a synthetic bag replayed through the model double into a report folder."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+from predictor_doubles import EncodingPredictor
+from rosbags.rosbag2 import StoragePlugin, Writer
+from rosbags.typesys import Stores, get_typestore
+
+from dreamx_phi_ros.cli import main
+from dreamx_phi_ros.scoring import metrics
+from dreamx_phi_ros.scoring.replay import ReplayError
+from dreamx_phi_ros.scoring.score import ScoreConfig, ScoreError, score_bag
+from msg_adapters.header import make_header
+from msg_adapters.image import array_to_image
+from msg_adapters.joints import arrays_to_jointtrajectory
+from msg_adapters.pose import matrices_to_posearray
+
+STORE = get_typestore(Stores.ROS2_JAZZY)
+PERIOD_NS = 100_000_000
+T0 = 1_000_000_000
+
+
+def _poses(xs: list[float]) -> np.ndarray:
+    m = np.tile(np.eye(4), (len(xs), 1, 1))
+    m[:, 0, 3] = xs
+    return m
+
+
+def write_bag(path: Path, *, frames: int = 12, plans: bool = True, candidates: bool = True,
+              camera: str = "angle") -> None:
+    """Camera frames whose red channel is their index; a plan (and a candidate) every 4 frames."""
+    writer = Writer(path, version=9, storage_plugin=StoragePlugin.MCAP)
+    writer.open()
+    conns: dict[str, object] = {}
+
+    def put(topic: str, kind: str, stamp: int, msg: object) -> None:
+        if topic not in conns:
+            conns[topic] = writer.add_connection(topic, kind, typestore=STORE)
+        writer.write(conns[topic], stamp, STORE.serialize_cdr(msg, kind))
+
+    put("/instruction", "std_msgs/msg/String", T0, STORE.types["std_msgs/msg/String"](data="go"))
+    for i in range(frames):
+        stamp = T0 + i * PERIOD_NS
+        image = np.zeros((24, 32, 3), np.uint8)
+        image[..., 0] = i * 10
+        put(f"/observation/{camera}/image", "sensor_msgs/msg/Image", stamp, array_to_image(
+            image, "rgb8", header=make_header(stamp, f"{camera}_optical", "rosbags"),
+            flavour="rosbags"))
+        if plans and i % 4 == 0:
+            groups = {"/": 0.02, "/candidates/1/": 0.05} if candidates else {"/": 0.02}
+            for prefix, step in groups.items():
+                header = make_header(stamp, "world", "rosbags")
+                for arm, xs in (("left", [step * k for k in range(5)]), ("right", [0.0] * 5)):
+                    put(f"{prefix}plan/{arm}", "geometry_msgs/msg/PoseArray", stamp,
+                        matrices_to_posearray(_poses(xs), header=header, flavour="rosbags"))
+                put(f"{prefix}plan/gripper", "trajectory_msgs/msg/JointTrajectory", stamp,
+                    arrays_to_jointtrajectory(["left", "right"], np.full((5, 2), 0.5),
+                                              np.arange(5) * 0.1, stamp_ns=stamp,
+                                              frame_id="world", flavour="rosbags"))
+    writer.close()
+
+
+class FutureAwarePredictor(EncodingPredictor):
+    """A double whose frames resemble the recorded future only for the recorded plan's motion."""
+
+    def _rollout(self, frame: np.ndarray, poses: np.ndarray) -> np.ndarray:
+        out = super()._rollout(frame, poses)
+        start = int(frame[0, 0, 0])
+        recorded_like = abs(poses[0, 1, 0, 3] - 0.02) < 1e-6
+        for k in range(out.shape[0]):
+            out[k] = 255
+            if recorded_like:
+                out[k] = 0
+                out[k, ..., 0] = start + k * 10
+        return out
+
+
+def test_score_writes_a_ranked_report(tmp_path: Path) -> None:
+    bag = tmp_path / "demo"
+    write_bag(bag)
+    out = tmp_path / "report"
+    goal = tmp_path / "goal.png"
+    cv2.imwrite(str(goal), np.full((24, 32, 3), 255, np.uint8))
+    predictor = FutureAwarePredictor(image_size=(12, 16), max_frames=5)
+    results = score_bag(ScoreConfig(bag=bag, out=out, limit=0), predictor)
+    assert [o["stamp_ns"] for o in results["observations"]] == [T0, T0 + 4 * PERIOD_NS,
+                                                                T0 + 8 * PERIOD_NS]
+    first = results["observations"][0]
+    assert first["instruction"] == "go"
+    names = [c["name"] for c in first["candidates"]]
+    assert names == ["recorded", "candidates_1"]  # the recorded plan predicts the future best
+    recorded, other = first["candidates"]
+    assert recorded["rank"] == 1
+    assert recorded["recorded_frames"] == 4
+    assert recorded["psnr_db"] == pytest.approx(100.0)
+    assert other["psnr_db"] < 20
+    # The last observation's future runs past the end of the bag: only 3 recorded frames.
+    assert results["observations"][2]["candidates"][0]["recorded_frames"] == 3
+    assert predictor.calls == [("predict_many", 2)] * 3
+    on_disk = json.loads((out / "results.json").read_text())
+    assert on_disk["observations"] == results["observations"]
+    html = (out / "index.html").read_text()
+    assert "candidates_1" in html
+    assert "PSNR" in html
+    for item in results["observations"]:
+        for c in item["candidates"]:
+            sheet = cv2.imread(str(out / c["sheet"]))
+            assert sheet.shape == (2 * 12 * 2, 5 * 16 * 2, 3)  # predicted over recorded, x2
+            assert (out / c["video"]).stat().st_size > 0
+    mcap = list((out / "predictions").glob("*.mcap"))
+    assert len(mcap) == 1
+    from rosbags.highlevel import AnyReader
+
+    with AnyReader([out / "predictions"], default_typestore=STORE) as reader:
+        counts = {c.topic: c.msgcount for c in reader.connections}
+    assert counts == {"/prediction/recorded/image": 15, "/prediction/candidates_1/image": 15}
+    # A goal ranks by final-frame distance instead: the all-white candidate wins.
+    ranked = score_bag(ScoreConfig(bag=bag, out=tmp_path / "goal-report", limit=1, goal=goal),
+                       predictor)
+    assert [c["name"] for c in ranked["observations"][0]["candidates"]] == [
+        "candidates_1", "recorded"]
+    assert ranked["observations"][0]["candidates"][0]["goal_distance"] == pytest.approx(0.0)
+
+
+def test_score_reads_extra_candidates_from_a_file(tmp_path: Path) -> None:
+    bag = tmp_path / "demo"
+    write_bag(bag, candidates=False)
+    file = tmp_path / "cands.npz"
+    poses = np.tile(np.eye(4), (3, 2, 4, 1, 1))
+    poses[:, 0, :, 0, 3] = np.array([0.1, 0.2, 0.3])[:, None]
+    np.savez(file, poses=poses, grippers=np.zeros((3, 2, 4)),
+             names=np.array(["a", "b", "c"]))
+    predictor = EncodingPredictor(image_size=(12, 16), max_frames=5)
+    results = score_bag(ScoreConfig(bag=bag, out=tmp_path / "r", at_s=(0.35,),
+                                    candidates_file=file), predictor)
+    (item,) = results["observations"]
+    assert item["stamp_ns"] == T0 + 4 * PERIOD_NS
+    assert sorted(c["name"] for c in item["candidates"]) == ["a", "b", "c", "recorded"]
+    assert sorted(predictor.calls) == [("predict_many", 1), ("predict_many", 3)]
+
+
+def test_bag_without_needed_topics_is_a_clear_error(tmp_path: Path) -> None:
+    bag = tmp_path / "noplans"
+    write_bag(bag, plans=False)
+    predictor = EncodingPredictor(image_size=(12, 16), max_frames=5)
+    with pytest.raises(ReplayError, match=r"lacks /plan/\{gripper,left,right\}"):
+        score_bag(ScoreConfig(bag=bag, out=tmp_path / "r"), predictor)
+    with pytest.raises(ReplayError, match=r"lacks /observation/top/image .*cameras \['angle'\]"):
+        score_bag(ScoreConfig(bag=bag, out=tmp_path / "r", camera="top"), predictor)
+    assert not (tmp_path / "r").exists()
+
+
+def test_existing_report_and_missing_checkpoint_are_refused(tmp_path: Path,
+                                                           capsys: pytest.CaptureFixture[str]
+                                                           ) -> None:
+    (tmp_path / "r").mkdir()
+    with pytest.raises(ScoreError, match="exists already"):
+        ScoreConfig(bag=tmp_path, out=tmp_path / "r")
+    code = main(["score", str(tmp_path / "nobag"), "--checkpoint", str(tmp_path / "none"),
+                 "--out", str(tmp_path / "new")])
+    assert code == 2
+    assert "--checkpoint" in capsys.readouterr().err
+
+
+def test_metrics_behave() -> None:
+    a = np.zeros((16, 16, 3), np.uint8)
+    b = a.copy()
+    b[:8] = 255
+    assert metrics.psnr(a, a) == 100.0
+    assert metrics.psnr(a, b) == pytest.approx(10 * np.log10(2), abs=1e-9)
+    assert metrics.ssim(a, a) == pytest.approx(1.0)
+    assert metrics.ssim(a, b) < 0.9
+    assert metrics.goal_distance(a, b) == pytest.approx(np.sqrt(0.5))
+    with pytest.raises(metrics.MetricError, match="shapes"):
+        metrics.psnr(a, b[:8])
