@@ -1,0 +1,211 @@
+"""Predictor node overhead (plan in -> rollout out, minus model time) and a bounded load run.
+
+Run from the repository root: ``.venv/bin/python -m bench.node`` (``--help`` for options).
+
+1. Overhead: ``--plans`` plans sent one at a time (the next after the previous completed), 480x640
+   camera, horizon ``--frames``. The node's own figure is its ``latency_ms - model_ms`` (last
+   plan part taken -> completion published, minus the model call); end-to-end adds the planner
+   side (publishing the parts -> the completion notice received through DDS), minus model time.
+2. Load: a 30 Hz camera (480x640 rgb8) and 10 Hz plans for ``--seconds``; prints p50/p99 of the
+   node's latency, rollouts served, plans dropped by reason, and the process RSS at start and end.
+
+The model is a fixed-latency stand-in (``--model-ms``, output at the model size ``--size``), so
+the figures are the node's, not the model's; ``--checkpoint`` serves a real model instead.
+Everything runs in this process (node, camera and planner on one ROS 2 graph, localhost, on the
+domain in ROS_DOMAIN_ID), so the RSS is the whole process.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import random
+import threading
+import time
+
+import numpy as np
+import numpy.typing as npt
+
+os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
+os.environ.setdefault("ROS_DOMAIN_ID", str(random.SystemRandom().randint(101, 200)))
+
+
+class FixedLatencyModel:
+    """Stand-in with the Predictor API: sleeps ``delay_s`` per call and returns grey frames."""
+
+    def __init__(self, delay_s: float, size: tuple[int, int], max_frames: int) -> None:
+        self.delay_s, self._size, self._max = delay_s, size, max_frames
+
+    @property
+    def image_size(self) -> tuple[int, int]:
+        return self._size
+
+    @property
+    def max_frames(self) -> int:
+        return self._max
+
+    @property
+    def name(self) -> str:
+        return f"fixed-latency-{self.delay_s * 1e3:.0f}ms"
+
+    def predict(self, frame: npt.NDArray[np.uint8], instruction: str,
+                poses: npt.NDArray[np.float64], grippers: npt.NDArray[np.float64], *,
+                seed: int = 0, steps: int | None = None) -> npt.NDArray[np.uint8]:
+        time.sleep(self.delay_s)
+        return np.full((poses.shape[1], *self._size, 3), 128, np.uint8)
+
+    def predict_many(self, frame: npt.NDArray[np.uint8], instruction: str,
+                     poses: npt.NDArray[np.float64], grippers: npt.NDArray[np.float64], *,
+                     seed: int = 0) -> npt.NDArray[np.uint8]:
+        time.sleep(self.delay_s)
+        return np.full((poses.shape[0], poses.shape[2], *self._size, 3), 128, np.uint8)
+
+
+def rss_mib() -> float:
+    with open("/proc/self/status", encoding="ascii") as status:
+        for line in status:
+            if line.startswith("VmRSS:"):
+                return int(line.split()[1]) / 1024
+    return float("nan")
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--plans", type=int, default=50, help="plans in the overhead run")
+    parser.add_argument("--seconds", type=float, default=20.0, help="length of the load run")
+    parser.add_argument("--frames", type=int, default=17, help="plan horizon T")
+    parser.add_argument("--model-ms", type=float, default=50.0, help="stand-in model latency")
+    parser.add_argument("--size", type=int, nargs=2, default=(96, 128), metavar=("H", "W"))
+    parser.add_argument("--checkpoint", default="", help="serve this model instead")
+    args = parser.parse_args()
+
+    import rclpy
+    from diagnostic_msgs.msg import DiagnosticStatus
+    from geometry_msgs.msg import PoseArray
+    from rclpy.context import Context
+    from rclpy.executors import MultiThreadedExecutor
+    from rclpy.node import Node
+    from rclpy.parameter import Parameter
+    from sensor_msgs.msg import Image
+    from trajectory_msgs.msg import JointTrajectory
+
+    from dreamx_phi_ros.predictor.api import PredictorLike, load_predictor
+    from dreamx_phi_ros.predictor.node import PredictorNode, qos_profile
+    from dreamx_phi_ros.predictor.output import status_values
+    from msg_adapters.header import make_header
+    from msg_adapters.image import array_to_image
+    from msg_adapters.joints import arrays_to_jointtrajectory
+    from msg_adapters.pose import matrices_to_posearray
+
+    rss_start = rss_mib()
+    model: PredictorLike = (
+        load_predictor(args.checkpoint, device="cpu", dtype="float32") if args.checkpoint
+        else FixedLatencyModel(args.model_ms / 1e3, tuple(args.size), args.frames)  # type: ignore[arg-type]
+    )
+    horizon = min(args.frames, int(model.max_frames))
+    context = Context()
+    rclpy.init(context=context)
+    node = PredictorNode(predictor=model, context=context, parameter_overrides=[
+        Parameter("image_qos", value="reliable"), Parameter("max_plan_age", value=1.0)])
+    bench = Node("bench", context=context)
+    camera = bench.create_publisher(Image, "observation/image", qos_profile("reliable", 2))
+    plan_qos = qos_profile("reliable", 64)
+    arms = {a: bench.create_publisher(PoseArray, f"plan/{a}", plan_qos) for a in ("left", "right")}
+    gripper = bench.create_publisher(JointTrajectory, "plan/gripper", plan_qos)
+    done: dict[int, tuple[float, dict[str, str]]] = {}
+    lock = threading.Lock()
+
+    def on_status(msg: DiagnosticStatus) -> None:
+        values = status_values(msg)
+        with lock:
+            done[int(values["plan_stamp_ns"])] = (time.perf_counter(), values)
+
+    bench.create_subscription(DiagnosticStatus, "prediction/rollout", on_status,
+                              qos_profile("reliable", 256))
+    executor = MultiThreadedExecutor(num_threads=4, context=context)
+    executor.add_node(node)
+    executor.add_node(bench)
+    spinner = threading.Thread(target=executor.spin, daemon=True)
+    spinner.start()
+    while gripper.get_subscription_count() == 0 or camera.get_subscription_count() == 0:
+        time.sleep(0.01)
+    frame = np.random.default_rng(0).integers(0, 255, (480, 640, 3), dtype=np.uint8)
+    poses = np.tile(np.eye(4), (horizon, 1, 1))
+    poses[:, 0, 3] = np.linspace(0.0, 0.1, horizon)
+    openings = np.full((horizon, 2), 0.5)
+    times = np.arange(horizon) * 0.1
+    stamp_counter = [10**9]
+
+    def send_image() -> None:
+        stamp = time.time_ns()
+        camera.publish(array_to_image(frame, "rgb8", header=make_header(stamp, "cam", "rclpy")))
+
+    def send_plan() -> int:
+        stamp_counter[0] += 1
+        stamp = stamp_counter[0]
+        header = make_header(stamp, "world", "rclpy")
+        for publisher in arms.values():
+            publisher.publish(matrices_to_posearray(poses, header=header, flavour="rclpy"))
+        gripper.publish(arrays_to_jointtrajectory(["left", "right"], openings, times,
+                                                  stamp_ns=stamp, frame_id="world"))
+        return stamp
+
+    send_image()
+    time.sleep(0.5)
+    # 1. Overhead, one plan at a time.
+    node_overhead, end_to_end = [], []
+    for _ in range(args.plans):
+        sent = time.perf_counter()
+        stamp = send_plan()
+        deadline = sent + 30
+        while stamp not in done and time.perf_counter() < deadline:
+            time.sleep(0.0002)
+        if stamp not in done:
+            raise SystemExit(f"no rollout for plan {stamp} within 30 s")
+        received, values = done[stamp]
+        model_ms = float(values["model_ms"])
+        node_overhead.append(float(values["latency_ms"]) - model_ms)
+        end_to_end.append((received - sent) * 1e3 - model_ms)
+    print(f"overhead ({args.plans} plans, T={horizon}, {model.name}, "
+          f"{model.image_size[0]}x{model.image_size[1]} output): node p50 "
+          f"{np.percentile(node_overhead, 50):.2f} ms, p99 {np.percentile(node_overhead, 99):.2f}"
+          f" ms; end-to-end minus model p50 {np.percentile(end_to_end, 50):.2f} ms, p99 "
+          f"{np.percentile(end_to_end, 99):.2f} ms (budget 5 ms)")
+
+    # 2. Load: 30 Hz camera, 10 Hz plans.
+    before = node.counters.snapshot()
+    first = len(done)
+    rss_load = rss_mib()
+    started = time.perf_counter()
+    next_image, next_plan, sent_plans = started, started, 0
+    while (now := time.perf_counter()) - started < args.seconds:
+        if now >= next_image:
+            send_image()
+            next_image += 1 / 30
+        if now >= next_plan:
+            send_plan()
+            sent_plans += 1
+            next_plan += 1 / 10
+        time.sleep(max(0.0, min(next_image, next_plan) - time.perf_counter()))
+    time.sleep(1.5)
+    after = node.counters.snapshot()
+    with lock:
+        latencies = [float(v["latency_ms"]) for _, v in list(done.values())[first:]
+                     if "latency_ms" in v]
+    delta = {k: after.get(k, 0) - before.get(k, 0) for k in after}
+    drops = {k: v for k, v in delta.items() if k.startswith("dropped_") and v}
+    print(f"load ({args.seconds:.0f} s, 30 Hz 480x640 camera, 10 Hz plans, {model.name}): "
+          f"{delta.get('images_received', 0)} images, {sent_plans} plans sent, "
+          f"{delta.get('rollouts_served', 0)} served, drops {drops or 'none'}, latency p50 "
+          f"{np.percentile(latencies, 50):.1f} ms, p99 {np.percentile(latencies, 99):.1f} ms; "
+          f"RSS {rss_start:.0f} MiB at start, {rss_load:.0f} MiB before the load run, "
+          f"{rss_mib():.0f} MiB at the end")
+    executor.shutdown(timeout_sec=5)
+    spinner.join(timeout=5)
+    node.destroy_node()
+    bench.destroy_node()
+    rclpy.try_shutdown(context=context)
+
+
+if __name__ == "__main__":
+    main()
