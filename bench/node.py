@@ -100,7 +100,7 @@ def main() -> None:
     rss_start = rss_mib()
     model: PredictorLike = (
         load_predictor(args.checkpoint, device="cpu", dtype="float32") if args.checkpoint
-        else FixedLatencyModel(args.model_ms / 1e3, tuple(args.size), args.frames)  # type: ignore[arg-type]
+        else FixedLatencyModel(args.model_ms / 1e3, tuple(args.size), args.frames)
     )
     horizon = min(args.frames, int(model.max_frames))
     context = Context()
