@@ -9,6 +9,7 @@ diagnostics timer has a third. A :class:`MultiThreadedExecutor` with three threa
 
 from __future__ import annotations
 
+import argparse
 import functools
 import sys
 import threading
@@ -38,6 +39,7 @@ from rclpy.qos import (
     ReliabilityPolicy,
     qos_profile_sensor_data,
 )
+from rclpy.utilities import remove_ros_args
 from sensor_msgs.msg import CompressedImage, Image
 from std_msgs.msg import String
 from trajectory_msgs.msg import JointTrajectory
@@ -428,13 +430,30 @@ def spin(node: Node, threads: int = 3) -> None:
         node.destroy_node()
 
 
+def _parser() -> argparse.ArgumentParser:
+    lines = [f"  {spec.name} (default {spec.default!r}): {spec.description}"
+             + (f"; one of {list(spec.choices)}" if spec.choices else "")
+             + (f"; range [{spec.low}, {spec.high}]" if spec.low is not None else "")
+             for spec in PARAMETERS]
+    return argparse.ArgumentParser(
+        prog="predictor",
+        description="Serve the DreamX-Phi world model on ROS 2: camera + instruction + plan in, "
+                    "predicted images out (docs/node.md). ROS arguments follow --ros-args, e.g. "
+                    "--ros-args --params-file config/predictor.yaml -p checkpoint:=DIR",
+        epilog="parameters:\n" + "\n".join(lines),
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+
+
 def main(argv: Sequence[str] | None = None, *, predictor: PredictorLike | None = None) -> int:
     """Entry point: ``python -m dreamx_phi_ros.predictor.node [--ros-args ...]``.
 
     rclpy's signal handlers turn SIGINT and SIGTERM into a context shutdown: the executor stops,
     the running rollout (if any) finishes, the node is destroyed and the process exits with 0.
     """
-    rclpy.init(args=list(sys.argv if argv is None else argv))
+    args = list(sys.argv if argv is None else argv)
+    _parser().parse_args(remove_ros_args(args)[1:])  # --help, and refuses unknown options
+    rclpy.init(args=args)
     try:
         try:
             node = PredictorNode(predictor=predictor)
