@@ -26,5 +26,6 @@
     output_qos_depth: 64       # per-frame subscribers need depth >= horizon x plans in a batch
     publish_frames: true       # prediction/image: one Image per frame
     publish_filmstrip: true    # prediction/filmstrip: one Image per rollout (T frames stacked)
+    goal_topic: ""             # e.g. goal/image: completion notices then carry goal_distance
     diagnostics_period: 1.0    # s between /diagnostics messages
     warn_period: 5.0           # s between two warnings of one kind

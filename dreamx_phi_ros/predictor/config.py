@@ -66,6 +66,8 @@ PARAMETERS: tuple[ParameterSpec, ...] = (
                   "subscribers need a depth >= the horizon", 1, 10000),
     ParameterSpec("publish_frames", True, "publish prediction/image, one Image per frame"),
     ParameterSpec("publish_filmstrip", True, "publish prediction/filmstrip, one Image per rollout"),
+    ParameterSpec("goal_topic", "", "when set (e.g. goal/image), an Image topic of the goal: each "
+                  "completion notice then carries goal_distance (RMS of final frame - goal)"),
     ParameterSpec("diagnostics_period", 1.0, "seconds between /diagnostics messages", 0.05, 3600.0),
     ParameterSpec("warn_period", 5.0, "seconds between two warnings of one kind", 0.0, 3600.0),
 )
@@ -98,6 +100,7 @@ class NodeConfig:
     output_qos_depth: int = 64
     publish_frames: bool = True
     publish_filmstrip: bool = True
+    goal_topic: str = ""
     diagnostics_period: float = 1.0
     warn_period: float = 5.0
 

@@ -68,6 +68,7 @@ from dreamx_phi_ros.predictor.core import (
     PlanQueue,
     RateLimiter,
 )
+from dreamx_phi_ros.scoring import metrics
 
 DIAGNOSTIC_NAME = "dreamx_phi/predictor"
 
@@ -179,6 +180,10 @@ class PredictorNode(Node):
                                      callback_group=input_group)
         self.create_subscription(String, "instruction", self._on_instruction, instruction_qos(),
                                  callback_group=input_group)
+        self._goal: npt.NDArray[np.uint8] | None = None
+        if cfg.goal_topic:
+            self.create_subscription(Image, cfg.goal_topic, self._on_goal, instruction_qos(),
+                                     callback_group=input_group)
         plan_qos = qos_profile(cfg.plan_qos, cfg.plan_qos_depth)
         for arm in cfg.arms:
             self.create_subscription(PoseArray, f"plan/{arm}", functools.partial(self._on_arm, arm),
@@ -218,6 +223,15 @@ class PredictorNode(Node):
         observation = Observation(fitted, stamp_ns(msg.header.stamp), str(msg.header.frame_id))
         with self._lock:
             self._observation = observation
+
+    def _on_goal(self, msg: Image) -> None:
+        try:
+            goal = fit_frame(image_to_rgb(msg), tuple(self.predictor.image_size))  # type: ignore[arg-type]
+        except InputError as error:
+            self._bad_input(f"goal_{error.reason}", f"goal {error}")
+            return
+        with self._lock:
+            self._goal = goal
 
     def _on_instruction(self, msg: String) -> None:
         text = str(msg.data).strip()
@@ -309,6 +323,11 @@ class PredictorNode(Node):
             if self.config.publish_filmstrip:
                 self._strip_pub.publish(
                     output.filmstrip_message(rollout, plan.stamp_ns, observation.frame_id))
+            with self._lock:
+                goal = self._goal
+            extra: dict[str, object] = {}
+            if goal is not None:
+                extra["goal_distance"] = f"{metrics.goal_distance(rollout[-1], goal):.6f}"
             done = time.monotonic()
             latency = done - plan.received_s
             self.latency.add(latency)
@@ -323,6 +342,7 @@ class PredictorNode(Node):
                     "observation_stamp_ns": observation.stamp_ns, "batch_size": len(batch),
                     "queue_ms": f"{(started - plan.received_s) * 1e3:.3f}",
                     "model_ms": f"{model_s * 1e3:.3f}", "latency_ms": f"{latency * 1e3:.3f}",
+                    **extra,
                 },
             ))
 

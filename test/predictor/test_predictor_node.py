@@ -253,3 +253,19 @@ def test_single_arm_robot_gets_identity_for_the_other_arm(arms: list[str]) -> No
     assert np.allclose(poses[0, :, 0, 3], [0.1, 0.2, 0.3])
     assert np.allclose(poses[1], np.eye(4))
     assert np.allclose(grippers, [[0.25] * 3, [0.0] * 3])
+
+
+def test_goal_topic_adds_the_final_frame_distance_to_the_completion() -> None:
+    predictor = EncodingPredictor(max_frames=5)
+    with start(predictor, goal_topic="goal/image", warmup=False) as (node, probe):
+        goal = probe.create_publisher(Image, "goal/image", instruction_qos())
+        connect(probe)
+        wait_for(lambda: goal.get_subscription_count() > 0, what="goal discovery")
+        goal.publish(rgb_message(0, 0, height=12, width=16))
+        send_image(probe, node, 1_000, value=0)
+        wait_for(lambda: node._goal is not None, what="the goal")
+        probe.send_plan(1_000, [0.0] * 3)
+        wait_for(lambda: len(probe.completed()) == 1, what="the rollout")
+    # Final frame k = 2: red channel 2, others 0 -> RMS over three channels = (2/255)/sqrt(3).
+    distance = float(probe.completed()[0]["goal_distance"])
+    assert distance == pytest.approx(2 / 255 / np.sqrt(3), abs=1e-6)
