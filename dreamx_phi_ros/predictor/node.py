@@ -157,6 +157,8 @@ class PredictorNode(Node):
         self._camera_shape: tuple[int, ...] | None = None
         self._instruction: str | None = None
         self._started = time.monotonic()
+        self._serving = threading.Lock()  # held while a rollout runs
+        self._closing = False
 
         if cfg.warmup:
             self._warm_up()
@@ -282,8 +284,23 @@ class PredictorNode(Node):
     # -- inference (model group) -----------------------------------------------------------
 
     def _serve(self) -> None:
+        with self._serving:
+            self._serve_queue()
+
+    def close(self, timeout_s: float = 60.0) -> bool:
+        """Stop taking plans and wait for a rollout in progress; call before ``destroy_node``.
+
+        (rclpy's ``Executor.shutdown`` does not wait for callbacks already running.)
+        """
+        self._closing = True
+        acquired = self._serving.acquire(timeout=timeout_s)
+        if acquired:
+            self._serving.release()
+        return acquired
+
+    def _serve_queue(self) -> None:
         cfg = self.config
-        while True:
+        while not self._closing:
             batch, stale = self._queue.take(time.monotonic(), cfg.max_plan_age, cfg.max_batch)
             for plan in stale:
                 self._drop(plan.stamp_ns, "stale", f"plan {plan.stamp_ns} waited more than "
@@ -447,6 +464,8 @@ def spin(node: Node, threads: int = 3) -> None:
         pass
     finally:
         executor.shutdown()
+        if isinstance(node, PredictorNode):
+            node.close()
         node.destroy_node()
 
 

@@ -84,5 +84,7 @@ def ros_graph(*nodes_factories: Callable[[Context], Node]) -> Iterator[list[Any]
         executor.shutdown(timeout_sec=5.0)
         thread.join(timeout=5.0)
         for node in nodes:
+            if hasattr(node, "close"):
+                node.close()
             node.destroy_node()
         rclpy.try_shutdown(context=context)
