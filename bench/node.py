@@ -56,7 +56,7 @@ class FixedLatencyModel:
 
     def predict_many(self, frame: npt.NDArray[np.uint8], instruction: str,
                      poses: npt.NDArray[np.float64], grippers: npt.NDArray[np.float64], *,
-                     seed: int = 0) -> npt.NDArray[np.uint8]:
+                     seed: int = 0, steps: int | None = None) -> npt.NDArray[np.uint8]:
         time.sleep(self.delay_s)
         return np.full((poses.shape[0], poses.shape[2], *self._size, 3), 128, np.uint8)
 

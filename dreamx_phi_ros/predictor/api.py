@@ -55,6 +55,7 @@ class PredictorLike(Protocol):
         grippers: npt.NDArray[np.float64],
         *,
         seed: int = 0,
+        steps: int | None = None,
     ) -> npt.NDArray[np.uint8]:
         """poses (K, arms, T, 4, 4), grippers (K, arms, T) -> frames (K, T, H, W, 3)."""
         ...
@@ -62,7 +63,13 @@ class PredictorLike(Protocol):
 
 def load_predictor(checkpoint: str, *, device: str, dtype: str) -> PredictorLike:
     """Load ``model.Predictor`` from a checkpoint folder (torch is imported only here)."""
-    from model import Predictor  # type: ignore[attr-defined]  # lands with the model package
+    from dreamx_phi_ros.errors import DreamXError
+    from model.errors import ModelError
+    from model.predictor import Predictor
 
-    predictor: PredictorLike = Predictor.from_checkpoint(checkpoint, device=device, dtype=dtype)
+    try:
+        predictor: PredictorLike = Predictor.from_checkpoint(checkpoint, device=device,
+                                                             dtype=dtype)
+    except ModelError as error:
+        raise DreamXError(f"cannot load the model from {checkpoint}: {error}") from error
     return predictor

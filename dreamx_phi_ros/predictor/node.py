@@ -378,7 +378,7 @@ class PredictorNode(Node):
             poses = np.stack([p.poses for p in batch])
             grippers = np.stack([p.grippers for p in batch])
             frames = np.asarray(self.predictor.predict_many(frame, instruction, poses, grippers,
-                                                            seed=cfg.seed))
+                                                            seed=cfg.seed, steps=cfg.steps or None))
         expected = (len(batch), horizon, height, width, 3)
         if frames.shape != expected or frames.dtype != np.uint8:
             raise DreamXError(f"model returned {frames.dtype} {frames.shape}, expected uint8 "

@@ -59,7 +59,7 @@ class EncodingPredictor:
 
     def predict_many(self, frame: npt.NDArray[np.uint8], instruction: str,
                      poses: npt.NDArray[np.float64], grippers: npt.NDArray[np.float64], *,
-                     seed: int = 0) -> npt.NDArray[np.uint8]:
+                     seed: int = 0, steps: int | None = None) -> npt.NDArray[np.uint8]:
         with self._lock:
             self.calls.append(("predict_many", poses.shape[0]))
             self.instructions.append(instruction)
