@@ -179,3 +179,26 @@ def test_metrics_behave() -> None:
     assert metrics.goal_distance(a, b) == pytest.approx(np.sqrt(0.5))
     with pytest.raises(metrics.MetricError, match="shapes"):
         metrics.psnr(a, b[:8])
+
+
+def test_score_command_end_to_end_on_the_tiny_model(tmp_path: Path,
+                                                     capsys: pytest.CaptureFixture[str]) -> None:
+    pytest.importorskip("torch")
+    from model.checkpoint import build_model, save_checkpoint
+    from model.config import preset
+
+    checkpoint = tmp_path / "tiny"
+    save_checkpoint(checkpoint, build_model(preset("tiny"), seed=0))
+    bag = tmp_path / "demo"
+    write_bag(bag)
+    out = tmp_path / "report"
+    code = main(["score", str(bag), "--checkpoint", str(checkpoint), "--out", str(out),
+                 "--limit", "1"])
+    assert code == 0
+    last = capsys.readouterr().out.strip().splitlines()[-1]
+    assert last.startswith("scored 2 candidates at 1 observation times")
+    assert last.endswith(f"report: {out / 'index.html'}")
+    results = json.loads((out / "results.json").read_text())
+    assert results["model"] == "tiny"
+    assert [c["frames"] for c in results["observations"][0]["candidates"]] == [5, 5]
+    assert all(c["psnr_db"] is not None for c in results["observations"][0]["candidates"])
