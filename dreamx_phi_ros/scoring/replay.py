@@ -11,6 +11,7 @@ memory grows with the bag's length at about H * W * 3 bytes per camera frame.
 from __future__ import annotations
 
 import bisect
+import json
 import re
 from collections import defaultdict
 from dataclasses import dataclass, field
@@ -39,6 +40,7 @@ from dreamx_phi_ros.predictor.core import (
     validate_plan,
 )
 
+INDEX_TOPIC = "/candidates/index"
 PLAN_TOPIC = re.compile(r"^(?P<prefix>(/[^/]+)*/)plan/(?P<part>left|right|gripper)$")
 
 
@@ -67,17 +69,24 @@ class Recording:
     """plan stamp -> candidates (bag plan groups) at that stamp."""
     refused: list[dict[str, object]] = field(default_factory=list)
     """Plans in the bag that did not validate: group, stamp, reason, detail."""
+    futures: dict[str, tuple[list[int], list[npt.NDArray[np.uint8]]]] = field(
+        default_factory=dict)
+    """group -> (stamps, frames) of the camera recorded while that group's plan ran (the
+    simulator's candidate sets: ``<prefix>CAM/image[/compressed]``)."""
+    info: dict[str, dict[str, object]] = field(default_factory=dict)
+    """group -> the candidate's entry of ``/candidates/index`` (kind, success, ...)."""
+
+    def future_near(self, group: str, stamp: int, tolerance_ns: int
+                    ) -> npt.NDArray[np.uint8] | None:
+        """The group's own recorded frame near ``stamp``, else the main camera's."""
+        if group not in self.futures:
+            return self.frame_near(stamp, tolerance_ns)
+        stamps, frames = self.futures[group]
+        return _nearest(stamps, frames, stamp, tolerance_ns)
 
     def frame_near(self, stamp: int, tolerance_ns: int) -> npt.NDArray[np.uint8] | None:
         """The camera frame closest to ``stamp`` if it is within ``tolerance_ns``."""
-        index = bisect.bisect_left(self.stamps_ns, stamp)
-        best: int | None = None
-        for i in (index - 1, index):
-            if 0 <= i < len(self.stamps_ns) and abs(self.stamps_ns[i] - stamp) <= tolerance_ns and (
-                best is None or abs(self.stamps_ns[i] - stamp) < abs(self.stamps_ns[best] - stamp)
-            ):
-                best = i
-        return None if best is None else self.frames[best]
+        return _nearest(self.stamps_ns, self.frames, stamp, tolerance_ns)
 
     def instruction_at(self, stamp: int) -> str:
         """The last instruction logged at or before ``stamp`` (else the first one, else '')."""
@@ -85,6 +94,18 @@ class Recording:
         if before:
             return before[-1]
         return self.instructions[0][1] if self.instructions else ""
+
+
+def _nearest(stamps: list[int], frames: list[npt.NDArray[np.uint8]], stamp: int,
+             tolerance_ns: int) -> npt.NDArray[np.uint8] | None:
+    index = bisect.bisect_left(stamps, stamp)
+    best: int | None = None
+    for i in (index - 1, index):
+        if 0 <= i < len(stamps) and abs(stamps[i] - stamp) <= tolerance_ns and (
+            best is None or abs(stamps[i] - stamp) < abs(stamps[best] - stamp)
+        ):
+            best = i
+    return None if best is None else frames[best]
 
 
 def group_name(prefix: str) -> str:
@@ -128,7 +149,13 @@ def read_recording(
                 f"bag {path} lacks {' and '.join(missing)}; it has cameras {cameras} and topics "
                 f"{sorted(topics)}. Choose --camera among the cameras, or record plans"
             )
-        wanted = {camera_topic, "/instruction"} | {
+        future_topics: dict[str, str] = {}
+        for prefix in complete:
+            for suffix in (f"{camera}/image/compressed", f"{camera}/image"):
+                if prefix != "/" and f"{prefix}{suffix}" in topics:
+                    future_topics[f"{prefix}{suffix}"] = group_name(prefix)
+                    break
+        wanted = {camera_topic, "/instruction", INDEX_TOPIC, *future_topics} | {
             f"{p}plan/{part}" for p in complete for part in needed
         }
         connections = [c for c in reader.connections if c.topic in wanted]
@@ -140,15 +167,22 @@ def read_recording(
                                              unit="msg", leave=False):
             msg: Any = reader.deserialize(data, connection.msgtype)
             topic = connection.topic
-            if topic == camera_topic:
+            if topic == camera_topic or topic in future_topics:
                 decode = compressed_to_rgb if topic.endswith("compressed") else image_to_rgb
                 try:
                     frame = fit_frame(decode(msg), image_size)
                 except InputError as error:
                     raise ReplayError(f"bag {path}: {topic} at {log_ns} ns: {error}") from error
+                if topic in future_topics:
+                    stamps, frames = recording.futures.setdefault(future_topics[topic], ([], []))
+                    stamps.append(stamp_ns(msg.header.stamp))
+                    frames.append(frame)
+                    continue
                 recording.stamps_ns.append(stamp_ns(msg.header.stamp))
                 recording.frames.append(frame)
                 recording.frame_id = str(msg.header.frame_id)
+            elif topic == INDEX_TOPIC:
+                recording.info.update(_index_entries(str(msg.data)))
             elif topic == "/instruction":
                 recording.instructions.append((log_ns, str(msg.data)))
             else:
@@ -157,6 +191,9 @@ def read_recording(
                     parts[(match["prefix"], stamp_ns(msg.header.stamp))][match["part"]] = msg
     finally:
         reader.close()
+    for group, (stamps, frames) in list(recording.futures.items()):
+        by_time = np.argsort(stamps, kind="stable")
+        recording.futures[group] = ([stamps[i] for i in by_time], [frames[i] for i in by_time])
     order = np.argsort(recording.stamps_ns, kind="stable")
     recording.stamps_ns = [recording.stamps_ns[i] for i in order]
     recording.frames = [recording.frames[i] for i in order]
@@ -170,6 +207,16 @@ def read_recording(
             continue
         recording.plans.setdefault(stamp, []).append(Candidate(name=name, plan=plan))
     return recording
+
+
+def _index_entries(text: str) -> dict[str, dict[str, object]]:
+    """The simulator's candidate index (JSON) -> group name -> entry; unreadable -> nothing."""
+    try:
+        document = json.loads(text)
+        entries = document["candidates"]
+        return {f"candidates_{e['id']}": dict(e) for e in entries if isinstance(e, dict)}
+    except (ValueError, KeyError, TypeError):
+        return {}
 
 
 def _plan(found: dict[str, Any], stamp: int, *, arms: tuple[str, ...], max_frames: int,

@@ -111,12 +111,16 @@ def index_html(results: dict[str, Any]) -> str:
         parts.append(f"<h2>Observation {index}: t = {item['time_s']:.3f} s "
                      f"(stamp {item['stamp_ns']})</h2><p>Instruction: "
                      f"<i>{e(item['instruction'] or '(none)')}</i></p>")
-        parts.append("<table><tr><th>rank</th><th>candidate</th><th>frames</th>"
+        parts.append("<table><tr><th>rank</th><th>candidate</th><th>kind</th>"
+                     "<th>simulated success</th><th>frames</th><th>compared with</th>"
                      "<th>PSNR vs recorded (dB)</th><th>SSIM vs recorded</th>"
                      "<th>final-frame distance to goal</th></tr>")
         for c in item["candidates"]:
             parts.append(
-                f"<tr><td>{c['rank']}</td><td>{e(c['name'])}</td><td>{c['frames']}</td>"
+                f"<tr><td>{c['rank']}</td><td>{e(c['name'])}</td>"
+                f"<td>{e(str(c.get('kind') or ''))}</td>"
+                f"<td>{e('' if c.get('success') is None else str(c['success']))}</td>"
+                f"<td>{c['frames']}</td><td>{e(c['future_source'])}</td>"
                 f"<td>{_fmt(c['psnr_db'])}</td><td>{_fmt(c['ssim'])}</td>"
                 f"<td>{_fmt(c['goal_distance'])}</td></tr>")
         parts.append("</table>")

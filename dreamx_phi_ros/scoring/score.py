@@ -132,7 +132,7 @@ def score_bag(config: ScoreConfig, predictor: PredictorLike) -> dict[str, Any]:
             with tqdm(total=total, desc="predicting", unit="plan") as progress:
                 for index, stamp in enumerate(chosen):
                     candidates = list(recording.plans[stamp]) + [
-                        Candidate(name=c.name, plan=_restamp(c.plan, stamp, recording))
+                        Candidate(name=c.name, plan=_restamp(c.plan, stamp))
                         for c in extra
                     ]
                     observations.append(_score_time(index, stamp, t0, candidates, recording,
@@ -180,11 +180,14 @@ def _score_time(index: int, stamp: int, t0: int, candidates: list[Candidate],
     for c in candidates:
         predicted = rollouts[c.name]
         stamps = c.plan.frame_stamps_ns()
-        recorded = [recording.frame_near(s, c.plan.period_ns // 2) for s in stamps]
+        recorded = [recording.future_near(c.name, s, c.plan.period_ns // 2) for s in stamps]
         pairs = [(p, r) for k, (p, r) in enumerate(zip(predicted, recorded, strict=True))
                  if k > 0 and r is not None]
+        info = recording.info.get(c.name, {})
         entry: dict[str, Any] = {
             "name": c.name, "frames": c.plan.horizon, "period_s": c.plan.period_ns / 1e9,
+            "future_source": "own rollout" if c.name in recording.futures else "bag camera",
+            "kind": info.get("kind"), "success": info.get("success"),
             "recorded_frames": len(pairs),
             "psnr_db": float(np.mean([metrics.psnr(p, r) for p, r in pairs])) if pairs else None,
             "ssim": float(np.mean([metrics.ssim(p, r) for p, r in pairs])) if pairs else None,
@@ -275,6 +278,6 @@ def _file_candidates(path: Path | None, max_frames: int) -> list[Candidate]:
             for k in range(poses.shape[0])]
 
 
-def _restamp(plan: Plan, stamp: int, recording: Recording) -> Plan:
+def _restamp(plan: Plan, stamp: int) -> Plan:
     return Plan(stamp_ns=stamp, period_ns=plan.period_ns, poses=plan.poses,
                 grippers=plan.grippers, received_s=0.0)

@@ -33,7 +33,7 @@ def _poses(xs: list[float]) -> np.ndarray:
 
 
 def write_bag(path: Path, *, frames: int = 12, plans: bool = True, candidates: bool = True,
-              camera: str = "angle") -> None:
+              camera: str = "angle", sim_layout: bool = False) -> None:
     """Camera frames whose red channel is their index; a plan (and a candidate) every 4 frames."""
     writer = Writer(path, version=9, storage_plugin=StoragePlugin.MCAP)
     writer.open()
@@ -54,6 +54,8 @@ def write_bag(path: Path, *, frames: int = 12, plans: bool = True, candidates: b
             flavour="rosbags"))
         if plans and i % 4 == 0:
             groups = {"/": 0.02, "/candidates/1/": 0.05} if candidates else {"/": 0.02}
+            if sim_layout and i == 0:
+                groups = {"/candidates/c00/": 0.02}
             for prefix, step in groups.items():
                 header = make_header(stamp, "world", "rosbags")
                 for arm, xs in (("left", [step * k for k in range(5)]), ("right", [0.0] * 5)):
@@ -63,6 +65,16 @@ def write_bag(path: Path, *, frames: int = 12, plans: bool = True, candidates: b
                     arrays_to_jointtrajectory(["left", "right"], np.full((5, 2), 0.5),
                                               np.arange(5) * 0.1, stamp_ns=stamp,
                                               frame_id="world", flavour="rosbags"))
+    if sim_layout:  # the simulator's candidate set: the candidate's own rollout and an index
+        for k in range(5):
+            stamp = T0 + k * PERIOD_NS
+            image = np.full((24, 32, 3), 200, np.uint8)
+            put(f"/candidates/c00/{camera}/image", "sensor_msgs/msg/Image", stamp, array_to_image(
+                image, "rgb8", header=make_header(stamp, f"{camera}_optical", "rosbags"),
+                flavour="rosbags"))
+        index = {"candidates": [{"id": "c00", "kind": "nominal", "success": True}]}
+        put("/candidates/index", "std_msgs/msg/String", T0,
+            STORE.types["std_msgs/msg/String"](data=json.dumps(index)))
     writer.close()
 
 
@@ -202,3 +214,17 @@ def test_score_command_end_to_end_on_the_tiny_model(tmp_path: Path,
     assert results["model"] == "tiny"
     assert [c["frames"] for c in results["observations"][0]["candidates"]] == [5, 5]
     assert all(c["psnr_db"] is not None for c in results["observations"][0]["candidates"])
+
+
+def test_simulator_candidate_sets_are_scored_against_their_own_rollout(tmp_path: Path) -> None:
+    bag = tmp_path / "cands"
+    write_bag(bag, frames=1, sim_layout=True)
+    predictor = EncodingPredictor(image_size=(12, 16), max_frames=5)
+    results = score_bag(ScoreConfig(bag=bag, out=tmp_path / "r"), predictor)
+    (item,) = results["observations"]
+    (candidate,) = item["candidates"]
+    assert candidate["name"] == "candidates_c00"
+    assert (candidate["kind"], candidate["success"]) == ("nominal", True)
+    assert candidate["future_source"] == "own rollout"
+    assert candidate["recorded_frames"] == 4
+    assert "nominal" in (tmp_path / "r" / "index.html").read_text()
