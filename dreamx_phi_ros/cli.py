@@ -20,6 +20,7 @@ from dreamx_phi_ros.errors import DreamXError
 COMMANDS: dict[str, tuple[str, str]] = {
     "selfcheck": ("dreamx_phi_ros.selfcheck", "round-trip every message adapter on real messages"),
     "score": ("dreamx_phi_ros.scoring.score", "predict and rank candidate plans on a bag; HTML report"),
+    "sim": ("dreamx_phi_ros.sim.cli", "record demonstrations and candidate plans in the simulator"),
 }
 
 
