@@ -228,3 +228,20 @@ def test_simulator_candidate_sets_are_scored_against_their_own_rollout(tmp_path:
     assert candidate["future_source"] == "own rollout"
     assert candidate["recorded_frames"] == 4
     assert "nominal" in (tmp_path / "r" / "index.html").read_text()
+
+
+@pytest.mark.slow
+def test_score_a_simulated_candidate_set(tmp_path: Path) -> None:
+    """The simulator's candidate bag (8 candidates, own rollouts, index) scored end to end."""
+    pytest.importorskip("mujoco")
+    assert main(["sim", "candidates", "--out", str(tmp_path / "sim"), "--cameras", "angle",
+                 "--height", "96", "--width", "128", "--start-time", "1.0"]) == 0
+    (bag,) = (tmp_path / "sim").iterdir()
+    predictor = EncodingPredictor(image_size=(12, 16), max_frames=9)
+    results = score_bag(ScoreConfig(bag=bag, out=tmp_path / "r"), predictor)
+    (item,) = results["observations"]
+    own = [c for c in item["candidates"] if c["future_source"] == "own rollout"]
+    assert len(own) == 8
+    assert {c["kind"] for c in own} >= {"nominal"}
+    assert all(c["recorded_frames"] == 8 for c in own)
+    assert any(c["success"] for c in own)
