@@ -11,14 +11,17 @@ from typing import Any
 import numpy as np
 import rclpy
 from builtin_interfaces.msg import Duration
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from geometry_msgs.msg import Pose, PoseArray
 from rclpy.context import Context
 from rclpy.executors import MultiThreadedExecutor
 from rclpy.node import Node
 from sensor_msgs.msg import Image
-from std_msgs.msg import Header
+from std_msgs.msg import Header, String
 from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 
+from dreamx_phi_ros.predictor import output
+from dreamx_phi_ros.predictor.node import instruction_qos, qos_profile
 from dreamx_phi_ros.predictor.output import make_time
 
 PERIOD_S = 0.1
@@ -88,3 +91,53 @@ def ros_graph(*nodes_factories: Callable[[Context], Node]) -> Iterator[list[Any]
                 node.close()
             node.destroy_node()
         rclpy.try_shutdown(context=context)
+
+
+class Probe(Node):
+    """Plays camera, instructor and planner; records everything the predictor publishes."""
+
+    def __init__(self, context: Context) -> None:
+        super().__init__("probe", context=context)
+        self.lock = threading.Lock()
+        self.frames: list[Image] = []
+        self.strips: list[Image] = []
+        self.rollouts: list[DiagnosticStatus] = []
+        self.diagnostics: list[DiagnosticArray] = []
+        out = qos_profile("reliable", 500)
+        self.create_subscription(Image, "prediction/image", self._keep(self.frames), out)
+        self.create_subscription(Image, "prediction/filmstrip", self._keep(self.strips), out)
+        self.create_subscription(DiagnosticStatus, "prediction/rollout",
+                                 self._keep(self.rollouts), out)
+        self.create_subscription(DiagnosticArray, "/diagnostics", self._keep(self.diagnostics), 10)
+        self.camera = self.create_publisher(Image, "observation/image", qos_profile("reliable", 5))
+        self.instruction = self.create_publisher(String, "instruction", instruction_qos())
+        plan = qos_profile("reliable", 64)
+        self.left = self.create_publisher(PoseArray, "plan/left", plan)
+        self.right = self.create_publisher(PoseArray, "plan/right", plan)
+        self.gripper = self.create_publisher(JointTrajectory, "plan/gripper", plan)
+
+    def _keep(self, into: list[Any]) -> Any:
+        def callback(msg: Any) -> None:
+            with self.lock:
+                into.append(msg)
+        return callback
+
+    def send_plan(self, stamp_ns: int, xs: list[float], **kwargs: Any) -> None:
+        self.left.publish(pose_array(stamp_ns, xs, **kwargs))
+        self.right.publish(pose_array(stamp_ns, [0.0] * len(xs), **kwargs))
+        self.gripper.publish(trajectory(stamp_ns, len(xs)))
+
+    def completed(self) -> list[dict[str, str]]:
+        with self.lock:
+            return [output.status_values(s) for s in self.rollouts if s.message == "complete"]
+
+    def dropped(self) -> list[str]:
+        with self.lock:
+            return [s.message for s in self.rollouts if s.message.startswith("dropped")]
+
+
+def connect(probe: Probe) -> None:
+    wait_for(lambda: probe.left.get_subscription_count() > 0
+             and probe.gripper.get_subscription_count() > 0
+             and probe.camera.get_subscription_count() > 0
+             and probe.count_publishers("prediction/rollout") > 0, what="discovery")

@@ -11,11 +11,10 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from predictor_graph import rgb_message, ros_graph, wait_for
+from predictor_graph import Probe, connect, rgb_message, ros_graph, wait_for
 from rclpy.context import Context
 from rclpy.parameter import Parameter
 from std_msgs.msg import String
-from test_predictor_node import Probe, connect
 
 from dreamx_phi_ros.predictor import output
 from dreamx_phi_ros.predictor.node import PredictorNode
