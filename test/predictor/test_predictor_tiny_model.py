@@ -7,6 +7,7 @@ feeds the model the observation, instruction and plan it received.
 
 from __future__ import annotations
 
+import time
 from pathlib import Path
 
 import numpy as np
@@ -14,6 +15,7 @@ import pytest
 from predictor_graph import Probe, connect, rgb_message, ros_graph, wait_for
 from rclpy.context import Context
 from rclpy.parameter import Parameter
+from sensor_msgs.msg import Image
 from std_msgs.msg import String
 
 from dreamx_phi_ros.predictor import output
@@ -88,3 +90,54 @@ def test_node_serves_the_tiny_model_and_batches_a_burst(checkpoint: Path) -> Non
     expected = reference.predict(pixels, "pick up the cube", poses, grippers, seed=0)
     batched = output.filmstrip_frames(strips[7_003], horizon)
     assert np.abs(batched.astype(int) - expected.astype(int)).max() <= 1
+
+
+@pytest.mark.slow
+def test_launched_node_with_the_shipped_params_file_serves_a_client(checkpoint: Path) -> None:
+    """`python -m dreamx_phi_ros.predictor.node --ros-args --params-file config/predictor.yaml`
+    (what the `predictor` launcher runs), a PredictorClient, then SIGTERM."""
+    import os
+    import signal
+    import subprocess
+    import sys
+
+    from rclpy.node import Node
+
+    from dreamx_phi_ros.predictor.client import PlanRequest, PredictorClient
+    from dreamx_phi_ros.predictor.node import qos_profile
+
+    root = Path(__file__).resolve().parents[2]
+    process = subprocess.Popen(
+        [sys.executable, "-m", "dreamx_phi_ros.predictor.node", "--ros-args", "--params-file",
+         str(root / "config" / "predictor.yaml"), "-p", f"checkpoint:={checkpoint}",
+         "-p", "image_qos:=reliable"],
+        cwd=root, env={**os.environ, "PYTHONPATH": str(root)}, stderr=subprocess.PIPE, text=True)
+    try:
+        with PredictorClient(timeout_s=90) as client:
+            client.wait_for_predictor(timeout_s=90, arms=("left", "right"))
+
+            def camera_factory(context: Context) -> Node:
+                return Node("camera", context=context)
+
+            with ros_graph(camera_factory) as (camera,):
+                publisher = camera.create_publisher(Image, "observation/image",
+                                                    qos_profile("reliable", 5))
+                wait_for(lambda: publisher.get_subscription_count() > 0, timeout_s=30,
+                         what="camera discovery")
+                publisher.publish(rgb_message(5_000, 90, height=64, width=64))
+                time.sleep(0.5)
+                horizon = 4
+                poses = np.tile(np.eye(4), (horizon, 1, 1))
+                rollout = client.predict(PlanRequest(
+                    poses={"left": poses, "right": poses},
+                    grippers={"left": np.zeros(horizon), "right": np.zeros(horizon)},
+                    stamp_ns=5_000), timeout_s=90)
+        assert rollout.frames.shape == (horizon, 32, 32, 3)
+        assert rollout.info["frame_id"] == "top_optical"
+        process.send_signal(signal.SIGTERM)
+        _, stderr = process.communicate(timeout=60)
+    finally:
+        if process.poll() is None:
+            process.kill()
+    assert process.returncode == 0, stderr
+    assert "shut down cleanly" in stderr
