@@ -389,12 +389,16 @@ class PredictorNode(Node):
         height, width = self.predictor.image_size
         horizon = int(self.predictor.max_frames)
         started = time.monotonic()
-        self.predictor.predict(
-            np.full((height, width, 3), 128, np.uint8), self.config.default_instruction,
-            np.tile(np.eye(4), (len(ARM_NAMES), horizon, 1, 1)),
-            np.zeros((len(ARM_NAMES), horizon)), seed=self.config.seed,
-            steps=self.config.steps or None,
-        )
+        try:
+            self.predictor.predict(
+                np.full((height, width, 3), 128, np.uint8), self.config.default_instruction,
+                np.tile(np.eye(4), (len(ARM_NAMES), horizon, 1, 1)),
+                np.zeros((len(ARM_NAMES), horizon)), seed=self.config.seed,
+                steps=self.config.steps or None,
+            )
+        except Exception as error:  # report any model failure as one clear start-up error
+            raise DreamXError(f"the warm-up rollout of {self.model_name} failed on "
+                              f"{self.config.device}/{self.config.dtype}: {error}") from error
         self.get_logger().info(f"warm-up rollout of {horizon} frames took "
                                f"{time.monotonic() - started:.3f} s")
 

@@ -110,3 +110,20 @@ def test_signal_shuts_the_node_down_cleanly(sig: signal.Signals) -> None:
     assert process.returncode == 0, rest
     assert "shut down cleanly" in rest
     assert "Traceback" not in rest
+
+
+def test_warm_up_failure_is_one_clear_error() -> None:
+    from dreamx_phi_ros.errors import DreamXError
+
+    class Broken(EncodingPredictor):
+        def predict(self, *args: object, **kwargs: object) -> object:  # type: ignore[override]
+            raise RuntimeError("out of memory")
+
+    context = Context()
+    rclpy.init(context=context)
+    try:
+        with pytest.raises(DreamXError, match="warm-up rollout of encoding-double failed on "
+                           "cpu/float32: out of memory"):
+            PredictorNode(predictor=Broken(), context=context)
+    finally:
+        rclpy.try_shutdown(context=context)
