@@ -216,3 +216,24 @@ def test_goal_topic_adds_the_final_frame_distance_to_the_completion() -> None:
     # Final frame k = 2: red channel 2, others 0 -> RMS over three channels = (2/255)/sqrt(3).
     distance = float(probe.completed()[0]["goal_distance"])
     assert distance == pytest.approx(2 / 255 / np.sqrt(3), abs=1e-6)
+
+
+def test_a_model_error_drops_the_plan_and_the_node_keeps_serving() -> None:
+    class Flaky(EncodingPredictor):
+        failures = 1
+
+        def predict(self, *args: Any, **kwargs: Any) -> Any:
+            if self.failures:
+                self.failures -= 1
+                raise RuntimeError("CUDA error: illegal memory access")
+            return super().predict(*args, **kwargs)
+
+    predictor = Flaky(max_frames=5)
+    with start(predictor, warmup=False) as (node, probe):
+        connect(probe)
+        send_image(probe, node, 1_000, value=1)
+        probe.send_plan(1_000, [0.0] * 3)
+        wait_for(lambda: probe.dropped() == ["dropped: model_error"], what="the model error")
+        probe.send_plan(2_000, [0.0] * 3)
+        wait_for(lambda: len(probe.completed()) == 1, what="the next rollout")
+        assert node.counters.get("dropped_model_error") == 1
