@@ -276,3 +276,16 @@ class PredictorClient:
         return Rollout(plan_stamp_ns=stamp, frames=frames,
                        stamps_ns=[stamp + k * period for k in range(count)],
                        frame_id=str(waiter.strip.header.frame_id), info=values)
+
+
+def closest_to_goal(rollouts: Sequence[Rollout], goal: npt.NDArray[np.uint8]) -> int:
+    """Index of the rollout whose final frame is closest (RMS) to ``goal`` (resized to fit)."""
+    from dreamx_phi_ros.predictor.convert import fit_frame
+    from dreamx_phi_ros.scoring.metrics import goal_distance
+
+    if not rollouts:
+        raise PredictorError("closest_to_goal: no rollouts to choose from")
+    size = rollouts[0].frames.shape[1:3]
+    target = fit_frame(np.asarray(goal, dtype=np.uint8), (int(size[0]), int(size[1])))
+    distances = [goal_distance(r.frames[-1], target) for r in rollouts]
+    return int(np.argmin(distances))

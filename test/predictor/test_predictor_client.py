@@ -17,6 +17,7 @@ from dreamx_phi_ros.predictor.client import (
     PredictorClient,
     PredictorError,
     PredictorTimeoutError,
+    closest_to_goal,
 )
 from dreamx_phi_ros.predictor.node import PredictorNode, qos_profile
 
@@ -63,6 +64,12 @@ def test_client_predicts_one_and_many_plans_and_reports_drops() -> None:
         assert [int(r.frames[0, 0, 0, 1]) for r in rollouts] == [1, 2, 3, 4]
         assert sum(int(r.info["batch_size"]) for r in rollouts) >= 4
         assert predictor.instructions[-1] == "stack the blocks"
+        # Green of every frame is the left arm's x in cm: the goal (green 3) picks plan 3.
+        goal = np.zeros((48, 64, 3), np.uint8)
+        goal[..., 1] = 3
+        goal[..., 2] = 40
+        goal[..., 0] = 3
+        assert closest_to_goal(rollouts, goal) == 2
 
         with pytest.raises(PlanDroppedError, match="too_long") as caught:
             client.predict(plan(0.0, horizon=9))
