@@ -133,7 +133,7 @@ def build_plan(world: World, kind: str, rng: np.random.Generator) -> tuple[Plan,
         params["grasp_offset"] = [dx, 0.0, 0.0]
     elif kind == "early_close":
         # Closed before the descent: the gripper ramps shut over 0.8 s (cube), 1.0 s (peg).
-        lo, hi = (0.6, 0.8) if world.scene.task == "transfer_cube" else (1.8, 2.0)
+        lo, hi = (1.0, 1.2) if world.scene.task == "transfer_cube" else (1.8, 2.0)
         shift = float(-rng.uniform(lo, hi))
         p = PlanParams(close_shift=shift)
         params["close_shift"] = shift
