@@ -245,3 +245,29 @@ def test_score_a_simulated_candidate_set(tmp_path: Path) -> None:
     assert {c["kind"] for c in own} >= {"nominal"}
     assert all(c["recorded_frames"] == 8 for c in own)
     assert any(c["success"] for c in own)
+
+
+REPO = Path(__file__).resolve().parents[2]
+
+
+@pytest.mark.parametrize("name", ["transfer_cube_clean_seed0000",
+                                  "transfer_cube_clean_seed0002_candidates"])
+def test_shipped_sample_bags_score(tmp_path: Path, name: str) -> None:
+    bag = REPO / "bags" / name
+    if not bag.is_dir():
+        pytest.skip(f"sample bag {name} not in this tree")
+    predictor = EncodingPredictor(image_size=(12, 16), max_frames=9)
+    results = score_bag(ScoreConfig(bag=bag, out=tmp_path / "r", limit=2), predictor)
+    assert results["observations"]
+    assert results["refused_plans"] == []
+    for item in results["observations"]:
+        assert item["instruction"]
+        assert all(c["frames"] == 9 for c in item["candidates"])
+    if name.endswith("candidates"):
+        (item,) = results["observations"]
+        own = [c for c in item["candidates"] if c["future_source"] == "own rollout"]
+        assert len(own) == 8
+        assert all(c["recorded_frames"] == 8 for c in own)
+    else:
+        assert all(c["recorded_frames"] == 8 for item in results["observations"]
+                   for c in item["candidates"])
