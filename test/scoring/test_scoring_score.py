@@ -268,6 +268,6 @@ def test_shipped_sample_bags_score(tmp_path: Path, name: str) -> None:
         own = [c for c in item["candidates"] if c["future_source"] == "own rollout"]
         assert len(own) == 8
         assert all(c["recorded_frames"] == 8 for c in own)
-    else:
-        assert all(c["recorded_frames"] == 8 for item in results["observations"]
-                   for c in item["candidates"])
+    else:  # the first plan's future is all recorded; the last one runs past the bag's end
+        assert results["observations"][0]["candidates"][0]["recorded_frames"] == 8
+        assert results["observations"][-1]["candidates"][0]["recorded_frames"] < 8
