@@ -19,6 +19,7 @@ from dreamx_phi_ros.errors import DreamXError
 # name -> (module, one-line help). Add a line here to add a subcommand.
 COMMANDS: dict[str, tuple[str, str]] = {
     "selfcheck": ("dreamx_phi_ros.selfcheck", "round-trip every message adapter on real messages"),
+    "demo": ("dreamx_phi_ros.demo", "the main job on a sample bag, or --live: simulator + predictor"),
     "score": ("dreamx_phi_ros.scoring.score", "predict and rank candidate plans on a bag; HTML report"),
     "sim": ("dreamx_phi_ros.sim.cli", "record demonstrations and candidate plans in the simulator"),
 }

@@ -1,0 +1,153 @@
+"""`dreamx-phi demo`: the main job on a sample bag, or (``--live``) the whole graph in one process.
+
+Offline (default): ``dreamx-phi score`` on the shipped candidate-set sample bag, ending with the
+report's path. Live: the simulator node (scripted episodes: its scripted policy is the planner,
+publishing a plan every tick), the predictor node and a monitor on one ROS 2 graph for
+``--seconds``; it prints what the predictor served and writes the last predicted filmstrip next
+to the camera frame it started from.
+
+The checkpoint is ``--checkpoint``, else the package's shipped default model when there is one.
+"""
+
+from __future__ import annotations
+
+import argparse
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+from dreamx_phi_ros.errors import DreamXError
+
+PACKAGE = Path(__file__).resolve().parent
+SAMPLE_BAG = PACKAGE.parent / "bags" / "transfer_cube_clean_seed0002_candidates"
+DEFAULT_MODEL = PACKAGE / "default_model"
+
+
+class DemoError(DreamXError):
+    """The demo cannot start (no checkpoint, no sample bag)."""
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--live", action="store_true",
+                        help="simulator + predictor live on one ROS 2 graph instead of a bag")
+    parser.add_argument("--checkpoint", type=Path, default=None,
+                        help=f"model folder (default: {DEFAULT_MODEL} when shipped)")
+    parser.add_argument("--bag", type=Path, default=SAMPLE_BAG, help="offline: bag to score")
+    parser.add_argument("--out", type=Path, default=None,
+                        help="output folder (default out/demo-<time>)")
+    parser.add_argument("--seconds", type=float, default=20.0, help="live: how long to run")
+    parser.add_argument("--camera", default="angle")
+    parser.add_argument("--task", default="transfer_cube", help="live: simulator task")
+
+
+def checkpoint_of(args: argparse.Namespace) -> Path:
+    if args.checkpoint is not None:
+        return Path(args.checkpoint)
+    if (DEFAULT_MODEL / "config.json").is_file():
+        return DEFAULT_MODEL
+    raise DemoError(f"no default model is shipped in {DEFAULT_MODEL}; pass --checkpoint FOLDER")
+
+
+def run(args: argparse.Namespace) -> int:
+    checkpoint = checkpoint_of(args)
+    out = Path(args.out or Path("out") / f"demo-{time.strftime('%Y%m%d-%H%M%S')}")
+    if args.live:
+        return run_live(checkpoint, out, seconds=args.seconds, camera=args.camera,
+                        task=args.task)
+    from dreamx_phi_ros.scoring import score
+
+    if not Path(args.bag).is_dir():
+        raise DemoError(f"sample bag {args.bag} not found; pass --bag BAG")
+    namespace = argparse.Namespace(bag=args.bag, checkpoint=checkpoint, out=out,
+                                   camera=args.camera, limit=4, at=(), candidates=None,
+                                   goal=None, device="cpu", dtype="float32", seed=0)
+    return score.run(namespace)
+
+
+def run_live(checkpoint: Path, out: Path, *, seconds: float, camera: str, task: str) -> int:
+    import numpy as np
+    import rclpy
+    from diagnostic_msgs.msg import DiagnosticStatus
+    from rclpy.executors import MultiThreadedExecutor, SingleThreadedExecutor
+    from rclpy.node import Node
+    from rclpy.parameter import Parameter
+    from sensor_msgs.msg import Image
+
+    from dreamx_phi_ros.predictor import output
+    from dreamx_phi_ros.predictor.api import load_predictor
+    from dreamx_phi_ros.predictor.node import PredictorNode, qos_profile
+    from dreamx_phi_ros.scoring import report
+    from dreamx_phi_ros.sim.node import make_node
+
+    if out.exists():
+        raise DemoError(f"output folder {out} exists already; choose another --out")
+    predictor = load_predictor(str(checkpoint), device="cpu", dtype="float32")
+    height, width = predictor.image_size
+    # The simulator reads its parameters from the global ROS arguments; the plan horizon is cut
+    # to what the model predicts (pose 0 + plan_horizon poses).
+    rclpy.init(args=["demo", "--ros-args", "-p", f"task:={task}", "-p", f"cameras:=[{camera}]",
+                     "-p", f"height:={height * 2}", "-p", f"width:={width * 2}",
+                     "-p", f"plan_horizon:={int(predictor.max_frames) - 1}"])
+    try:
+        sim = make_node()
+        remap = ["--ros-args", "-r",
+                 f"observation/image/compressed:=observation/{camera}/image/compressed"]
+        node = PredictorNode(predictor=predictor, cli_args=remap, parameter_overrides=[
+            Parameter("image_transport", value="compressed"),
+            Parameter("max_plan_age", value=1.0)])
+        monitor = Node("demo_monitor")
+        last: dict[str, Any] = {}
+        lock = threading.Lock()
+
+        def on_strip(msg: Image) -> None:
+            with lock:
+                last["strip"] = msg
+
+        def on_status(msg: DiagnosticStatus) -> None:
+            with lock:
+                last.setdefault("statuses", []).append(output.status_values(msg))
+
+        monitor.create_subscription(Image, "prediction/filmstrip", on_strip,
+                                    qos_profile("reliable", 8))
+        monitor.create_subscription(DiagnosticStatus, "prediction/rollout", on_status,
+                                    qos_profile("reliable", 64))
+        executor = MultiThreadedExecutor(num_threads=3)
+        for each in (node, monitor):
+            executor.add_node(each)
+        spinner = threading.Thread(target=executor.spin, daemon=True)
+        spinner.start()
+        # The simulator renders with an OpenGL context bound to the thread that made it: spin
+        # it here, on its own executor.
+        sim_executor = SingleThreadedExecutor()
+        sim_executor.add_node(sim)
+        deadline = time.monotonic() + seconds
+        while time.monotonic() < deadline and rclpy.ok():
+            sim_executor.spin_once(timeout_sec=0.05)
+        sim_executor.shutdown(timeout_sec=5)
+        executor.shutdown(timeout_sec=5)
+        node.close()
+        spinner.join(timeout=10)
+        values = node.diagnostics_values()
+        with lock:
+            strip, statuses = last.get("strip"), list(last.get("statuses", []))
+        for each in (monitor, node, sim):
+            each.destroy_node()
+    finally:
+        rclpy.try_shutdown()
+    tmp = out.parent / f".{out.name}.partial"
+    tmp.mkdir(parents=True, exist_ok=False)
+    served = [s for s in statuses if "latency_ms" in s]
+    if strip is not None:
+        frames = int(served[-1]["frames"]) if served else int(predictor.max_frames)
+        report.write_png(tmp / "last_rollout.png",
+                         report.contact_sheet(np.array(output.filmstrip_frames(strip, frames))))
+    report.write_json(tmp / "summary.json", {"seconds": seconds, "checkpoint": str(checkpoint),
+                                             "diagnostics": values, "rollouts": served})
+    tmp.rename(out)
+    print(f"live for {seconds:.0f} s: {values['plans_received']} plans received, "
+          f"{values['rollouts_served']} rollouts served (latency p50 {values['latency_p50_ms']} "
+          f"ms), dropped: stale {values['plans_dropped_stale']}, partial "
+          f"{values['plans_dropped_partial']}, invalid {values['plans_dropped_invalid']}; "
+          f"output: {out}")
+    return 0
