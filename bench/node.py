@@ -178,7 +178,11 @@ def main() -> None:
     rss_load = rss_mib()
     started = time.perf_counter()
     next_image, next_plan, sent_plans = started, started, 0
+    next_sample, rss_samples = started + 10.0, []
     while (now := time.perf_counter()) - started < args.seconds:
+        if now >= next_sample:
+            rss_samples.append(round(rss_mib()))
+            next_sample += 10.0
         if now >= next_image:
             send_image()
             next_image += 1 / 30
@@ -199,7 +203,7 @@ def main() -> None:
           f"{delta.get('rollouts_served', 0)} served, drops {drops or 'none'}, latency p50 "
           f"{np.percentile(latencies, 50):.1f} ms, p99 {np.percentile(latencies, 99):.1f} ms; "
           f"RSS {rss_start:.0f} MiB at start, {rss_load:.0f} MiB before the load run, "
-          f"{rss_mib():.0f} MiB at the end")
+          f"{rss_mib():.0f} MiB at the end (every 10 s: {rss_samples})")
     executor.shutdown(timeout_sec=5)
     spinner.join(timeout=5)
     node.destroy_node()
