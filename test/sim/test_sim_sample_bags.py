@@ -24,6 +24,11 @@ def custom(path: Path) -> dict[str, str]:
     return info["rosbag2_bagfile_information"]["custom_data"]  # type: ignore[no-any-return]
 
 
+def messages(path: Path) -> list[tuple[str, int, bytes]]:
+    with Reader(path) as reader:
+        return [(c.topic, t, bytes(raw)) for c, t, raw in reader.messages()]
+
+
 def readme_commands() -> list[list[str]]:
     lines = (BAGS / "README.md").read_text().splitlines()
     return [shlex.split(line)[1:] for line in lines if line.startswith("dreamx-phi sim ")]
@@ -63,6 +68,7 @@ def test_readme_commands_reproduce_the_bags(tmp_path: Path) -> None:
         out = args.index("--out")
         assert main([*args[:out + 1], str(tmp_path), *args[out + 2:]]) == 0
     for bag in [*DEMOS, CANDIDATES]:
+        assert messages(tmp_path / bag) == messages(BAGS / bag), bag
         (ours,) = (tmp_path / bag).glob("*.mcap")
         (shipped,) = (BAGS / bag).glob("*.mcap")
         assert ours.read_bytes() == shipped.read_bytes(), bag
