@@ -389,7 +389,7 @@ def build_cache(parts: Any, source: ClipSource, clips: Sequence[int], config: Tr
     """Encode every clip once: VAE latents of frames and depth, text, actions, mask tokens."""
     from tqdm import tqdm
 
-    from model.actions import latent_actions
+    from model.actions import latent_actions, missing_arms
 
     mc = parts.config
     vae, text_encoder = parts.vae.to(device), parts.text_encoder.to(device)
@@ -431,8 +431,10 @@ def build_cache(parts: Any, source: ClipSource, clips: Sequence[int], config: Tr
             poses, grippers = clip.poses, clip.grippers
         if poses.shape[0] != arms:
             raise DatasetError(f"clip {i} has {poses.shape[0]} arms; the model has {arms}")
-        seq = latent_actions(poses, grippers, epsilon=mc.action.epsilon,
-                             temporal_factor=vae.temporal_factor)
+        # The same rule as inference (ActionInputs.from_plans): identity poses with g = 0 mark
+        # a missing arm, which takes no part in the reference frame or in gamma (eq. 1-2).
+        seq = latent_actions(poses, grippers, present=missing_arms(poses, grippers),
+                             epsilon=mc.action.epsilon, temporal_factor=vae.temporal_factor)
         a64 = torch.from_numpy(seq.A)
         rows["A"].append(a64.float())
         rows["A_inv"].append(torch.linalg.inv(a64).float())

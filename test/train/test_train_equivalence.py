@@ -36,3 +36,25 @@ def test_dmd2_student_rollout_matches_model_sampler() -> None:
     print(f"max {float(diff.max()):.3g} mean {float(diff.mean()):.3g}")
     assert float(diff.max()) < 1e-4, (float(diff.max()), float(diff.mean()))
     assert float(ours[:, :, 1:].abs().mean()) > 0.1  # a real rollout, not zeros
+
+
+def test_cached_actions_match_the_predictor_rule_for_a_missing_arm(tmp_path: object) -> None:
+    import numpy as np
+
+    from model.data import Clip
+    from model.prope import ActionInputs
+    from model.trainer import build_cache, recipe
+
+    parts = build_model(preset("tiny"), seed=0)
+    rng = np.random.default_rng(0)
+    poses = np.tile(np.eye(4), (2, 9, 1, 1))
+    poses[1, :, :3, 3] = np.cumsum(rng.normal(0, 0.01, (9, 3)), axis=0) + np.array([0.3, 0.1, 0.2])
+    grippers = np.zeros((2, 9))
+    grippers[1] = np.linspace(0, 1, 9)  # left arm missing: identity poses, g = 0
+    clip = Clip(frames=np.zeros((9, 32, 32, 3), np.uint8), instruction="x", episode=0,
+                poses=poses, grippers=grippers)
+    cache = build_cache(parts, [clip], [0], recipe("teacher", "tiny"), torch.device("cpu"),
+                        show=False)
+    ref = ActionInputs.from_plans(poses[None], grippers[None])
+    assert torch.allclose(cache.A, ref.A, atol=1e-6)
+    assert torch.allclose(cache.g, ref.g, atol=1e-6)
