@@ -127,14 +127,19 @@ class MiniLMTextEncoder(_HFTextEncoder):
 
     def __init__(self, config: TextConfig):
         from transformers import AutoTokenizer, BertModel
+        from transformers.utils import logging as hf_logging
 
         folder = minilm_folder()
+        verbosity = hf_logging.get_verbosity()
+        hf_logging.set_verbosity_error()  # the unused pooler weights are expected: no report
         try:
             model = BertModel.from_pretrained(str(folder), local_files_only=True,
                                               use_safetensors=True, add_pooling_layer=False)
             tokenizer = AutoTokenizer.from_pretrained(str(folder), local_files_only=True)
         except (OSError, ValueError) as exc:
             raise TextEncoderError(f"{folder}: cannot load all-MiniLM-L6-v2: {exc}") from exc
+        finally:
+            hf_logging.set_verbosity(verbosity)
         super().__init__(config, model, tokenizer)
 
 
