@@ -12,6 +12,7 @@ from pathlib import Path
 from types import TracebackType
 from typing import Any
 
+import yaml
 from rosbags.rosbag2 import Reader
 from rosbags.typesys import Stores, get_typestore
 
@@ -19,6 +20,18 @@ from dreamx_phi_ros.lerobot.errors import BagError
 from dreamx_phi_ros.lerobot.topics import StreamConfig
 
 _TYPESTORE = get_typestore(Stores.ROS2_JAZZY)
+
+
+def listed_topics(path: Path) -> dict[str, int] | None:
+    """{topic: message count} from the bag's metadata.yaml alone (a quick look, 100x faster than
+    opening the bag); None when there is no such file or it does not parse (then open the bag)."""
+    try:
+        text = (Path(path) / "metadata.yaml").read_text(encoding="utf-8")
+        info = yaml.load(text, Loader=getattr(yaml, "CSafeLoader", yaml.SafeLoader))
+        entries = info["rosbag2_bagfile_information"]["topics_with_message_count"]
+        return {str(e["topic_metadata"]["name"]): int(e["message_count"]) for e in entries}
+    except (OSError, yaml.YAMLError, KeyError, TypeError, ValueError):
+        return None
 
 
 class Bag:

@@ -35,7 +35,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="LeRobot format (v2.1: lerobot <= 0.3.3; v3.0: lerobot >= 0.4)",
     )
     parser.add_argument("--config", type=Path, default=None, help="topic map YAML")
-    parser.add_argument("--fps", type=int, default=None, help="frame rate of the dataset")
+    parser.add_argument(
+        "--fps", type=int, default=None, help="frame rate of the dataset (default: the topic map's, 30)"
+    )
     parser.add_argument("--workers", type=int, default=1, help="bags converted in parallel")
     parser.add_argument("--vcodec", choices=("libsvtav1", "h264"), default="libsvtav1")
     parser.add_argument("--preset", type=int, default=None, help="svt-av1 preset (default 12)")
@@ -97,7 +99,7 @@ def run(args: argparse.Namespace) -> int:
 
     from dreamx_phi_ros.lerobot import episode as ep_mod
     from dreamx_phi_ros.lerobot import layout, writer_v21, writer_v30
-    from dreamx_phi_ros.lerobot.bag import Bag
+    from dreamx_phi_ros.lerobot.bag import Bag, listed_topics
     from dreamx_phi_ros.lerobot.errors import BagError
     from dreamx_phi_ros.lerobot.topics import load_topic_map
     from dreamx_phi_ros.lerobot.video import VideoConfig
@@ -131,8 +133,11 @@ def run(args: argparse.Namespace) -> int:
     bag_topics: dict[Path, set[str]] = {}
     for bag in args.bags:
         try:
-            with Bag(bag) as b:
-                bag_topics[bag] = {t for t in b.topics if b.count(t) > 0}
+            topics = listed_topics(bag)
+            if topics is None:  # no usable metadata.yaml: open the bag for its error message
+                with Bag(bag) as b:
+                    topics = {t: b.count(t) for t in b.topics}
+            bag_topics[bag] = {t for t, n in topics.items() if n > 0}
             readable.append(bag)
         except BagError as error:
             skipped.append(str(error))
