@@ -218,6 +218,9 @@ def run(args: argparse.Namespace) -> int:
     keys = ep_mod.video_keys(topic_map, optional)
     first = staged[0]
     kept: list[layout.Staged] = []
+    extras = {
+        k: list(v.names) if v.names else None for k, v in topic_map.extras.items() if k in first.meta["stats"]
+    }
     for s in staged:
         if s.meta["shapes"] != first.meta["shapes"]:
             diff = ", ".join(
@@ -230,10 +233,20 @@ def run(args: argparse.Namespace) -> int:
                 f"{diff}; convert bags of another size into another dataset"
             )
             continue
+        lacking = [k for k in extras if k not in s.meta["stats"]]
+        other = [
+            k
+            for k in extras
+            if k in s.meta["stats"] and len(s.meta["stats"][k]["mean"]) != len(first.meta["stats"][k]["mean"])
+        ]
+        if lacking or other:
+            skipped.append(
+                f"{s.bag} ({s.dir.name}): extra feature(s) {lacking + other} "
+                f"{'missing' if lacking else 'of another length'}, unlike in {first.bag}; make the "
+                "topic required or convert these bags into another dataset"
+            )
+            continue
         kept.append(s)
-    extras = {
-        k: list(v.names) if v.names else None for k, v in topic_map.extras.items() if k in first.meta["stats"]
-    }
     extra_dims = {k: len(first.meta["stats"][k]["mean"]) for k in extras}
     features = layout.build_features(
         [k for k, _, _ in keys],

@@ -223,3 +223,31 @@ def test_bag_of_another_image_size_is_skipped(
         "observation.images.top 96x128 (dataset: 48x64); convert bags of another size into another "
         "dataset" in capsys.readouterr().err
     )
+
+
+def test_optional_extra_missing_from_a_bag_skips_it(
+    tmp_path: Path,
+    make_bag: Callable[..., Path],
+    write_config: Callable[[str], Path],
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    import numpy as np
+
+    msg = TS.types["std_msgs/msg/Float64MultiArray"](
+        layout=TS.types["std_msgs/msg/MultiArrayLayout"](dim=[], data_offset=0), data=np.array([1.0])
+    )
+    with_effort = make_bag(frames=5, extra=[("/effort", "std_msgs/msg/Float64MultiArray", -0.1, msg)])
+    without = make_bag(frames=5)
+    cfg = write_config(
+        ONE_CAMERA + "extras:\n  observation.effort:\n    stream: {topics: [/effort], "
+        "stamp: receive, policy: hold, required: false, max_age_s: 100}\n    field: data\n"
+    )
+    out = tmp_path / "ds"
+    assert convert(with_effort, without, "--out", out, "--config", cfg) == 1
+    assert (
+        f"skipped: {without} (episode-000): extra feature(s) ['observation.effort'] missing, "
+        f"unlike in {with_effort}"
+    ) in capsys.readouterr().err
+    from dreamx_phi_ros.lerobot.validate import validate
+
+    assert validate(out) == []
