@@ -93,6 +93,22 @@ def _job(
     return result
 
 
+def _episode_line(index: int, staged: Any) -> str:
+    """One line of synchronisation figures for an episode (the JSON report has them per stream)."""
+    streams = {k: v for k, v in staged.meta["sync"]["streams"].items() if "max_age_s" in v}
+    worst = max(streams, key=lambda k: streams[k]["max_age_s"]) if streams else "-"
+    total = {
+        f: sum(int(v.get(f, 0)) for v in staged.meta["sync"]["streams"].values())
+        for f in ("held", "interpolated", "dropped", "stale", "fallback")
+    }
+    age = streams[worst]["max_age_s"] if streams else 0.0
+    return (
+        f"episode {index} ({Path(staged.bag).name}): {staged.length} frames; max age {age:.3f} s "
+        f"({worst}); held {total['held']}, interpolated {total['interpolated']}, messages unused "
+        f"{total['dropped']}, stale {total['stale']}, action fallbacks {total['fallback']}"
+    )
+
+
 def run(args: argparse.Namespace) -> int:
     """Convert, assemble, print the summary; exit status 1 if anything was skipped."""
     from tqdm import tqdm
@@ -307,6 +323,10 @@ def run(args: argparse.Namespace) -> int:
     stale = sum(int(s.meta["sync"]["stale_frames"]) for s in kept)
     dropped = sum(int(s.meta["sync"]["dropped_frames"]) for s in kept)
     mb = sum(_bag_bytes(b) for b in readable) / 1e6
+    for e, s in enumerate(kept[:20]):
+        print(_episode_line(e, s))
+    if len(kept) > 20:
+        print(f"... {len(kept) - 20} more episode(s) in {out / layout.REPORT_PATH}")
     for reason in skipped:
         print(f"skipped: {reason}", file=sys.stderr)
     print(
