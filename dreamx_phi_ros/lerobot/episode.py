@@ -179,9 +179,10 @@ def _open_streams(
     return streams, fields
 
 
-_FAST: dict[str, tuple[str, Callable[[bytes], np.ndarray | None]]] = {
+_FAST: dict[str, tuple[str, Callable[[bytes], Any]]] = {
     "pose": ("geometry_msgs/msg/PoseStamped", decode.cdr_posestamped7),
     "plan": ("geometry_msgs/msg/PoseArray", decode.cdr_posearray7),
+    "plan_gripper": ("trajectory_msgs/msg/JointTrajectory", decode.cdr_jointtrajectory),
 }
 """Kinds whose values are read straight from the CDR bytes (poses are checked in one batch by
 ``msg_adapters`` afterwards, in ``_Stream.finish``)."""
@@ -206,7 +207,10 @@ def _first_pass(bag: Bag, streams: dict[str, _Stream], topic_map: TopicMap, fiel
         if len(group) == 1 and group[0].kind in _FAST:
             s = group[0]
             if bag.topics[topic] == _FAST[s.kind][0]:
-                value = _FAST[s.kind][1](raw)
+                try:
+                    value = _FAST[s.kind][1](raw)
+                except BagError as error:
+                    raise BagError(f"{bag.path}: {topic}: {error}") from None
                 if value is not None:
                     s.recv.append(recv)
                     s.head.append(decode.header_stamp_ns(raw))

@@ -200,3 +200,46 @@ def test_clip_reader_tolerance(dataset: Callable[[str], Path]) -> None:
     assert [t for t, _ in frames] == [0.0, 2 / 30]
     with pytest.raises(DatasetError, match=r"no frame within 0.0001 s of 0.050000 s"):
         list(decode_at(video, [0.05], tolerance_s=1e-4))
+
+
+@pytest.mark.parametrize("frame_id", ["", "w", "wor", "world", "world_x1", "a" * 13])
+def test_cdr_fast_paths_match_deserialisation(frame_id: str) -> None:
+    from dreamx_phi_ros.lerobot import decode
+    from dreamx_phi_ros.lerobot.synthetic import TS, _header, _pose
+
+    rng = np.random.default_rng(len(frame_id))
+    header = _header(123_456_789, frame_id)
+    header.frame_id = frame_id
+    kind = "geometry_msgs/msg/PoseStamped"
+    raw = TS.serialize_cdr(TS.types[kind](header=header, pose=_pose(rng.normal(size=7))), kind)
+    np.testing.assert_array_equal(
+        decode.cdr_posestamped7(raw), decode.posestamped7(TS.deserialize_cdr(raw, kind))
+    )
+    assert decode.header_stamp_ns(raw) == 123_456_789
+    kind = "geometry_msgs/msg/PoseArray"
+    for n in (0, 1, 3):
+        msg = TS.types[kind](header=header, poses=[_pose(rng.normal(size=7)) for _ in range(n)])
+        raw = TS.serialize_cdr(msg, kind)
+        np.testing.assert_array_equal(
+            decode.cdr_posearray7(raw), decode.posearray7(TS.deserialize_cdr(raw, kind))
+        )
+    kind = "trajectory_msgs/msg/JointTrajectory"
+    for names, velocities in ((["left"], 0), (["left", "right"], 2), (["a", "bb", "ccc"], 3)):
+        points = [
+            TS.types["trajectory_msgs/msg/JointTrajectoryPoint"](
+                positions=rng.normal(size=len(names)),
+                velocities=np.zeros(velocities),
+                accelerations=np.zeros(0),
+                effort=np.ones(1),
+                time_from_start=TS.types["builtin_interfaces/msg/Duration"](sec=k, nanosec=5 * k),
+            )
+            for k in range(3)
+        ]
+        raw = TS.serialize_cdr(TS.types[kind](header=header, joint_names=names, points=points), kind)
+        fast = decode.cdr_jointtrajectory(raw)
+        slow = decode.jointtrajectory(TS.deserialize_cdr(raw, kind))
+        assert fast is not None
+        assert fast[0] == slow[0]
+        np.testing.assert_array_equal(fast[1], slow[1])
+        np.testing.assert_array_equal(fast[2], slow[2])
+    assert decode.cdr_posearray7(b"\x00\x00\x00\x00" + b"\x00" * 20) is None  # big-endian: no
