@@ -93,6 +93,18 @@ def _job(
     return result
 
 
+def _recover(out: Path) -> None:
+    """Undo what a run killed mid-way through the final swap left: a dataset moved aside to
+    ``<out>.old-<pid>`` comes back when ``<out>`` is missing; temporary folders are removed."""
+    for tmp in out.parent.glob(f"{out.name}.tmp-*"):
+        shutil.rmtree(tmp, ignore_errors=True)
+    olds = sorted(out.parent.glob(f"{out.name}.old-*"), key=lambda p: p.stat().st_mtime)
+    if olds and not out.exists():
+        olds.pop().rename(out)
+    for old in olds:
+        shutil.rmtree(old, ignore_errors=True)
+
+
 def _episode_line(index: int, staged: Any) -> str:
     """One line of synchronisation figures for an episode (the JSON report has them per stream)."""
     streams = {k: v for k, v in staged.meta["sync"]["streams"].items() if "max_age_s" in v}
@@ -134,6 +146,7 @@ def run(args: argparse.Namespace) -> int:
     video = VideoConfig(vcodec=args.vcodec, preset=args.preset, threads=threads)
     out: Path = args.out
     parts = out.with_name(out.name + ".parts")
+    _recover(out)
     if out.exists() and not args.resume:
         raise ConvertError(
             f"{out} exists; pass --resume to continue a conversion into it, or choose another --out"

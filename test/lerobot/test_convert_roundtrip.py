@@ -384,3 +384,17 @@ def test_v30_file_rollover(
     clip = ClipReader(out, ClipConfig(frames=2))[-1]
     grey = clip["observation.images.top"].reshape(3, -1).mean(axis=1)
     np.testing.assert_allclose(grey, [frame_value(int(f), 0) for f in clip["frame_index"]], atol=3)
+
+
+def test_run_killed_during_the_swap_is_recovered(
+    tmp_path: Path, make_bag: Callable[..., Path], write_config: Callable[[str], Path]
+) -> None:
+    cfg = write_config(ONE_CAMERA)
+    bag = make_bag(frames=5)
+    out = tmp_path / "ds"
+    assert convert(bag, "--out", out, "--config", cfg) == 0
+    out.rename(tmp_path / "ds.old-12345")  # killed after moving the old dataset aside
+    (tmp_path / "ds.tmp-12345").mkdir()  # and a half-written new one
+    assert convert(bag, "--out", out, "--config", cfg, "--resume") == 0
+    assert sorted(p.name for p in tmp_path.iterdir() if p.name.startswith("ds")) == ["ds"]
+    assert validate(out) == []
