@@ -155,21 +155,6 @@ def episode_table(
     return table, ep_stats
 
 
-def base_info(
-    codebase_version: str,
-    fps: int,
-    features: dict[str, dict[str, Any]],
-    robot_type: str | None,
-) -> dict[str, Any]:
-    """The head of info.json (totals filled in by the writers)."""
-    return {
-        "codebase_version": codebase_version,
-        "robot_type": robot_type,
-        "fps": int(fps),
-        "features": features,
-    }
-
-
 def write_json(path: Path, data: Any) -> None:
     """JSON as lerobot writes it (indent 4, UTF-8 kept)."""
     path.parent.mkdir(parents=True, exist_ok=True)

@@ -78,7 +78,6 @@ def write(
             root / VIDEO_PATH.format(episode_chunk=0, video_key=key, episode_index=0)
         )
     n = len(episodes)
-    info = layout.base_info("v2.1", fps, features, robot_type)
     info = {
         "codebase_version": "v2.1",
         "robot_type": robot_type,
@@ -88,7 +87,7 @@ def write(
         "total_videos": n * len(video_keys),
         "total_chunks": (n - 1) // layout.CHUNKS_SIZE + 1 if n else 0,
         "chunks_size": layout.CHUNKS_SIZE,
-        "fps": info["fps"],
+        "fps": int(fps),
         "splits": {"train": f"0:{n}"},
         "data_path": DATA_PATH,
         "video_path": VIDEO_PATH if video_keys else None,
