@@ -23,6 +23,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "score": ("dreamx_phi_ros.scoring.score", "predict and rank candidate plans on a bag; HTML report"),
     "sim": ("dreamx_phi_ros.sim.cli", "record demonstrations and candidate plans in the simulator"),
     "train": ("dreamx_phi_ros.train", "train the VAE, the teacher or the distilled student"),
+    "convert": ("dreamx_phi_ros.lerobot.convert", "rosbag2 recordings -> a LeRobot dataset"),
+    "validate": ("dreamx_phi_ros.lerobot.validate", "check a LeRobot dataset against its format"),
 }
 
 
