@@ -98,10 +98,7 @@ class LeRobotClips:
         return len(self.reader)
 
     def episodes(self) -> list[int]:
-        starts = getattr(self.reader, "_starts", None)
-        if starts is not None:
-            return [int(e) for e, _ in starts]
-        return [int(self.reader[i]["episode_index"]) for i in range(len(self))]
+        return self.reader.clip_episodes()
 
     def __getitem__(self, index: int) -> Any:
         from model.data import Clip, concat_views

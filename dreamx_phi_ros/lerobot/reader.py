@@ -25,6 +25,7 @@ import pyarrow.parquet as pq
 
 from dreamx_phi_ros.lerobot.errors import ConfigError, DatasetError
 from dreamx_phi_ros.lerobot.video import decode_at
+from msg_adapters.pose import quaternions_to_rotations
 
 
 @dataclass(frozen=True, kw_only=True, slots=True)
@@ -48,26 +49,12 @@ class ClipConfig:
             raise ConfigError(f"tolerance_s={self.tolerance_s!r}: expected a positive tolerance")
 
 
-def quat_to_matrix(q_xyzw: np.ndarray) -> np.ndarray:
-    """(..., 4) unit quaternions [x, y, z, w] -> (..., 3, 3) rotation matrices."""
-    q = q_xyzw / np.linalg.norm(q_xyzw, axis=-1, keepdims=True)
-    x, y, z, w = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
-    return np.stack(
-        [
-            np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)], -1),
-            np.stack([2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)], -1),
-            np.stack([2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)], -1),
-        ],
-        -2,
-    )
-
-
 def state_to_plan(state: np.ndarray, arms: list[str]) -> tuple[np.ndarray, np.ndarray]:
     """(N, 8 * arms) state rows -> poses (arms, N, 4, 4) and grippers (arms, N)."""
     n = state.shape[0]
     per_arm = state.reshape(n, len(arms), 8).transpose(1, 0, 2).astype(np.float64)
     poses = np.zeros((len(arms), n, 4, 4))
-    poses[..., :3, :3] = quat_to_matrix(per_arm[..., 3:7])
+    poses[..., :3, :3] = quaternions_to_rotations(per_arm[..., 3:7], what="observation.state")
     poses[..., :3, 3] = per_arm[..., :3]
     poses[..., 3, 3] = 1.0
     return poses, per_arm[..., 7]
@@ -128,6 +115,10 @@ class ClipReader:
 
     def __len__(self) -> int:
         return len(self._starts)
+
+    def clip_episodes(self) -> list[int]:
+        """The episode index of each clip, in clip order (for episode-level train/eval splits)."""
+        return [int(self.episodes[e]["episode_index"]) for e, _ in self._starts]
 
     def _rows(self, e: int, frames: np.ndarray) -> dict[str, np.ndarray]:
         ep = self.episodes[e]

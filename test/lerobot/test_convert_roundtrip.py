@@ -11,9 +11,10 @@ import pyarrow.parquet as pq
 import pytest
 from convert_helpers import ONE_CAMERA, convert
 
-from dreamx_phi_ros.lerobot.reader import ClipConfig, ClipReader, quat_to_matrix
+from dreamx_phi_ros.lerobot.reader import ClipConfig, ClipReader
 from dreamx_phi_ros.lerobot.synthetic import PLAN_LIFT, frame_value, gripper_at, pose_at
 from dreamx_phi_ros.lerobot.validate import validate
+from msg_adapters.pose import quaternions_to_rotations as quat_to_matrix
 
 
 def _expected_state(t: np.ndarray) -> np.ndarray:
@@ -301,7 +302,9 @@ def test_interrupted_assembly_leaves_dataset_intact(
     assert json.loads((out / "meta/info.json").read_text())["total_episodes"] == 2
 
 
-SAMPLE_BAGS = sorted(p for p in (Path(__file__).parents[2] / "bags").glob("*") if p.is_dir())
+# Demonstration episodes only: a candidate-plan set holds one start observation, not an episode.
+SAMPLE_BAGS = sorted(p for p in (Path(__file__).parents[2] / "bags").glob("*")
+                     if p.is_dir() and not p.name.endswith("_candidates"))
 
 
 @pytest.mark.slow
@@ -311,6 +314,7 @@ def test_sample_bags_convert_and_validate(tmp_path: Path, fmt: str) -> None:
     out = tmp_path / "ds"
     assert convert(*SAMPLE_BAGS, "--out", out, "--format", fmt, "--workers", "2") == 0
     assert validate(out) == []
+    assert len(ClipReader(out, ClipConfig(frames=2)).episodes) == len(SAMPLE_BAGS)
     reader = ClipReader(out, ClipConfig(frames=4))
     clip = reader[0]
     assert clip["observation.state"].shape == (5, 16)
