@@ -19,13 +19,15 @@ from dreamx_phi_ros.errors import DreamXError
 # name -> (module, one-line help). Add a line here to add a subcommand.
 COMMANDS: dict[str, tuple[str, str]] = {
     "selfcheck": ("dreamx_phi_ros.selfcheck", "round-trip every message adapter on real messages"),
+    "demo": ("dreamx_phi_ros.demo", "the main job on a sample bag, or --live: simulator + predictor"),
+    "score": ("dreamx_phi_ros.scoring.score", "predict and rank candidate plans on a bag; HTML report"),
     "sim": ("dreamx_phi_ros.sim.cli", "record demonstrations and candidate plans in the simulator"),
+    "train": ("dreamx_phi_ros.train", "train the VAE, the teacher or the distilled student"),
     "convert": ("dreamx_phi_ros.lerobot.convert", "rosbag2 recordings -> a LeRobot dataset"),
     "validate": ("dreamx_phi_ros.lerobot.validate", "check a LeRobot dataset against its format"),
     "dataset": ("dreamx_phi_ros.sim.dataset_cli", "record training episodes (scripted and perturbed plans)"),
-    "train": ("dreamx_phi_ros.train", "train the VAE, the teacher or the distilled student"),
-    "eval": ("dreamx_phi_ros.evaluation", "PSNR/SSIM, action faithfulness and plan choice on held-out seeds"),
     "train-subset": ("dreamx_phi_ros.train_subset", "train on every N-th clip start of a dataset"),
+    "eval": ("dreamx_phi_ros.evaluation", "PSNR/SSIM, action faithfulness and plan choice on held-out seeds"),
 }
 
 

@@ -35,7 +35,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="LeRobot format (v2.1: lerobot <= 0.3.3; v3.0: lerobot >= 0.4)",
     )
     parser.add_argument("--config", type=Path, default=None, help="topic map YAML")
-    parser.add_argument("--fps", type=int, default=None, help="frame rate of the dataset")
+    parser.add_argument(
+        "--fps", type=int, default=None, help="frame rate of the dataset (default: the topic map's, 30)"
+    )
     parser.add_argument("--workers", type=int, default=1, help="bags converted in parallel")
     parser.add_argument("--vcodec", choices=("libsvtav1", "h264"), default="libsvtav1")
     parser.add_argument("--preset", type=int, default=None, help="svt-av1 preset (default 12)")
@@ -91,13 +93,41 @@ def _job(
     return result
 
 
+def _recover(out: Path) -> None:
+    """Undo what a run killed mid-way through the final swap left: a dataset moved aside to
+    ``<out>.old-<pid>`` comes back when ``<out>`` is missing; temporary folders are removed."""
+    for tmp in out.parent.glob(f"{out.name}.tmp-*"):
+        shutil.rmtree(tmp, ignore_errors=True)
+    olds = sorted(out.parent.glob(f"{out.name}.old-*"), key=lambda p: p.stat().st_mtime)
+    if olds and not out.exists():
+        olds.pop().rename(out)
+    for old in olds:
+        shutil.rmtree(old, ignore_errors=True)
+
+
+def _episode_line(index: int, staged: Any) -> str:
+    """One line of synchronisation figures for an episode (the JSON report has them per stream)."""
+    streams = {k: v for k, v in staged.meta["sync"]["streams"].items() if "max_age_s" in v}
+    worst = max(streams, key=lambda k: streams[k]["max_age_s"]) if streams else "-"
+    total = {
+        f: sum(int(v.get(f, 0)) for v in staged.meta["sync"]["streams"].values())
+        for f in ("held", "interpolated", "dropped", "stale", "fallback")
+    }
+    age = streams[worst]["max_age_s"] if streams else 0.0
+    return (
+        f"episode {index} ({Path(staged.bag).name}): {staged.length} frames; max age {age:.3f} s "
+        f"({worst}); held {total['held']}, interpolated {total['interpolated']}, messages unused "
+        f"{total['dropped']}, stale {total['stale']}, action fallbacks {total['fallback']}"
+    )
+
+
 def run(args: argparse.Namespace) -> int:
     """Convert, assemble, print the summary; exit status 1 if anything was skipped."""
     from tqdm import tqdm
 
     from dreamx_phi_ros.lerobot import episode as ep_mod
     from dreamx_phi_ros.lerobot import layout, writer_v21, writer_v30
-    from dreamx_phi_ros.lerobot.bag import Bag
+    from dreamx_phi_ros.lerobot.bag import Bag, listed_topics
     from dreamx_phi_ros.lerobot.errors import BagError
     from dreamx_phi_ros.lerobot.topics import load_topic_map
     from dreamx_phi_ros.lerobot.video import VideoConfig
@@ -116,6 +146,7 @@ def run(args: argparse.Namespace) -> int:
     video = VideoConfig(vcodec=args.vcodec, preset=args.preset, threads=threads)
     out: Path = args.out
     parts = out.with_name(out.name + ".parts")
+    _recover(out)
     if out.exists() and not args.resume:
         raise ConvertError(
             f"{out} exists; pass --resume to continue a conversion into it, or choose another --out"
@@ -131,8 +162,11 @@ def run(args: argparse.Namespace) -> int:
     bag_topics: dict[Path, set[str]] = {}
     for bag in args.bags:
         try:
-            with Bag(bag) as b:
-                bag_topics[bag] = {t for t in b.topics if b.count(t) > 0}
+            topics = listed_topics(bag)
+            if topics is None:  # no usable metadata.yaml: open the bag for its error message
+                with Bag(bag) as b:
+                    topics = {t: b.count(t) for t in b.topics}
+            bag_topics[bag] = {t for t, n in topics.items() if n > 0}
             readable.append(bag)
         except BagError as error:
             skipped.append(str(error))
@@ -213,6 +247,9 @@ def run(args: argparse.Namespace) -> int:
     keys = ep_mod.video_keys(topic_map, optional)
     first = staged[0]
     kept: list[layout.Staged] = []
+    extras = {
+        k: list(v.names) if v.names else None for k, v in topic_map.extras.items() if k in first.meta["stats"]
+    }
     for s in staged:
         if s.meta["shapes"] != first.meta["shapes"]:
             diff = ", ".join(
@@ -225,10 +262,20 @@ def run(args: argparse.Namespace) -> int:
                 f"{diff}; convert bags of another size into another dataset"
             )
             continue
+        lacking = [k for k in extras if k not in s.meta["stats"]]
+        other = [
+            k
+            for k in extras
+            if k in s.meta["stats"] and len(s.meta["stats"][k]["mean"]) != len(first.meta["stats"][k]["mean"])
+        ]
+        if lacking or other:
+            skipped.append(
+                f"{s.bag} ({s.dir.name}): extra feature(s) {lacking + other} "
+                f"{'missing' if lacking else 'of another length'}, unlike in {first.bag}; make the "
+                "topic required or convert these bags into another dataset"
+            )
+            continue
         kept.append(s)
-    extras = {
-        k: list(v.names) if v.names else None for k, v in topic_map.extras.items() if k in first.meta["stats"]
-    }
     extra_dims = {k: len(first.meta["stats"][k]["mean"]) for k in extras}
     features = layout.build_features(
         [k for k, _, _ in keys],
@@ -289,6 +336,10 @@ def run(args: argparse.Namespace) -> int:
     stale = sum(int(s.meta["sync"]["stale_frames"]) for s in kept)
     dropped = sum(int(s.meta["sync"]["dropped_frames"]) for s in kept)
     mb = sum(_bag_bytes(b) for b in readable) / 1e6
+    for e, s in enumerate(kept[:20]):
+        print(_episode_line(e, s))
+    if len(kept) > 20:
+        print(f"... {len(kept) - 20} more episode(s) in {out / layout.REPORT_PATH}")
     for reason in skipped:
         print(f"skipped: {reason}", file=sys.stderr)
     print(

@@ -11,9 +11,10 @@ import pyarrow.parquet as pq
 import pytest
 from convert_helpers import ONE_CAMERA, convert
 
-from dreamx_phi_ros.lerobot.reader import ClipConfig, ClipReader, quat_to_matrix
+from dreamx_phi_ros.lerobot.reader import ClipConfig, ClipReader
 from dreamx_phi_ros.lerobot.synthetic import PLAN_LIFT, frame_value, gripper_at, pose_at
 from dreamx_phi_ros.lerobot.validate import validate
+from msg_adapters.pose import quaternions_to_rotations as quat_to_matrix
 
 
 def _expected_state(t: np.ndarray) -> np.ndarray:
@@ -301,7 +302,9 @@ def test_interrupted_assembly_leaves_dataset_intact(
     assert json.loads((out / "meta/info.json").read_text())["total_episodes"] == 2
 
 
-SAMPLE_BAGS = sorted(p for p in (Path(__file__).parents[2] / "bags").glob("*") if p.is_dir())
+# Demonstration episodes only: a candidate-plan set holds one start observation, not an episode.
+SAMPLE_BAGS = sorted(p for p in (Path(__file__).parents[2] / "bags").glob("*")
+                     if p.is_dir() and not p.name.endswith("_candidates"))
 
 
 @pytest.mark.slow
@@ -311,6 +314,7 @@ def test_sample_bags_convert_and_validate(tmp_path: Path, fmt: str) -> None:
     out = tmp_path / "ds"
     assert convert(*SAMPLE_BAGS, "--out", out, "--format", fmt, "--workers", "2") == 0
     assert validate(out) == []
+    assert len(ClipReader(out, ClipConfig(frames=2)).episodes) == len(SAMPLE_BAGS)
     reader = ClipReader(out, ClipConfig(frames=4))
     clip = reader[0]
     assert clip["observation.state"].shape == (5, 16)
@@ -384,3 +388,17 @@ def test_v30_file_rollover(
     clip = ClipReader(out, ClipConfig(frames=2))[-1]
     grey = clip["observation.images.top"].reshape(3, -1).mean(axis=1)
     np.testing.assert_allclose(grey, [frame_value(int(f), 0) for f in clip["frame_index"]], atol=3)
+
+
+def test_run_killed_during_the_swap_is_recovered(
+    tmp_path: Path, make_bag: Callable[..., Path], write_config: Callable[[str], Path]
+) -> None:
+    cfg = write_config(ONE_CAMERA)
+    bag = make_bag(frames=5)
+    out = tmp_path / "ds"
+    assert convert(bag, "--out", out, "--config", cfg) == 0
+    out.rename(tmp_path / "ds.old-12345")  # killed after moving the old dataset aside
+    (tmp_path / "ds.tmp-12345").mkdir()  # and a half-written new one
+    assert convert(bag, "--out", out, "--config", cfg, "--resume") == 0
+    assert sorted(p.name for p in tmp_path.iterdir() if p.name.startswith("ds")) == ["ds"]
+    assert validate(out) == []
