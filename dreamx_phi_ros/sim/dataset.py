@@ -92,6 +92,8 @@ class DatasetConfig:
     """Half-width of the uniform offset per axis of ``waypoint_noise`` plans."""
     held_out: bool = False
     """True: the seeds must lie in HELD_OUT_SEEDS; False: in TRAIN_SEEDS."""
+    episode_duration: float = 8.0
+    """Simulated seconds per episode (the scripted plans finish at 8 s)."""
 
     def __post_init__(self) -> None:
         if not self.tasks:
@@ -123,13 +125,17 @@ class DatasetConfig:
                 raise SimError(f"DatasetConfig.weights[{kind!r}]={w}; expected a weight >= 0")
         if not sum(w for _, w in self.weights) > 0:
             raise SimError("DatasetConfig.weights sum to 0; expected a positive total")
+        if not 0 < self.episode_duration <= 60:
+            raise SimError(
+                f"DatasetConfig.episode_duration={self.episode_duration}; expected (0, 60] s")
         if not 0 < self.waypoint_noise_m <= 0.1:
             raise SimError(
                 f"DatasetConfig.waypoint_noise_m={self.waypoint_noise_m}; expected (0, 0.1] m")
 
     def kind_for(self, task: str, seed: int) -> str:
         """The plan kind of ``seed`` (deterministic)."""
-        kinds = [(k, w) for k, w in self.weights if not (k == "no_receive" and task != "transfer_cube")]
+        kinds = [(k, w) for k, w in self.weights
+                 if not (k == "no_receive" and task != "transfer_cube")]
         total = sum(w for _, w in kinds)
         rng = np.random.default_rng([seed, 3, TASKS.index(task)])  # type: ignore[arg-type]
         u = rng.uniform(0.0, total)
@@ -161,7 +167,7 @@ def _random_motion(traj: ArmTrajectory, arm: str, rng: np.random.Generator,
     start = traj.waypoints[0]
     (x0, x1), (y0, y1), (z0, z1) = SAFE_BOX[arm]
     count = int(rng.integers(3, 6))
-    times = np.sort(rng.uniform(0.8, duration, count))
+    times = np.sort(rng.uniform(min(0.8, duration / 4), duration, count))
     times = np.maximum.accumulate(times + np.arange(count) * 1e-3)
     wps = [replace(start, t=0.0, gripper=0.0)]
     for t in times:
@@ -228,7 +234,7 @@ def record_one(out: Path, task: Task, variant: Variant, seed: int, kind: str,
                config: DatasetConfig, render: RenderConfig, record: RecordConfig,
                bag: BagConfig) -> bool:
     """Record one episode of ``kind`` into the bag ``out``; returns its success flag."""
-    scene = SceneConfig(task=task, variant=variant)
+    scene = SceneConfig(task=task, variant=variant, episode_duration=config.episode_duration)
     world = World(load_scene(scene, seed), scene)
     world.reset(seed)
     plan, params = make_plan(world, kind, seed, config)
@@ -275,8 +281,8 @@ def record_dataset(out: Path, config: DatasetConfig, render: RenderConfig,
         if path.exists():
             done.append(DatasetEpisode(path, task, variant, seed, kind, None, 0.0))
             continue
-        ok = record_one(path, task, variant, seed, kind, config, render, record,  # type: ignore[arg-type]
-                        bag)
+        ok = record_one(path, task, variant, seed, kind, config,  # type: ignore[arg-type]
+                        render, record, bag)
         done.append(DatasetEpisode(path, task, variant, seed, kind, ok,
                                    time.perf_counter() - started))
     return done

@@ -1,0 +1,125 @@
+"""`dreamx-phi eval`: metrics, the action-blind baseline and an end-to-end run on a tiny subset."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from dreamx_phi_ros.evaluation import (
+    EvalConfig,
+    EvalError,
+    action_blind,
+    bars,
+    psnr,
+    read_candidate_set,
+    ssim,
+)
+
+BAGS = Path(__file__).resolve().parents[2] / "bags"
+CANDIDATES = BAGS / "transfer_cube_clean_seed0002_candidates"
+
+
+def test_psnr_and_ssim_against_hand_values() -> None:
+    rng = np.random.default_rng(0)
+    a = rng.integers(0, 256, (2, 24, 32, 3), dtype=np.uint8)
+    assert np.all(psnr(a, a) == 100.0)
+    np.testing.assert_allclose(ssim(a, a), 1.0, atol=1e-9)
+    b = a.astype(np.int16)
+    b[0] += 10  # MSE 100 where not clipped
+    b = np.clip(b, 0, 255).astype(np.uint8)
+    mse = ((a[0].astype(float) - b[0]) ** 2).mean()
+    assert psnr(b, a)[0] == pytest.approx(10 * np.log10(255**2 / mse))
+    noisy = np.clip(a + rng.normal(0, 40, a.shape), 0, 255).astype(np.uint8)
+    assert ssim(noisy, a).max() < 0.9
+    with pytest.raises(EvalError, match="shapes differ"):
+        psnr(a, a[:1])
+
+
+def test_eval_config_rejects_bad_values() -> None:
+    with pytest.raises(EvalError, match="teacher_steps=0"):
+        EvalConfig(teacher_steps=0)
+
+
+def _tiny_predictor_with_live_branch() -> object:
+    from model.config import preset
+    from model.predictor import Predictor
+
+    p = Predictor.from_config(preset("tiny"), seed=0)
+    torch.manual_seed(1)
+    with torch.no_grad():
+        for name, m in p.transformer.named_modules():
+            if name.endswith("action_branch"):
+                for layer in (m.to_out, m.gripper):
+                    layer.weight.normal_(0, 0.5)
+    return p
+
+
+def test_action_blind_ignores_the_plan() -> None:
+    p = _tiny_predictor_with_live_branch()
+    blind = action_blind(p)
+    frame = np.random.default_rng(0).integers(0, 256, (32, 32, 3), dtype=np.uint8)
+    poses = np.tile(np.eye(4), (2, 9, 1, 1))
+    other = poses.copy()
+    other[1, :, 0, 3] = np.linspace(0, 0.3, 9)
+    g = np.zeros((2, 9))
+    a = p.predict(frame, "pick", poses, g)  # type: ignore[attr-defined]
+    b = p.predict(frame, "pick", other, g + 1)  # type: ignore[attr-defined]
+    assert np.abs(a.astype(int) - b).max() > 0  # the live branch sees the plan
+    ba = blind.predict(frame, "pick", poses, g)
+    bb = blind.predict(frame, "pick", other, g + 1)
+    np.testing.assert_array_equal(ba, bb)  # the blind copy does not
+    assert np.abs(p.predict(frame, "pick", poses, g) - a.astype(int)).max() == 0  # original intact
+
+
+def test_candidate_set_reader_on_the_sample_bag() -> None:
+    cs = read_candidate_set(CANDIDATES, "angle")
+    K = len(cs.kinds)
+    assert K >= 7 and cs.kinds[0] == "nominal"
+    assert cs.poses.shape[:3] == (K, 2, cs.frames.shape[1])
+    assert cs.grippers.shape == (K, 2, cs.frames.shape[1])
+    np.testing.assert_array_equal(cs.frames[0, 0], cs.frames[1, 0])  # same start state
+    assert cs.success[cs.kinds.index("nominal")] and not cs.success[cs.kinds.index("wrong_arm")]
+
+
+def test_bars_are_checked_not_adjusted() -> None:
+    results = {"frame_quality": {"student": {"psnr_future_mean": 25.0},
+                                 "copy": {"psnr_future_mean": 24.0},
+                                 "blind": {"psnr_future_mean": 22.0}},
+               "candidates": {"faithfulness": 0.9, "plan_choice_success": 0.5,
+                              "random_choice_success": 0.3}}
+    b = bars(results)
+    assert not b["student PSNR - copy PSNR"]["met"] and b["student PSNR - blind PSNR"]["met"]
+    assert b["action faithfulness"]["met"] and not b["plan choice vs random"]["met"]
+
+
+@pytest.mark.slow
+def test_eval_runs_on_a_tiny_held_out_subset(tmp_path: Path) -> None:
+    from dreamx_phi_ros.cli import main
+    from model.checkpoint import build_model, save_checkpoint
+    from model.config import preset
+
+    topics = tmp_path / "topics.yaml"
+    topics.write_text("fps: 10\ncameras:\n  angle:\n    image: {topics: "
+                      "[/observation/angle/image/compressed]}\n")
+    assert main(["convert", str(BAGS / "transfer_cube_clean_seed0000"), "--out",
+                 str(tmp_path / "ds"), "--config", str(topics), "--workers", "1"]) == 0
+    save_checkpoint(tmp_path / "tiny", build_model(preset("tiny"), seed=0))
+    out = tmp_path / "eval"
+    assert main(["eval", "--student", str(tmp_path / "tiny"), "--teacher", str(tmp_path / "tiny"),
+                 "--teacher-steps", "2", "--dataset", str(tmp_path / "ds"), "--clips", "2",
+                 "--candidates", str(CANDIDATES), "--out", str(out), "--no-progress"]) == 0
+    results = json.loads((out / "results.json").read_text())
+    q = results["frame_quality"]
+    assert set(q) >= {"student", "teacher", "copy", "blind"}
+    assert len(q["student"]["psnr_per_frame"]) == 9 and len(results["frame_quality"]["clips"]) == 2
+    assert q["copy"]["psnr_per_frame"][0] == 100.0  # frame 0 of copy is the observation itself
+    c = results["candidates"]
+    assert c["pairs"] > 0 and 0.0 <= c["faithfulness"] <= 1.0
+    assert 0.0 < c["random_choice_success"] < 1.0
+    for name in ("psnr_vs_horizon.png", "contact_sheet.png", "results.md"):
+        assert (out / name).stat().st_size > 0
+    assert "action faithfulness" in (out / "results.md").read_text()

@@ -1,0 +1,103 @@
+"""Training-data recorder: seed ranges, plan-kind mix, perturbed plans, resumable recording."""
+
+from __future__ import annotations
+
+import json
+from collections import Counter
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from dreamx_phi_ros.sim.config import BagConfig, RecordConfig, RenderConfig, SceneConfig
+from dreamx_phi_ros.sim.dataset import (
+    HELD_OUT_SEEDS,
+    PLAN_KINDS,
+    SAFE_BOX,
+    TRAIN_SEEDS,
+    DatasetConfig,
+    make_plan,
+    record_dataset,
+)
+from dreamx_phi_ros.sim.errors import SimError
+from dreamx_phi_ros.sim.policies import scripted_plan
+from dreamx_phi_ros.sim.scene import load_scene
+from dreamx_phi_ros.sim.world import World
+
+
+def test_train_and_held_out_seeds_never_mix() -> None:
+    assert set(TRAIN_SEEDS).isdisjoint(HELD_OUT_SEEDS)
+    with pytest.raises(SimError, match="HELD_OUT_SEEDS"):
+        DatasetConfig(first_seed=TRAIN_SEEDS.start, episodes=2, held_out=True)
+    with pytest.raises(SimError, match="TRAIN_SEEDS"):
+        DatasetConfig(first_seed=HELD_OUT_SEEDS.start - 1, episodes=2)
+    with pytest.raises(SimError, match="weights has kind 'teleport'"):
+        DatasetConfig(weights=(("teleport", 1.0),))
+
+
+def test_plan_kind_mix_is_deterministic_and_varied() -> None:
+    config = DatasetConfig(episodes=400)
+    kinds = [config.kind_for("transfer_cube", s) for s in range(10_000, 10_400)]
+    assert kinds == [config.kind_for("transfer_cube", s) for s in range(10_000, 10_400)]
+    counts = Counter(kinds)
+    assert set(counts) == set(PLAN_KINDS)
+    assert 0.15 < counts["scripted"] / 400 < 0.35  # a quarter scripted, the rest perturbed
+    assert "no_receive" not in {config.kind_for("insertion", s) for s in range(10_000, 10_400)}
+
+
+@pytest.fixture(scope="module")
+def world() -> World:
+    scene = SceneConfig(task="transfer_cube")
+    w = World(load_scene(scene, 10_007), scene)
+    w.reset(10_007)
+    return w
+
+
+@pytest.mark.parametrize("kind", [k for k in PLAN_KINDS if k != "scripted"])
+def test_every_perturbed_plan_differs_from_the_scripted_plan(world: World, kind: str) -> None:
+    config = DatasetConfig()
+    ref, _ = scripted_plan(world).sample(0.0, 0.1, 81)
+    poses, grippers = make_plan(world, kind, 10_007, config)[0].sample(0.0, 0.1, 81)
+    ref_g = scripted_plan(world).sample(0.0, 0.1, 81)[1]
+    assert np.abs(poses - ref).max() > 0.01 or np.abs(grippers - ref_g).max() > 0.1
+    again, _ = make_plan(world, kind, 10_007, config)[0].sample(0.0, 0.1, 81)
+    np.testing.assert_array_equal(poses, again)
+
+
+def test_idle_arm_holds_its_start_pose(world: World) -> None:
+    poses, grippers = make_plan(world, "idle_left", 10_007, DatasetConfig())[0].sample(0.0, 0.1, 81)
+    assert np.abs(poses[0] - poses[0, :1]).max() < 1e-12
+    assert np.all(grippers[0] == 0.0)
+    assert np.abs(poses[1] - poses[1, :1]).max() > 0.05  # the other arm still works
+
+
+def test_random_motion_stays_in_the_safe_box(world: World) -> None:
+    for seed in range(10_000, 10_020):
+        poses, _ = make_plan(world, "random_motion", seed, DatasetConfig())[0].sample(0.0, 0.1, 81)
+        for a, arm in enumerate(("left", "right")):
+            (x0, x1), (y0, y1), (z0, z1) = SAFE_BOX[arm]
+            later = poses[a, 9:, :3, 3]  # after the first waypoint (>= 0.8 s) inside the box
+            assert later[:, 2].min() >= min(z0, poses[a, 0, 2, 3]) - 1e-9
+            assert later[:, 0].min() >= min(x0, poses[a, 0, 0, 3]) - 1e-9
+            assert later[:, 0].max() <= max(x1, poses[a, 0, 0, 3]) + 1e-9
+            assert later[:, 1].min() >= y0 - 1e-9 and later[:, 1].max() <= y1 + 1e-9
+
+
+def test_record_dataset_writes_bags_and_resumes(tmp_path: Path) -> None:
+    config = DatasetConfig(tasks=("transfer_cube",), variants=("clean",), episodes=2,
+                           episode_duration=0.4)
+    render = RenderConfig(cameras=("angle",), height=48, width=64)
+    record = RecordConfig(record_every=5)
+    first = record_dataset(tmp_path, config, render, record, BagConfig(), show_progress=False)
+    assert [d.success is not None for d in first] == [True, True]
+    names = sorted(p.name for p in tmp_path.iterdir() if p.is_dir())
+    assert names == sorted(d.path.name for d in first)
+    meta = (first[0].path / "metadata.yaml").read_text()
+    assert "dreamx.plan_kind" in meta and first[0].kind in meta
+    again = record_dataset(tmp_path, config, render, record, BagConfig(), show_progress=False)
+    assert [d.success for d in again] == [None, None]  # skipped: already there
+    manifest = json.loads((tmp_path / "dataset.json").read_text())
+    assert len(manifest["runs"]) == 2
+    with pytest.raises(SimError, match="other settings"):
+        record_dataset(tmp_path, config, RenderConfig(cameras=("top",), height=48, width=64),
+                       record, BagConfig(), show_progress=False)
