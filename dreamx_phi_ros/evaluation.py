@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import argparse
 import copy
+import itertools
 import json
 import math
 import os
@@ -267,7 +268,7 @@ def read_candidate_set(bag: Path, camera: str) -> CandidateSet:
     from msg_adapters.joints import jointtrajectory_to_arrays
     from msg_adapters.pose import posearray_to_matrices
 
-    store = get_typestore(Stores.ROS2_JAZZY)
+    store: Any = get_typestore(Stores.ROS2_JAZZY)
     index: dict[str, Any] | None = None
     start: NDArray[np.uint8] | None = None
     instruction = ""
@@ -384,7 +385,7 @@ def plot_psnr(quality: dict[str, Any], path: Path) -> None:
     def xy(k: int, v: float) -> tuple[int, int]:
         x = L + (W - L - R) * (k / max(n - 1, 1))
         y = TOP + (H - TOP - B) * (1 - (v - lo) / max(hi - lo, 1e-6))
-        return int(round(x)), int(round(y))
+        return round(x), round(y)
     cv2.rectangle(img, (L, TOP), (W - R, H - B), (0, 0, 0), 1)
     for v in range(lo, hi + 1, max(1, (hi - lo) // 8)):
         _, y = xy(0, v)
@@ -401,7 +402,7 @@ def plot_psnr(quality: dict[str, Any], path: Path) -> None:
     for r, m in enumerate(methods):
         colour = COLOURS[m][::-1]
         pts = [xy(k, float(v)) for k, v in enumerate(curves[m])]
-        for a, b in zip(pts, pts[1:], strict=False):
+        for a, b in itertools.pairwise(pts):
             cv2.line(img, a, b, colour, 2, cv2.LINE_AA)
         y = H - B + 55 + 18 * r
         cv2.line(img, (L, y - 4), (L + 30, y - 4), colour, 2)

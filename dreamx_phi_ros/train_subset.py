@@ -3,7 +3,8 @@
 Our reader cuts a clip at every frame of an episode (an 8 s episode at 10 fps gives 65 clips of 17
 frames, overlapping by up to 16 frames). Encoding all of them into the latent cache dominates a CPU
 run, so this command keeps the clips that start at frames 0, N, 2N, ... of each episode and then
-runs the trainer exactly as `dreamx-phi train` does (same options, same run folder, `--resume`).
+runs the trainer exactly as `dreamx-phi train` does (same options, same run folder, `--resume`);
+`--max-clips M` then keeps M of those, evenly spread (so every episode keeps some).
 
     dreamx-phi train-subset teacher --clip-every 16 --dataset DATA --config sim-small --out RUN
 """
@@ -15,6 +16,8 @@ import dataclasses
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from dreamx_phi_ros.train import LeRobotClips, TrainCommandError
 from dreamx_phi_ros.train import add_arguments as _train_arguments
 
@@ -22,10 +25,13 @@ from dreamx_phi_ros.train import add_arguments as _train_arguments
 class EveryNthClip:
     """The clips of ``source`` whose start frame within their episode is a multiple of ``every``."""
 
-    def __init__(self, source: LeRobotClips, every: int) -> None:
+    def __init__(self, source: LeRobotClips, every: int, max_clips: int | None = None) -> None:
         starts = source.reader._starts
         self.source = source
         self.rows = [i for i, (_, start) in enumerate(starts) if start % every == 0]
+        if max_clips is not None and len(self.rows) > max_clips:
+            picks = np.linspace(0, len(self.rows) - 1, max_clips).round().astype(int)
+            self.rows = [self.rows[k] for k in dict.fromkeys(picks.tolist())]
         self.episode_ids = [int(starts[i][0]) for i in self.rows]
 
     def __len__(self) -> int:
@@ -42,6 +48,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     _train_arguments(parser)
     parser.add_argument("--clip-every", type=int, default=16,
                         help="keep clips starting at every N-th frame of an episode (default 16)")
+    parser.add_argument("--max-clips", type=int, default=None,
+                        help="then keep at most this many, evenly spread over the dataset")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -52,6 +60,8 @@ def run(args: argparse.Namespace) -> int:
 
     if args.clip_every < 1:
         raise TrainCommandError(f"--clip-every {args.clip_every}: expected an int >= 1")
+    if args.max_clips is not None and args.max_clips < 1:
+        raise TrainCommandError(f"--max-clips {args.max_clips}: expected an int >= 1")
     root = Path(args.dataset)
     if not (root / "meta" / "info.json").exists():
         raise TrainCommandError(f"--dataset {root}: no meta/info.json; expected a LeRobot dataset")
@@ -71,7 +81,7 @@ def run(args: argparse.Namespace) -> int:
                                          optim=dataclasses.replace(config.optim, lr=args.lr))
         full = LeRobotClips(root, frames=mc.max_frames - 1, stride=args.stride,
                             cameras=list(args.cameras), size=(mc.height, mc.width))
-        source = EveryNthClip(full, args.clip_every)
+        source = EveryNthClip(full, args.clip_every, args.max_clips)
         if not len(source):
             raise TrainCommandError(f"--dataset {root}: no clip of {mc.max_frames} frames")
         print(f"train-subset: {len(source)} of {len(full)} clips (every {args.clip_every}th start)")

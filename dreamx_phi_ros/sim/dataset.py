@@ -137,7 +137,7 @@ class DatasetConfig:
         kinds = [(k, w) for k, w in self.weights
                  if not (k == "no_receive" and task != "transfer_cube")]
         total = sum(w for _, w in kinds)
-        rng = np.random.default_rng([seed, 3, TASKS.index(task)])  # type: ignore[arg-type]
+        rng = np.random.default_rng([seed, 3, TASKS.index(task)])
         u = rng.uniform(0.0, total)
         acc = 0.0
         for k, w in kinds:
@@ -281,7 +281,7 @@ def record_dataset(out: Path, config: DatasetConfig, render: RenderConfig,
         if path.exists():
             done.append(DatasetEpisode(path, task, variant, seed, kind, None, 0.0))
             continue
-        ok = record_one(path, task, variant, seed, kind, config,  # type: ignore[arg-type]
+        ok = record_one(path, task, variant, seed, kind, config,
                         render, record, bag)
         done.append(DatasetEpisode(path, task, variant, seed, kind, ok,
                                    time.perf_counter() - started))

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import argparse
 import time
+from dataclasses import replace
 from pathlib import Path
 
 from dreamx_phi_ros.sim.config import CAMERAS, TASKS, VARIANTS
@@ -53,10 +54,10 @@ def run(args: argparse.Namespace) -> int:
     first = args.first_seed
     if first is None:
         first = HELD_OUT_SEEDS.start if args.held_out else TRAIN_SEEDS.start
-    extra = {"weights": (("scripted", 1.0),)} if args.only_scripted else {}
     config = DatasetConfig(tasks=tuple(args.tasks), variants=tuple(args.variants),
-                           first_seed=first, episodes=args.episodes, held_out=args.held_out,
-                           **extra)
+                           first_seed=first, episodes=args.episodes, held_out=args.held_out)
+    if args.only_scripted:
+        config = replace(config, weights=(("scripted", 1.0),))
     render = RenderConfig(cameras=tuple(args.cameras), height=args.height, width=args.width)
     record = RecordConfig(record_every=args.record_every)
     started = time.perf_counter()

@@ -78,11 +78,13 @@ def test_action_blind_ignores_the_plan() -> None:
 def test_candidate_set_reader_on_the_sample_bag() -> None:
     cs = read_candidate_set(CANDIDATES, "angle")
     K = len(cs.kinds)
-    assert K >= 7 and cs.kinds[0] == "nominal"
+    assert K >= 7
+    assert cs.kinds[0] == "nominal"
     assert cs.poses.shape[:3] == (K, 2, cs.frames.shape[1])
     assert cs.grippers.shape == (K, 2, cs.frames.shape[1])
     np.testing.assert_array_equal(cs.frames[0, 0], cs.frames[1, 0])  # same start state
-    assert cs.success[cs.kinds.index("nominal")] and not cs.success[cs.kinds.index("wrong_arm")]
+    assert cs.success[cs.kinds.index("nominal")]
+    assert not cs.success[cs.kinds.index("wrong_arm")]
 
 
 def test_bars_are_checked_not_adjusted() -> None:
@@ -92,8 +94,10 @@ def test_bars_are_checked_not_adjusted() -> None:
                "candidates": {"faithfulness": 0.9, "plan_choice_success": 0.5,
                               "random_choice_success": 0.3}}
     b = bars(results)
-    assert not b["student PSNR - copy PSNR"]["met"] and b["student PSNR - blind PSNR"]["met"]
-    assert b["action faithfulness"]["met"] and not b["plan choice vs random"]["met"]
+    assert not b["student PSNR - copy PSNR"]["met"]
+    assert b["student PSNR - blind PSNR"]["met"]
+    assert b["action faithfulness"]["met"]
+    assert not b["plan choice vs random"]["met"]
 
 
 @pytest.mark.slow
@@ -115,10 +119,12 @@ def test_eval_runs_on_a_tiny_held_out_subset(tmp_path: Path) -> None:
     results = json.loads((out / "results.json").read_text())
     q = results["frame_quality"]
     assert set(q) >= {"student", "teacher", "copy", "blind"}
-    assert len(q["student"]["psnr_per_frame"]) == 9 and len(results["frame_quality"]["clips"]) == 2
+    assert len(q["student"]["psnr_per_frame"]) == 9
+    assert len(results["frame_quality"]["clips"]) == 2
     assert q["copy"]["psnr_per_frame"][0] == 100.0  # frame 0 of copy is the observation itself
     c = results["candidates"]
-    assert c["pairs"] > 0 and 0.0 <= c["faithfulness"] <= 1.0
+    assert c["pairs"] > 0
+    assert 0.0 <= c["faithfulness"] <= 1.0
     assert 0.0 < c["random_choice_success"] < 1.0
     for name in ("psnr_vs_horizon.png", "contact_sheet.png", "results.md"):
         assert (out / name).stat().st_size > 0

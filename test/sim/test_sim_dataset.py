@@ -75,12 +75,13 @@ def test_random_motion_stays_in_the_safe_box(world: World) -> None:
     for seed in range(10_000, 10_020):
         poses, _ = make_plan(world, "random_motion", seed, DatasetConfig())[0].sample(0.0, 0.1, 81)
         for a, arm in enumerate(("left", "right")):
-            (x0, x1), (y0, y1), (z0, z1) = SAFE_BOX[arm]
+            (x0, x1), (y0, y1), (z0, _z1) = SAFE_BOX[arm]
             later = poses[a, 9:, :3, 3]  # after the first waypoint (>= 0.8 s) inside the box
             assert later[:, 2].min() >= min(z0, poses[a, 0, 2, 3]) - 1e-9
             assert later[:, 0].min() >= min(x0, poses[a, 0, 0, 3]) - 1e-9
             assert later[:, 0].max() <= max(x1, poses[a, 0, 0, 3]) + 1e-9
-            assert later[:, 1].min() >= y0 - 1e-9 and later[:, 1].max() <= y1 + 1e-9
+            assert later[:, 1].min() >= y0 - 1e-9
+            assert later[:, 1].max() <= y1 + 1e-9
 
 
 def test_record_dataset_writes_bags_and_resumes(tmp_path: Path) -> None:
@@ -93,7 +94,8 @@ def test_record_dataset_writes_bags_and_resumes(tmp_path: Path) -> None:
     names = sorted(p.name for p in tmp_path.iterdir() if p.is_dir())
     assert names == sorted(d.path.name for d in first)
     meta = (first[0].path / "metadata.yaml").read_text()
-    assert "dreamx.plan_kind" in meta and first[0].kind in meta
+    assert "dreamx.plan_kind" in meta
+    assert first[0].kind in meta
     again = record_dataset(tmp_path, config, render, record, BagConfig(), show_progress=False)
     assert [d.success for d in again] == [None, None]  # skipped: already there
     manifest = json.loads((tmp_path / "dataset.json").read_text())
