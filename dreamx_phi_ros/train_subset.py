@@ -48,6 +48,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     _train_arguments(parser)
     parser.add_argument("--clip-every", type=int, default=16,
                         help="keep clips starting at every N-th frame of an episode (default 16)")
+    parser.add_argument("--warmup-steps", type=int, default=None,
+                        help="learning-rate warm-up steps (the sim-small recipe has 500)")
+    parser.add_argument("--ema-decay", type=float, default=None,
+                        help="EMA decay of the exported weights (the sim-small recipe has 0.999, "
+                             "which keeps most of the initial weights in a run of a few hundred steps)")
     parser.add_argument("--max-clips", type=int, default=None,
                         help="then keep at most this many, evenly spread over the dataset")
 
@@ -76,9 +81,12 @@ def run(args: argparse.Namespace) -> int:
         if args.action_agnostic:
             overrides["action_agnostic"] = True
         config = recipe(args.stage, args.config, **overrides)
-        if args.lr is not None:
-            config = dataclasses.replace(config,
-                                         optim=dataclasses.replace(config.optim, lr=args.lr))
+        optim: dict[str, Any] = {}
+        for name in ("lr", "warmup_steps", "ema_decay"):
+            if getattr(args, name) is not None:
+                optim[name] = getattr(args, name)
+        if optim:
+            config = dataclasses.replace(config, optim=dataclasses.replace(config.optim, **optim))
         full = LeRobotClips(root, frames=mc.max_frames - 1, stride=args.stride,
                             cameras=list(args.cameras), size=(mc.height, mc.width))
         source = EveryNthClip(full, args.clip_every, args.max_clips)
