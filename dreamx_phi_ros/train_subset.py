@@ -53,6 +53,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--ema-decay", type=float, default=None,
                         help="EMA decay of the exported weights (the sim-small recipe has 0.999, "
                              "which keeps most of the initial weights in a run of a few hundred steps)")
+    parser.add_argument("--jepa-weight", type=float, default=None,
+                        help="weight of the V-JEPA alignment term (0 turns it off)")
     parser.add_argument("--max-clips", type=int, default=None,
                         help="then keep at most this many, evenly spread over the dataset")
 
@@ -87,6 +89,9 @@ def run(args: argparse.Namespace) -> int:
                 optim[name] = getattr(args, name)
         if optim:
             config = dataclasses.replace(config, optim=dataclasses.replace(config.optim, **optim))
+        if args.jepa_weight is not None:
+            config = dataclasses.replace(
+                config, jepa=dataclasses.replace(config.jepa, weight=args.jepa_weight))
         full = LeRobotClips(root, frames=mc.max_frames - 1, stride=args.stride,
                             cameras=list(args.cameras), size=(mc.height, mc.width))
         source = EveryNthClip(full, args.clip_every, args.max_clips)
