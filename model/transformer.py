@@ -157,6 +157,9 @@ class TransformerOutput:
 
     sample: torch.Tensor
     depth: torch.Tensor | None = None
+    hidden_states: tuple[torch.Tensor, ...] | None = None
+    """With `output_hidden_states=True`: the RGB tokens (B, L, inner_dim) after each block (for
+    feature losses such as the V-JEPA alignment or a DMD2 discriminator head)."""
 
 
 def ti2v_timesteps(t: torch.Tensor, num_frames: int, tokens_per_frame: int) -> torch.Tensor:
@@ -260,6 +263,7 @@ class DreamXTransformer(nn.Module):
         actions: ActionInputs | None = None,
         *,
         depth: bool = False,
+        output_hidden_states: bool = False,
     ) -> TransformerOutput:
         """Velocity for noisy latents.
 
@@ -269,6 +273,7 @@ class DreamXTransformer(nn.Module):
             encoder_hidden_states: (B, S, text_dim) text token states.
             actions: latent-aligned actions with F frames, or None (no action branch).
             depth: also run the depth branch (needs `config.depth.num_blocks > 0`).
+            output_hidden_states: also return the RGB tokens after every block.
         """
         batch_size, _, num_frames, height, width = hidden_states.shape
         p_t, p_h, p_w = self.patch_size
@@ -303,11 +308,14 @@ class DreamXTransformer(nn.Module):
         n_rgb = len(self.blocks)
         n_depth = len(self.depth.blocks) if (depth and self.depth is not None) else 0
         depth_states: torch.Tensor | None = None
+        hidden: list[torch.Tensor] = []
         for i, block in enumerate(self.blocks):
             if n_depth and i == n_rgb - n_depth:
                 depth_states = hidden_states
             hidden_states, rgb_kv = self._block(block, hidden_states, encoder_hidden_states,
                                                 timestep_proj, rotary_emb, actions)
+            if output_hidden_states:
+                hidden.append(hidden_states)
             if depth_states is not None and self.depth is not None:
                 depth_block = self.depth.blocks[i - (n_rgb - n_depth)]
                 depth_states, _ = self._block(depth_block, depth_states, encoder_hidden_states,
@@ -321,7 +329,8 @@ class DreamXTransformer(nn.Module):
         if depth_states is not None and self.depth is not None:
             depth_sample = self._head(depth_states, temb, self.depth.norm_out, self.depth.proj_out,
                                       self.depth.scale_shift_table.to(temb.device), shape)
-        return TransformerOutput(sample=sample, depth=depth_sample)
+        return TransformerOutput(sample=sample, depth=depth_sample,
+                                 hidden_states=tuple(hidden) if output_hidden_states else None)
 
     def pretrained_state_dict(self) -> dict[str, torch.Tensor]:
         """The entries that correspond to a stock WanTransformer3DModel (no branch weights)."""

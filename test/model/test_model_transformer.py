@@ -190,3 +190,16 @@ def test_forward_input_errors(tiny: ModelConfig, bad: str) -> None:
     else:
         with pytest.raises(ModelInputError, match="no depth branch"):
             model(latents, timestep, text, actions, depth=True)
+
+
+def test_hidden_states_are_returned_per_block(tiny: ModelConfig) -> None:
+    _, model = stock_and_ours(tiny)
+    latents, timestep, text, actions, _ = tiny_inputs(tiny)
+    with torch.no_grad():
+        out = model(latents, timestep, text, actions, output_hidden_states=True)
+        plain = model(latents, timestep, text, actions)
+    assert plain.hidden_states is None
+    assert out.hidden_states is not None
+    assert len(out.hidden_states) == tiny.transformer.num_layers
+    assert out.hidden_states[-1].shape == (2, 3 * tiny.tokens_per_frame(), 32)
+    torch.testing.assert_close(out.sample, plain.sample, atol=0, rtol=0)
