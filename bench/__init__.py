@@ -1,1 +1,1 @@
-"""Benchmark scripts that print figures (not timed tests)."""
+"""Benchmarks: scripts that print figures. Run from the repository root: python -m bench.NAME."""
