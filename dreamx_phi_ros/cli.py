@@ -22,6 +22,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "demo": ("dreamx_phi_ros.demo", "the main job on a sample bag, or --live: simulator + predictor"),
     "score": ("dreamx_phi_ros.scoring.score", "predict and rank candidate plans on a bag; HTML report"),
     "sim": ("dreamx_phi_ros.sim.cli", "record demonstrations and candidate plans in the simulator"),
+    "model": ("dreamx_phi_ros.model_cli", "create, convert (diffusers Wan2.2) and inspect checkpoints"),
 }
 
 
