@@ -110,7 +110,6 @@ def test_gripper_bias_reaches_only_its_arms_heads() -> None:
     branch = PRoPEBranch(dim=16, heads=4, head_dim=8, num_arms=2).double()
     with torch.no_grad():
         branch.gripper.weight.normal_()
-        branch.to_out.weight.copy_(torch.eye(16, 32, dtype=torch.float64).T.T)
     captured: list[torch.Tensor] = []
     branch.to_out.register_forward_hook(lambda _m, inp, _o: captured.append(inp[0]))
     x = torch.randn(1, 2 * 3, 16, dtype=torch.float64)
