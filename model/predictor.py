@@ -60,7 +60,13 @@ class Predictor:
 
     def __init__(self, parts: ModelParts, *, device: str | torch.device = "cpu",
                  dtype: str | torch.dtype = "float32", max_batch: int = 8,
-                 text_cache_size: int = 32):
+                 text_cache_size: int = 32, threads: int | None = None):
+        """`threads`: if given, `torch.set_num_threads(threads)` (process-wide). On a shared
+        2-core CPU one thread was ~15x faster than two for sim-small (see docs/model.md)."""
+        if threads is not None:
+            if not isinstance(threads, int) or threads < 1:
+                raise ModelInputError(f"threads = {threads!r}: expected a positive integer")
+            torch.set_num_threads(threads)
         self.config: ModelConfig = parts.config
         self.device = torch.device(device)
         self.dtype = resolve_dtype(dtype)

@@ -208,3 +208,11 @@ def test_add_noise_and_clean_estimate_invert() -> None:
     x = add_noise(x0, eps, sigma)
     torch.testing.assert_close(x[2], eps[2])
     torch.testing.assert_close(clean_from_velocity(x, eps - x0, sigma), x0)
+
+
+def test_threads_option(tiny: ModelConfig) -> None:
+    torch.set_num_threads(2)
+    Predictor.from_config(tiny, threads=1)
+    assert torch.get_num_threads() == 1
+    with pytest.raises(ModelInputError, match="threads = 0: expected a positive integer"):
+        Predictor.from_config(tiny, threads=0)
