@@ -25,6 +25,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "train": ("dreamx_phi_ros.train", "train the VAE, the teacher or the distilled student"),
     "convert": ("dreamx_phi_ros.lerobot.convert", "rosbag2 recordings -> a LeRobot dataset"),
     "validate": ("dreamx_phi_ros.lerobot.validate", "check a LeRobot dataset against its format"),
+    "model": ("dreamx_phi_ros.model_cli", "create, convert (diffusers Wan2.2) and inspect checkpoints"),
 }
 
 

@@ -110,7 +110,6 @@ def test_gripper_bias_reaches_only_its_arms_heads() -> None:
     branch = PRoPEBranch(dim=16, heads=4, head_dim=8, num_arms=2).double()
     with torch.no_grad():
         branch.gripper.weight.normal_()
-        branch.to_out.weight.copy_(torch.eye(16, 32, dtype=torch.float64).T.T)
     captured: list[torch.Tensor] = []
     branch.to_out.register_forward_hook(lambda _m, inp, _o: captured.append(inp[0]))
     x = torch.randn(1, 2 * 3, 16, dtype=torch.float64)
@@ -190,3 +189,16 @@ def test_forward_input_errors(tiny: ModelConfig, bad: str) -> None:
     else:
         with pytest.raises(ModelInputError, match="no depth branch"):
             model(latents, timestep, text, actions, depth=True)
+
+
+def test_hidden_states_are_returned_per_block(tiny: ModelConfig) -> None:
+    _, model = stock_and_ours(tiny)
+    latents, timestep, text, actions, _ = tiny_inputs(tiny)
+    with torch.no_grad():
+        out = model(latents, timestep, text, actions, output_hidden_states=True)
+        plain = model(latents, timestep, text, actions)
+    assert plain.hidden_states is None
+    assert out.hidden_states is not None
+    assert len(out.hidden_states) == tiny.transformer.num_layers
+    assert out.hidden_states[-1].shape == (2, 3 * tiny.tokens_per_frame(), 32)
+    torch.testing.assert_close(out.sample, plain.sample, atol=0, rtol=0)
