@@ -1,22 +1,14 @@
-"""Shared fixtures of the model tests; makes this folder's `model_helpers` importable.
-
-pytest runs with ``--import-mode=importlib``, which does not put test folders on sys.path.
-"""
+"""Shared fixtures of the model tests (`model_helpers` is importable through pyproject's pythonpath)."""
 
 from __future__ import annotations
 
-import sys
 from collections.abc import Iterator
-from pathlib import Path
 
 import pytest
 import torch
 
 from model.config import ModelConfig, preset
 
-_HERE = str(Path(__file__).resolve().parent)
-if _HERE not in sys.path:
-    sys.path.insert(0, _HERE)
 
 
 @pytest.fixture(autouse=True)
