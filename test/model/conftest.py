@@ -10,7 +10,6 @@ import torch
 from model.config import ModelConfig, preset
 
 
-
 @pytest.fixture(autouse=True)
 def _one_thread() -> Iterator[None]:
     # Tiny models are dominated by per-op overhead; on a shared 2-core CPU two OpenMP threads made
