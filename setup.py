@@ -37,6 +37,9 @@ setup(
         (f"share/{PACKAGE}", ["package.xml"]),
         (f"share/{PACKAGE}/config", _relative(_files("config", "*.yaml"))),
         (f"lib/{PACKAGE}", _relative(_files("launchers"))),
+        (f"share/{PACKAGE}/bags", ["bags/README.md"]),
+        *[(f"share/{PACKAGE}/bags/{bag.name}", _relative(_files(f"bags/{bag.name}")))
+          for bag in sorted((HERE / "bags").iterdir()) if bag.is_dir()],
     ],
     install_requires=["setuptools"],
     zip_safe=False,

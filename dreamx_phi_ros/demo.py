@@ -12,6 +12,7 @@ The checkpoint is ``--checkpoint``, else the package's shipped default model whe
 from __future__ import annotations
 
 import argparse
+import sys
 import threading
 import time
 from pathlib import Path
@@ -20,8 +21,24 @@ from typing import Any
 from dreamx_phi_ros.errors import DreamXError
 
 PACKAGE = Path(__file__).resolve().parent
-SAMPLE_BAG = PACKAGE.parent / "bags" / "transfer_cube_clean_seed0002_candidates"
+SAMPLE_BAG_NAME = "transfer_cube_clean_seed0002_candidates"
 DEFAULT_MODEL = PACKAGE / "default_model"
+
+
+def sample_bags_dir() -> Path:
+    """bags/ of a source checkout, else the installed share/dreamx_phi_ros/bags."""
+    checkout = PACKAGE.parent / "bags"
+    if checkout.is_dir():
+        return checkout
+    try:
+        from ament_index_python.packages import get_package_share_directory
+
+        return Path(get_package_share_directory("dreamx_phi_ros")) / "bags"
+    except (ImportError, LookupError):  # not on AMENT_PREFIX_PATH: the pip prefix is ours
+        return Path(sys.prefix) / "share" / "dreamx_phi_ros" / "bags"
+
+
+SAMPLE_BAG = sample_bags_dir() / SAMPLE_BAG_NAME
 
 
 class DemoError(DreamXError):

@@ -53,6 +53,15 @@ def test_ament_index_resolves_the_pip_prefix(pip_prefix: Path) -> None:
     assert (pip_prefix / "share" / PACKAGE / "package.xml").is_file()
 
 
+def test_sample_bags_are_installed_under_share(pip_prefix: Path) -> None:
+    bags = sorted(p.name for p in (REPO / "bags").iterdir() if p.is_dir())
+    assert bags
+    for name in bags:
+        for source in (REPO / "bags" / name).iterdir():
+            installed = pip_prefix / "share" / PACKAGE / "bags" / name / source.name
+            assert installed.read_bytes() == source.read_bytes(), installed
+
+
 def test_every_executable_answers_help(pip_prefix: Path) -> None:
     lib = Path(_lookup(pip_prefix)) / "lib" / PACKAGE
     executables = sorted(p for p in lib.iterdir() if p.is_file())
