@@ -466,6 +466,12 @@ def spin(node: Node, threads: int = 3) -> None:
         executor.spin()
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
+    except Exception:
+        # A signal that shuts the context down between the executor's context check and its
+        # wait-set creation surfaces as RCLError ("the given context is not valid"): that is the
+        # shutdown we asked for. Anything raised while the context is still valid is a real error.
+        if node.context.ok():
+            raise
     finally:
         executor.shutdown()
         if isinstance(node, PredictorNode):

@@ -150,6 +150,11 @@ def main(args: Sequence[str] | None = None) -> int:
         return 2
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
+    except Exception:
+        # A signal can shut the context down between rclpy.ok() and spin_once's wait set; the
+        # resulting "context is not valid" error is that shutdown. Others are real errors.
+        if rclpy.ok():
+            raise
     finally:
         if node is not None:
             node.destroy_node()
