@@ -34,7 +34,7 @@ def sample_bags_dir() -> Path:
         from ament_index_python.packages import get_package_share_directory
 
         return Path(get_package_share_directory("dreamx_phi_ros")) / "bags"
-    except (ImportError, LookupError):  # not on AMENT_PREFIX_PATH: the pip prefix is ours
+    except (ImportError, LookupError, OSError):  # no ament index (OSError: AMENT_PREFIX_PATH unset)
         return Path(sys.prefix) / "share" / "dreamx_phi_ros" / "bags"
 
 
