@@ -7,7 +7,8 @@ Three measurements against the simulator's ground truth (seeds the training neve
    the true frame k, for the student (its own few-step sampler), the teacher (``--teacher``,
    ``--teacher-steps`` Euler steps, 50 by default), the copy-observation baseline (frame 0
    repeated) and the action-blind baseline (the student with every PRoPE branch's output
-   projection and gripper adapter zeroed, so the plan cannot reach the prediction). The clip's
+   projection and gripper adapter zeroed, so the plan cannot reach the prediction); as a reference,
+   the true clip encoded and decoded by the model's VAE (the autoencoder's share of the error). The clip's
    plan is its measured TCP trajectory (the reader's ``plan.poses`` / ``plan.grippers``).
 2. **Action faithfulness** on candidate sets (``--candidates``, bags of ``dreamx-phi sim
    candidates``): every candidate of a set starts from the same physics state; for each ordered
@@ -43,11 +44,12 @@ from numpy.typing import NDArray
 
 from dreamx_phi_ros.errors import DreamXError
 
-METHODS = ("student", "teacher", "copy", "blind")
+METHODS = ("student", "teacher", "copy", "blind", "vae")
 LABELS = {"student": "student (few-step)", "teacher": "teacher (N-step)",
-          "copy": "copy observation", "blind": "action-blind student"}
+          "copy": "copy observation", "blind": "action-blind student",
+          "vae": "VAE reconstruction (bound)"}
 COLOURS = {"student": (40, 110, 230), "teacher": (60, 170, 60), "copy": (128, 128, 128),
-           "blind": (220, 60, 60)}
+           "blind": (220, 60, 60), "vae": (200, 160, 40)}
 
 
 class EvalError(DreamXError):
@@ -143,6 +145,18 @@ def action_blind(predictor: Any) -> Any:
     return blind
 
 
+def vae_reconstruction(predictor: Any, frames: NDArray[np.uint8]) -> NDArray[np.uint8]:
+    """The true clip through the model's VAE (encode, decode): no prediction can beat its PSNR
+    by much, so it tells how much of the error is the autoencoder's."""
+    import torch
+
+    from model.vae import frames_to_video
+
+    with torch.no_grad():
+        x = frames_to_video(frames, device=predictor.device, dtype=predictor.dtype)[None]
+        return np.asarray(predictor.decode(predictor.vae.encode(x), len(frames))[0])
+
+
 def _load(path: Path) -> Any:
     from model.errors import ModelError
     from model.predictor import Predictor
@@ -216,6 +230,8 @@ def frame_quality(student: Any, teacher: Any | None, blind: Any, clips: list[Hel
             t0 = time.perf_counter()
             if method == "copy":
                 videos[method] = np.repeat(true[:1], len(true), axis=0)
+            elif method == "vae":
+                videos[method] = vae_reconstruction(student, true)
             else:
                 model = {"student": student, "teacher": teacher, "blind": blind}[method]
                 steps = config.teacher_steps if method == "teacher" else None

@@ -118,7 +118,7 @@ def test_eval_runs_on_a_tiny_held_out_subset(tmp_path: Path) -> None:
                  "--candidates", str(CANDIDATES), "--out", str(out), "--no-progress"]) == 0
     results = json.loads((out / "results.json").read_text())
     q = results["frame_quality"]
-    assert set(q) >= {"student", "teacher", "copy", "blind"}
+    assert set(q) >= {"student", "teacher", "copy", "blind", "vae"}
     assert len(q["student"]["psnr_per_frame"]) == 9
     assert len(results["frame_quality"]["clips"]) == 2
     assert q["copy"]["psnr_per_frame"][0] == 100.0  # frame 0 of copy is the observation itself
