@@ -6,6 +6,7 @@
     dreamx-phi train distill --dataset DATA --config sim-small --out runs/student \
         --init runs/teacher/model
     torchrun --nproc_per_node 2 -m dreamx_phi_ros.cli train teacher ...   # data-parallel
+    torchrun --nproc_per_node 8 -m dreamx_phi_ros.cli train teacher --parallel fsdp ...  # sharded
 
 `--dataset synthetic:N` trains on N procedural clips instead (a smoke test of the pipeline).
 Each run folder holds `run.json` (every hyper-parameter), `log.jsonl`, `cache/` (VAE latents,
@@ -50,6 +51,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--eval-every", type=int, default=None)
     parser.add_argument("--precision", choices=("fp32", "bf16"), default=None)
     parser.add_argument("--device", default=None, help="cpu, cuda, cuda:1 (default: cuda if any)")
+    parser.add_argument("--parallel", choices=("ddp", "fsdp"), default=None,
+                        help="under torchrun: replicate (ddp) or shard (fsdp, teacher stage only) "
+                             "the weights; default: the recipe's (fsdp for the 5B teacher)")
     parser.add_argument("--jepa-teacher", default=None,
                         help="'tiny' (default) or a local V-JEPA 2 folder (Hugging Face format)")
     parser.add_argument("--cameras", nargs="+", default=["angle"],
@@ -139,7 +143,7 @@ def run(args: argparse.Namespace) -> int:
         mc = preset(args.config)
         overrides: dict[str, Any] = {}
         for name in ("steps", "batch_size", "seed", "checkpoint_every", "eval_every",
-                     "precision", "jepa_teacher", "motion_threshold"):
+                     "precision", "jepa_teacher", "motion_threshold", "parallel"):
             value = getattr(args, name)
             if value is not None:
                 overrides[name] = value

@@ -172,7 +172,8 @@ def _load_into(module: nn.Module, tensors: Mapping[str, torch.Tensor]) -> None:
                 own[key].copy_(value)
 
 
-def _fresh_transformer(config: ModelConfig, dtype: torch.dtype) -> DreamXTransformer:
+def fresh_transformer(config: ModelConfig, dtype: torch.dtype) -> DreamXTransformer:
+    """An uninitialised transformer (no random init cost) with real rotary tables, to load into."""
     model = _materialise(lambda: DreamXTransformer(config), dtype)
     if not isinstance(model, DreamXTransformer):  # pragma: no cover
         raise CheckpointError("internal: transformer factory returned another type")
@@ -202,7 +203,7 @@ def load_checkpoint(path: str | Path, *, device: str | torch.device = "cpu",
     except ModelConfigError as exc:
         raise CheckpointError(f"{path / CONFIG}: {exc}") from exc
 
-    transformer = _fresh_transformer(config, dtype)
+    transformer = fresh_transformer(config, dtype)
     tensors = _read_safetensors(path / TRANSFORMER)
     check_state(transformer.state_dict(), tensors, path / TRANSFORMER)
     _load_into(transformer, tensors)
@@ -337,7 +338,7 @@ def load_diffusers_wan(folder: str | Path, *, base: ModelConfig,
     except ModelConfigError as exc:
         raise CheckpointError(f"{root}: the folder does not fit the base config: {exc}") from exc
 
-    transformer = _fresh_transformer(config, dtype)
+    transformer = fresh_transformer(config, dtype)
     tensors = _diffusers_tensors(root / "transformer")
     check_state(transformer.state_dict(), tensors, root / "transformer", may_miss=_is_branch_key,
                 may_ignore=lambda k: "norm_added_q" in k)

@@ -12,8 +12,13 @@ Scale-out: under torchrun (``WORLD_SIZE > 1``) the process group is gloo on a CP
 GPUs; the global batch is split evenly over ranks. The teacher stage wraps its objective in
 ``DistributedDataParallel``. The distillation stage runs three networks with several forwards per
 backward, so it averages gradients with one all-reduce per optimizer step instead (the same
-arithmetic; DDP's bucketed overlap is not needed there on a CPU). FSDP for the 5B preset is not
-implemented here.
+arithmetic; DDP's bucketed overlap is not needed there on a CPU). With ``parallel = "fsdp"``
+(the 5B preset's teacher recipe) the teacher stage shards its weights with FSDP2 instead:
+``fully_shard`` on every transformer block (each holds its PRoPE branch), on every depth-branch
+block, then on the velocity net (embeddings, heads) and on the V-JEPA projector. Gradients are
+averaged by the reduce-scatter (the same mean as DDP), the optimizer and the EMA work on each rank's
+shard, and checkpoints gather full tensors on rank 0, so the files are the same as a DDP run's and
+either kind resumes the other. Distillation stays on the all-reduce path (see ``TrainConfig.parallel``).
 
 Checkpoints (no pickle): ``OUT/checkpoints/step-NNNNNNN/`` holds ``state.json`` (step, config,
 optimizer hyper-parameters) and safetensors of the trainable weights, EMA, optimizer moments and
@@ -161,6 +166,13 @@ class TrainConfig:
     jepa: JepaConfig = field(default_factory=JepaConfig)
     distill: DistillConfig = field(default_factory=DistillConfig)
     optim: OptimConfig = field(default_factory=OptimConfig)
+    parallel: Literal["ddp", "fsdp"] = "ddp"
+    """Under torchrun: 'ddp' replicates the weights on every rank; 'fsdp' shards weights,
+    gradients, optimizer moments and EMA over the ranks (FSDP2, one unit per transformer block),
+    for models that do not fit one device. 'fsdp' is for the teacher stage only: distillation
+    runs four networks with several forwards per backward and freezes the fake score during the
+    generator step, which the all-reduce path handles and per-block sharding does not (yet). No
+    effect in a single process."""
 
     def __post_init__(self) -> None:
         if self.stage not in ("vae", "teacher", "distill"):
@@ -183,6 +195,15 @@ class TrainConfig:
             )
         if not self.depth_max_m > 0:
             raise TrainingConfigError(f"TrainConfig.depth_max_m = {self.depth_max_m}; expected > 0")
+        if self.parallel not in ("ddp", "fsdp"):
+            raise TrainingConfigError(
+                f"TrainConfig.parallel = {self.parallel!r}; expected 'ddp' or 'fsdp'"
+            )
+        if self.parallel == "fsdp" and self.stage != "teacher":
+            raise TrainingConfigError(
+                f"TrainConfig.parallel = 'fsdp' with stage {self.stage!r}; expected 'ddp' "
+                "(FSDP sharding is implemented for the teacher stage only)"
+            )
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
@@ -213,9 +234,11 @@ def recipe(stage: Stage, model: str = "tiny", **overrides: Any) -> TrainConfig:
     """The default run for a stage and model preset; keyword overrides replace fields.
 
     ``tiny``: seconds-long debug runs (tests). ``sim-small``: the shipped model trained on our
-    simulator's datasets. The V-JEPA teacher of the default runs is the seeded tiny encoder,
-    because no V-JEPA 2 weights ship with the package and nothing is downloaded; pass
-    ``jepa_teacher=<folder>`` to align with a local V-JEPA 2 instead.
+    simulator's datasets. ``wan2.2-ti2v-5b``: the sim-small schedule; its teacher stage shards
+    with FSDP under torchrun (``parallel="fsdp"``), since 5B float32 weights, gradients, AdamW
+    moments and EMA (about 100 GB) do not fit one device. The V-JEPA teacher of the default runs
+    is the seeded tiny encoder, because no V-JEPA 2 weights ship with the package and nothing is
+    downloaded; pass ``jepa_teacher=<folder>`` to align with a local V-JEPA 2 instead.
     """
     if model == "tiny":
         base: dict[str, Any] = dict(
@@ -238,6 +261,8 @@ def recipe(stage: Stage, model: str = "tiny", **overrides: Any) -> TrainConfig:
                                             lr=base["optim"].lr / 4)
     if stage == "vae":
         base["optim"] = dataclasses.replace(base["optim"], lr=base["optim"].lr * 2)
+    if stage == "teacher" and model == "wan2.2-ti2v-5b":
+        base["parallel"] = "fsdp"
     base.update(overrides)
     return TrainConfig(stage=stage, model=model, **base)
 
@@ -284,6 +309,118 @@ def _all_reduce_grads(params: Sequence[nn.Parameter], world: int) -> None:
 def _barrier(info: DistInfo) -> None:
     if info.world > 1:
         dist.barrier()
+
+
+# 2.1 FSDP2 (teacher stage, ``parallel = "fsdp"``) ---------------------------------------------------
+#
+# Sharded parameters are DTensors (dim 0 split over the ranks). Everything that touches weights
+# outside forward/backward goes through `_local` (this rank's shard) or gathers full tensors, so
+# the same code serves plain tensors (one process, DDP) unchanged.
+
+def _full_options(*, gather: bool) -> Any:
+    """Full (unsharded) state dicts; ``gather``: onto rank 0's CPU, the other ranks get {}."""
+    from torch.distributed.checkpoint.state_dict import StateDictOptions
+
+    return StateDictOptions(full_state_dict=True, cpu_offload=gather)
+
+
+def _is_dtensor(t: torch.Tensor) -> bool:
+    from torch.distributed.tensor import DTensor
+
+    return isinstance(t, DTensor)
+
+
+def _local(t: torch.Tensor) -> torch.Tensor:
+    """This rank's shard of a sharded parameter; the tensor itself otherwise."""
+    from torch.distributed.tensor import DTensor
+
+    return t.to_local() if isinstance(t, DTensor) else t
+
+
+def _full_value(t: torch.Tensor) -> torch.Tensor:
+    """A scalar such as the clipped gradient norm, reduced over the ranks when it is a DTensor."""
+    from torch.distributed.tensor import DTensor
+
+    return t.full_tensor() if isinstance(t, DTensor) else t
+
+
+def shard_teacher(net: VelocityNet, jepa: nn.Module | None, info: DistInfo) -> None:
+    """FSDP2 units: each transformer block (with its PRoPE branch), each depth block, then the
+    velocity net (patch/condition embedders, output heads) and the V-JEPA projector as roots.
+
+    Rank 0's weights are broadcast first, as DDP does when it wraps a module.
+    """
+    from torch.distributed.device_mesh import init_device_mesh
+    from torch.distributed.fsdp import fully_shard, register_fsdp_forward_method
+
+    roots: list[nn.Module] = [net] if jepa is None else [net, jepa]
+    with torch.no_grad():
+        for root in roots:
+            for t in [*root.parameters(), *root.buffers()]:
+                dist.broadcast(t, 0)
+    mesh = init_device_mesh(info.device.type, (info.world,))
+    transformer = net.transformer
+    units = list(transformer.blocks)
+    if transformer.depth is not None:
+        units += list(transformer.depth.blocks)
+    for unit in units:
+        fully_shard(unit, mesh=mesh)
+    for root in roots:
+        fully_shard(root, mesh=mesh)
+    # The objective calls `net.full` (velocity + depth), not `net.forward`: give it FSDP's hooks.
+    register_fsdp_forward_method(net, "full")
+
+
+def _gather_module(module: nn.Module) -> dict[str, torch.Tensor]:
+    """Full CPU state dict on rank 0 ({} on the others); a collective under FSDP."""
+    from torch.distributed.checkpoint.state_dict import get_model_state_dict
+
+    state: dict[str, Any] = get_model_state_dict(module, options=_full_options(gather=True))
+    return state
+
+
+def _load_module_full(module: nn.Module, state: dict[str, torch.Tensor], where: Path) -> None:
+    """Load a full state dict (read on every rank) into a sharded module, strictly."""
+    from torch.distributed.checkpoint.state_dict import set_model_state_dict
+
+    own = set(module.state_dict())
+    missing, unexpected = sorted(own - set(state)), sorted(set(state) - own)
+    if missing or unexpected:
+        raise CheckpointError(f"{where}: missing tensors {missing[:8]}, unexpected {unexpected[:8]}")
+    full: dict[str, Any] = dict(state)
+    set_model_state_dict(module, full, options=_full_options(gather=False))
+
+
+def _param_names(root: nn.Module, opt: torch.optim.Optimizer) -> list[str]:
+    """The names (relative to ``root``) of the optimizer's parameters, in its numbering order."""
+    names = {id(p): n for n, p in root.named_parameters()}
+    return [names[id(p)] for g in opt.param_groups for p in g["params"]]
+
+
+def _gather_optimizer(root: nn.Module, opt: torch.optim.Optimizer) -> dict[str, Any]:
+    """The optimizer's full state dict, numbered like ``opt.state_dict()`` (so DDP and FSDP
+    checkpoints hold the same files); {} on ranks other than 0. A collective."""
+    from torch.distributed.checkpoint.state_dict import get_optimizer_state_dict
+
+    sd: dict[str, Any] = get_optimizer_state_dict(root, opt, options=_full_options(gather=True))
+    if not sd:
+        return {}
+    index = {n: i for i, n in enumerate(_param_names(root, opt))}
+    return {"state": {index[n]: st for n, st in sd["state"].items()},
+            "param_groups": [dict(g, params=[index[n] for n in g["params"]])
+                             for g in sd["param_groups"]]}
+
+
+def _load_optimizer_full(root: nn.Module, opt: torch.optim.Optimizer,
+                         sd: dict[str, Any]) -> None:
+    """Inverse of `_gather_optimizer`: each rank keeps its shard of the moments."""
+    from torch.distributed.checkpoint.state_dict import set_optimizer_state_dict
+
+    names = _param_names(root, opt)
+    by_name: dict[str, Any] = {"state": {names[i]: st for i, st in sd["state"].items()},
+               "param_groups": [dict(g, params=[names[i] for i in g["params"]])
+                                for g in sd["param_groups"]]}
+    set_optimizer_state_dict(root, opt, by_name, options=_full_options(gather=False))
 
 
 # 3. The velocity adapter --------------------------------------------------------------------------
@@ -484,28 +621,59 @@ def load_or_build_cache(path: Path, parts: Any, source: ClipSource, clips: Seque
 
 
 class EMA:
-    """Exponential moving average of a module's floating-point parameters."""
+    """Exponential moving average of a module's floating-point parameters.
+
+    Under FSDP the shadow holds this rank's shard of each parameter (the same split as the
+    parameter's DTensor), so the average costs no memory beyond the shard; `full` gathers it.
+    """
 
     def __init__(self, module: nn.Module, decay: float) -> None:
         self.decay = decay
-        self.shadow = {k: p.detach().clone() for k, p in module.named_parameters()}
+        self.shadow = {k: _local(p).detach().clone() for k, p in module.named_parameters()}
 
     @torch.no_grad()
     def update(self, module: nn.Module) -> None:
         names = [k for k, _ in module.named_parameters()]
         shadow = [self.shadow[k] for k in names]
-        live = [p.detach() for _, p in module.named_parameters()]
+        live = [_local(p).detach() for _, p in module.named_parameters()]
         torch._foreach_lerp_(shadow, live, 1.0 - self.decay)
 
     @torch.no_grad()
     def copy_to(self, module: nn.Module) -> None:
         for k, p in module.named_parameters():
-            p.copy_(self.shadow[k])
+            _local(p).copy_(self.shadow[k])
+
+    @torch.no_grad()
+    def full(self, module: nn.Module) -> dict[str, torch.Tensor]:
+        """Full EMA tensors on CPU (a collective for sharded parameters)."""
+        from torch.distributed.tensor import DTensor
+
+        out: dict[str, torch.Tensor] = {}
+        for k, p in module.named_parameters():
+            s = self.shadow[k]
+            if isinstance(p, DTensor):
+                s = DTensor.from_local(s, p.device_mesh, p.placements, shape=p.shape,
+                                       stride=p.stride()).full_tensor()
+            out[k] = s.cpu()
+        return out
+
+    @torch.no_grad()
+    def load_full(self, module: nn.Module, tensors: dict[str, torch.Tensor]) -> None:
+        """Set the shadow from full tensors (every rank keeps its own shard)."""
+        from torch.distributed.tensor import DTensor, distribute_tensor
+
+        shadow: dict[str, torch.Tensor] = {}
+        for k, p in module.named_parameters():
+            t = tensors[k].to(_local(p).device)
+            if isinstance(p, DTensor):
+                t = distribute_tensor(t, p.device_mesh, p.placements, src_data_rank=None).to_local()
+            shadow[k] = t.clone()
+        self.shadow = shadow
 
 
-def _optimizer_tensors(opt: torch.optim.Optimizer) -> tuple[dict[str, torch.Tensor],
-                                                            dict[str, Any]]:
-    sd = opt.state_dict()
+def _optimizer_tensors(opt: torch.optim.Optimizer | dict[str, Any]
+                       ) -> tuple[dict[str, torch.Tensor], dict[str, Any]]:
+    sd = opt.state_dict() if isinstance(opt, torch.optim.Optimizer) else opt
     tensors: dict[str, torch.Tensor] = {}
     scalars: dict[str, dict[str, Any]] = {}
     for pid, st in sd["state"].items():
@@ -517,8 +685,7 @@ def _optimizer_tensors(opt: torch.optim.Optimizer) -> tuple[dict[str, torch.Tens
     return tensors, {"param_groups": sd["param_groups"], "scalars": scalars}
 
 
-def _load_optimizer(opt: torch.optim.Optimizer, tensors: dict[str, torch.Tensor],
-                    meta: dict[str, Any]) -> None:
+def _optimizer_state(tensors: dict[str, torch.Tensor], meta: dict[str, Any]) -> dict[str, Any]:
     state: dict[int, dict[str, Any]] = {}
     for key, v in tensors.items():
         pid, name = key.split(".", 1)
@@ -529,7 +696,12 @@ def _load_optimizer(opt: torch.optim.Optimizer, tensors: dict[str, torch.Tensor]
     for g in groups:
         if "betas" in g:
             g["betas"] = tuple(g["betas"])
-    opt.load_state_dict({"state": state, "param_groups": groups})
+    return {"state": state, "param_groups": groups}
+
+
+def _load_optimizer(opt: torch.optim.Optimizer, tensors: dict[str, torch.Tensor],
+                    meta: dict[str, Any]) -> None:
+    opt.load_state_dict(_optimizer_state(tensors, meta))
 
 
 def _atomic_dir(target: Path) -> Iterator[Path]:
@@ -780,6 +952,7 @@ def train(config: TrainConfig, source: ClipSource, out: str | Path, *,
     objective: nn.Module | None = None
     opt_fake: torch.optim.Optimizer | None = None
     oc = config.optim
+    sharded = config.parallel == "fsdp" and info.world > 1
     if config.stage == "vae":
         net = parts.vae.vae.to(dev).train().requires_grad_(True)
         trained: nn.Module = net
@@ -788,6 +961,8 @@ def train(config: TrainConfig, source: ClipSource, out: str | Path, *,
         parts.transformer.to(dev).train().requires_grad_(True)
         net = VelocityNet(parts.transformer)
         objective = TeacherObjective(net, config, jepa, parts.transformer.depth is not None).to(dev)
+        if sharded and isinstance(net, VelocityNet):
+            shard_teacher(net, jepa, info)
         trained = net
         params = [p for p in objective.parameters() if p.requires_grad]
     else:
@@ -808,7 +983,7 @@ def train(config: TrainConfig, source: ClipSource, out: str | Path, *,
                             foreach=True)
     ema = EMA(trained, oc.ema_decay)
     ddp_objective: nn.Module | None = objective
-    if objective is not None and info.world > 1:
+    if objective is not None and info.world > 1 and not sharded:
         from torch.nn.parallel import DistributedDataParallel
 
         ddp_objective = DistributedDataParallel(objective, device_ids=None if dev.type == "cpu"
@@ -830,11 +1005,19 @@ def train(config: TrainConfig, source: ClipSource, out: str | Path, *,
         weights = load_file(str(folder / "weights.safetensors"))
         for name, module in resumable.items():
             sub = {k[len(name) + 1:]: v for k, v in weights.items() if k.startswith(name + ".")}
+            if sharded:
+                _load_module_full(module, sub, folder / "weights.safetensors")
+                continue
             missing = module.load_state_dict(sub, strict=True)
             del missing
-        ema.shadow = {k: v.to(dev) for k, v in
-                      load_file(str(folder / "ema.safetensors")).items()}
-        _load_optimizer(opt, load_file(str(folder / "optim.safetensors")), state["optim"])
+        if sharded and objective is not None:
+            ema.load_full(trained, load_file(str(folder / "ema.safetensors")))
+            _load_optimizer_full(objective, opt, _optimizer_state(
+                load_file(str(folder / "optim.safetensors")), state["optim"]))
+        else:
+            ema.shadow = {k: v.to(dev) for k, v in
+                          load_file(str(folder / "ema.safetensors")).items()}
+            _load_optimizer(opt, load_file(str(folder / "optim.safetensors")), state["optim"])
         if opt_fake is not None:
             _load_optimizer(opt_fake, load_file(str(folder / "optim_fake.safetensors")),
                             state["optim_fake"])
@@ -858,9 +1041,12 @@ def train(config: TrainConfig, source: ClipSource, out: str | Path, *,
     per_rank = config.batch_size // info.world
     bar = tqdm(range(start, end), desc=f"train {config.stage}", unit="step",
                disable=not (show_progress and info.main), initial=start, total=config.steps)
-    if config.stage != "vae" and config.eval_every and start == 0 and info.main and eval_rows:
-        evals.append({"step": 0.0, **_run_eval(parts, cache, eval_rows, net, dmd, config, dev,
-                                                ema)})
+    # Sharded weights are gathered block by block in forward, so every rank joins an evaluation.
+    evaluates = info.main or sharded
+    if config.stage != "vae" and config.eval_every and start == 0 and evaluates and eval_rows:
+        first_eval = _run_eval(parts, cache, eval_rows, net, dmd, config, dev, ema)
+        if info.main:
+            evals.append({"step": 0.0, **first_eval})
     for step in bar:
         t_step = time.perf_counter()
         for group in opt.param_groups:
@@ -892,7 +1078,8 @@ def train(config: TrainConfig, source: ClipSource, out: str | Path, *,
         if config.stage != "teacher":
             _all_reduce_grads(params, info.world)
         if oc.grad_clip > 0:
-            stats["grad_norm"] = float(torch.nn.utils.clip_grad_norm_(params, oc.grad_clip))
+            stats["grad_norm"] = float(_full_value(
+                torch.nn.utils.clip_grad_norm_(params, oc.grad_clip)))
         opt.step()
         ema.update(trained)
         value = float(loss.detach())
@@ -914,20 +1101,23 @@ def train(config: TrainConfig, source: ClipSource, out: str | Path, *,
         final = done == config.steps
         if config.stage != "vae" and (
                 (config.eval_every and done % config.eval_every == 0) or final):
-            if info.main and eval_rows:
-                evals.append({"step": float(done), **_run_eval(parts, cache, eval_rows, net, dmd,
-                                                              config, dev, ema)})
-                log(f"eval at step {done}: " + ", ".join(
-                    f"{k} {v:.2f}" for k, v in evals[-1].items() if k != "step"))
+            if evaluates and eval_rows:
+                scores = _run_eval(parts, cache, eval_rows, net, dmd, config, dev, ema)
+                if info.main:
+                    evals.append({"step": float(done), **scores})
+                    log(f"eval at step {done}: " + ", ".join(
+                        f"{k} {v:.2f}" for k, v in evals[-1].items() if k != "step"))
             _barrier(info)
         if (config.checkpoint_every and done % config.checkpoint_every == 0) or done == end:
             _save_train_state(out, done, config, trained, objective, dmd, ema, opt, opt_fake,
-                              info)
+                              info, sharded=sharded)
     bar.close()
 
     # 8.6 Export the EMA model for the Predictor (after the last step only).
     model_dir: Path | None = None
-    if end == config.steps and info.main:
+    if end == config.steps and sharded:
+        model_dir = _export_sharded(out / "model", parts, trained, ema, info)
+    elif end == config.steps and info.main:
         model_dir = out / "model"
         live = {k: p.detach().clone() for k, p in trained.named_parameters()}
         ema.copy_to(trained)
@@ -958,7 +1148,7 @@ def _run_eval(parts: Any, cache: LatentCache, rows: Sequence[int], net: nn.Modul
               dmd: DMD2 | None, config: TrainConfig, dev: torch.device, ema: EMA
               ) -> dict[str, float]:
     # Evaluate the EMA weights, then put the live weights back.
-    live = {k: p.detach().clone() for k, p in net.named_parameters()}
+    live = {k: _local(p).detach().clone() for k, p in net.named_parameters()}
     ema.copy_to(net)
     was_training = net.training
     net.eval()
@@ -973,7 +1163,7 @@ def _run_eval(parts: Any, cache: LatentCache, rows: Sequence[int], net: nn.Modul
     finally:
         with torch.no_grad():
             for k, p in net.named_parameters():
-                p.copy_(live[k])
+                _local(p).copy_(live[k])
         net.train(was_training)
 
 
@@ -1050,20 +1240,29 @@ def _resumable_modules(stage: Stage, trained: nn.Module, objective: nn.Module | 
 def _save_train_state(out: Path, step: int, config: TrainConfig, trained: nn.Module,
                       objective: nn.Module | None, dmd: DMD2 | None, ema: EMA,
                       opt: torch.optim.Optimizer, opt_fake: torch.optim.Optimizer | None,
-                      info: DistInfo) -> None:
+                      info: DistInfo, *, sharded: bool = False) -> None:
+    modules = _resumable_modules(config.stage, trained, objective, dmd)
+    # Sharded: every rank joins the gathers; rank 0 receives the full tensors and writes them.
+    gathered: dict[str, dict[str, torch.Tensor]] = {}
+    shadow = ema.shadow
+    opt_state: torch.optim.Optimizer | dict[str, Any] = opt
+    if sharded and objective is not None:
+        gathered = {prefix: _gather_module(module) for prefix, module in modules.items()}
+        shadow = ema.full(trained)
+        opt_state = _gather_optimizer(objective, opt)
     if info.main:
         root = out / "checkpoints"
         name = f"step-{step:07d}"
         with atomic_dir(root / name) as tmp:
             weights: dict[str, torch.Tensor] = {}
-            for prefix, module in _resumable_modules(config.stage, trained, objective,
-                                                     dmd).items():
-                for k, v in module.state_dict().items():
+            for prefix, module in modules.items():
+                tensors_of = gathered[prefix] if sharded else module.state_dict()
+                for k, v in tensors_of.items():
                     weights[f"{prefix}.{k}"] = v.detach().cpu().contiguous()
             save_file(weights, str(tmp / "weights.safetensors"))
-            save_file({k: v.cpu().contiguous() for k, v in ema.shadow.items()},
+            save_file({k: v.cpu().contiguous() for k, v in shadow.items()},
                       str(tmp / "ema.safetensors"))
-            tensors, meta = _optimizer_tensors(opt)
+            tensors, meta = _optimizer_tensors(opt_state)
             save_file(tensors, str(tmp / "optim.safetensors"))
             state: dict[str, Any] = {"step": step, "config": config.to_dict(), "optim": meta}
             if opt_fake is not None:
@@ -1078,3 +1277,27 @@ def _save_train_state(out: Path, step: int, config: TrainConfig, trained: nn.Mod
         for old in kept[: max(0, len(kept) - config.keep_checkpoints)]:
             shutil.rmtree(old, ignore_errors=True)
     _barrier(info)
+
+
+def _export_sharded(model_dir: Path, parts: Any, trained: nn.Module, ema: EMA,
+                    info: DistInfo) -> Path | None:
+    """The EMA weights of a sharded teacher as a model checkpoint: every rank swaps its EMA
+    shard in, the full transformer is gathered on rank 0 (which writes it), the live shards go
+    back. Returns the folder on rank 0, None elsewhere."""
+    from model.checkpoint import fresh_transformer, save_checkpoint
+
+    live = {k: _local(p).detach().clone() for k, p in trained.named_parameters()}
+    ema.copy_to(trained)
+    state = _gather_module(trained)
+    with torch.no_grad():
+        for k, p in trained.named_parameters():
+            _local(p).copy_(live[k])
+    if not info.main:
+        return None
+    prefix = "transformer."
+    transformer = fresh_transformer(parts.config, torch.float32)
+    transformer.load_state_dict({k[len(prefix):]: v for k, v in state.items()
+                                 if k.startswith(prefix)}, strict=True)
+    save_checkpoint(model_dir, dataclasses.replace(parts, transformer=transformer),
+                    overwrite=True)
+    return model_dir
