@@ -37,7 +37,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--dataset", required=True,
                         help="LeRobot dataset folder (v2.1 or v3.0), or synthetic:N")
     parser.add_argument("--config", default="sim-small",
-                        help="model preset and its training recipe: tiny or sim-small")
+                        help="model preset and its training recipe: tiny, sim-small or "
+                             "wan2.2-ti2v-5b")
     parser.add_argument("--out", required=True, type=Path, help="run folder (created)")
     parser.add_argument("--init", type=Path, default=None,
                         help="model checkpoint to start from (required for distill: the teacher)")

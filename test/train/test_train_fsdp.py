@@ -66,3 +66,11 @@ def test_fsdp_matches_ddp_and_resumes_exactly(tmp_path: Path) -> None:
             assert torch.equal(fsdp[k], resumed[k]), (name, k)
         cross = load_file(str(tmp_path / "cross" / name))
         assert _max_diff(ddp, cross) < 1e-5, name
+
+
+def test_cli_passes_parallel_to_the_config(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    from dreamx_phi_ros.cli import main
+
+    assert main(["train", "distill", "--dataset", "synthetic:2", "--config", "tiny",
+                 "--out", str(tmp_path / "o"), "--parallel", "fsdp", "--no-progress"]) == 2
+    assert "parallel = 'fsdp' with stage 'distill'" in capsys.readouterr().err
