@@ -324,12 +324,6 @@ def _full_options(*, gather: bool) -> Any:
     return StateDictOptions(full_state_dict=True, cpu_offload=gather)
 
 
-def _is_dtensor(t: torch.Tensor) -> bool:
-    from torch.distributed.tensor import DTensor
-
-    return isinstance(t, DTensor)
-
-
 def _local(t: torch.Tensor) -> torch.Tensor:
     """This rank's shard of a sharded parameter; the tensor itself otherwise."""
     from torch.distributed.tensor import DTensor
@@ -417,9 +411,11 @@ def _load_optimizer_full(root: nn.Module, opt: torch.optim.Optimizer,
     from torch.distributed.checkpoint.state_dict import set_optimizer_state_dict
 
     names = _param_names(root, opt)
-    by_name: dict[str, Any] = {"state": {names[i]: st for i, st in sd["state"].items()},
-               "param_groups": [dict(g, params=[names[i] for i in g["params"]])
-                                for g in sd["param_groups"]]}
+    by_name: dict[str, Any] = {
+        "state": {names[i]: st for i, st in sd["state"].items()},
+        "param_groups": [dict(g, params=[names[i] for i in g["params"]])
+                         for g in sd["param_groups"]],
+    }
     set_optimizer_state_dict(root, opt, by_name, options=_full_options(gather=False))
 
 
