@@ -19,7 +19,7 @@ install: $(STAMP)
 	$(PY) -m pip install --quiet --no-deps --no-build-isolation --force-reinstall .
 
 demo: install
-	$(VENV)/bin/dreamx-phi selfcheck
+	$(VENV)/bin/dreamx-phi demo
 
 lint: $(STAMP)
 	$(VENV)/bin/ruff check .
