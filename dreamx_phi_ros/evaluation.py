@@ -198,14 +198,15 @@ def held_out_clips(dataset: Path, config: EvalConfig, frames: int) -> list[HeldO
     reader: Any = ClipReader(dataset, ClipConfig(frames=frames - 1, video_keys=(key,)))
     if key not in reader.video_keys:
         raise EvalError(f"{dataset}: no video {key}; the dataset has {sorted(reader.video_keys)}")
-    rows = [i for i, (_, s) in enumerate(reader._starts) if s % config.clip_every == 0]
+    starts = reader.clip_starts()
+    rows = [i for i, (_, s) in enumerate(starts) if s % config.clip_every == 0]
     if not rows:
         raise EvalError(f"{dataset}: no clip of {frames} frames")
     pick = [rows[round(j)] for j in np.linspace(0, len(rows) - 1, min(config.clips, len(rows)))]
     out = []
     for i in dict.fromkeys(pick):
         raw = reader[i]
-        e, s = reader._starts[i]
+        e, s = starts[i]
         out.append(HeldOutClip(frames=np.asarray(raw[key]), poses=np.asarray(raw["plan.poses"]),
                                grippers=np.asarray(raw["plan.grippers"]),
                                instruction=str(raw["task"]), episode=int(e), start=int(s)))

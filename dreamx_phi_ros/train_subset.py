@@ -26,7 +26,7 @@ class EveryNthClip:
     """The clips of ``source`` whose start frame within their episode is a multiple of ``every``."""
 
     def __init__(self, source: LeRobotClips, every: int, max_clips: int | None = None) -> None:
-        starts = source.reader._starts
+        starts = source.reader.clip_starts()
         self.source = source
         self.rows = [i for i, (_, start) in enumerate(starts) if start % every == 0]
         if max_clips is not None and len(self.rows) > max_clips:

@@ -116,6 +116,10 @@ class ClipReader:
     def __len__(self) -> int:
         return len(self._starts)
 
+    def clip_starts(self) -> list[tuple[int, int]]:
+        """(episode position in ``self.episodes``, start frame) of each clip, in clip order."""
+        return list(self._starts)
+
     def clip_episodes(self) -> list[int]:
         """The episode index of each clip, in clip order (for episode-level train/eval splits)."""
         return [int(self.episodes[e]["episode_index"]) for e, _ in self._starts]
