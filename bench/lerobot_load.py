@@ -1,7 +1,8 @@
 """Load converted datasets with the official ``LeRobotDataset`` and read every item.
 
 Run with a Python that has lerobot (a separate environment: lerobot installed with --no-deps plus
-what its dataset code imports, torchcodec and ffmpeg; this script imports nothing of ours): ``python bench/lerobot_load.py DATASET...`` where each DATASET
+what its dataset code imports, torchcodec and ffmpeg; this script imports nothing of ours):
+``python bench/lerobot_load.py DATASET...`` where each DATASET
 folder ends in ``<owner>/<name>`` (it is loaded as repo_id ``<owner>/<name>`` offline). lerobot
 0.3.x reads format v2.1, 0.4.x reads v3.0. Prints, per dataset, episodes, frames, video keys, the
 items read (every video frame is decoded, so lerobot's timestamp checks run), a delta_timestamps

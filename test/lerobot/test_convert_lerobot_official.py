@@ -1,6 +1,6 @@
 """Load the converter's output with the official ``LeRobotDataset`` when lerobot is importable.
 
-lerobot is not a CI dependency (see /work/shared/LEROBOT_CHECK.md for an environment that has it):
+lerobot is not a CI dependency (it needs its own environment: lerobot --no-deps, torchcodec, ffmpeg):
 without it this test is skipped and says so. lerobot 0.3.x reads v2.1, 0.4.x reads v3.0.
 """
 
