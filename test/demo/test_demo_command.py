@@ -8,7 +8,6 @@ from pathlib import Path
 import pytest
 
 from dreamx_phi_ros.cli import main
-from dreamx_phi_ros.demo import DEFAULT_MODEL
 
 
 @pytest.fixture(scope="module")
@@ -22,10 +21,11 @@ def checkpoint(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return path
 
 
-def test_demo_without_a_model_says_what_to_pass(tmp_path: Path,
+def test_demo_without_a_model_says_what_to_pass(tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
                                                 capsys: pytest.CaptureFixture[str]) -> None:
-    if (DEFAULT_MODEL / "config.json").is_file():
-        pytest.skip("a default model is shipped")
+    import dreamx_phi_ros.demo as demo
+
+    monkeypatch.setattr(demo, "DEFAULT_MODEL", tmp_path / "no_default_model")
     assert main(["demo", "--out", str(tmp_path / "o")]) == 2
     assert "pass --checkpoint FOLDER" in capsys.readouterr().err
 
