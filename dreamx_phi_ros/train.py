@@ -64,6 +64,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="drop clips whose mean frame change (0-255) is at most this")
     parser.add_argument("--action-agnostic", action="store_true",
                         help="ignore the plans (identity poses, g = 0): the pretraining pool")
+    parser.add_argument("--vae-frames", type=int, default=None,
+                        help="vae stage: train on random windows of this many frames (4n + 1) "
+                             "of each clip (default: whole clips)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
 
 
@@ -144,7 +147,7 @@ def run(args: argparse.Namespace) -> int:
         mc = preset(args.config)
         overrides: dict[str, Any] = {}
         for name in ("steps", "batch_size", "seed", "checkpoint_every", "eval_every",
-                     "precision", "jepa_teacher", "motion_threshold", "parallel"):
+                     "precision", "jepa_teacher", "motion_threshold", "parallel", "vae_frames"):
             value = getattr(args, name)
             if value is not None:
                 overrides[name] = value

@@ -76,7 +76,7 @@ def run(args: argparse.Namespace) -> int:
         mc = preset(args.config)
         overrides: dict[str, Any] = {}
         for name in ("steps", "batch_size", "seed", "checkpoint_every", "eval_every",
-                     "precision", "jepa_teacher", "motion_threshold"):
+                     "precision", "jepa_teacher", "motion_threshold", "parallel", "vae_frames"):
             value = getattr(args, name)
             if value is not None:
                 overrides[name] = value

@@ -162,6 +162,10 @@ class TrainConfig:
     """'tiny' (a seeded frozen encoder) or the path of a local V-JEPA 2 folder."""
     vae_kl_weight: float = 1e-6
     """KL weight of the autoencoder stage."""
+    vae_frames: int = 0
+    """Autoencoder stage: train on a random window of this many frames (4n + 1) of each clip
+    instead of the whole clip (0). Reconstruction is mostly spatial, so short windows buy several
+    times more steps for the same compute."""
     fm: FlowMatchingConfig = field(default_factory=FlowMatchingConfig)
     jepa: JepaConfig = field(default_factory=JepaConfig)
     distill: DistillConfig = field(default_factory=DistillConfig)
@@ -184,6 +188,10 @@ class TrainConfig:
                 raise TrainingConfigError(
                     f"TrainConfig.{name} = {getattr(self, name)}; expected >= 1"
                 )
+        if self.vae_frames < 0 or (self.vae_frames and self.vae_frames % 4 != 1):
+            raise TrainingConfigError(
+                f"TrainConfig.vae_frames = {self.vae_frames}; expected 0 (whole clips) or 4n + 1"
+            )
         for name in ("eval_every", "checkpoint_every", "eval_clips", "held_out_episodes"):
             if getattr(self, name) < 0:
                 raise TrainingConfigError(
@@ -1207,7 +1215,16 @@ def _vae_loss(vae: nn.Module, source: ClipSource, clips: Sequence[int], config: 
               dev: torch.device, step: int, rank: int) -> tuple[torch.Tensor, dict[str, float]]:
     """Autoencoder stage: L1 + MSE reconstruction of the clip and a small KL (section 3.1 VAE)."""
     gen = _step_generator(config.seed, step, rank)
-    video = torch.cat([_frames_to_video(source[i].frames, dev) for i in clips])
+    clips_frames = [source[i].frames for i in clips]
+    if config.vae_frames:
+        shortest = min(len(f) for f in clips_frames)
+        if shortest < config.vae_frames:
+            raise DatasetError(f"vae_frames = {config.vae_frames} but a clip has {shortest} frames")
+        starts = torch.randint(0, shortest - config.vae_frames + 1, (len(clips),),
+                               generator=gen).tolist()
+        clips_frames = [f[s: s + config.vae_frames]
+                        for f, s in zip(clips_frames, starts, strict=True)]
+    video = torch.cat([_frames_to_video(f, dev) for f in clips_frames])
     posterior = vae.encode(video).latent_dist  # type: ignore[operator]
     eps = torch.randn(posterior.mean.shape, generator=gen).to(dev)
     z = posterior.mean + posterior.std * eps

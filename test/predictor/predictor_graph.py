@@ -84,11 +84,19 @@ def ros_graph(*nodes_factories: Callable[[Context], Node]) -> Iterator[list[Any]
         thread.start()
         yield nodes
     finally:
-        executor.shutdown(timeout_sec=5.0)
-        thread.join(timeout=5.0)
+        # Stop the predictor taking plans and let a rollout in progress end first: the executor's
+        # shutdown does not wait for a running callback, and destroying a node whose handles a
+        # callback still holds can block.
         for node in nodes:
             if hasattr(node, "close"):
                 node.close()
+        executor.shutdown(timeout_sec=10.0)
+        if thread.is_alive():
+            thread.join(timeout=10.0)
+        if thread.is_alive():
+            rclpy.try_shutdown(context=context)
+            raise RuntimeError("the test graph's executor was still spinning 10 s after shutdown")
+        for node in nodes:
             node.destroy_node()
         rclpy.try_shutdown(context=context)
 

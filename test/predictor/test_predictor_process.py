@@ -3,9 +3,11 @@
 from __future__ import annotations
 
 import os
+import queue
 import signal
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -95,18 +97,36 @@ def test_signal_shuts_the_node_down_cleanly(sig: signal.Signals) -> None:
         [sys.executable, str(ROOT / "test" / "predictor" / "predictor_double_main.py")],
         stderr=subprocess.PIPE, text=True, env=_env(), cwd=ROOT,
     )
-    try:
+    lines: queue.Queue[str] = queue.Queue()
+
+    def read() -> None:
         assert process.stderr is not None
-        deadline = time.monotonic() + 60
         for line in process.stderr:
-            if "serving encoding-double" in line or time.monotonic() > deadline:
-                break
+            lines.put(line)
+
+    reader = threading.Thread(target=read, daemon=True)
+    reader.start()
+    seen: list[str] = []
+    try:
+        deadline = time.monotonic() + 60
+        while not any("serving encoding-double" in line for line in seen):
+            remaining = deadline - time.monotonic()
+            if remaining <= 0 or (process.poll() is not None and lines.empty()):
+                raise AssertionError(f"the node never said it serves: {''.join(seen)}")
+            try:
+                seen.append(lines.get(timeout=min(remaining, 0.5)))
+            except queue.Empty:
+                continue
         time.sleep(0.3)
         process.send_signal(sig)
-        _, rest = process.communicate(timeout=30)
+        process.wait(timeout=30)
+        reader.join(timeout=10)
     finally:
         if process.poll() is None:
             process.kill()
+    while not lines.empty():
+        seen.append(lines.get())
+    rest = "".join(seen)
     assert process.returncode == 0, rest
     assert "shut down cleanly" in rest
     assert "Traceback" not in rest

@@ -131,6 +131,36 @@ def test_vae_stage_lowers_reconstruction_error(tmp_path: Path) -> None:
     assert abs(float(z.mean())) < 0.35
 
 
+def test_vae_windows_train_on_short_random_windows(tmp_path: Path) -> None:
+    seen: list[int] = []
+
+    class Recording(SyntheticClips):
+        def __getitem__(self, index: int) -> Clip:
+            clip = super().__getitem__(index)
+            seen.append(len(clip.frames))
+            return clip
+
+    clips = Recording(2, frames=9, height=32, width=32)
+    result = train(recipe("vae", "tiny", steps=12, held_out_episodes=0, vae_frames=5), clips,
+                   tmp_path, show_progress=False, log=_quiet)
+    recon = [s["recon"] for s in result.stats]
+    assert np.mean(recon[-3:]) < 0.8 * np.mean(recon[:3])
+    # The exported VAE still encodes whole 9-frame clips (5 frames -> 2 latent frames, 9 -> 3).
+    from model.checkpoint import load_checkpoint
+    from model.trainer import _frames_to_video
+
+    parts = load_checkpoint(tmp_path / "model")
+    z = parts.vae.encode(_frames_to_video(clips[0].frames, torch.device("cpu")))
+    assert z.shape[2] == 3
+    assert set(seen) == {9}
+    with pytest.raises(DatasetError, match="vae_frames = 13 but a clip has 9 frames"):
+        train(recipe("vae", "tiny", steps=1, held_out_episodes=0, vae_frames=13), _clips(2),
+              tmp_path / "long", show_progress=False, log=_quiet)
+    for bad in (-1, 4, 6):
+        with pytest.raises(TrainingConfigError, match="vae_frames"):
+            recipe("vae", "tiny", vae_frames=bad)
+
+
 def test_errors_name_the_problem(tmp_path: Path) -> None:
     with pytest.raises(CheckpointError, match="holds no checkpoint"):
         train(recipe("teacher", "tiny", steps=2), _clips(), tmp_path, resume=True,
