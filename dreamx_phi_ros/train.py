@@ -67,7 +67,38 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--vae-frames", type=int, default=None,
                         help="vae stage: train on random windows of this many frames (4n + 1) "
                              "of each clip (default: whole clips)")
+    parser.add_argument("--warmup-steps", type=int, default=None,
+                        help="learning-rate warm-up steps (default: the recipe's; sim-small: 500)")
+    parser.add_argument("--ema-decay", type=float, default=None,
+                        help="EMA decay of the exported weights (default: the recipe's; sim-small's "
+                             "0.999 keeps most of the initial weights in a run of a few hundred "
+                             "steps)")
+    parser.add_argument("--jepa-weight", type=float, default=None,
+                        help="weight of the V-JEPA alignment term (0 turns it off)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
+
+
+def config_from_args(args: argparse.Namespace) -> Any:
+    """The stage's recipe for ``--config`` with the command line's overrides (a `TrainConfig`)."""
+    from model.trainer import recipe
+
+    overrides: dict[str, Any] = {}
+    for name in ("steps", "batch_size", "seed", "checkpoint_every", "eval_every", "precision",
+                 "jepa_teacher", "motion_threshold", "parallel", "vae_frames"):
+        value = getattr(args, name)
+        if value is not None:
+            overrides[name] = value
+    if args.action_agnostic:
+        overrides["action_agnostic"] = True
+    config = recipe(args.stage, args.config, **overrides)
+    optim = {name: getattr(args, name) for name in ("lr", "warmup_steps", "ema_decay")
+             if getattr(args, name) is not None}
+    if optim:
+        config = dataclasses.replace(config, optim=dataclasses.replace(config.optim, **optim))
+    if args.jepa_weight is not None:
+        config = dataclasses.replace(
+            config, jepa=dataclasses.replace(config.jepa, weight=args.jepa_weight))
+    return config
 
 
 def _resize(array: np.ndarray, size: tuple[int, int], nearest: bool) -> np.ndarray:
@@ -141,22 +172,11 @@ def run(args: argparse.Namespace) -> int:
     from model.data import SyntheticClips
     from model.errors import ModelError
     from model.train_errors import TrainingError
-    from model.trainer import recipe, train
+    from model.trainer import train
 
     try:
         mc = preset(args.config)
-        overrides: dict[str, Any] = {}
-        for name in ("steps", "batch_size", "seed", "checkpoint_every", "eval_every",
-                     "precision", "jepa_teacher", "motion_threshold", "parallel", "vae_frames"):
-            value = getattr(args, name)
-            if value is not None:
-                overrides[name] = value
-        if args.action_agnostic:
-            overrides["action_agnostic"] = True
-        config = recipe(args.stage, args.config, **overrides)
-        if args.lr is not None:
-            config = dataclasses.replace(config,
-                                         optim=dataclasses.replace(config.optim, lr=args.lr))
+        config = config_from_args(args)
         episodes = None
         if str(args.dataset).startswith("synthetic:"):
             tail = str(args.dataset).split(":", 1)[1]

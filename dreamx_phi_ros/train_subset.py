@@ -12,13 +12,12 @@ runs the trainer exactly as `dreamx-phi train` does (same options, same run fold
 from __future__ import annotations
 
 import argparse
-import dataclasses
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from dreamx_phi_ros.train import LeRobotClips, TrainCommandError
+from dreamx_phi_ros.train import LeRobotClips, TrainCommandError, config_from_args
 from dreamx_phi_ros.train import add_arguments as _train_arguments
 
 
@@ -48,13 +47,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     _train_arguments(parser)
     parser.add_argument("--clip-every", type=int, default=16,
                         help="keep clips starting at every N-th frame of an episode (default 16)")
-    parser.add_argument("--warmup-steps", type=int, default=None,
-                        help="learning-rate warm-up steps (the sim-small recipe has 500)")
-    parser.add_argument("--ema-decay", type=float, default=None,
-                        help="EMA decay of the exported weights (the sim-small recipe has 0.999, "
-                             "which keeps most of the initial weights in a run of a few hundred steps)")
-    parser.add_argument("--jepa-weight", type=float, default=None,
-                        help="weight of the V-JEPA alignment term (0 turns it off)")
     parser.add_argument("--max-clips", type=int, default=None,
                         help="then keep at most this many, evenly spread over the dataset")
 
@@ -63,7 +55,7 @@ def run(args: argparse.Namespace) -> int:
     from model.config import preset
     from model.errors import ModelError
     from model.train_errors import TrainingError
-    from model.trainer import recipe, train
+    from model.trainer import train
 
     if args.clip_every < 1:
         raise TrainCommandError(f"--clip-every {args.clip_every}: expected an int >= 1")
@@ -74,24 +66,7 @@ def run(args: argparse.Namespace) -> int:
         raise TrainCommandError(f"--dataset {root}: no meta/info.json; expected a LeRobot dataset")
     try:
         mc = preset(args.config)
-        overrides: dict[str, Any] = {}
-        for name in ("steps", "batch_size", "seed", "checkpoint_every", "eval_every",
-                     "precision", "jepa_teacher", "motion_threshold", "parallel", "vae_frames"):
-            value = getattr(args, name)
-            if value is not None:
-                overrides[name] = value
-        if args.action_agnostic:
-            overrides["action_agnostic"] = True
-        config = recipe(args.stage, args.config, **overrides)
-        optim: dict[str, Any] = {}
-        for name in ("lr", "warmup_steps", "ema_decay"):
-            if getattr(args, name) is not None:
-                optim[name] = getattr(args, name)
-        if optim:
-            config = dataclasses.replace(config, optim=dataclasses.replace(config.optim, **optim))
-        if args.jepa_weight is not None:
-            config = dataclasses.replace(
-                config, jepa=dataclasses.replace(config.jepa, weight=args.jepa_weight))
+        config = config_from_args(args)
         full = LeRobotClips(root, frames=mc.max_frames - 1, stride=args.stride,
                             cameras=list(args.cameras), size=(mc.height, mc.width))
         source = EveryNthClip(full, args.clip_every, args.max_clips)

@@ -35,3 +35,20 @@ def test_train_errors_are_one_line(tmp_path: Path, capsys: pytest.CaptureFixture
     assert main(["train", "teacher", "--dataset", "synthetic:x", "--config", "tiny",
                  "--out", str(tmp_path / "o")]) == 2
     assert "expected synthetic:N" in capsys.readouterr().err
+
+
+def test_command_line_overrides_reach_the_saved_run_config(tmp_path: Path) -> None:
+    import json
+
+    torch.set_num_threads(1)
+    assert main(["train", "vae", "--dataset", "synthetic:2", "--config", "tiny", "--no-progress",
+                 "--out", str(tmp_path / "v"), "--steps", "1", "--vae-frames", "5",
+                 "--warmup-steps", "3", "--ema-decay", "0.5", "--lr", "1e-3",
+                 "--jepa-weight", "0"]) == 0
+    saved = json.loads((tmp_path / "v" / "run.json").read_text())["train"]
+    assert saved["vae_frames"] == 5
+    assert (saved["optim"]["warmup_steps"], saved["optim"]["ema_decay"],
+            saved["optim"]["lr"]) == (3, 0.5, 1e-3)
+    assert saved["jepa"]["weight"] == 0
+    assert main(["train", "vae", "--dataset", "synthetic:2", "--config", "tiny", "--no-progress",
+                 "--out", str(tmp_path / "w"), "--vae-frames", "4"]) == 2
