@@ -158,7 +158,13 @@ class PredictorClient:
     def close(self) -> None:
         self._executor.shutdown(timeout_sec=5.0)
         self._thread.join(timeout=5.0)
-        self._node.destroy_node()
+        if self._thread.is_alive():
+            # Shutting the context down wakes a spin that missed the executor's shutdown; a node
+            # is only destroyed once nothing spins it (destroying handles in use can block).
+            rclpy.try_shutdown(context=self._context)
+            self._thread.join(timeout=5.0)
+        if not self._thread.is_alive():
+            self._node.destroy_node()
         rclpy.try_shutdown(context=self._context)
 
     def wait_for_predictor(self, timeout_s: float | None = None, arms: Sequence[str] = ("left",)
