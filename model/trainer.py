@@ -164,8 +164,8 @@ class TrainConfig:
     """KL weight of the autoencoder stage."""
     vae_frames: int = 0
     """Autoencoder stage: train on a random window of this many frames (4n + 1) of each clip
-    instead of the whole clip (0). Use 9 or more: a window must hold a 4-frame latent step that
-    follows another one, or the causal cache of the later steps is never trained."""
+    instead of the whole clip (0). Cheaper, but only the window's latent steps are trained (the
+    causal cache of later ones drifts): start on windows, finish on whole clips."""
     fm: FlowMatchingConfig = field(default_factory=FlowMatchingConfig)
     jepa: JepaConfig = field(default_factory=JepaConfig)
     distill: DistillConfig = field(default_factory=DistillConfig)
