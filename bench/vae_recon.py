@@ -1,0 +1,77 @@
+"""Held-out reconstruction PSNR per frame of a video autoencoder, against copying frame 0.
+
+    python -m bench.vae_recon --dataset data/ds_heldout --model runs/vae/model
+    python -m bench.vae_recon --dataset data/ds_heldout --model runs/vae/model \
+        --weights runs/vae/checkpoints/step-0000300/ema.safetensors   # a training checkpoint
+
+Encodes and decodes `--clips` clips of the model's horizon (spread evenly over the dataset) and
+prints the mean PSNR (dB, 0-255 frames) of each frame, then the copy-observation PSNR of frames
+1..T (clips whose frames do not change are left out of that mean). The causal VAE encodes frame
+0 alone and then steps of 4 frames; a per-frame table shows which latent steps reconstruct well.
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+import numpy as np
+import torch
+from safetensors.torch import load_file
+
+
+def _psnr(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Per-frame PSNR of (T, H, W, 3) frames; inf for identical frames."""
+    mse = ((a.astype(np.float64) - b.astype(np.float64)) ** 2).mean(axis=(1, 2, 3))
+    with np.errstate(divide="ignore"):
+        return np.asarray(10 * np.log10(255.0**2 / mse))
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--dataset", type=Path, required=True, help="held-out LeRobot dataset")
+    parser.add_argument("--model", type=Path, required=True, help="model checkpoint folder")
+    parser.add_argument("--weights", type=Path, default=None,
+                        help="VAE weights to load instead (a training checkpoint's "
+                             "ema.safetensors or weights.safetensors)")
+    parser.add_argument("--clips", type=int, default=8)
+    parser.add_argument("--camera", default="angle")
+    parser.add_argument("--threads", type=int, default=1)
+    args = parser.parse_args(argv)
+
+    from dreamx_phi_ros.train import LeRobotClips
+    from model.checkpoint import load_checkpoint
+    from model.vae import frames_to_video, video_to_frames
+
+    torch.set_num_threads(args.threads)
+    parts = load_checkpoint(args.model)
+    vae = parts.vae.vae.eval()
+    if args.weights is not None:
+        state = {k.removeprefix("vae."): v for k, v in load_file(str(args.weights)).items()}
+        vae.load_state_dict(state)
+    mc = parts.config
+    source = LeRobotClips(args.dataset, frames=mc.max_frames - 1, stride=1, cameras=[args.camera],
+                          size=(mc.height, mc.width))
+    rows = np.unique(np.linspace(0, len(source) - 1, args.clips).round().astype(int))
+    recon, copy = [], []
+    with torch.no_grad():
+        for row in rows:
+            frames = source[int(row)].frames
+            video = frames_to_video(frames[None])
+            out = vae.decode(vae.encode(video).latent_dist.mean, return_dict=False)[0]
+            recon.append(_psnr(video_to_frames(out)[0], frames))
+            copy.append(_psnr(np.repeat(frames[:1], len(frames), axis=0), frames)[1:])
+    per_frame = np.mean(recon, axis=0)
+    moving = [c for c in copy if np.isfinite(c).all()]
+    print(f"{len(rows)} clips of {mc.max_frames} frames from {args.dataset}")
+    print("reconstruction PSNR per frame: " + " ".join(f"{v:.1f}" for v in per_frame))
+    print(f"reconstruction PSNR frames 1..T: {per_frame[1:].mean():.2f} dB "
+          f"(frame 0: {per_frame[0]:.2f} dB)")
+    if moving:
+        print(f"copy-observation PSNR frames 1..T: {np.mean(moving):.2f} dB "
+              f"({len(moving)} clips that move)")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
