@@ -75,6 +75,6 @@ def test_rollout_is_deterministic_and_follows_the_plan(predictor: object) -> Non
     c = predictor.predict(frame, instruction, other, other_g, seed=3)  # type: ignore[attr-defined]
     diff = np.abs(a[1:].astype(int) - c[1:])
     # The plan reaches the prediction (the action branch is live), but weakly: with the shipped
-    # weights the mean change is ~0.03 grey levels (MODEL_CARD.md: faithfulness at chance level).
+    # weights the mean change is ~0.2 grey levels (MODEL_CARD.md: faithfulness at chance level).
     assert diff.max() >= 1
     assert diff.mean() > 0.0
