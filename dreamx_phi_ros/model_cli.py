@@ -3,6 +3,9 @@
     dreamx-phi model init --preset sim-small OUT        # random weights (branches silent)
     dreamx-phi model convert-diffusers SRC OUT          # a diffusers-format Wan2.2-TI2V-5B folder
     dreamx-phi model info CKPT                          # config summary and parameter counts
+    dreamx-phi model with-vae CKPT --vae VAE OUT        # CKPT with another VAE (a checkpoint
+                                                        # folder, or a training checkpoint's
+                                                        # ema.safetensors / weights.safetensors)
 
 Checkpoints are folders of config.json + *.safetensors (see docs/model.md); outputs are written
 to a temporary folder and renamed into place.
@@ -37,6 +40,42 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     conv.add_argument("--overwrite", action="store_true")
     info = sub.add_parser("info", help="print a checkpoint's config summary and parameter counts")
     info.add_argument("checkpoint", type=Path)
+    swap = sub.add_parser("with-vae", help="a checkpoint with another VAE: a checkpoint folder's "
+                                           "(weights and latent statistics) or a training "
+                                           "checkpoint's VAE weights file")
+    swap.add_argument("checkpoint", type=Path)
+    swap.add_argument("out", type=Path)
+    swap.add_argument("--vae", type=Path, required=True,
+                      help="checkpoint folder, or ema.safetensors / weights.safetensors of a VAE "
+                           "training checkpoint")
+    swap.add_argument("--overwrite", action="store_true")
+
+
+def with_vae(checkpoint: Path, vae: Path, out: Path, *, overwrite: bool = False) -> Path:
+    """Write ``checkpoint`` with the VAE of ``vae`` to ``out`` (the transformer is unchanged).
+
+    A folder gives its VAE weights and VAE config (latent mean/std included); a safetensors file
+    of a VAE training checkpoint gives weights only, and the config stays ``checkpoint``'s.
+    """
+    import dataclasses
+
+    from safetensors.torch import load_file
+
+    from model.checkpoint import check_state, load_checkpoint, save_checkpoint
+
+    parts = load_checkpoint(checkpoint)
+    if vae.is_dir():
+        other = load_checkpoint(vae)
+        config = dataclasses.replace(parts.config, vae=other.config.vae)
+        parts = dataclasses.replace(parts, config=config, vae=other.vae)
+    elif vae.suffix == ".safetensors" and vae.is_file():
+        module = parts.vae.vae
+        state = {k.removeprefix("vae."): v for k, v in load_file(str(vae)).items()}
+        check_state(module.state_dict(), state, vae)
+        module.load_state_dict(state)
+    else:
+        raise ModelCommandError(f"--vae {vae}: expected a checkpoint folder or a .safetensors file")
+    return save_checkpoint(out, parts, overwrite=overwrite)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -53,6 +92,9 @@ def run(args: argparse.Namespace) -> int:
             path = convert_diffusers_wan(args.src, args.out, base=preset(args.base),
                                          overwrite=args.overwrite)
             print(f"converted {args.src} to {path}")
+        elif args.action == "with-vae":
+            path = with_vae(args.checkpoint, args.vae, args.out, overwrite=args.overwrite)
+            print(f"wrote {args.checkpoint} with the VAE of {args.vae} to {path}")
         else:
             parts = load_checkpoint(args.checkpoint)
             cfg = parts.config
