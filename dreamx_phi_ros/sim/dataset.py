@@ -34,7 +34,7 @@ from pathlib import Path
 import numpy as np
 
 from dreamx_phi_ros.sim import geometry as geo
-from dreamx_phi_ros.sim.bag import BagWriter, write_json_atomic
+from dreamx_phi_ros.sim.bag import write_json_atomic
 from dreamx_phi_ros.sim.candidates import build_plan
 from dreamx_phi_ros.sim.config import (
     TASKS,
@@ -46,14 +46,10 @@ from dreamx_phi_ros.sim.config import (
     Task,
     Variant,
 )
-from dreamx_phi_ros.sim.episode import run_episode
 from dreamx_phi_ros.sim.errors import SimError
 from dreamx_phi_ros.sim.policies import ArmTrajectory, Plan, Waypoint, scripted_plan
-from dreamx_phi_ros.sim.record import ROSBAGS, config_json
-from dreamx_phi_ros.sim.render import SceneRenderer
+from dreamx_phi_ros.sim.record import config_json, write_episode_bag
 from dreamx_phi_ros.sim.scene import load_scene
-from dreamx_phi_ros.sim.tasks import outcome
-from dreamx_phi_ros.sim.topics import observation_topics, step_messages
 from dreamx_phi_ros.sim.world import World
 
 PLAN_KINDS: tuple[str, ...] = (
@@ -238,19 +234,10 @@ def record_one(out: Path, task: Task, variant: Variant, seed: int, kind: str,
     world = World(load_scene(scene, seed), scene)
     world.reset(seed)
     plan, params = make_plan(world, kind, seed, config)
-    topics = observation_topics(render, bag)
     metadata = {"dreamx.task": task, "dreamx.variant": variant, "dreamx.seed": str(seed),
                 "dreamx.plan_kind": kind, "dreamx.plan_params": json.dumps(params, sort_keys=True),
                 "dreamx.config": config_json(scene, render, record, bag)}
-    with SceneRenderer(world, render) as renderer, BagWriter(
-            out, bag.storage, metadata, compress=bag.mcap_compression == "zstd") as writer:
-        for step in run_episode(world, plan, renderer, scene, record):
-            for topic, msg in step_messages(step, bag, ROSBAGS):
-                writer.write(topic, topics[topic], step.stamp_ns, msg)
-        result = outcome(world)
-        writer.metadata["dreamx.success"] = str(result.success).lower()
-        writer.metadata["dreamx.stage"] = str(result.stage)
-    return result.success
+    return write_episode_bag(out, world, plan, scene, render, record, bag, metadata).success
 
 
 def record_dataset(out: Path, config: DatasetConfig, render: RenderConfig,

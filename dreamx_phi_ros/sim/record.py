@@ -16,7 +16,7 @@ from dreamx_phi_ros.sim.bag import BagWriter
 from dreamx_phi_ros.sim.config import BagConfig, RecordConfig, RenderConfig, SceneConfig
 from dreamx_phi_ros.sim.episode import run_episode
 from dreamx_phi_ros.sim.messages import Flavour
-from dreamx_phi_ros.sim.policies import scripted_plan
+from dreamx_phi_ros.sim.policies import Plan, scripted_plan
 from dreamx_phi_ros.sim.render import SceneRenderer
 from dreamx_phi_ros.sim.scene import load_scene
 from dreamx_phi_ros.sim.tasks import outcome
@@ -45,17 +45,26 @@ def config_json(scene: SceneConfig, render: RenderConfig, record: RecordConfig,
                        "record": asdict(record), "bag": asdict(bag)}, sort_keys=True)
 
 
-def record_episode(out: Path, seed: int, scene: SceneConfig, render: RenderConfig,
-                   record: RecordConfig, bag: BagConfig) -> EpisodeSummary:
-    """Simulate the scripted plan from ``seed`` and write every recorded step to the bag ``out``."""
-    world = World(load_scene(scene, seed), scene)
-    world.reset(seed)
-    plan = scripted_plan(world)
+@dataclass(frozen=True, slots=True)
+class BagResult:
+    """What `write_episode_bag` recorded."""
+
+    success: bool
+    stage: int
+    steps: int
+    messages: int
+
+
+def write_episode_bag(out: Path, world: World, plan: Plan, scene: SceneConfig,
+                      render: RenderConfig, record: RecordConfig, bag: BagConfig,
+                      metadata: dict[str, str]) -> BagResult:
+    """Run ``plan`` in ``world`` (already reset) and write every recorded step to the bag ``out``.
+
+    ``metadata`` becomes the bag's custom data; ``dreamx.success`` and ``dreamx.stage`` (the task
+    outcome after the last step) are added to it.
+    """
     topics = observation_topics(render, bag)
     steps = 0
-    metadata = {"dreamx.task": scene.task, "dreamx.variant": scene.variant,
-                "dreamx.seed": str(seed),
-                "dreamx.config": config_json(scene, render, record, bag)}
     with SceneRenderer(world, render) as renderer, BagWriter(
             out, bag.storage, metadata, compress=bag.mcap_compression == "zstd") as writer:
         for step in run_episode(world, plan, renderer, scene, record):
@@ -65,6 +74,19 @@ def record_episode(out: Path, seed: int, scene: SceneConfig, render: RenderConfi
         result = outcome(world)
         writer.metadata["dreamx.success"] = str(result.success).lower()
         writer.metadata["dreamx.stage"] = str(result.stage)
-    return EpisodeSummary(path=out, seed=seed, success=result.success, stage=result.stage,
-                          steps=steps, messages=writer.messages,
+    return BagResult(success=result.success, stage=result.stage, steps=steps,
+                     messages=writer.messages)
+
+
+def record_episode(out: Path, seed: int, scene: SceneConfig, render: RenderConfig,
+                   record: RecordConfig, bag: BagConfig) -> EpisodeSummary:
+    """Simulate the scripted plan from ``seed`` and write every recorded step to the bag ``out``."""
+    world = World(load_scene(scene, seed), scene)
+    world.reset(seed)
+    metadata = {"dreamx.task": scene.task, "dreamx.variant": scene.variant,
+                "dreamx.seed": str(seed),
+                "dreamx.config": config_json(scene, render, record, bag)}
+    done = write_episode_bag(out, world, scripted_plan(world), scene, render, record, bag, metadata)
+    return EpisodeSummary(path=out, seed=seed, success=done.success, stage=done.stage,
+                          steps=done.steps, messages=done.messages,
                           duration_s=scene.steps * scene.control_period)
