@@ -6,6 +6,9 @@
     dreamx-phi model with-vae CKPT --vae VAE OUT        # CKPT with another VAE (a checkpoint
                                                         # folder, or a training checkpoint's
                                                         # ema.safetensors / weights.safetensors)
+    dreamx-phi model export RUN/checkpoints/step-N OUT --init INIT
+                                                        # a teacher / distillation checkpoint's
+                                                        # EMA weights as a model folder
 
 Checkpoints are folders of config.json + *.safetensors (see docs/model.md); outputs are written
 to a temporary folder and renamed into place.
@@ -49,6 +52,17 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                       help="checkpoint folder, or ema.safetensors / weights.safetensors of a VAE "
                            "training checkpoint")
     swap.add_argument("--overwrite", action="store_true")
+    exp = sub.add_parser("export", help="a training checkpoint (teacher or distill stage) as a "
+                                        "model folder, without resuming the run")
+    exp.add_argument("checkpoint", type=Path,
+                     help="RUN/checkpoints/step-N, or RUN for its latest checkpoint")
+    exp.add_argument("out", type=Path)
+    exp.add_argument("--init", type=Path, default=None,
+                     help="the model folder the run started from (its --init); default: the "
+                          "preset rebuilt from the run's seed, as a run without --init")
+    exp.add_argument("--weights", choices=("ema", "live"), default="ema",
+                     help="EMA weights (what the trainer exports; default) or the live weights")
+    exp.add_argument("--overwrite", action="store_true")
 
 
 def with_vae(checkpoint: Path, vae: Path, out: Path, *, overwrite: bool = False) -> Path:
@@ -95,6 +109,12 @@ def run(args: argparse.Namespace) -> int:
         elif args.action == "with-vae":
             path = with_vae(args.checkpoint, args.vae, args.out, overwrite=args.overwrite)
             print(f"wrote {args.checkpoint} with the VAE of {args.vae} to {path}")
+        elif args.action == "export":
+            from model.export import export_training_checkpoint
+
+            path = export_training_checkpoint(args.checkpoint, args.out, init=args.init,
+                                              weights=args.weights, overwrite=args.overwrite)
+            print(f"wrote the {args.weights} weights of {args.checkpoint} to {path}")
         else:
             parts = load_checkpoint(args.checkpoint)
             cfg = parts.config

@@ -63,3 +63,46 @@ def test_model_with_vae_from_a_folder_and_from_a_training_file(tmp_path, capsys)
     assert main(["model", "with-vae", str(a), str(tmp_path / "y"), "--vae",
                  str(tmp_path / "missing")]) == 2
     assert "expected a checkpoint folder or a .safetensors file" in capsys.readouterr().err
+
+
+def test_model_export_matches_the_trainers_own_export(tmp_path, capsys) -> None:
+    from model.data import SyntheticClips
+    from model.trainer import recipe, train
+
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        init = tmp_path / "init"
+        assert main(["model", "init", "--preset", "tiny", "--seed", "3", str(init)]) == 0
+        cfg = recipe("teacher", "tiny", steps=4, checkpoint_every=2, held_out_episodes=0)
+        run = tmp_path / "run"
+        train(cfg, SyntheticClips(2, frames=9, height=32, width=32), run, init=init,
+              show_progress=False, log=lambda _: None)
+    finally:
+        torch.set_num_threads(before)
+    # The step-4 checkpoint exported here equals the trainer's model/ after step 4 ...
+    assert main(["model", "export", str(run), str(tmp_path / "ours"), "--init", str(init)]) == 0
+    ours, theirs = load_checkpoint(tmp_path / "ours"), load_checkpoint(run / "model")
+    assert ours.config == theirs.config
+    for k, v in theirs.transformer.state_dict().items():
+        assert torch.equal(ours.transformer.state_dict()[k], v), k
+    for k, v in theirs.vae.vae.state_dict().items():
+        assert torch.equal(ours.vae.vae.state_dict()[k], v), k
+    # ... and an earlier checkpoint's live weights differ from the EMA of the last.
+    assert main(["model", "export", str(run / "checkpoints" / "step-0000002"),
+                 str(tmp_path / "live2"), "--init", str(init), "--weights", "live"]) == 0
+    live2 = load_checkpoint(tmp_path / "live2").transformer.state_dict()
+    assert any(not torch.equal(live2[k], v) for k, v in theirs.transformer.state_dict().items())
+    capsys.readouterr()
+    # Wrong init (another preset), a non-checkpoint folder: clean errors naming the problem.
+    other = tmp_path / "other"
+    assert main(["model", "init", "--preset", "sim-small", str(other)]) == 0
+    assert main(["model", "export", str(run), str(tmp_path / "x"), "--init", str(other)]) == 2
+    assert "does not match the model" in capsys.readouterr().err
+    assert main(["model", "export", str(init), str(tmp_path / "y")]) == 2
+    assert "not a training checkpoint" in capsys.readouterr().err
+    fake = tmp_path / "vae_run" / "step-0000001"
+    fake.mkdir(parents=True)
+    (fake / "state.json").write_text('{"step": 1, "config": {"stage": "vae", "model": "tiny"}}')
+    assert main(["model", "export", str(fake), str(tmp_path / "z")]) == 2
+    assert "only teacher and distill checkpoints" in capsys.readouterr().err

@@ -1,0 +1,102 @@
+"""A model folder from a training checkpoint (teacher or distillation stage), without resuming.
+
+The trainer exports `RUN/model` only after its last step. A run stopped earlier (or any kept
+checkpoint `RUN/checkpoints/step-N`) holds the weights in training layout: `ema.safetensors`
+(the EMA shadow of the trained module's parameters) and `weights.safetensors` (the live modules
+under their resume prefixes). `export_training_checkpoint` writes the folder the trainer would
+have written at that step: the parts the run started from (`--init`, or the preset built from the
+run's seed when it started from scratch) with the transformer's parameters replaced.
+
+VAE-stage checkpoints are refused: the trainer's VAE export also measures the latent mean and
+standard deviation on training clips, which a checkpoint does not hold (`dreamx-phi model
+with-vae` takes a VAE checkpoint's weights and keeps a folder's statistics).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from pathlib import Path
+from typing import Any, Literal
+
+import torch
+
+from model.checkpoint import ModelParts, build_model, check_state, load_checkpoint, save_checkpoint
+from model.config import preset
+from model.errors import CheckpointError
+
+__all__ = ["export_training_checkpoint"]
+
+Weights = Literal["ema", "live"]
+
+# Where the transformer's parameters sit in each file, per stage (see model.trainer:
+# VelocityNet wraps the transformer; `_resumable_modules` names the live modules).
+_PREFIX: dict[str, dict[Weights, str]] = {
+    "teacher": {"ema": "transformer.", "live": "net.transformer."},
+    "distill": {"ema": "transformer.", "live": "student.transformer."},
+}
+
+
+def _run_config(folder: Path) -> dict[str, Any]:
+    """The run config saved with the checkpoint (state.json)."""
+    file = folder / "state.json"
+    if not file.is_file():
+        raise CheckpointError(f"{folder}: not a training checkpoint (no state.json); expected "
+                              "RUN/checkpoints/step-N")
+    try:
+        state = json.loads(file.read_text(encoding="utf-8"))
+    except (OSError, json.JSONDecodeError) as exc:
+        raise CheckpointError(f"{file}: unreadable ({exc})") from exc
+    if not isinstance(state, dict) or not isinstance(state.get("config"), dict):
+        raise CheckpointError(f"{file}: no 'config' object; not written by the trainer")
+    config: dict[str, Any] = state["config"]
+    return config
+
+
+def export_training_checkpoint(folder: str | Path, out: str | Path, *,
+                               init: str | Path | None = None, weights: Weights = "ema",
+                               overwrite: bool = False) -> Path:
+    """Write the model of training checkpoint ``folder`` to ``out``; returns ``out``.
+
+    Args:
+        folder: `RUN/checkpoints/step-N` (or `RUN`, meaning its latest checkpoint).
+        out: model folder to write (atomically).
+        init: the model folder the run started from (its `--init`); None rebuilds the preset
+            from the run's seed, as the trainer does without `--init`.
+        weights: "ema" (what the trainer exports) or "live" (the raw optimiser weights).
+    """
+    folder = Path(folder)
+    if (folder / "checkpoints" / "latest").is_file():
+        name = (folder / "checkpoints" / "latest").read_text(encoding="utf-8").strip()
+        folder = folder / "checkpoints" / name
+    if weights not in ("ema", "live"):
+        raise CheckpointError(f"weights = {weights!r}: expected 'ema' or 'live'")
+    config = _run_config(folder)
+    stage = config.get("stage")
+    if stage not in _PREFIX:
+        raise CheckpointError(
+            f"{folder}: a {stage!r} checkpoint; only teacher and distill checkpoints export here "
+            "(a VAE's latent statistics are measured on the training data: finish the run with "
+            "--resume, or take its weights with `dreamx-phi model with-vae`)")
+    parts: ModelParts
+    if init is not None:
+        parts = load_checkpoint(init)
+    else:
+        parts = build_model(preset(str(config.get("model"))), seed=int(config.get("seed", 0)))
+    file = folder / ("ema.safetensors" if weights == "ema" else "weights.safetensors")
+    if not file.is_file():
+        raise CheckpointError(f"{file}: missing; the checkpoint is incomplete")
+    from safetensors.torch import load_file
+
+    prefix = _PREFIX[str(stage)][weights]
+    tensors = {k[len(prefix):]: v for k, v in load_file(str(file)).items()
+               if k.startswith(prefix)}
+    transformer = parts.transformer
+    expected = dict(transformer.named_parameters())
+    check_state({k: p.detach() for k, p in expected.items()}, tensors,
+                f"{file} (as the transformer of {init or config.get('model')})")
+    with torch.no_grad():
+        for k, p in expected.items():
+            p.copy_(tensors[k].to(p.dtype))
+    return save_checkpoint(out, dataclasses.replace(parts, transformer=transformer),
+                           overwrite=overwrite)
