@@ -28,9 +28,11 @@ def _relative(paths: list[str]) -> list[str]:
 setup(
     name=PACKAGE,
     version="0.1.0",
-    packages=find_packages(include=[PACKAGE, f"{PACKAGE}.*", "msg_adapters", "msg_adapters.*",
-                                    "model", "model.*"]),
-    package_data={PACKAGE: ["assets/**/*", "default_model/**/*"]},
+    # default_model/ holds data only (the shipped checkpoint); naming it as a package is how
+    # setuptools installs a data folder inside the package.
+    packages=[*find_packages(include=[PACKAGE, f"{PACKAGE}.*", "msg_adapters", "msg_adapters.*",
+                                      "model", "model.*"]), f"{PACKAGE}.default_model"],
+    package_data={f"{PACKAGE}.default_model": ["*"]},
     include_package_data=True,
     data_files=[
         ("share/ament_index/resource_index/packages", [f"resource/{PACKAGE}"]),
