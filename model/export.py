@@ -65,10 +65,15 @@ def export_training_checkpoint(folder: str | Path, out: str | Path, *,
             from the run's seed, as the trainer does without `--init`.
         weights: "ema" (what the trainer exports) or "live" (the raw optimiser weights).
     """
+    from model.train_errors import TrainingError
+    from model.trainer import latest_checkpoint
+
     folder = Path(folder)
-    if (folder / "checkpoints" / "latest").is_file():
-        name = (folder / "checkpoints" / "latest").read_text(encoding="utf-8").strip()
-        folder = folder / "checkpoints" / name
+    try:
+        latest = latest_checkpoint(folder)  # folder is a run: its newest checkpoint
+    except TrainingError as exc:
+        raise CheckpointError(str(exc)) from exc
+    folder = latest or folder
     if weights not in ("ema", "live"):
         raise CheckpointError(f"weights = {weights!r}: expected 'ema' or 'live'")
     config = _run_config(folder)

@@ -78,6 +78,7 @@ __all__ = [
     "TrainConfig",
     "TrainResult",
     "VelocityNet",
+    "latest_checkpoint",
     "recipe",
     "train",
 ]
@@ -877,7 +878,8 @@ def _lr_scale(step: int, config: TrainConfig) -> float:
     return 1.0 if w == 0 else min(1.0, (step + 1) / w)
 
 
-def _latest_checkpoint(out: Path) -> Path | None:
+def latest_checkpoint(out: Path) -> Path | None:
+    """`RUN/checkpoints/<latest>`, or None when the run has no checkpoint yet."""
     pointer = out / "checkpoints" / "latest"
     if not pointer.exists():
         return None
@@ -996,7 +998,7 @@ def train(config: TrainConfig, source: ClipSource, out: str | Path, *,
     # 8.4 Resume.
     start = 0
     if resume:
-        folder = _latest_checkpoint(out)
+        folder = latest_checkpoint(out)
         if folder is None:
             raise CheckpointError(f"--resume: {out / 'checkpoints'} holds no checkpoint")
         state = json.loads((folder / "state.json").read_text(encoding="utf-8"))
