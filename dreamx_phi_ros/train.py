@@ -69,6 +69,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "of each clip (default: whole clips)")
     parser.add_argument("--warmup-steps", type=int, default=None,
                         help="learning-rate warm-up steps (default: the recipe's; sim-small: 500)")
+    parser.add_argument("--decay-steps", type=int, default=None,
+                        help="decay the learning rate linearly to zero over the last N steps "
+                             "(default: the recipe's, 0 = constant); may be added on --resume")
     parser.add_argument("--ema-decay", type=float, default=None,
                         help="EMA decay of the exported weights (default: the recipe's; sim-small's "
                              "0.999 keeps most of the initial weights in a run of a few hundred "
@@ -91,7 +94,8 @@ def config_from_args(args: argparse.Namespace) -> Any:
     if args.action_agnostic:
         overrides["action_agnostic"] = True
     config = recipe(args.stage, args.config, **overrides)
-    optim = {name: getattr(args, name) for name in ("lr", "warmup_steps", "ema_decay")
+    optim = {name: getattr(args, name) for name in ("lr", "warmup_steps", "decay_steps",
+                                                       "ema_decay")
              if getattr(args, name) is not None}
     if optim:
         config = dataclasses.replace(config, optim=dataclasses.replace(config.optim, **optim))

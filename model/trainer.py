@@ -91,7 +91,8 @@ Stage = Literal["vae", "teacher", "distill"]
 
 @dataclass(frozen=True, kw_only=True, slots=True)
 class OptimConfig:
-    """AdamW, warm-up then constant learning rate."""
+    """AdamW; learning rate: linear warm-up, constant, then an optional linear decay to zero
+    (warm-up / stable / decay, so a run can be continued at the stable rate and cooled down last)."""
 
     lr: float = 1e-4
     """Learning rate of the trained network (the student, in distillation)."""
@@ -102,6 +103,9 @@ class OptimConfig:
     weight_decay: float = 0.0
     warmup_steps: int = 0
     """Linear learning-rate warm-up."""
+    decay_steps: int = 0
+    """Linear decay of ``lr`` to zero over the run's last N steps (0 = constant; ``lr_fake`` stays
+    constant). It depends on the step and ``TrainConfig.steps`` only, so a resumed run may add it."""
     grad_clip: float = 1.0
     """Clip the global gradient norm to this (0 = no clipping)."""
     ema_decay: float = 0.999
@@ -114,6 +118,7 @@ class OptimConfig:
              "two values in [0, 1)"),
             ("weight_decay", self.weight_decay >= 0, ">= 0"),
             ("warmup_steps", self.warmup_steps >= 0, ">= 0"),
+            ("decay_steps", self.decay_steps >= 0, ">= 0"),
             ("grad_clip", self.grad_clip >= 0, ">= 0"),
             ("ema_decay", 0 <= self.ema_decay < 1, "in [0, 1)"),
         )
@@ -204,6 +209,11 @@ class TrainConfig:
             )
         if not self.depth_max_m > 0:
             raise TrainingConfigError(f"TrainConfig.depth_max_m = {self.depth_max_m}; expected > 0")
+        if self.optim.decay_steps > self.steps:
+            raise TrainingConfigError(
+                f"OptimConfig.decay_steps = {self.optim.decay_steps} exceeds TrainConfig.steps = "
+                f"{self.steps}; expected at most the run's steps"
+            )
         if self.parallel not in ("ddp", "fsdp"):
             raise TrainingConfigError(
                 f"TrainConfig.parallel = {self.parallel!r}; expected 'ddp' or 'fsdp'"
@@ -873,9 +883,13 @@ def _autocast(config: TrainConfig, device: torch.device) -> Any:
     return nullcontext()
 
 
-def _lr_scale(step: int, config: TrainConfig) -> float:
-    w = config.optim.warmup_steps
-    return 1.0 if w == 0 else min(1.0, (step + 1) / w)
+def lr_scale(step: int, config: TrainConfig) -> float:
+    """Factor on the learning rate at 0-based ``step``: warm-up, constant, then linear decay."""
+    w, d = config.optim.warmup_steps, config.optim.decay_steps
+    scale = 1.0 if w == 0 else min(1.0, (step + 1) / w)
+    if d:
+        scale = min(scale, (config.steps - step) / d)
+    return scale
 
 
 def latest_checkpoint(out: Path) -> Path | None:
@@ -1056,7 +1070,7 @@ def train(config: TrainConfig, source: ClipSource, out: str | Path, *,
     for step in bar:
         t_step = time.perf_counter()
         for group in opt.param_groups:
-            group["lr"] = oc.lr * _lr_scale(step, config)
+            group["lr"] = oc.lr * lr_scale(step, config)
         rows_global = (_batch_rows(len(train_rows), config.batch_size, step, config.seed)
                        if config.stage != "vae" else
                        _batch_rows(len(train_rows_all), config.batch_size, step, config.seed))

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import subprocess
@@ -16,7 +17,7 @@ from safetensors.torch import load_file
 
 from model.data import Clip, SyntheticClips, split_by_episode
 from model.train_errors import CheckpointError, DatasetError, TrainingConfigError
-from model.trainer import OptimConfig, TrainConfig, recipe, train
+from model.trainer import OptimConfig, TrainConfig, lr_scale, recipe, train
 
 
 @pytest.fixture(autouse=True)
@@ -57,6 +58,24 @@ def test_resume_continues_the_exact_loss_trajectory(tmp_path: Path) -> None:
     a = load_file(str(tmp_path / "full" / "model" / "transformer.safetensors"))
     b = load_file(str(tmp_path / "part" / "model" / "transformer.safetensors"))
     assert all(torch.equal(a[k], b[k]) for k in a)
+
+
+def test_a_resumed_run_may_add_a_learning_rate_decay(tmp_path: Path) -> None:
+    constant = recipe("teacher", "tiny", steps=6, checkpoint_every=3)
+    decayed = recipe("teacher", "tiny", steps=6, checkpoint_every=3,
+                     optim=dataclasses.replace(constant.optim, decay_steps=3))
+    full = train(decayed, _clips(), tmp_path / "full", show_progress=False, log=_quiet)
+    train(constant, _clips(), tmp_path / "part", stop_after=3, show_progress=False, log=_quiet)
+    rest = train(decayed, _clips(), tmp_path / "part", resume=True, show_progress=False,
+                 log=_quiet)
+    assert rest.start_step == 3
+    a = load_file(str(tmp_path / "full" / "model" / "transformer.safetensors"))
+    b = load_file(str(tmp_path / "part" / "model" / "transformer.safetensors"))
+    assert all(torch.equal(a[k], b[k]) for k in a)  # same schedule, so the same weights
+    plain = train(constant, _clips(), tmp_path / "plain", show_progress=False, log=_quiet)
+    assert plain.losses[:4] == full.losses[:4]  # steps 0-3 run at the full rate in both
+    c = load_file(str(tmp_path / "plain" / "model" / "transformer.safetensors"))
+    assert not all(torch.equal(a[k], c[k]) for k in a)  # the decay changed steps 4 and 5
 
 
 def test_distillation_resume_is_exact_and_exports_the_student(tmp_path: Path) -> None:
@@ -177,6 +196,19 @@ def test_errors_name_the_problem(tmp_path: Path) -> None:
     with pytest.raises(DatasetError, match=r"Clip\.mask has shape"):
         Clip(frames=np.zeros((9, 8, 8, 3), np.uint8), instruction="x", episode=0,
              mask=np.zeros((9, 4, 4), bool))
+
+
+def test_lr_schedule_warms_up_holds_and_decays_to_zero() -> None:
+    config = recipe("teacher", "tiny", steps=10,
+                    optim=OptimConfig(lr=1e-3, warmup_steps=2, decay_steps=4))
+    scales = [lr_scale(step, config) for step in range(10)]
+    assert scales == pytest.approx([0.5, 1, 1, 1, 1, 1, 1, 0.75, 0.5, 0.25])
+    constant = recipe("teacher", "tiny", steps=10, optim=OptimConfig(lr=1e-3))
+    assert [lr_scale(step, constant) for step in range(10)] == [1.0] * 10
+    with pytest.raises(TrainingConfigError, match=r"decay_steps = 11 exceeds TrainConfig\.steps"):
+        recipe("teacher", "tiny", steps=10, optim=OptimConfig(decay_steps=11))
+    with pytest.raises(TrainingConfigError, match=r"OptimConfig\.decay_steps = -1"):
+        OptimConfig(decay_steps=-1)
 
 
 def test_held_out_split_is_by_episode() -> None:
