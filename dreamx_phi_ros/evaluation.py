@@ -14,7 +14,9 @@ Three measurements against the simulator's ground truth (seeds the training neve
    candidates``): every candidate of a set starts from the same physics state; for each ordered
    pair (i, j) of candidates whose true futures differ (mean absolute difference over frames
    1..T above ``--min-true-diff`` grey levels), the prediction for plan i counts as faithful when
-   its mean PSNR over frames 1..T against i's true rollout is higher than against j's.
+   its mean PSNR over frames 1..T against i's true rollout is higher than against j's. The rate
+   is also given per kind of plan i (a model that ignores its plan scores exactly 50 % overall,
+   but near 100 % on the kinds whose future is the scene's usual one and near 0 % on the rest).
 3. **Plan choice**: per candidate set the goal image is the true frame T of a successful
    candidate (the nominal one when it succeeded); the model's choice is the candidate whose
    predicted frame T has the highest PSNR against the goal; its simulated success is compared with
@@ -338,6 +340,7 @@ def candidate_figures(student: Any, sets: list[CandidateSet], config: EvalConfig
     T = student.max_frames
     size = student.image_size
     faithful = counted = skipped = 0
+    by_kind: dict[str, list[int]] = {}  # kind of plan i -> [faithful, counted]
     choice_success: list[float] = []
     random_success: list[float] = []
     per_set = []
@@ -360,6 +363,9 @@ def candidate_figures(student: Any, sets: list[CandidateSet], config: EvalConfig
                 other = float(psnr(pred[i, 1:], true[j, 1:]).mean())
                 counted += 1
                 faithful += own > other
+                tally = by_kind.setdefault(cs.kinds[i], [0, 0])
+                tally[0] += own > other
+                tally[1] += 1
                 pairs.append({"i": cs.kinds[i], "j": cs.kinds[j], "own_psnr": own,
                               "other_psnr": other, "true_diff": diff})
         entry: dict[str, Any] = {"set": cs.name, "kinds": cs.kinds,
@@ -379,6 +385,8 @@ def candidate_figures(student: Any, sets: list[CandidateSet], config: EvalConfig
     return {
         "faithfulness": faithful / counted if counted else None,
         "faithful_pairs": faithful, "pairs": counted, "pairs_skipped_similar_truth": skipped,
+        "faithfulness_by_kind": {k: {"faithful": a, "pairs": n, "rate": a / n}
+                                 for k, (a, n) in sorted(by_kind.items())},
         "plan_choice_success": float(np.mean(choice_success)) if choice_success else None,
         "random_choice_success": float(np.mean(random_success)) if random_success else None,
         "sets_with_a_success": len(choice_success), "sets": per_set, "horizon": T,
@@ -474,6 +482,9 @@ def markdown(results: dict[str, Any]) -> str:
         lines += ["", "| candidate figure | value |", "|---|---|",
                   f"| action faithfulness | {'n/a' if f is None else f'{100 * f:.1f} %'} "
                   f"({c['faithful_pairs']}/{c['pairs']} pairs) |"]
+        for kind, t in c.get("faithfulness_by_kind", {}).items():
+            lines.append(f"| faithfulness when predicting `{kind}` | {100 * t['rate']:.1f} % "
+                         f"({t['faithful']}/{t['pairs']}) |")
         if c["plan_choice_success"] is not None:
             lines.append(f"| plan choice success (model's first) | "
                          f"{100 * c['plan_choice_success']:.1f} % ({c['sets_with_a_success']} sets) |")

@@ -10,10 +10,12 @@ import pytest
 import torch
 
 from dreamx_phi_ros.evaluation import (
+    CandidateSet,
     EvalConfig,
     EvalError,
     action_blind,
     bars,
+    candidate_figures,
     psnr,
     read_candidate_set,
     ssim,
@@ -87,6 +89,45 @@ def test_candidate_set_reader_on_the_sample_bag() -> None:
     assert not cs.success[cs.kinds.index("wrong_arm")]
 
 
+class _Replay:
+    """A stand-in predictor: returns given videos, per plan (oracle) or one for all (blind)."""
+
+    max_frames = 5
+    image_size = (8, 8)
+
+    def __init__(self, videos: np.ndarray, blind: bool) -> None:
+        self.videos, self.blind = videos, blind
+
+    def predict_many(self, frame: np.ndarray, instruction: str, poses: np.ndarray,
+                     grippers: np.ndarray, seed: int = 0) -> np.ndarray:
+        K = poses.shape[0]
+        return np.stack([self.videos[0]] * K) if self.blind else self.videos[:K]
+
+
+def test_faithfulness_is_one_for_an_oracle_and_one_half_for_a_blind_model() -> None:
+    rng = np.random.default_rng(0)
+    K, N = 3, 5
+    frames = rng.integers(0, 256, (K, N, 8, 8, 3), dtype=np.uint8)
+    frames[:, 0] = frames[0, 0]  # one start state
+    cs = CandidateSet(name="s", frame=frames[0, 0], instruction="x",
+                      kinds=["nominal", "wrong_arm", "stop_short"],
+                      success=np.array([True, False, False]),
+                      poses=np.broadcast_to(np.eye(4), (K, 2, N, 4, 4)).copy(),
+                      grippers=np.zeros((K, 2, N)), frames=frames)
+    oracle = candidate_figures(_Replay(frames, blind=False), [cs], EvalConfig(),
+                               show_progress=False)
+    assert oracle["faithfulness"] == 1.0
+    assert oracle["pairs"] == K * (K - 1)
+    assert oracle["plan_choice_success"] == 1.0
+    assert oracle["random_choice_success"] == pytest.approx(1 / 3)
+    blind = candidate_figures(_Replay(frames, blind=True), [cs], EvalConfig(),
+                              show_progress=False)
+    assert blind["faithfulness"] == 0.5  # each ordered pair (i, j) and (j, i): exactly one wins
+    by_kind = blind["faithfulness_by_kind"]
+    assert by_kind["nominal"] == {"faithful": 2, "pairs": 2, "rate": 1.0}  # it predicts nominal
+    assert sum(t["pairs"] for t in by_kind.values()) == blind["pairs"]
+
+
 def test_bars_are_checked_not_adjusted() -> None:
     results = {"frame_quality": {"student": {"psnr_future_mean": 25.0},
                                  "copy": {"psnr_future_mean": 24.0},
@@ -125,6 +166,7 @@ def test_eval_runs_on_a_tiny_held_out_subset(tmp_path: Path) -> None:
     c = results["candidates"]
     assert c["pairs"] > 0
     assert 0.0 <= c["faithfulness"] <= 1.0
+    assert sum(t["faithful"] for t in c["faithfulness_by_kind"].values()) == c["faithful_pairs"]
     assert 0.0 < c["random_choice_success"] < 1.0
     for name in ("psnr_vs_horizon.png", "contact_sheet.png", "results.md"):
         assert (out / name).stat().st_size > 0
