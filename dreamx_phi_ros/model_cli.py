@@ -6,7 +6,7 @@
     dreamx-phi model with-vae CKPT --vae VAE OUT        # CKPT with another VAE (a checkpoint
                                                         # folder, or a training checkpoint's
                                                         # ema.safetensors / weights.safetensors)
-    dreamx-phi model export RUN/checkpoints/step-N OUT --init INIT
+    dreamx-phi model export RUN/checkpoints/step-N OUT [--init INIT]
                                                         # a teacher / distillation checkpoint's
                                                         # EMA weights as a model folder
 
@@ -59,7 +59,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     exp.add_argument("out", type=Path)
     exp.add_argument("--init", type=Path, default=None,
                      help="the model folder the run started from (its --init); default: the "
-                          "preset rebuilt from the run's seed, as a run without --init")
+                          "one the checkpoint records (none: the preset rebuilt from the run's "
+                          "seed, as a run without --init)")
     exp.add_argument("--weights", choices=("ema", "live"), default="ema",
                      help="EMA weights (what the trainer exports; default) or the live weights")
     exp.add_argument("--overwrite", action="store_true")

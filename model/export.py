@@ -4,8 +4,10 @@ The trainer exports `RUN/model` only after its last step. A run stopped earlier 
 checkpoint `RUN/checkpoints/step-N`) holds the weights in training layout: `ema.safetensors`
 (the EMA shadow of the trained module's parameters) and `weights.safetensors` (the live modules
 under their resume prefixes). `export_training_checkpoint` writes the folder the trainer would
-have written at that step: the parts the run started from (`--init`, or the preset built from the
-run's seed when it started from scratch) with the transformer's parameters replaced.
+have written at that step: the parts the run started from (its `--init`, which the checkpoint
+records, or the preset built from the run's seed when it started from scratch) with the
+transformer's parameters replaced. Checkpoints of an older trainer record no `--init`: for them
+an unspecified init means the preset.
 
 VAE-stage checkpoints are refused: the trainer's VAE export also measures the latent mean and
 standard deviation on training clips, which a checkpoint does not hold (`dreamx-phi model
@@ -37,8 +39,8 @@ _PREFIX: dict[str, dict[Weights, str]] = {
 }
 
 
-def _run_config(folder: Path) -> dict[str, Any]:
-    """The run config saved with the checkpoint (state.json)."""
+def _run_state(folder: Path) -> dict[str, Any]:
+    """The checkpoint's state.json (step, run config, the run's init folder)."""
     file = folder / "state.json"
     if not file.is_file():
         raise CheckpointError(f"{folder}: not a training checkpoint (no state.json); expected "
@@ -49,8 +51,7 @@ def _run_config(folder: Path) -> dict[str, Any]:
         raise CheckpointError(f"{file}: unreadable ({exc})") from exc
     if not isinstance(state, dict) or not isinstance(state.get("config"), dict):
         raise CheckpointError(f"{file}: no 'config' object; not written by the trainer")
-    config: dict[str, Any] = state["config"]
-    return config
+    return state
 
 
 def export_training_checkpoint(folder: str | Path, out: str | Path, *,
@@ -61,8 +62,9 @@ def export_training_checkpoint(folder: str | Path, out: str | Path, *,
     Args:
         folder: `RUN/checkpoints/step-N` (or `RUN`, meaning its latest checkpoint).
         out: model folder to write (atomically).
-        init: the model folder the run started from (its `--init`); None rebuilds the preset
-            from the run's seed, as the trainer does without `--init`.
+        init: the model folder the run started from; None takes the one the checkpoint records
+            (None there: the preset rebuilt from the run's seed, as the trainer does without
+            `--init`). Give it when the recorded folder has moved.
         weights: "ema" (what the trainer exports) or "live" (the raw optimiser weights).
     """
     from model.train_errors import TrainingError
@@ -76,7 +78,14 @@ def export_training_checkpoint(folder: str | Path, out: str | Path, *,
     folder = latest or folder
     if weights not in ("ema", "live"):
         raise CheckpointError(f"weights = {weights!r}: expected 'ema' or 'live'")
-    config = _run_config(folder)
+    state = _run_state(folder)
+    config: dict[str, Any] = state["config"]
+    if init is None and state.get("init") is not None:
+        init = Path(str(state["init"]))
+        if not init.is_dir():
+            raise CheckpointError(
+                f"{folder}: the run started from --init {init}, which is not a folder any more; "
+                "pass --init with that model folder (or a copy of it)")
     stage = config.get("stage")
     if stage not in _PREFIX:
         raise CheckpointError(

@@ -21,9 +21,10 @@ shard, and checkpoints gather full tensors on rank 0, so the files are the same 
 either kind resumes the other. Distillation stays on the all-reduce path (see ``TrainConfig.parallel``).
 
 Checkpoints (no pickle): ``OUT/checkpoints/step-NNNNNNN/`` holds ``state.json`` (step, config,
-optimizer hyper-parameters) and safetensors of the trainable weights, EMA, optimizer moments and
-the torch RNG state; ``OUT/checkpoints/latest`` names the newest. ``OUT/model/`` is a model
-checkpoint (``model.checkpoint`` format, EMA weights) the Predictor loads.
+optimizer hyper-parameters, the absolute path of the ``init`` model folder or null) and
+safetensors of the trainable weights, EMA, optimizer moments and the torch RNG state;
+``OUT/checkpoints/latest`` names the newest. ``OUT/model/`` is a model checkpoint
+(``model.checkpoint`` format, EMA weights) the Predictor loads.
 """
 
 from __future__ import annotations
@@ -930,6 +931,7 @@ def train(config: TrainConfig, source: ClipSource, out: str | Path, *,
     else:
         parts = build_model(preset(config.model), seed=config.seed)
     mc = parts.config
+    init_path = str(Path(init).resolve()) if init is not None else None
     dev = info.device
     parts.vae.to(dev).eval().requires_grad_(False)
     parts.text_encoder.to(dev).eval().requires_grad_(False)
@@ -1050,8 +1052,8 @@ def train(config: TrainConfig, source: ClipSource, out: str | Path, *,
     if info.main:
         out.mkdir(parents=True, exist_ok=True)
         _write_text_atomic(out / "run.json", json.dumps(
-            {"train": config.to_dict(), "model": mc.to_dict(), "world_size": info.world},
-            indent=2))
+            {"train": config.to_dict(), "model": mc.to_dict(), "world_size": info.world,
+             "init": init_path}, indent=2))
 
     # 8.5 Steps.
     losses: list[float] = []
@@ -1130,7 +1132,7 @@ def train(config: TrainConfig, source: ClipSource, out: str | Path, *,
             _barrier(info)
         if (config.checkpoint_every and done % config.checkpoint_every == 0) or done == end:
             _save_train_state(out, done, config, trained, objective, dmd, ema, opt, opt_fake,
-                              info, sharded=sharded)
+                              info, sharded=sharded, init=init_path)
     bar.close()
 
     # 8.6 Export the EMA model for the Predictor (after the last step only).
@@ -1269,7 +1271,8 @@ def _resumable_modules(stage: Stage, trained: nn.Module, objective: nn.Module | 
 def _save_train_state(out: Path, step: int, config: TrainConfig, trained: nn.Module,
                       objective: nn.Module | None, dmd: DMD2 | None, ema: EMA,
                       opt: torch.optim.Optimizer, opt_fake: torch.optim.Optimizer | None,
-                      info: DistInfo, *, sharded: bool = False) -> None:
+                      info: DistInfo, *, sharded: bool = False,
+                      init: str | None = None) -> None:
     modules = _resumable_modules(config.stage, trained, objective, dmd)
     # Sharded: every rank joins the gathers; rank 0 receives the full tensors and writes them.
     gathered: dict[str, dict[str, torch.Tensor]] = {}
@@ -1293,7 +1296,8 @@ def _save_train_state(out: Path, step: int, config: TrainConfig, trained: nn.Mod
                       str(tmp / "ema.safetensors"))
             tensors, meta = _optimizer_tensors(opt_state)
             save_file(tensors, str(tmp / "optim.safetensors"))
-            state: dict[str, Any] = {"step": step, "config": config.to_dict(), "optim": meta}
+            state: dict[str, Any] = {"step": step, "config": config.to_dict(), "optim": meta,
+                                     "init": init}
             if opt_fake is not None:
                 tensors, meta = _optimizer_tensors(opt_fake)
                 save_file(tensors, str(tmp / "optim_fake.safetensors"))

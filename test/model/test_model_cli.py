@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import json
+
 import torch
 from diffusers import AutoencoderKLWan, WanTransformer3DModel
 
@@ -88,6 +90,12 @@ def test_model_export_matches_the_trainers_own_export(tmp_path, capsys) -> None:
         assert torch.equal(ours.transformer.state_dict()[k], v), k
     for k, v in theirs.vae.vae.state_dict().items():
         assert torch.equal(ours.vae.vae.state_dict()[k], v), k
+    # Without --init, the init the checkpoint records (the seed-3 folder, not the preset's seed 0).
+    assert json.loads((run / "run.json").read_text())["init"] == str(init.resolve())
+    assert main(["model", "export", str(run), str(tmp_path / "recorded")]) == 0
+    recorded = load_checkpoint(tmp_path / "recorded")
+    for k, v in theirs.vae.vae.state_dict().items():
+        assert torch.equal(recorded.vae.vae.state_dict()[k], v), k
     # ... and an earlier checkpoint's live weights differ from the EMA of the last.
     assert main(["model", "export", str(run / "checkpoints" / "step-0000002"),
                  str(tmp_path / "live2"), "--init", str(init), "--weights", "live"]) == 0
@@ -106,3 +114,8 @@ def test_model_export_matches_the_trainers_own_export(tmp_path, capsys) -> None:
     (fake / "state.json").write_text('{"step": 1, "config": {"stage": "vae", "model": "tiny"}}')
     assert main(["model", "export", str(fake), str(tmp_path / "z")]) == 2
     assert "only teacher and distill checkpoints" in capsys.readouterr().err
+    init.rename(tmp_path / "moved")
+    assert main(["model", "export", str(run), str(tmp_path / "w")]) == 2
+    assert "which is not a folder any more; pass --init" in capsys.readouterr().err
+    assert main(["model", "export", str(run), str(tmp_path / "w"), "--init",
+                 str(tmp_path / "moved")]) == 0
