@@ -67,6 +67,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--vae-frames", type=int, default=None,
                         help="vae stage: train on random windows of this many frames (4n + 1) "
                              "of each clip (default: whole clips)")
+    parser.add_argument("--vae-decoder-only", action="store_true",
+                        help="vae stage: train the decoder only; the encoder and the --init "
+                             "model's latent statistics stay, so the result can replace a trained "
+                             "model's decoder (`dreamx-phi model with-vae`)")
     parser.add_argument("--warmup-steps", type=int, default=None,
                         help="learning-rate warm-up steps (default: the recipe's; sim-small: 500)")
     parser.add_argument("--decay-steps", type=int, default=None,
@@ -93,6 +97,8 @@ def config_from_args(args: argparse.Namespace) -> Any:
             overrides[name] = value
     if args.action_agnostic:
         overrides["action_agnostic"] = True
+    if args.vae_decoder_only:
+        overrides["vae_decoder_only"] = True
     config = recipe(args.stage, args.config, **overrides)
     optim = {name: getattr(args, name) for name in ("lr", "warmup_steps", "decay_steps",
                                                        "ema_decay")

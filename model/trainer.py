@@ -173,6 +173,11 @@ class TrainConfig:
     """Autoencoder stage: train on a random window of this many frames (4n + 1) of each clip
     instead of the whole clip (0). Cheaper, but only the window's latent steps are trained (the
     causal cache of later ones drifts): start on windows, finish on whole clips."""
+    vae_decoder_only: bool = False
+    """Autoencoder stage: train only the decoder (``post_quant_conv`` and ``decoder``). The encoder,
+    and so the latent space a transformer was trained in, stays fixed, and the exported model keeps
+    the init's latent statistics: the result can replace a trained model's decoder
+    (`dreamx-phi model with-vae`) without retraining the transformer."""
     fm: FlowMatchingConfig = field(default_factory=FlowMatchingConfig)
     jepa: JepaConfig = field(default_factory=JepaConfig)
     distill: DistillConfig = field(default_factory=DistillConfig)
@@ -215,6 +220,10 @@ class TrainConfig:
                 f"OptimConfig.decay_steps = {self.optim.decay_steps} exceeds TrainConfig.steps = "
                 f"{self.steps}; expected at most the run's steps"
             )
+        if self.vae_decoder_only and self.stage != "vae":
+            raise TrainingConfigError(
+                f"TrainConfig.vae_decoder_only = True with stage {self.stage!r}; it applies to "
+                "the 'vae' stage only")
         if self.parallel not in ("ddp", "fsdp"):
             raise TrainingConfigError(
                 f"TrainConfig.parallel = {self.parallel!r}; expected 'ddp' or 'fsdp'"
@@ -977,8 +986,14 @@ def train(config: TrainConfig, source: ClipSource, out: str | Path, *,
     sharded = config.parallel == "fsdp" and info.world > 1
     if config.stage == "vae":
         net = parts.vae.vae.to(dev).train().requires_grad_(True)
+        if config.vae_decoder_only:
+            if init is None:
+                raise TrainingConfigError("vae_decoder_only needs --init: the model whose "
+                                          "encoder and latent statistics are kept")
+            for frozen in (net.encoder, net.quant_conv):
+                frozen.requires_grad_(False)
         trained: nn.Module = net
-        params = list(net.parameters())
+        params = [p for p in net.parameters() if p.requires_grad]
     elif config.stage == "teacher":
         parts.transformer.to(dev).train().requires_grad_(True)
         net = VelocityNet(parts.transformer)
@@ -1148,7 +1163,7 @@ def train(config: TrainConfig, source: ClipSource, out: str | Path, *,
             student = dmd.student
             if isinstance(student, VelocityNet):
                 export = dataclasses.replace(parts, transformer=student.transformer)
-        if config.stage == "vae":
+        if config.stage == "vae" and not config.vae_decoder_only:
             export = _with_latent_stats(parts, source, train_rows_all[:16], dev)
         save_checkpoint(model_dir, export, overwrite=True)
         with torch.no_grad():

@@ -150,6 +150,32 @@ def test_vae_stage_lowers_reconstruction_error(tmp_path: Path) -> None:
     assert abs(float(z.mean())) < 0.35
 
 
+def test_vae_decoder_only_keeps_the_encoder_and_the_latent_statistics(tmp_path: Path) -> None:
+    from model.checkpoint import build_model, load_checkpoint, save_checkpoint
+    from model.config import preset
+    from model.trainer import _frames_to_video
+
+    init = save_checkpoint(tmp_path / "init", build_model(preset("tiny"), seed=0))
+    with pytest.raises(TrainingConfigError, match="needs --init"):
+        train(recipe("vae", "tiny", steps=2, vae_decoder_only=True), _clips(2), tmp_path / "x",
+              show_progress=False, log=_quiet)
+    with pytest.raises(TrainingConfigError, match="the 'vae' stage only"):
+        recipe("teacher", "tiny", vae_decoder_only=True)
+    result = train(recipe("vae", "tiny", steps=12, held_out_episodes=0, vae_decoder_only=True,
+                          optim=OptimConfig(lr=2e-3, ema_decay=0.5)),
+                   _clips(2), tmp_path / "run", init=init, show_progress=False, log=_quiet)
+    recon = [s["recon"] for s in result.stats]
+    assert np.mean(recon[-3:]) < 0.9 * np.mean(recon[:3])
+    before, after = load_checkpoint(init), load_checkpoint(tmp_path / "run" / "model")
+    assert after.config.vae == before.config.vae  # the init's latent statistics, not re-measured
+    old, new = before.vae.vae.state_dict(), after.vae.vae.state_dict()
+    for k in old:
+        frozen = k.startswith(("encoder.", "quant_conv."))
+        assert torch.equal(old[k], new[k]) == frozen, k
+    video = _frames_to_video(_clips(2)[0].frames, torch.device("cpu"))
+    assert torch.equal(before.vae.encode(video), after.vae.encode(video))
+
+
 def test_vae_windows_train_on_short_random_windows(tmp_path: Path) -> None:
     seen: list[int] = []
 
