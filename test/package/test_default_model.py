@@ -74,8 +74,8 @@ def test_rollout_is_deterministic_and_follows_the_plan(predictor: object) -> Non
     other_g = np.ones_like(grippers)
     c = predictor.predict(frame, instruction, other, other_g, seed=3)  # type: ignore[attr-defined]
     diff = np.abs(a[1:].astype(int) - c[1:])
-    # The plan reaches the prediction (the action branch is live): with the shipped weights the
-    # mean change is 3.5 grey levels (0.2 with the round-2 weights); still far below what such a
-    # plan change does to the scene (MODEL_CARD.md: faithfulness 53 %).
+    # The plan reaches the prediction (the action branch is live): the round-2 weights changed it
+    # by 0.2 grey levels on average, later rounds by several; still far below what such a plan
+    # change does to the scene (MODEL_CARD.md: action faithfulness).
     assert diff.max() >= 1
     assert diff.mean() > 1.0
