@@ -16,6 +16,13 @@ drawn from a mix of plan kinds (``PLAN_KINDS``):
   on their own side (no arm crosses x = 0 by more than 5 cm, the TCP stays >= 8 cm above the
   table), with random gripper openings.
 
+With ``switch_time`` set, a perturbed plan takes over mid-episode instead of from t = 0: the arms
+follow the scripted plan up to a time drawn uniformly from ``switch_time`` and then fade into the
+perturbed plan over ``switch_blend`` seconds, exactly as the candidate generator builds a candidate
+from its start time (:mod:`dreamx_phi_ros.sim.candidates`). Those are the plans the scorer and
+``dreamx-phi eval`` ask the model about: a scene in its usual state, then an unusual plan. Such
+bags are named with a ``_switched`` suffix and record the drawn time as ``switch_time``.
+
 Everything is drawn from ``numpy.random.default_rng([seed, 2])``, so a seed always gives the same
 episode. Bags are named ``<task>_<variant>_seed<NNNNN>_<kind>`` and written atomically by the
 simulator's bag writer; :func:`record_dataset` skips every bag that exists already, so an
@@ -90,6 +97,11 @@ class DatasetConfig:
     """True: the seeds must lie in HELD_OUT_SEEDS; False: in TRAIN_SEEDS."""
     episode_duration: float = 8.0
     """Simulated seconds per episode (the scripted plans finish at 8 s)."""
+    switch_time: tuple[float, float] | None = None
+    """(lo, hi) seconds: perturbed plans take over from the scripted plan at a time drawn
+    uniformly in [lo, hi]; None: they run from t = 0."""
+    switch_blend: float = 0.5
+    """Seconds over which a switched plan fades in (the candidate generator's default)."""
 
     def __post_init__(self) -> None:
         if not self.tasks:
@@ -127,6 +139,14 @@ class DatasetConfig:
         if not 0 < self.waypoint_noise_m <= 0.1:
             raise SimError(
                 f"DatasetConfig.waypoint_noise_m={self.waypoint_noise_m}; expected (0, 0.1] m")
+        if self.switch_time is not None:
+            lo, hi = self.switch_time
+            if not 0 <= lo <= hi < self.episode_duration:
+                raise SimError(
+                    f"DatasetConfig.switch_time={self.switch_time}; expected 0 <= lo <= hi < "
+                    f"episode_duration ({self.episode_duration} s)")
+        if not self.switch_blend > 0:
+            raise SimError(f"DatasetConfig.switch_blend={self.switch_blend}; expected > 0 s")
 
     def kind_for(self, task: str, seed: int) -> str:
         """The plan kind of ``seed`` (deterministic)."""
@@ -178,7 +198,24 @@ def _random_motion(traj: ArmTrajectory, arm: str, rng: np.random.Generator,
 
 
 def make_plan(world: World, kind: str, seed: int, config: DatasetConfig) -> tuple[Plan, dict]:
-    """The plan of ``kind`` for the freshly reset ``world`` of ``seed``, with its parameters."""
+    """The plan of ``kind`` for the freshly reset ``world`` of ``seed``, with its parameters.
+
+    With ``config.switch_time`` set, a perturbed plan starts as the scripted plan and fades into
+    the perturbed one from a time drawn from its own generator (so the perturbation's magnitudes
+    are the same as without the switch); ``params["switch_time"]`` records it.
+    """
+    plan, params = _perturbed_plan(world, kind, seed, config)
+    if config.switch_time is None or kind == "scripted":
+        return plan, params
+    lo, hi = config.switch_time
+    t0 = float(np.random.default_rng([seed, 4]).uniform(lo, hi))
+    plan = replace(plan, blend_from=scripted_plan(world),
+                   blend_window=(t0, t0 + config.switch_blend))
+    return plan, {**params, "switch_time": t0}
+
+
+def _perturbed_plan(world: World, kind: str, seed: int,
+                    config: DatasetConfig) -> tuple[Plan, dict]:
     rng = np.random.default_rng([seed, 2])
     if kind in CANDIDATE_KINDS:
         plan, params = build_plan(world, kind, rng)
@@ -201,8 +238,10 @@ def make_plan(world: World, kind: str, seed: int, config: DatasetConfig) -> tupl
     raise SimError(f"unknown plan kind {kind!r}; expected one of {list(PLAN_KINDS)}")
 
 
-def episode_name(task: str, variant: str, seed: int, kind: str) -> str:
-    return f"{task}_{variant}_seed{seed:05d}_{kind}"
+def episode_name(task: str, variant: str, seed: int, kind: str, switched: bool = False) -> str:
+    """``<task>_<variant>_seed<NNNNN>_<kind>``, plus ``_switched`` for a mid-episode switch."""
+    suffix = "_switched" if switched and kind != "scripted" else ""
+    return f"{task}_{variant}_seed{seed:05d}_{kind}{suffix}"
 
 
 @dataclass(frozen=True, slots=True)
@@ -263,7 +302,7 @@ def record_dataset(out: Path, config: DatasetConfig, render: RenderConfig,
     jobs = list(planned_episodes(config))
     for task, variant, seed, kind in tqdm(jobs, desc="sim dataset", unit="episode",
                                           disable=not show_progress):
-        path = out / episode_name(task, variant, seed, kind)
+        path = out / episode_name(task, variant, seed, kind, config.switch_time is not None)
         started = time.perf_counter()
         if path.exists():
             done.append(DatasetEpisode(path, task, variant, seed, kind, None, 0.0))

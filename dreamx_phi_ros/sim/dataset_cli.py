@@ -4,6 +4,8 @@ Examples::
 
     dreamx-phi dataset --out /data/bags --episodes 100            # train seeds 10000..
     dreamx-phi dataset --out /data/heldout --held-out --episodes 8 # held-out seeds 90000..
+    dreamx-phi dataset --out /data/switched --first-seed 12000 --episodes 30 \
+        --weights wrong_arm=2 grasp_offset=1 high_meet=1 --switch-time 0.8 3.0
 
 Each (task, variant, seed) gives one bag, ``<task>_<variant>_seed<NNNNN>_<kind>``; bags already
 in ``--out`` are skipped, so rerunning the same command resumes an interrupted run. See
@@ -37,7 +39,30 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="record every N-th 50 Hz control step (default 5: 10 Hz)")
     parser.add_argument("--only-scripted", action="store_true",
                         help="every episode follows the scripted plan (no perturbed plans)")
+    parser.add_argument("--weights", nargs="+", metavar="KIND=W", default=None,
+                        help="plan-kind mix, e.g. wrong_arm=2 high_meet=1 (default: the built-in "
+                             "mix of every kind)")
+    parser.add_argument("--switch-time", nargs=2, type=float, metavar=("LO", "HI"), default=None,
+                        help="perturbed plans take over from the scripted plan at a time drawn "
+                             "in [LO, HI] s, as candidates do (default: from t = 0)")
     parser.add_argument("--no-progress", action="store_true")
+
+
+def parse_weights(items: list[str]) -> tuple[tuple[str, float], ...]:
+    """``["wrong_arm=2", "nominal=1"]`` -> ``(("wrong_arm", 2.0), ...)``; kinds checked later."""
+    from dreamx_phi_ros.sim.errors import SimError
+
+    out = []
+    for item in items:
+        kind, sep, value = item.partition("=")
+        try:
+            weight = float(value)
+        except ValueError:
+            weight = float("nan")
+        if not sep or not kind or weight != weight:
+            raise SimError(f"--weights {item!r}: expected KIND=WEIGHT, e.g. wrong_arm=2")
+        out.append((kind, weight))
+    return tuple(out)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -48,6 +73,7 @@ def run(args: argparse.Namespace) -> int:
         DatasetConfig,
         record_dataset,
     )
+    from dreamx_phi_ros.sim.errors import SimError
     from dreamx_phi_ros.sim.render import ensure_headless_gl
 
     ensure_headless_gl()
@@ -56,8 +82,14 @@ def run(args: argparse.Namespace) -> int:
         first = HELD_OUT_SEEDS.start if args.held_out else TRAIN_SEEDS.start
     config = DatasetConfig(tasks=tuple(args.tasks), variants=tuple(args.variants),
                            first_seed=first, episodes=args.episodes, held_out=args.held_out)
+    if args.only_scripted and args.weights:
+        raise SimError("--only-scripted and --weights exclude each other")
     if args.only_scripted:
         config = replace(config, weights=(("scripted", 1.0),))
+    if args.weights:
+        config = replace(config, weights=parse_weights(args.weights))
+    if args.switch_time is not None:
+        config = replace(config, switch_time=(args.switch_time[0], args.switch_time[1]))
     render = RenderConfig(cameras=tuple(args.cameras), height=args.height, width=args.width)
     record = RecordConfig(record_every=args.record_every)
     started = time.perf_counter()

@@ -103,3 +103,57 @@ def test_record_dataset_writes_bags_and_resumes(tmp_path: Path) -> None:
     with pytest.raises(SimError, match="other settings"):
         record_dataset(tmp_path, config, RenderConfig(cameras=("top",), height=48, width=64),
                        record, BagConfig(), show_progress=False)
+
+
+def test_switched_plan_follows_the_scripted_plan_until_its_switch_time(world: World) -> None:
+    config = DatasetConfig(switch_time=(1.0, 2.0))
+    plan, params = make_plan(world, "wrong_arm", 10_007, config)
+    t0 = params["switch_time"]
+    assert 1.0 <= t0 <= 2.0
+    assert make_plan(world, "wrong_arm", 10_007, config)[1] == params  # deterministic
+    ref = scripted_plan(world)
+    from_zero, _ = make_plan(world, "wrong_arm", 10_007, DatasetConfig())
+    before = np.arange(0.0, t0, 0.1)
+    after = np.arange(t0 + config.switch_blend + 1e-6, 8.0, 0.1)
+    for arm in ("left", "right"):
+        for t in before:
+            np.testing.assert_allclose(plan.at(arm, t)[0], ref.at(arm, t)[0])
+        for t in after:
+            np.testing.assert_allclose(plan.at(arm, t)[0], from_zero.at(arm, t)[0])
+    # The switch really changes the plan after it (the arms swap their trajectories).
+    assert max(np.abs(plan.at("left", t)[0] - ref.at("left", t)[0]).max() for t in after) > 0.05
+    # The scripted plan has nothing to switch to; the perturbation's magnitudes do not move.
+    assert "switch_time" not in make_plan(world, "scripted", 10_007, config)[1]
+    offset = make_plan(world, "grasp_offset", 10_007, config)[1]
+    assert offset["grasp_offset"] == make_plan(world, "grasp_offset", 10_007,
+                                               DatasetConfig())[1]["grasp_offset"]
+
+
+def test_switch_time_is_validated() -> None:
+    with pytest.raises(SimError, match="switch_time"):
+        DatasetConfig(switch_time=(3.0, 1.0))
+    with pytest.raises(SimError, match="switch_time"):
+        DatasetConfig(switch_time=(1.0, 8.0), episode_duration=8.0)
+    with pytest.raises(SimError, match="switch_blend"):
+        DatasetConfig(switch_blend=0.0)
+
+
+def test_switched_episodes_are_named_and_record_their_switch(tmp_path: Path) -> None:
+    config = DatasetConfig(tasks=("transfer_cube",), variants=("clean",), episodes=1,
+                           episode_duration=0.6, weights=(("wrong_arm", 1.0),),
+                           switch_time=(0.2, 0.3))
+    render = RenderConfig(cameras=("angle",), height=48, width=64)
+    [done] = record_dataset(tmp_path, config, render, RecordConfig(), BagConfig(),
+                            show_progress=False)
+    assert done.path.name == "transfer_cube_clean_seed10000_wrong_arm_switched"
+    assert "switch_time" in (done.path / "metadata.yaml").read_text()
+
+
+def test_weights_option_parses_kind_weight_pairs() -> None:
+    from dreamx_phi_ros.sim.dataset_cli import parse_weights
+
+    assert parse_weights(["wrong_arm=2", "high_meet=0.5"]) == (("wrong_arm", 2.0),
+                                                               ("high_meet", 0.5))
+    for bad in ("wrong_arm", "=2", "wrong_arm=lots"):
+        with pytest.raises(SimError, match="KIND=WEIGHT"):
+            parse_weights([bad])
