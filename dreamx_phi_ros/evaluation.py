@@ -20,7 +20,11 @@ Three measurements against the simulator's ground truth (seeds the training neve
 3. **Plan choice**: per candidate set the goal image is the true frame T of a successful
    candidate (the nominal one when it succeeded); the model's choice is the candidate whose
    predicted frame T has the highest PSNR against the goal; its simulated success is compared with
-   the expected success of a uniformly random choice (the set's success rate).
+   the expected success of a uniformly random choice (the set's success rate). A third figure
+   says how much a set can tell at the horizon at all: the expected success of a random choice
+   among the goal's *look-alikes*, the candidates whose true frame T is within
+   ``--lookalike-psnr`` dB (30 by default, above any model's error here) of the goal. A predictor
+   whose error hides differences smaller than that cannot beat this figure on average.
 
 Outputs (``--out``, written atomically): ``results.json`` (every figure, per frame and per
 clip), ``results.md`` (the table), ``psnr_vs_horizon.png`` and ``contact_sheet.png`` (true frames
@@ -74,6 +78,9 @@ class EvalConfig:
     min_true_diff: float = 2.0
     """Grey levels (0-255): a candidate pair counts for faithfulness when its true futures differ
     by more than this (mean absolute difference over frames 1..T)."""
+    lookalike_psnr: float = 30.0
+    """dB: candidates whose true frame T is at least this close (PSNR) to the goal image are its
+    look-alikes for the plan-choice diagnostic."""
 
     def __post_init__(self) -> None:
         for name in ("clips", "clip_every", "teacher_steps"):
@@ -87,6 +94,9 @@ class EvalConfig:
         if not (math.isfinite(self.min_true_diff) and self.min_true_diff >= 0):
             raise EvalError(
                 f"EvalConfig.min_true_diff={self.min_true_diff!r} is not valid; expected >= 0")
+        if not (math.isfinite(self.lookalike_psnr) and self.lookalike_psnr > 0):
+            raise EvalError(
+                f"EvalConfig.lookalike_psnr={self.lookalike_psnr!r} is not valid; expected > 0 dB")
 
 
 # 1. Metrics ---------------------------------------------------------------------------------------
@@ -343,6 +353,7 @@ def candidate_figures(student: Any, sets: list[CandidateSet], config: EvalConfig
     by_kind: dict[str, list[int]] = {}  # kind of plan i -> [faithful, counted]
     choice_success: list[float] = []
     random_success: list[float] = []
+    lookalike_success: list[float] = []
     per_set = []
     for cs in tqdm(sets, desc="eval candidates", unit="set", disable=not show_progress):
         n = min(T, cs.poses.shape[2], cs.frames.shape[1])
@@ -379,8 +390,12 @@ def candidate_figures(student: Any, sets: list[CandidateSet], config: EvalConfig
             chosen = int(np.argmax(scores))
             choice_success.append(float(cs.success[chosen]))
             random_success.append(float(cs.success.mean()))
+            true_scores = [float(psnr(true[k, n - 1:n], goal)[0]) for k in range(K)]
+            alike = [k for k in range(K) if true_scores[k] >= config.lookalike_psnr]
+            lookalike_success.append(float(cs.success[alike].mean()))
             entry.update(goal=cs.kinds[goal_idx], scores=scores, chosen=cs.kinds[chosen],
-                         chosen_success=bool(cs.success[chosen]))
+                         chosen_success=bool(cs.success[chosen]), true_scores=true_scores,
+                         lookalikes=[cs.kinds[k] for k in alike])
         per_set.append(entry)
     return {
         "faithfulness": faithful / counted if counted else None,
@@ -389,6 +404,12 @@ def candidate_figures(student: Any, sets: list[CandidateSet], config: EvalConfig
                                  for k, (a, n) in sorted(by_kind.items())},
         "plan_choice_success": float(np.mean(choice_success)) if choice_success else None,
         "random_choice_success": float(np.mean(random_success)) if random_success else None,
+        "lookalike_choice_success": (float(np.mean(lookalike_success))
+                                     if lookalike_success else None),
+        "lookalikes_per_set": (float(np.mean([len(e["lookalikes"]) for e in per_set
+                                              if "lookalikes" in e]))
+                               if lookalike_success else None),
+        "lookalike_psnr": config.lookalike_psnr,
         "sets_with_a_success": len(choice_success), "sets": per_set, "horizon": T,
     }
 
@@ -489,6 +510,11 @@ def markdown(results: dict[str, Any]) -> str:
             lines.append(f"| plan choice success (model's first) | "
                          f"{100 * c['plan_choice_success']:.1f} % ({c['sets_with_a_success']} sets) |")
             lines.append(f"| plan choice success (random) | {100 * c['random_choice_success']:.1f} % |")
+            if c.get("lookalike_choice_success") is not None:
+                lines.append(f"| random choice among the goal's true look-alikes "
+                             f"(frame T >= {c['lookalike_psnr']:g} dB; "
+                             f"{c['lookalikes_per_set']:.1f} per set, goal included) | "
+                             f"{100 * c['lookalike_choice_success']:.1f} % |")
     bars = results.get("bars", {})
     if bars:
         lines += ["", "| bar | required | measured | met |", "|---|---|---|---|"]
@@ -581,13 +607,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--camera", default="angle")
     parser.add_argument("--min-true-diff", type=float, default=2.0)
+    parser.add_argument("--lookalike-psnr", type=float, default=30.0,
+                        help="dB: candidates whose true frame T is this close to the goal count as "
+                             "its look-alikes (plan-choice diagnostic, default 30)")
     parser.add_argument("--no-progress", action="store_true")
 
 
 def run(args: argparse.Namespace) -> int:
     config = EvalConfig(clips=args.clips, clip_every=args.clip_every,
                         teacher_steps=args.teacher_steps, seed=args.seed, camera=args.camera,
-                        min_true_diff=args.min_true_diff)
+                        min_true_diff=args.min_true_diff, lookalike_psnr=args.lookalike_psnr)
     for p in [args.student, args.teacher, args.dataset, *args.candidates]:
         if p is not None and not Path(p).exists():
             raise EvalError(f"{p} does not exist")

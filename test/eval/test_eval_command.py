@@ -120,12 +120,33 @@ def test_faithfulness_is_one_for_an_oracle_and_one_half_for_a_blind_model() -> N
     assert oracle["pairs"] == K * (K - 1)
     assert oracle["plan_choice_success"] == 1.0
     assert oracle["random_choice_success"] == pytest.approx(1 / 3)
+    assert oracle["lookalike_choice_success"] == 1.0  # only the goal itself looks like the goal
+    assert oracle["sets"][0]["lookalikes"] == ["nominal"]
     blind = candidate_figures(_Replay(frames, blind=True), [cs], EvalConfig(),
                               show_progress=False)
     assert blind["faithfulness"] == 0.5  # each ordered pair (i, j) and (j, i): exactly one wins
     by_kind = blind["faithfulness_by_kind"]
     assert by_kind["nominal"] == {"faithful": 2, "pairs": 2, "rate": 1.0}  # it predicts nominal
     assert sum(t["pairs"] for t in by_kind.values()) == blind["pairs"]
+
+
+def test_lookalikes_are_candidates_whose_true_frame_t_matches_the_goal() -> None:
+    rng = np.random.default_rng(1)
+    K, N = 3, 5
+    frames = rng.integers(0, 256, (K, N, 8, 8, 3), dtype=np.uint8)
+    frames[:, 0] = frames[0, 0]
+    frames[2, -1] = frames[0, -1]  # a failing plan that only differs before the horizon's end
+    cs = CandidateSet(name="s", frame=frames[0, 0], instruction="x",
+                      kinds=["nominal", "grasp_offset", "stop_short"],
+                      success=np.array([True, False, False]),
+                      poses=np.broadcast_to(np.eye(4), (K, 2, N, 4, 4)).copy(),
+                      grippers=np.zeros((K, 2, N)), frames=frames)
+    out = candidate_figures(_Replay(frames, blind=False), [cs], EvalConfig(), show_progress=False)
+    assert out["sets"][0]["lookalikes"] == ["nominal", "stop_short"]
+    assert out["lookalike_choice_success"] == 0.5
+    assert out["lookalikes_per_set"] == 2.0
+    with pytest.raises(EvalError, match="lookalike_psnr"):
+        EvalConfig(lookalike_psnr=0.0)
 
 
 def test_bars_are_checked_not_adjusted() -> None:
