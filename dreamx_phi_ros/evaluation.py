@@ -21,10 +21,11 @@ Three measurements against the simulator's ground truth (seeds the training neve
    candidate (the nominal one when it succeeded); the model's choice is the candidate whose
    predicted frame T has the highest PSNR against the goal; its simulated success is compared with
    the expected success of a uniformly random choice (the set's success rate). A third figure
-   says how much a set can tell at the horizon at all: the expected success of a random choice
-   among the goal's *look-alikes*, the candidates whose true frame T is within
-   ``--lookalike-psnr`` dB (30 by default, above any model's error here) of the goal. A predictor
-   whose error hides differences smaller than that cannot beat this figure on average.
+   says how hard a set is at the horizon: the expected success of a random choice among the
+   goal's *look-alikes*, the candidates whose true frame T is within ``--lookalike-psnr`` dB of
+   the goal (30 by default: an RMS difference under 8 grey levels, half a 24 dB model's error).
+   When failing plans are among them, choosing well rests on a few pixels the model must get
+   right; the figure describes the set, it is not a bound on what a model can reach.
 
 Outputs (``--out``, written atomically): ``results.json`` (every figure, per frame and per
 clip), ``results.md`` (the table), ``psnr_vs_horizon.png`` and ``contact_sheet.png`` (true frames
