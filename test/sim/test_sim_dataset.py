@@ -157,3 +157,17 @@ def test_weights_option_parses_kind_weight_pairs() -> None:
     for bad in ("wrong_arm", "=2", "wrong_arm=lots"):
         with pytest.raises(SimError, match="KIND=WEIGHT"):
             parse_weights([bad])
+
+
+def test_dataset_command_rejects_bad_mix_options(tmp_path: Path,
+                                                 capsys: pytest.CaptureFixture[str]) -> None:
+    from dreamx_phi_ros.cli import main
+
+    out = tmp_path / "bags"
+    assert main(["dataset", "--out", str(out), "--only-scripted", "--weights", "wrong_arm=1"]) == 2
+    assert "--only-scripted and --weights" in capsys.readouterr().err
+    assert main(["dataset", "--out", str(out), "--weights", "teleport=1"]) == 2
+    assert "teleport" in capsys.readouterr().err
+    assert main(["dataset", "--out", str(out), "--switch-time", "5", "1"]) == 2
+    assert "switch_time" in capsys.readouterr().err
+    assert not out.exists()  # nothing recorded
