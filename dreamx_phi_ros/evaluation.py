@@ -492,8 +492,10 @@ def _write_png(path: Path, bgr: NDArray[np.uint8]) -> None:
 
 def markdown(results: dict[str, Any]) -> str:
     q = results.get("frame_quality", {})
-    lines = ["| method | mean PSNR frames 1..T (dB) | mean SSIM frames 1..T | s per clip |",
-             "|---|---|---|---|"]
+    lines: list[str] = []
+    if q:
+        lines += ["| method | mean PSNR frames 1..T (dB) | mean SSIM frames 1..T | s per clip |",
+                  "|---|---|---|---|"]
     for m in METHODS:
         if m in q:
             lines.append(f"| {LABELS[m]} | {q[m]['psnr_future_mean']:.2f} | "

@@ -149,6 +149,15 @@ def test_lookalikes_are_candidates_whose_true_frame_t_matches_the_goal() -> None
         EvalConfig(lookalike_psnr=0.0)
 
 
+def test_markdown_has_no_empty_frame_table_when_only_candidates_were_evaluated() -> None:
+    from dreamx_phi_ros.evaluation import markdown
+
+    text = markdown({"candidates": {"faithfulness": 0.5, "faithful_pairs": 1, "pairs": 2,
+                                    "plan_choice_success": None}})
+    assert "| method |" not in text
+    assert "| action faithfulness | 50.0 % (1/2 pairs) |" in text
+
+
 def test_bars_are_checked_not_adjusted() -> None:
     results = {"frame_quality": {"student": {"psnr_future_mean": 25.0},
                                  "copy": {"psnr_future_mean": 24.0},
