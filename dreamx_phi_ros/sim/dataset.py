@@ -32,6 +32,7 @@ interrupted run resumes where it stopped. Train and held-out seeds are disjoint 
 
 from __future__ import annotations
 
+import fcntl
 import json
 import time
 from collections.abc import Iterator
@@ -289,15 +290,19 @@ def record_dataset(out: Path, config: DatasetConfig, render: RenderConfig,
     manifest = out / "dataset.json"
     settings = json.loads(json.dumps({"render": asdict(render), "record": asdict(record),
                                       "bag": asdict(bag)}))
-    if manifest.exists():
-        previous = json.loads(manifest.read_text(encoding="utf-8"))
+    # Recorders of disjoint seed ranges may share a folder: the manifest's read-modify-write is
+    # done under an exclusive lock so that no run's entry is lost.
+    with open(out / ".dataset.json.lock", "a") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        previous = (json.loads(manifest.read_text(encoding="utf-8")) if manifest.exists()
+                    else {"settings": settings, "runs": []})
         if previous.get("settings") != settings:
             raise SimError(
                 f"{out} holds episodes recorded with other settings ({manifest}); use a new "
                 f"folder or the same --cameras/--height/--width/--record-every options"
             )
-    runs = json.loads(manifest.read_text(encoding="utf-8")).get("runs", []) if manifest.exists() else []
-    write_json_atomic(manifest, {"settings": settings, "runs": [*runs, asdict(config)]})
+        runs = previous.get("runs", [])
+        write_json_atomic(manifest, {"settings": settings, "runs": [*runs, asdict(config)]})
     done: list[DatasetEpisode] = []
     jobs = list(planned_episodes(config))
     for task, variant, seed, kind in tqdm(jobs, desc="sim dataset", unit="episode",

@@ -49,7 +49,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def parse_weights(items: list[str]) -> tuple[tuple[str, float], ...]:
-    """``["wrong_arm=2", "nominal=1"]`` -> ``(("wrong_arm", 2.0), ...)``; kinds checked later."""
+    """``["wrong_arm=2", "scripted=1"]`` -> ``(("wrong_arm", 2.0), ...)``; kinds checked later."""
+    import math
+
     from dreamx_phi_ros.sim.errors import SimError
 
     out = []
@@ -58,8 +60,8 @@ def parse_weights(items: list[str]) -> tuple[tuple[str, float], ...]:
         try:
             weight = float(value)
         except ValueError:
-            weight = float("nan")
-        if not sep or not kind or weight != weight:
+            weight = math.nan
+        if not sep or not kind or not math.isfinite(weight):
             raise SimError(f"--weights {item!r}: expected KIND=WEIGHT, e.g. wrong_arm=2")
         out.append((kind, weight))
     return tuple(out)

@@ -154,7 +154,7 @@ def test_weights_option_parses_kind_weight_pairs() -> None:
 
     assert parse_weights(["wrong_arm=2", "high_meet=0.5"]) == (("wrong_arm", 2.0),
                                                                ("high_meet", 0.5))
-    for bad in ("wrong_arm", "=2", "wrong_arm=lots"):
+    for bad in ("wrong_arm", "=2", "wrong_arm=lots", "wrong_arm=inf"):
         with pytest.raises(SimError, match="KIND=WEIGHT"):
             parse_weights([bad])
 
@@ -171,3 +171,24 @@ def test_dataset_command_rejects_bad_mix_options(tmp_path: Path,
     assert main(["dataset", "--out", str(out), "--switch-time", "5", "1"]) == 2
     assert "switch_time" in capsys.readouterr().err
     assert not out.exists()  # nothing recorded
+
+
+def test_manifest_update_waits_for_the_folder_lock(tmp_path: Path) -> None:
+    import fcntl
+    import threading
+
+    config = DatasetConfig(tasks=("transfer_cube",), variants=("clean",), episodes=1,
+                           episode_duration=0.2)
+    render = RenderConfig(cameras=("angle",), height=48, width=64)
+    tmp_path.mkdir(exist_ok=True)
+    with open(tmp_path / ".dataset.json.lock", "a") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)  # another recorder is updating the manifest
+        worker = threading.Thread(target=record_dataset, args=(
+            tmp_path, config, render, RecordConfig(), BagConfig()), kwargs={"show_progress": False})
+        worker.start()
+        worker.join(timeout=1.0)
+        assert worker.is_alive()
+        assert not (tmp_path / "dataset.json").exists()
+    worker.join(timeout=60)
+    assert not worker.is_alive()
+    assert len(json.loads((tmp_path / "dataset.json").read_text())["runs"]) == 1
