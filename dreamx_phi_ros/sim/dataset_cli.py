@@ -15,6 +15,7 @@ in ``--out`` are skipped, so rerunning the same command resumes an interrupted r
 from __future__ import annotations
 
 import argparse
+import math
 import time
 from dataclasses import replace
 from pathlib import Path
@@ -50,8 +51,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def parse_weights(items: list[str]) -> tuple[tuple[str, float], ...]:
     """``["wrong_arm=2", "scripted=1"]`` -> ``(("wrong_arm", 2.0), ...)``; kinds checked later."""
-    import math
-
     from dreamx_phi_ros.sim.errors import SimError
 
     out = []
