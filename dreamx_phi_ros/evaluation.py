@@ -20,12 +20,16 @@ Three measurements against the simulator's ground truth (seeds the training neve
 3. **Plan choice**: per candidate set the goal image is the true frame T of a successful
    candidate (the nominal one when it succeeded); the model's choice is the candidate whose
    predicted frame T has the highest PSNR against the goal; its simulated success is compared with
-   the expected success of a uniformly random choice (the set's success rate). A third figure
-   says how hard a set is at the horizon: the expected success of a random choice among the
-   goal's *look-alikes*, the candidates whose true frame T is within ``--lookalike-psnr`` dB of
-   the goal (30 by default: an RMS difference under 8 grey levels, half a 24 dB model's error).
-   When failing plans are among them, choosing well rests on a few pixels the model must get
-   right; the figure describes the set, it is not a bound on what a model can reach.
+   the expected success of a uniformly random choice (the set's success rate). Candidates tied at
+   the best score share the choice: the figure is their mean success, a uniformly random
+   tie-break (two plans that agree over the model's window are one input, so their predictions
+   are identical; the set's order must not decide). Two more figures say how hard a set is at
+   the horizon: the same rule applied to the simulator's true futures (a perfect predictor; the
+   per-set ``same_plan_as_goal`` lists the candidates whose plan over the window is the goal's
+   own, which only succeed or fail after it), and the expected success of a random choice among
+   the goal's *look-alikes*, the candidates whose true frame T is within ``--lookalike-psnr`` dB
+   of the goal (30 by default: an RMS difference under 8 grey levels, half a 24 dB model's
+   error). Both describe the set; neither lowers the bar.
 
 Outputs (``--out``, written atomically): ``results.json`` (every figure, per frame and per
 clip), ``results.md`` (the table), ``psnr_vs_horizon.png`` and ``contact_sheet.png`` (true frames
@@ -289,6 +293,14 @@ class CandidateSet:
     """(K, N, H, W, 3) true frames."""
 
 
+def choose(scores: list[float], success: NDArray[np.bool_]) -> tuple[list[int], float]:
+    """The candidates ranked first (all those tied at the best score) and the expected success
+    of a uniformly random choice among them."""
+    best = max(scores)
+    top = [k for k, v in enumerate(scores) if v == best]
+    return top, float(success[top].mean())
+
+
 def read_candidate_set(bag: Path, camera: str) -> CandidateSet:
     """A candidate-set bag of ``dreamx-phi sim candidates`` (storage scheme: docs/sim.md)."""
     from rosbags.rosbag2 import Reader
@@ -355,6 +367,7 @@ def candidate_figures(student: Any, sets: list[CandidateSet], config: EvalConfig
     choice_success: list[float] = []
     random_success: list[float] = []
     lookalike_success: list[float] = []
+    oracle_success_all: list[float] = []
     per_set = []
     for cs in tqdm(sets, desc="eval candidates", unit="set", disable=not show_progress):
         n = min(T, cs.poses.shape[2], cs.frames.shape[1])
@@ -388,15 +401,22 @@ def candidate_figures(student: Any, sets: list[CandidateSet], config: EvalConfig
                 else int(np.flatnonzero(cs.success)[0])
             goal = true[goal_idx, n - 1:n]
             scores = [float(psnr(pred[k, n - 1:n], goal)[0]) for k in range(K)]
-            chosen = int(np.argmax(scores))
-            choice_success.append(float(cs.success[chosen]))
+            chosen, success = choose(scores, cs.success)
+            choice_success.append(success)
             random_success.append(float(cs.success.mean()))
             true_scores = [float(psnr(true[k, n - 1:n], goal)[0]) for k in range(K)]
+            oracle, oracle_success = choose(true_scores, cs.success)
+            oracle_success_all.append(oracle_success)
             alike = [k for k in range(K) if true_scores[k] >= config.lookalike_psnr]
             lookalike_success.append(float(cs.success[alike].mean()))
-            entry.update(goal=cs.kinds[goal_idx], scores=scores, chosen=cs.kinds[chosen],
-                         chosen_success=bool(cs.success[chosen]), true_scores=true_scores,
-                         lookalikes=[cs.kinds[k] for k in alike])
+            same = [k for k in range(K)
+                    if np.array_equal(cs.poses[k, :, :n], cs.poses[goal_idx, :, :n])
+                    and np.array_equal(cs.grippers[k, :, :n], cs.grippers[goal_idx, :, :n])]
+            entry.update(goal=cs.kinds[goal_idx], scores=scores,
+                         chosen=[cs.kinds[k] for k in chosen], chosen_success=success,
+                         true_scores=true_scores, oracle_chosen=[cs.kinds[k] for k in oracle],
+                         lookalikes=[cs.kinds[k] for k in alike],
+                         same_plan_as_goal=[cs.kinds[k] for k in same])
         per_set.append(entry)
     return {
         "faithfulness": faithful / counted if counted else None,
@@ -405,6 +425,8 @@ def candidate_figures(student: Any, sets: list[CandidateSet], config: EvalConfig
                                  for k, (a, n) in sorted(by_kind.items())},
         "plan_choice_success": float(np.mean(choice_success)) if choice_success else None,
         "random_choice_success": float(np.mean(random_success)) if random_success else None,
+        "oracle_choice_success": (float(np.mean(oracle_success_all))
+                                  if oracle_success_all else None),
         "lookalike_choice_success": (float(np.mean(lookalike_success))
                                      if lookalike_success else None),
         "lookalikes_per_set": (float(np.mean([len(e["lookalikes"]) for e in per_set
@@ -513,6 +535,9 @@ def markdown(results: dict[str, Any]) -> str:
             lines.append(f"| plan choice success (model's first) | "
                          f"{100 * c['plan_choice_success']:.1f} % ({c['sets_with_a_success']} sets) |")
             lines.append(f"| plan choice success (random) | {100 * c['random_choice_success']:.1f} % |")
+            if c.get("oracle_choice_success") is not None:
+                lines.append(f"| plan choice success of the true futures (a perfect predictor) | "
+                             f"{100 * c['oracle_choice_success']:.1f} % |")
             if c.get("lookalike_choice_success") is not None:
                 lines.append(f"| random choice among the goal's true look-alikes "
                              f"(frame T >= {c['lookalike_psnr']:g} dB; "

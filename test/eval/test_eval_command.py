@@ -149,6 +149,31 @@ def test_lookalikes_are_candidates_whose_true_frame_t_matches_the_goal() -> None
         EvalConfig(lookalike_psnr=0.0)
 
 
+def test_plan_choice_shares_a_tie_and_the_true_futures_give_the_perfect_predictor() -> None:
+    from dreamx_phi_ros.evaluation import choose
+
+    assert choose([20.0, 25.0, 25.0], np.array([True, True, False])) == ([1, 2], 0.5)
+    assert choose([30.0, 25.0, 25.0], np.array([True, False, False])) == ([0], 1.0)
+    rng = np.random.default_rng(2)
+    K, N = 3, 5
+    frames = rng.integers(0, 256, (K, N, 8, 8, 3), dtype=np.uint8)
+    frames[:, 0] = frames[0, 0]
+    frames[2] = frames[0]  # stop_short: the goal's own plan over the window, it fails later
+    poses = np.broadcast_to(np.eye(4), (K, 2, N, 4, 4)).copy()
+    poses[1, :, 1:, 0, 3] = 0.05  # grasp_offset departs within the window
+    cs = CandidateSet(name="s", frame=frames[0, 0], instruction="x",
+                      kinds=["nominal", "grasp_offset", "stop_short"],
+                      success=np.array([True, False, False]), poses=poses,
+                      grippers=np.zeros((K, 2, N)), frames=frames)
+    out = candidate_figures(_Replay(frames, blind=False), [cs], EvalConfig(), show_progress=False)
+    entry = out["sets"][0]
+    assert entry["same_plan_as_goal"] == ["nominal", "stop_short"]
+    assert entry["chosen"] == ["nominal", "stop_short"]  # identical futures: a coin flip
+    assert out["plan_choice_success"] == 0.5  # not 1.0 because nominal happens to be listed first
+    assert out["oracle_choice_success"] == 0.5
+    assert entry["oracle_chosen"] == ["nominal", "stop_short"]
+
+
 def test_markdown_has_no_empty_frame_table_when_only_candidates_were_evaluated() -> None:
     from dreamx_phi_ros.evaluation import markdown
 
