@@ -17,19 +17,26 @@ Three measurements against the simulator's ground truth (seeds the training neve
    its mean PSNR over frames 1..T against i's true rollout is higher than against j's. The rate
    is also given per kind of plan i (a model that ignores its plan scores exactly 50 % overall,
    but near 100 % on the kinds whose future is the scene's usual one and near 0 % on the rest).
-3. **Plan choice**: per candidate set the goal image is the true frame T of a successful
-   candidate (the nominal one when it succeeded); the model's choice is the candidate whose
-   predicted frame T has the highest PSNR against the goal; its simulated success is compared with
-   the expected success of a uniformly random choice (the set's success rate). Candidates tied at
-   the best score share the choice: the figure is their mean success, a uniformly random
-   tie-break (two plans that agree over the model's window are one input, so their predictions
-   are identical; the set's order must not decide). Two more figures say how hard a set is at
-   the horizon: the same rule applied to the simulator's true futures (a perfect predictor; the
-   per-set ``same_plan_as_goal`` lists the candidates whose plan over the window is the goal's
-   own, which only succeed or fail after it), and the expected success of a random choice among
-   the goal's *look-alikes*, the candidates whose true frame T is within ``--lookalike-psnr`` dB
-   of the goal (30 by default: an RMS difference under 8 grey levels, half a 24 dB model's
-   error). Both describe the set; neither lowers the bar.
+3. **Plan choice**: per candidate set the goal image is the true frame of a successful
+   candidate (the nominal one when it succeeded) at the choice horizon, by default the end of the
+   set's recorded future (``--choice-horizon end``: the episode's end, where a candidate's success
+   is decided; 6.0-6.5 s after the start for the shipped sets). The model's choice is the
+   candidate whose predicted frame there has the highest PSNR against the goal; past the model's
+   window (17 frames, 1.6 s) the prediction chains windows, each starting from the previous
+   window's last predicted frame (:mod:`dreamx_phi_ros.predictor.chain`). Its simulated success is
+   compared with the expected success of a uniformly random choice (the set's success rate).
+   Candidates tied at the best score share the choice: the figure is their mean success, a
+   uniformly random tie-break (two plans that agree up to the horizon are one input, so their
+   predictions are identical; the set's order must not decide). The same figures at the end of
+   one window are kept (``window`` per set, ``window_plan_choice_success``): there no outcome is
+   decided yet, so they describe the first 1.6 s, not the choice. Two more figures say how hard a
+   set is at the horizon: the same rule applied to the simulator's true futures (a perfect
+   predictor; the per-set ``same_plan_as_goal`` lists the candidates whose plan up to the horizon
+   is the goal's own), and the expected success of a random choice among the goal's
+   *look-alikes*, the candidates whose true frame there is within ``--lookalike-psnr`` dB of the
+   goal (30 by default: an RMS difference under 8 grey levels, half a 24 dB model's error). Both
+   describe the set; neither lowers the bar. ``chained_psnr_by_frame`` is the chained prediction's
+   PSNR against each candidate's own truth, frame by frame: how fast the chain drifts.
 
 Outputs (``--out``, written atomically): ``results.json`` (every figure, per frame and per
 clip), ``results.md`` (the table), ``psnr_vs_horizon.png`` and ``contact_sheet.png`` (true frames
@@ -54,6 +61,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from dreamx_phi_ros.errors import DreamXError
+from dreamx_phi_ros.predictor.chain import predict_chained
 
 METHODS = ("student", "teacher", "copy", "blind", "vae")
 LABELS = {"student": "student (few-step)", "teacher": "teacher (N-step)",
@@ -86,6 +94,10 @@ class EvalConfig:
     lookalike_psnr: float = 30.0
     """dB: candidates whose true frame T is at least this close (PSNR) to the goal image are its
     look-alikes for the plan-choice diagnostic."""
+    choice_horizon: int | None = None
+    """Frames of the plan-choice rollouts (pose 0 included): None = each set's whole recorded
+    future, to the episode's end where its success is decided; past the model's window the
+    prediction chains windows (dreamx_phi_ros.predictor.chain)."""
 
     def __post_init__(self) -> None:
         for name in ("clips", "clip_every", "teacher_steps"):
@@ -96,6 +108,10 @@ class EvalConfig:
             raise EvalError(f"EvalConfig.seed={self.seed!r} is not valid; expected an int >= 0")
         if not self.camera:
             raise EvalError("EvalConfig.camera='' is not valid; expected a camera name")
+        if self.choice_horizon is not None and (not isinstance(self.choice_horizon, int)
+                                                or self.choice_horizon < 2):
+            raise EvalError(f"EvalConfig.choice_horizon={self.choice_horizon!r} is not valid; "
+                            "expected None (the episode's end) or an int >= 2")
         if not (math.isfinite(self.min_true_diff) and self.min_true_diff >= 0):
             raise EvalError(
                 f"EvalConfig.min_true_diff={self.min_true_diff!r} is not valid; expected >= 0")
@@ -368,6 +384,8 @@ def candidate_figures(student: Any, sets: list[CandidateSet], config: EvalConfig
     random_success: list[float] = []
     lookalike_success: list[float] = []
     oracle_success_all: list[float] = []
+    window_success: list[float] = []
+    window_oracle: list[float] = []
     per_set = []
     for cs in tqdm(sets, desc="eval candidates", unit="set", disable=not show_progress):
         n = min(T, cs.poses.shape[2], cs.frames.shape[1])
@@ -396,45 +414,82 @@ def candidate_figures(student: Any, sets: list[CandidateSet], config: EvalConfig
         entry: dict[str, Any] = {"set": cs.name, "kinds": cs.kinds,
                                  "success": cs.success.tolist(), "pairs": pairs}
         if cs.success.any():
-            goal_idx = cs.kinds.index("nominal") if ("nominal" in cs.kinds and
-                                                      cs.success[cs.kinds.index("nominal")]) \
-                else int(np.flatnonzero(cs.success)[0])
-            goal = true[goal_idx, n - 1:n]
-            scores = [float(psnr(pred[k, n - 1:n], goal)[0]) for k in range(K)]
-            chosen, success = choose(scores, cs.success)
-            choice_success.append(success)
+            h = cs.frames.shape[1] if config.choice_horizon is None else config.choice_horizon
+            h = min(h, cs.poses.shape[2], cs.frames.shape[1])
+            w = min(h, n)
+            window = _choice(cs, pred[:, w - 1], true[:, w - 1], w, config)
+            entry.update(window)
+            if h > n:  # past one window: chain windows (dreamx_phi_ros.predictor.chain)
+                chained = predict_chained(student, _fit(cs.frame[None], size)[0], cs.instruction,
+                                          cs.poses[:, :, :h], cs.grippers[:, :, :h],
+                                          seed=config.seed, first=pred)
+                true_h = np.stack([_fit(v[:h], size) for v in cs.frames])
+                entry.update(_choice(cs, chained[:, h - 1], true_h[:, h - 1], h, config))
+                entry["chained_psnr_by_frame"] = [
+                    float(psnr(chained[:, k], true_h[:, k]).mean()) for k in range(h)]
+            entry["window"] = window
+            choice_success.append(entry["chosen_success"])
+            oracle_success_all.append(entry["oracle_success"])
+            lookalike_success.append(entry["lookalike_success"])
+            window_success.append(window["chosen_success"])
+            window_oracle.append(window["oracle_success"])
             random_success.append(float(cs.success.mean()))
-            true_scores = [float(psnr(true[k, n - 1:n], goal)[0]) for k in range(K)]
-            oracle, oracle_success = choose(true_scores, cs.success)
-            oracle_success_all.append(oracle_success)
-            alike = [k for k in range(K) if true_scores[k] >= config.lookalike_psnr]
-            lookalike_success.append(float(cs.success[alike].mean()))
-            same = [k for k in range(K)
-                    if np.array_equal(cs.poses[k, :, :n], cs.poses[goal_idx, :, :n])
-                    and np.array_equal(cs.grippers[k, :, :n], cs.grippers[goal_idx, :, :n])]
-            entry.update(goal=cs.kinds[goal_idx], scores=scores,
-                         chosen=[cs.kinds[k] for k in chosen], chosen_success=success,
-                         true_scores=true_scores, oracle_chosen=[cs.kinds[k] for k in oracle],
-                         lookalikes=[cs.kinds[k] for k in alike],
-                         same_plan_as_goal=[cs.kinds[k] for k in same])
         per_set.append(entry)
     return {
         "faithfulness": faithful / counted if counted else None,
         "faithful_pairs": faithful, "pairs": counted, "pairs_skipped_similar_truth": skipped,
         "faithfulness_by_kind": {k: {"faithful": a, "pairs": n, "rate": a / n}
                                  for k, (a, n) in sorted(by_kind.items())},
-        "plan_choice_success": float(np.mean(choice_success)) if choice_success else None,
-        "random_choice_success": float(np.mean(random_success)) if random_success else None,
-        "oracle_choice_success": (float(np.mean(oracle_success_all))
-                                  if oracle_success_all else None),
-        "lookalike_choice_success": (float(np.mean(lookalike_success))
-                                     if lookalike_success else None),
-        "lookalikes_per_set": (float(np.mean([len(e["lookalikes"]) for e in per_set
-                                              if "lookalikes" in e]))
-                               if lookalike_success else None),
+        "plan_choice_success": _mean(choice_success),
+        "random_choice_success": _mean(random_success),
+        "oracle_choice_success": _mean(oracle_success_all),
+        "lookalike_choice_success": _mean(lookalike_success),
+        "lookalikes_per_set": _mean([len(e["lookalikes"]) for e in per_set if "lookalikes" in e]),
         "lookalike_psnr": config.lookalike_psnr,
+        "window_plan_choice_success": _mean(window_success),
+        "window_oracle_choice_success": _mean(window_oracle),
+        "chained_psnr_by_frame": _mean_curve([e["chained_psnr_by_frame"] for e in per_set
+                                              if "chained_psnr_by_frame" in e]),
         "sets_with_a_success": len(choice_success), "sets": per_set, "horizon": T,
+        "choice_horizon": ("end" if config.choice_horizon is None else config.choice_horizon),
+        "choice_horizons": sorted({e["horizon"] for e in per_set if "horizon" in e}),
     }
+
+
+def _mean(values: list[float]) -> float | None:
+    return float(np.mean(values)) if values else None
+
+
+def _mean_curve(curves: list[list[float]]) -> list[float] | None:
+    """Mean over sets of per-frame values, up to the shortest set's horizon."""
+    if not curves:
+        return None
+    n = min(len(c) for c in curves)
+    return [float(np.mean([c[k] for c in curves])) for k in range(n)]
+
+
+def _choice(cs: CandidateSet, pred_last: NDArray[np.uint8], true_last: NDArray[np.uint8],
+            horizon: int, config: EvalConfig) -> dict[str, Any]:
+    """One set's plan choice at frame ``horizon - 1`` from the predicted and the true frames
+    there (K, H, W, 3): the goal, the model's choice, a perfect predictor's, the look-alikes."""
+    nominal = cs.kinds.index("nominal") if "nominal" in cs.kinds else -1
+    goal_idx = nominal if nominal >= 0 and cs.success[nominal] else int(np.flatnonzero(cs.success)[0])
+    goal = true_last[goal_idx:goal_idx + 1]
+    K = len(cs.kinds)
+    scores = [float(psnr(pred_last[k:k + 1], goal)[0]) for k in range(K)]
+    chosen, success = choose(scores, cs.success)
+    true_scores = [float(psnr(true_last[k:k + 1], goal)[0]) for k in range(K)]
+    oracle, oracle_success = choose(true_scores, cs.success)
+    alike = [k for k in range(K) if true_scores[k] >= config.lookalike_psnr]
+    same = [k for k in range(K)
+            if np.array_equal(cs.poses[k, :, :horizon], cs.poses[goal_idx, :, :horizon])
+            and np.array_equal(cs.grippers[k, :, :horizon], cs.grippers[goal_idx, :, :horizon])]
+    return {"horizon": horizon, "goal": cs.kinds[goal_idx], "scores": scores,
+            "chosen": [cs.kinds[k] for k in chosen], "chosen_success": success,
+            "true_scores": true_scores, "oracle_chosen": [cs.kinds[k] for k in oracle],
+            "oracle_success": oracle_success, "lookalikes": [cs.kinds[k] for k in alike],
+            "lookalike_success": float(cs.success[alike].mean()),
+            "same_plan_as_goal": [cs.kinds[k] for k in same]}
 
 
 # 5. Figures and reports ---------------------------------------------------------------------------
@@ -532,12 +587,21 @@ def markdown(results: dict[str, Any]) -> str:
             lines.append(f"| faithfulness when predicting `{kind}` | {100 * t['rate']:.1f} % "
                          f"({t['faithful']}/{t['pairs']}) |")
         if c["plan_choice_success"] is not None:
+            hs = c.get("choice_horizons") or [c["horizon"]]
+            at = (f"frame {hs[0] - 1}" if len(hs) == 1 else f"frames {hs[0] - 1}-{hs[-1] - 1}")
+            lines.append(f"| plan choice at | {at} ({c['choice_horizon']}; one window = "
+                         f"{c['horizon']} frames) |")
             lines.append(f"| plan choice success (model's first) | "
                          f"{100 * c['plan_choice_success']:.1f} % ({c['sets_with_a_success']} sets) |")
             lines.append(f"| plan choice success (random) | {100 * c['random_choice_success']:.1f} % |")
             if c.get("oracle_choice_success") is not None:
                 lines.append(f"| plan choice success of the true futures (a perfect predictor) | "
                              f"{100 * c['oracle_choice_success']:.1f} % |")
+            if c.get("window_plan_choice_success") is not None and max(hs) > c["horizon"]:
+                lines.append(f"| plan choice at one window's end (frame {c['horizon'] - 1}): "
+                             f"model / perfect predictor | "
+                             f"{100 * c['window_plan_choice_success']:.1f} % / "
+                             f"{100 * c['window_oracle_choice_success']:.1f} % |")
             if c.get("lookalike_choice_success") is not None:
                 lines.append(f"| random choice among the goal's true look-alikes "
                              f"(frame T >= {c['lookalike_psnr']:g} dB; "
@@ -638,13 +702,28 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--lookalike-psnr", type=float, default=30.0,
                         help="dB: candidates whose true frame T is this close to the goal count as "
                              "its look-alikes (plan-choice diagnostic, default 30)")
+    parser.add_argument("--choice-horizon", type=_horizon, default=None, metavar="{N,end}",
+                        help="frames of the plan-choice rollouts: 'end' (default) = each set's "
+                             "whole recorded future, chaining the model's windows; N = the "
+                             "first N frames (the model's max_frames = one window)")
     parser.add_argument("--no-progress", action="store_true")
+
+
+def _horizon(text: str) -> int | None:
+    if text == "end":
+        return None
+    try:
+        return int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r}: expected 'end' or a number of frames") \
+            from None
 
 
 def run(args: argparse.Namespace) -> int:
     config = EvalConfig(clips=args.clips, clip_every=args.clip_every,
                         teacher_steps=args.teacher_steps, seed=args.seed, camera=args.camera,
-                        min_true_diff=args.min_true_diff, lookalike_psnr=args.lookalike_psnr)
+                        min_true_diff=args.min_true_diff, lookalike_psnr=args.lookalike_psnr,
+                        choice_horizon=args.choice_horizon)
     for p in [args.student, args.teacher, args.dataset, *args.candidates]:
         if p is not None and not Path(p).exists():
             raise EvalError(f"{p} does not exist")

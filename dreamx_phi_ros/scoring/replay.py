@@ -231,7 +231,8 @@ def _plan(found: dict[str, Any], stamp: int, *, arms: tuple[str, ...], max_frame
                          f"time_from_start {times.tolist()}")
     config = AssemblyConfig(arms=arms, period_s=period_s, max_frames=max_frames,
                             frame_id=frame_id)
-    # The scorer predicts the first max_frames poses of a longer plan rather than refusing it.
+    # The scorer predicts the first max_frames poses (its horizon) of a longer plan rather than
+    # refusing it.
     arm_parts = {arm: ArmPart(frame_id=str(found[arm].header.frame_id),
                               poses=posearray_to_poses(found[arm], where=f"plan/{arm} {stamp}")
                               [:max_frames])

@@ -8,6 +8,12 @@ call per horizon) and scored against the recorded future (the camera at ``stamp 
 PSNR and SSIM over k >= 1) and, with ``--goal``, by the distance of its final frame to the goal
 image. Candidates are ranked by goal distance when there is a goal, else by PSNR.
 
+Plans are predicted up to ``--horizon`` frames (pose 0 included; by default the model's
+``max_frames``, one window). A longer horizon chains windows, each starting from the previous
+window's last predicted frame (:mod:`dreamx_phi_ros.predictor.chain`), so that a goal reached
+after 1.6 s can be compared; errors compound over the windows. Longer plans are cut at the
+horizon.
+
 The report folder holds ``index.html``, ``sheets/*.png``, ``videos/*.mp4``, ``results.json`` and
 ``predictions/`` (an MCAP rosbag2 bag). It is built in a temporary folder and renamed into place.
 """
@@ -27,6 +33,7 @@ import numpy.typing as npt
 
 from dreamx_phi_ros.errors import DreamXError
 from dreamx_phi_ros.predictor.api import ARM_NAMES, PredictorLike
+from dreamx_phi_ros.predictor.chain import predict_chained
 from dreamx_phi_ros.predictor.core import Plan
 from dreamx_phi_ros.scoring import metrics, report
 from dreamx_phi_ros.scoring.replay import Candidate, Recording, read_recording
@@ -54,8 +61,12 @@ class ScoreConfig:
     goal: Path | None = None
     """Goal image (PNG/JPEG), resized to the model's size."""
     seed: int = 0
+    horizon: int | None = None
+    """Frames predicted per plan (pose 0 included); None = the model's ``max_frames``."""
 
     def __post_init__(self) -> None:
+        if self.horizon is not None and self.horizon < 1:
+            raise ScoreError(f"--horizon {self.horizon}: expected at least 1 frame")
         if self.limit < 0:
             raise ScoreError(f"--limit {self.limit}: expected 0 (every plan) or more")
         if self.out.exists():
@@ -82,6 +93,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--dtype", default="float32")
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--horizon", type=int, default=None, metavar="FRAMES",
+                        help="frames predicted per plan, pose 0 included (default: the model's "
+                             "max_frames); longer horizons chain the model's windows")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -90,7 +104,7 @@ def run(args: argparse.Namespace) -> int:
     out = args.out or Path("out") / f"score-{Path(args.bag).name}"
     config = ScoreConfig(bag=Path(args.bag), out=Path(out), camera=args.camera,
                          limit=args.limit, at_s=tuple(args.at), candidates_file=args.candidates,
-                         goal=args.goal, seed=args.seed)
+                         goal=args.goal, seed=args.seed, horizon=args.horizon)
     if not Path(args.checkpoint).is_dir():
         raise ScoreError(f"--checkpoint {args.checkpoint}: no such folder")
     predictor = load_predictor(str(args.checkpoint), device=args.device, dtype=args.dtype)
@@ -108,12 +122,13 @@ def score_bag(config: ScoreConfig, predictor: PredictorLike) -> dict[str, Any]:
 
     started = time.monotonic()
     size = tuple(predictor.image_size)
+    horizon = config.horizon or int(predictor.max_frames)
     recording = read_recording(config.bag, camera=config.camera, image_size=size,  # type: ignore[arg-type]
-                               max_frames=int(predictor.max_frames))
+                               max_frames=horizon)
     if not recording.frames:
         raise ScoreError(f"bag {config.bag}: {recording.camera_topic} has no images")
     goal = _goal(config.goal, size) if config.goal else None
-    extra = _file_candidates(config.candidates_file, int(predictor.max_frames))
+    extra = _file_candidates(config.candidates_file, horizon)
     chosen = _choose(recording, config)
     if not chosen:
         raise ScoreError(f"bag {config.bag}: no plan stamp matches the chosen times; plans span "
@@ -145,6 +160,7 @@ def score_bag(config: ScoreConfig, predictor: PredictorLike) -> dict[str, Any]:
         results: dict[str, Any] = {
             "bag": str(config.bag), "camera": config.camera, "model": predictor.name,
             "image_size": list(size), "ranked_by": ranked_by, "seed": config.seed,
+            "horizon": horizon, "model_window": int(predictor.max_frames),
             "goal": str(config.goal) if config.goal else None,
             "observations": observations, "refused_plans": recording.refused,
             "scored": sum(len(o["candidates"]) for o in observations),
@@ -173,7 +189,7 @@ def _score_time(index: int, stamp: int, t0: int, candidates: list[Candidate],
         group = [c for c in candidates if c.plan.horizon == horizon]
         poses = np.stack([c.plan.poses for c in group])
         grippers = np.stack([c.plan.grippers for c in group])
-        frames = np.asarray(predictor.predict_many(frame, instruction, poses, grippers, seed=seed))
+        frames = predict_chained(predictor, frame, instruction, poses, grippers, seed=seed)
         for c, rollout in zip(group, frames, strict=True):
             rollouts[c.name] = rollout
     scored: list[dict[str, Any]] = []
@@ -269,8 +285,8 @@ def _file_candidates(path: Path | None, max_frames: int) -> list[Candidate]:
         raise ScoreError(f"--candidates {path}: poses {poses.shape}, grippers {grippers.shape}; "
                          f"expected (K, {arms}, T, 4, 4) and (K, {arms}, T)")
     if poses.shape[2] > max_frames:
-        raise ScoreError(f"--candidates {path}: horizon {poses.shape[2]} exceeds the model's "
-                         f"max_frames {max_frames}")
+        raise ScoreError(f"--candidates {path}: horizon {poses.shape[2]} exceeds the scoring "
+                         f"horizon {max_frames} (the model's max_frames unless --horizon)")
     names = names or [f"file_{k}" for k in range(poses.shape[0])]
     return [Candidate(name=names[k], plan=Plan(stamp_ns=0, period_ns=round(period_s * 1e9),
                                                poses=poses[k], grippers=grippers[k],

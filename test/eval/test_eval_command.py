@@ -174,6 +174,61 @@ def test_plan_choice_shares_a_tie_and_the_true_futures_give_the_perfect_predicto
     assert entry["oracle_chosen"] == ["nominal", "stop_short"]
 
 
+class _TrueFutures:
+    """A perfect predictor with a short window: reads the candidate (pose y) and the time (pose
+    z) off the plan and returns those true frames, so that chaining is needed past its window."""
+
+    max_frames = 3
+    image_size = (8, 8)
+    name = "true futures"
+
+    def __init__(self, frames: np.ndarray) -> None:
+        self.frames = frames
+
+    def predict(self, frame: np.ndarray, instruction: str, poses: np.ndarray,
+                grippers: np.ndarray, *, seed: int = 0, steps: int | None = None) -> np.ndarray:
+        return self.predict_many(frame, instruction, poses[None], grippers[None], seed=seed)[0]
+
+    def predict_many(self, frame: np.ndarray, instruction: str, poses: np.ndarray,
+                     grippers: np.ndarray, *, seed: int = 0, steps: int | None = None
+                     ) -> np.ndarray:
+        assert poses.shape[2] <= self.max_frames
+        k = poses[:, 0, 0, 1, 3].astype(int)
+        t = poses[0, 0, :, 2, 3].astype(int)
+        return self.frames[k][:, t]
+
+
+def test_plan_choice_at_the_episode_end_chains_windows_past_a_look_alike() -> None:
+    rng = np.random.default_rng(3)
+    K, N = 3, 5
+    frames = rng.integers(0, 256, (K, N, 8, 8, 3), dtype=np.uint8)
+    frames[:, 0] = frames[0, 0]
+    frames[2, 2] = frames[0, 2]  # stop_short looks like the goal at the window's end (frame 2)
+    poses = np.broadcast_to(np.eye(4), (K, 2, N, 4, 4)).copy()
+    poses[:, 0, :, 1, 3] = np.arange(K)[:, None]
+    poses[:, 0, :, 2, 3] = np.arange(N)[None, :]
+    cs = CandidateSet(name="s", frame=frames[0, 0], instruction="x",
+                      kinds=["nominal", "grasp_offset", "stop_short"],
+                      success=np.array([True, False, False]), poses=poses,
+                      grippers=np.zeros((K, 2, N)), frames=frames)
+    model = _TrueFutures(frames)
+    out = candidate_figures(model, [cs], EvalConfig(), show_progress=False)
+    entry = out["sets"][0]
+    assert entry["horizon"] == N
+    assert out["choice_horizons"] == [N]
+    assert entry["chosen"] == ["nominal"]
+    assert out["plan_choice_success"] == 1.0
+    assert entry["window"]["chosen"] == ["nominal", "stop_short"]
+    assert out["window_plan_choice_success"] == 0.5
+    assert out["chained_psnr_by_frame"] == [100.0] * N  # the chain carried the true frames
+    one = candidate_figures(model, [cs], EvalConfig(choice_horizon=3), show_progress=False)
+    assert one["plan_choice_success"] == 0.5
+    assert one["sets"][0]["horizon"] == 3
+    assert one["chained_psnr_by_frame"] is None
+    with pytest.raises(EvalError, match="choice_horizon=1"):
+        EvalConfig(choice_horizon=1)
+
+
 def test_markdown_has_no_empty_frame_table_when_only_candidates_were_evaluated() -> None:
     from dreamx_phi_ros.evaluation import markdown
 

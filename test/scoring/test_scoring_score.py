@@ -271,3 +271,23 @@ def test_shipped_sample_bags_score(tmp_path: Path, name: str) -> None:
     else:  # the first plan's future is all recorded; the last one runs past the bag's end
         assert results["observations"][0]["candidates"][0]["recorded_frames"] == 8
         assert results["observations"][-1]["candidates"][0]["recorded_frames"] < 8
+
+
+def test_a_horizon_past_the_model_window_chains_windows(tmp_path: Path) -> None:
+    bag = REPO / "bags" / "transfer_cube_clean_seed0002_candidates"
+    if not bag.is_dir():
+        pytest.skip("sample candidate bag not in this tree")
+    predictor = EncodingPredictor(image_size=(12, 16), max_frames=9)
+    results = score_bag(ScoreConfig(bag=bag, out=tmp_path / "r", horizon=20), predictor)
+    assert (results["horizon"], results["model_window"]) == (20, 9)
+    (item,) = results["observations"]
+    own = [c for c in item["candidates"] if c["future_source"] == "own rollout"]
+    assert all(c["frames"] == 20 and c["recorded_frames"] == 19 for c in own)
+    # one batched call per plan length, then one call per plan and later window (20 frames:
+    # windows 0-8, 8-16, 16-19; the recorded plan is shorter and is cut at its own length)
+    from dreamx_phi_ros.predictor.chain import chain_windows
+
+    later = sum(len(chain_windows(c["frames"], 9)) - 1 for c in item["candidates"])
+    assert predictor.calls.count(("predict", 1)) == later >= 2 * len(own)
+    with pytest.raises(ScoreError, match="--horizon 0"):
+        ScoreConfig(bag=bag, out=tmp_path / "r2", horizon=0)
