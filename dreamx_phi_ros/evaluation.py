@@ -28,8 +28,9 @@ Three measurements against the simulator's ground truth (seeds the training neve
    Candidates tied at the best score share the choice: the figure is their mean success, a
    uniformly random tie-break (two plans that agree up to the horizon are one input, so their
    predictions are identical; the set's order must not decide). The same figures at the end of
-   one window are kept (``window`` per set, ``window_plan_choice_success``): there no outcome is
-   decided yet, so they describe the first 1.6 s, not the choice. Two more figures say how hard a
+   one window (or at the horizon, if it is shorter) are kept (``window`` per set,
+   ``window_plan_choice_success``): at 1.6 s no outcome is decided yet, so they describe the
+   first window, not the choice. Two more figures say how hard a
    set is at the horizon: the same rule applied to the simulator's true futures (a perfect
    predictor; the per-set ``same_plan_as_goal`` lists the candidates whose plan up to the horizon
    is the goal's own), and the expected success of a random choice among the goal's
