@@ -30,10 +30,10 @@ __all__ = ["chain_windows", "predict_chained"]
 def chain_windows(num_poses: int, window: int) -> list[tuple[int, int]]:
     """[start, stop) pose ranges of the windows that cover ``num_poses`` poses (see the module
     docstring); consecutive ranges share one pose."""
-    if window < 2:
-        raise DreamXError(f"window = {window}: chaining needs windows of at least 2 frames")
     if num_poses < 1:
         raise DreamXError(f"num_poses = {num_poses}: expected at least one pose")
+    if window < 1 or (window < 2 and num_poses > window):
+        raise DreamXError(f"window = {window}: chaining needs windows of at least 2 frames")
     ranges = [(0, min(window, num_poses))]
     while ranges[-1][1] < num_poses:
         start = ranges[-1][1] - 1

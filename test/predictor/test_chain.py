@@ -14,6 +14,7 @@ def test_windows_share_one_pose_and_cover_the_plan() -> None:
     assert chain_windows(5, 17) == [(0, 5)]
     assert chain_windows(33, 17) == [(0, 17), (16, 33)]
     assert chain_windows(66, 17) == [(0, 17), (16, 33), (32, 49), (48, 65), (64, 66)]
+    assert chain_windows(1, 1) == [(0, 1)]  # one frame fits a one-frame window: no chaining
     with pytest.raises(DreamXError, match="at least 2 frames"):
         chain_windows(10, 1)
     with pytest.raises(DreamXError, match="num_poses = 0"):
