@@ -46,6 +46,9 @@ PARAMETERS: tuple[ParameterSpec, ...] = (
                   "an arm not listed is identity poses with gripper 0"),
     ParameterSpec("plan_period", 0.1, "seconds between planned poses (the model's frame period)",
                   1e-3, 10.0),
+    ParameterSpec("max_horizon", 0, "longest plan served, in poses; 0 = the model's max_frames. "
+                  "A longer plan is predicted in chained windows (docs/node.md): about one "
+                  "rollout's time per window, and less accurate", 0, 100000),
     ParameterSpec("plan_frame", "world", "required frame_id of plans; empty accepts any one"),
     ParameterSpec("plan_timeout", 0.5, "seconds a partial plan waits for its other parts",
                   1e-3, 60.0),
@@ -85,6 +88,7 @@ class NodeConfig:
     warmup: bool = True
     arms: tuple[str, ...] = ARM_NAMES
     plan_period: float = 0.1
+    max_horizon: int = 0
     plan_frame: str = "world"
     plan_timeout: float = 0.5
     max_plan_age: float = 2.0
@@ -120,6 +124,9 @@ class NodeConfig:
         ):
             raise ConfigError(f"parameter arms={list(self.arms)}: expected distinct names from "
                               f"{list(ARM_NAMES)}")
+        if self.max_horizon == 1:
+            raise ConfigError("parameter max_horizon=1: expected 0 (the model's max_frames) or "
+                              "at least 2 poses (pose 0 and one future pose)")
         if not self.device:
             raise ConfigError("parameter device='': expected a torch device such as cpu")
 

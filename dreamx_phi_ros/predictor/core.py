@@ -80,7 +80,8 @@ class AssemblyConfig:
     period_s: float = 0.1
     """Expected spacing of planned poses (the model's frame period)."""
     max_frames: int = 17
-    """Longest horizon T accepted (the model's ``max_frames``)."""
+    """Longest horizon T accepted (the node's ``max_horizon``: by default the model's
+    ``max_frames``; longer plans are chained)."""
     min_frames: int = 2
     """Shortest horizon T accepted (pose 0 plus at least one future pose)."""
     frame_id: str = "world"
@@ -207,8 +208,10 @@ def validate_plan(
     horizon = next(iter(lengths.values()))
     if not config.min_frames <= horizon <= config.max_frames:
         reason = "too_long" if horizon > config.max_frames else "too_short"
+        hint = (" (raise the max_horizon parameter to predict longer plans in chained windows)"
+                if reason == "too_long" else "")
         raise InputError(reason, f"plan {stamp}: horizon of {horizon} poses; expected "
-                         f"{config.min_frames} to {config.max_frames} (the model's max_frames)")
+                         f"{config.min_frames} to {config.max_frames}{hint}")
     if gripper.positions.shape[0] != horizon:
         raise InputError("length_mismatch", f"plan {stamp}: gripper trajectory has "
                          f"{gripper.positions.shape[0]} points for {horizon} poses")

@@ -47,6 +47,7 @@ from trajectory_msgs.msg import JointTrajectory
 from dreamx_phi_ros.errors import DreamXError
 from dreamx_phi_ros.predictor import output
 from dreamx_phi_ros.predictor.api import ARM_NAMES, PredictorLike, load_predictor
+from dreamx_phi_ros.predictor.chain import chain_windows, predict_chained
 from dreamx_phi_ros.predictor.config import PARAMETERS, ConfigError, NodeConfig, ParameterSpec
 from dreamx_phi_ros.predictor.convert import (
     InputError,
@@ -148,8 +149,9 @@ class PredictorNode(Node):
         self.model_time = LatencyWindow()
         self._limiter = RateLimiter(cfg.warn_period)
         self._lock = threading.Lock()
+        self.max_horizon = cfg.max_horizon or int(predictor.max_frames)
         self._assembler = PlanAssembler(AssemblyConfig(
-            arms=cfg.arms, period_s=cfg.plan_period, max_frames=int(predictor.max_frames),
+            arms=cfg.arms, period_s=cfg.plan_period, max_frames=self.max_horizon,
             frame_id=cfg.plan_frame, timeout_s=cfg.plan_timeout,
         ))
         self._queue = PlanQueue(cfg.plan_queue_depth)
@@ -197,7 +199,8 @@ class PredictorNode(Node):
         self.create_timer(cfg.diagnostics_period, self._publish_diagnostics, diagnostics_group)
         self.get_logger().info(
             f"serving {self.model_name} ({predictor.image_size[0]}x{predictor.image_size[1]}, "
-            f"up to {predictor.max_frames} frames) for arms {list(cfg.arms)}, "
+            f"{predictor.max_frames} frames per window, plans up to {self.max_horizon} poses) "
+            f"for arms {list(cfg.arms)}, "
             f"{cfg.image_transport} camera"
         )
 
@@ -353,6 +356,7 @@ class PredictorNode(Node):
                 plan.stamp_ns, ok=True, message="complete", model=self.model_name,
                 values={
                     "frames": plan.horizon, "period_ns": plan.period_ns,
+                    "windows": len(chain_windows(plan.horizon, int(self.predictor.max_frames))),
                     "first_stamp_ns": stamps[0], "last_stamp_ns": stamps[-1],
                     "height": rollout.shape[1], "width": rollout.shape[2],
                     "frame_id": observation.frame_id,
@@ -369,7 +373,12 @@ class PredictorNode(Node):
         cfg = self.config
         height, width = self.predictor.image_size
         horizon = batch[0].horizon
-        if len(batch) == 1:
+        if horizon > self.predictor.max_frames:  # past one window: chain (docs/node.md)
+            frames = predict_chained(self.predictor, frame, instruction,
+                                     np.stack([p.poses for p in batch]),
+                                     np.stack([p.grippers for p in batch]),
+                                     seed=cfg.seed, steps=cfg.steps or None)
+        elif len(batch) == 1:
             plan = batch[0]
             single = self.predictor.predict(frame, instruction, plan.poses, plan.grippers,
                                             seed=cfg.seed, steps=cfg.steps or None)
@@ -428,7 +437,7 @@ class PredictorNode(Node):
         values: dict[str, object] = {
             "model": self.model_name,
             "image_size": "x".join(str(v) for v in self.predictor.image_size),
-            "max_frames": self.predictor.max_frames,
+            "max_frames": self.predictor.max_frames, "max_horizon": self.max_horizon,
             "device": self.config.device, "dtype": self.config.dtype,
             "rollouts_served": counts.get("rollouts_served", 0),
             "plans_received": counts.get("plans_received", 0),

@@ -82,6 +82,40 @@ def test_one_plan_gives_exactly_t_frames_with_stamps_order_and_completion() -> N
         assert values["model"] == "encoding-double"
 
 
+def test_a_plan_longer_than_the_window_is_chained_up_to_max_horizon() -> None:
+    predictor = EncodingPredictor(max_frames=5)
+    with start(predictor, max_horizon=9, warmup=False) as (node, probe):
+        connect(probe)
+        probe.instruction.publish(String(data="hand over"))
+        send_image(probe, node, 1_000_000_000, value=77)
+        stamp = 1_000_000_000
+        xs = [0.01 * k for k in range(9)]
+        probe.send_plan(stamp, xs)
+        wait_for(lambda: len(probe.completed()) == 1 and len(probe.strips) == 1,
+                 what="the completion and filmstrip")
+        done = probe.completed()[0]
+        assert (done["frames"], done["windows"]) == ("9", "2")
+        assert done["last_stamp_ns"] == str(stamp + 8 * PERIOD_NS)
+        strip = output.filmstrip_frames(probe.strips[0], 9)[:, 0, 0]
+        # Window 0 (poses 0-4) sees the camera (blue 77); window 1 (poses 4-8) starts from
+        # window 0's last frame (red 4), and each frame keeps its own pose's x (green).
+        assert strip[:, 0].tolist() == [0, 1, 2, 3, 4, 1, 2, 3, 4]
+        assert strip[:, 1].tolist() == [round(x * 100) for x in xs]
+        assert strip[:, 2].tolist() == [77] * 5 + [4] * 4
+        assert predictor.calls == [("predict_many", 1), ("predict", 1)]
+        # Past max_horizon the plan is refused, and the reason says how to serve it.
+        probe.send_plan(2_000_000_000, [0.0] * 10)
+        wait_for(lambda: node.counters.get("dropped_invalid_too_long") == 1, what="the refusal")
+        values = {kv.key: kv.value for kv in node_status(probe)}
+        assert values["max_horizon"] == "9"
+
+
+def node_status(probe: Probe) -> list[Any]:
+    wait_for(lambda: len(probe.diagnostics) >= 1, what="diagnostics")
+    with probe.lock:
+        return list(probe.diagnostics[-1].status[0].values)
+
+
 def test_bad_input_is_counted_and_the_node_keeps_serving() -> None:
     predictor = EncodingPredictor(max_frames=5)
     with start(predictor, plan_timeout=1.5, warn_period=60.0) as (node, probe):

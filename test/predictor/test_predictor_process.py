@@ -72,6 +72,8 @@ def test_config_errors_name_field_value_and_expectation() -> None:
         NodeConfig(dtype="float8")
     with pytest.raises(ConfigError, match=r"parameter arms=\['left', 'left'\]"):
         NodeConfig(arms=("left", "left"))
+    with pytest.raises(ConfigError, match=r"parameter max_horizon=1: expected 0"):
+        NodeConfig(max_horizon=1)
     with pytest.raises(ConfigError, match=r"unknown predictor parameters \['max_btach'\]"):
         NodeConfig.from_values({"max_btach": 2})
 
