@@ -544,13 +544,54 @@ def _fingerprint(parts: Any, source_len: int, config: TrainConfig, clips: Sequen
     return h.hexdigest()[:16]
 
 
+#: Clips per saved part of a cache being built (an interrupted build resumes from its parts).
+CACHE_PART_CLIPS = 200
+
+
 @torch.no_grad()
 def build_cache(parts: Any, source: ClipSource, clips: Sequence[int], config: TrainConfig,
                 device: torch.device, *, jepa: JepaAlignment | None = None,
-                show: bool = True) -> LatentCache:
-    """Encode every clip once: VAE latents of frames and depth, text, actions, mask tokens."""
+                show: bool = True, parts_dir: Path | None = None,
+                part_clips: int = CACHE_PART_CLIPS) -> LatentCache:
+    """Encode every clip once: VAE latents of frames and depth, text, actions, mask tokens.
+
+    With ``parts_dir``, every ``part_clips`` clips are saved there (atomically) as they are done,
+    and parts already there are loaded instead of encoded: a build that was stopped resumes. The
+    folder must belong to this exact cache (``load_or_build_cache`` names it by fingerprint).
+    """
     from tqdm import tqdm
 
+    rows: dict[str, list[torch.Tensor]] = {}
+    with tqdm(total=len(clips), desc="latent cache", unit="clip", disable=not show,
+              leave=False) as bar:
+        for first in range(0, len(clips), part_clips):
+            ids = list(clips[first:first + part_clips])
+            file = (parts_dir / f"part-{first:07d}-{len(ids)}.safetensors"
+                    if parts_dir is not None else None)
+            if file is not None and file.exists():
+                part = load_file(str(file))
+            else:
+                part = _encode_clips(parts, source, ids, config, device, jepa=jepa, bar=bar)
+                if file is not None:
+                    _save_atomic(part, file)
+            if bar.n < first + len(ids):  # loaded, not encoded
+                bar.update(first + len(ids) - bar.n)
+            for k, v in part.items():
+                rows.setdefault(k, []).append(v)
+    return LatentCache(clips=list(clips), **{k: torch.cat(v) for k, v in rows.items()})
+
+
+def _save_atomic(tensors: dict[str, torch.Tensor], file: Path) -> None:
+    file.parent.mkdir(parents=True, exist_ok=True)
+    tmp = file.parent / f".{file.name}.tmp-{uuid.uuid4().hex[:8]}"
+    save_file({k: v.contiguous() for k, v in tensors.items()}, str(tmp))
+    os.replace(tmp, file)
+
+
+def _encode_clips(parts: Any, source: ClipSource, clips: Sequence[int], config: TrainConfig,
+                  device: torch.device, *, jepa: JepaAlignment | None,
+                  bar: Any) -> dict[str, torch.Tensor]:
+    """The cache's tensors for ``clips``, stacked along dim 0 (see :func:`build_cache`)."""
     from model.actions import latent_actions, missing_arms
 
     mc = parts.config
@@ -561,7 +602,8 @@ def build_cache(parts: Any, source: ClipSource, clips: Sequence[int], config: Tr
         "latents", "depth", "has_depth", "text", "A", "A_inv", "g", "mask_tokens", "has_mask",
         "jepa_tokens", "jepa_inside")}
     texts: dict[str, torch.Tensor] = {}
-    for i in tqdm(clips, desc="latent cache", unit="clip", disable=not show, leave=False):
+    for i in clips:
+        bar.update(1)
         clip: Clip = source[i]
         t = clip.num_frames
         if (t - 1) % vae.temporal_factor:
@@ -619,23 +661,26 @@ def build_cache(parts: Any, source: ClipSource, clips: Sequence[int], config: Tr
             tokens, inside = jepa.teacher_targets(video, mask)
             rows["jepa_tokens"].append(tokens[0].float().cpu())
             rows["jepa_inside"].append(inside[0].cpu())
-    stacked = {k: torch.stack(v) for k, v in rows.items() if v}
-    return LatentCache(clips=list(clips), **stacked)
+    return {k: torch.stack(v) for k, v in rows.items() if v}
 
 
 def load_or_build_cache(path: Path, parts: Any, source: ClipSource, clips: Sequence[int],
                         config: TrainConfig, info: DistInfo, *, jepa: JepaAlignment | None,
                         show: bool) -> tuple[LatentCache, bool]:
-    """The cache at ``path`` if its fingerprint matches, else encode (rank 0), save atomically."""
+    """The cache at ``path`` if its fingerprint matches, else encode (rank 0), save atomically.
+
+    While it is built, its parts are kept in ``latents-<key>.parts/`` (removed once the whole
+    cache is saved), so a run stopped during the encoding resumes it where it stopped.
+    """
     key = _fingerprint(parts, len(source), config, clips, jepa is not None)
     file = path / f"latents-{key}.safetensors"
     if not file.exists():
         if info.main:
-            cache = build_cache(parts, source, clips, config, info.device, jepa=jepa, show=show)
-            path.mkdir(parents=True, exist_ok=True)
-            tmp = path / f".{file.name}.tmp-{uuid.uuid4().hex[:8]}"
-            save_file({k: v.contiguous() for k, v in cache.tensors().items()}, str(tmp))
-            os.replace(tmp, file)
+            parts_dir = path / f"latents-{key}.parts"
+            cache = build_cache(parts, source, clips, config, info.device, jepa=jepa, show=show,
+                                parts_dir=parts_dir)
+            _save_atomic(cache.tensors(), file)
+            shutil.rmtree(parts_dir, ignore_errors=True)
         _barrier(info)
         if info.main:
             return cache, False
@@ -927,6 +972,11 @@ def train(config: TrainConfig, source: ClipSource, out: str | Path, *,
     t_start = time.perf_counter()
     info = init_distributed(device)
     out = Path(out)
+    if resume and latest_checkpoint(out) is None and not (
+        (out / "run.json").exists() or (out / "cache").is_dir()
+    ):
+        raise CheckpointError(f"--resume: {out / 'checkpoints'} holds no checkpoint, and {out} "
+                              "has no run.json or latent cache of a stopped run")
     if config.batch_size % info.world:
         raise TrainingConfigError(
             f"batch_size = {config.batch_size} does not split over {info.world} ranks"
@@ -1028,10 +1078,12 @@ def train(config: TrainConfig, source: ClipSource, out: str | Path, *,
 
     # 8.4 Resume.
     start = 0
-    if resume:
-        folder = latest_checkpoint(out)
-        if folder is None:
-            raise CheckpointError(f"--resume: {out / 'checkpoints'} holds no checkpoint")
+    folder = latest_checkpoint(out) if resume else None
+    if resume and folder is None and info.main:
+        # Stopped before its first checkpoint (while encoding the latent cache, say): start at
+        # step 0; the cache, or the parts of it that were saved, are reused.
+        log(f"resume: no checkpoint in {out / 'checkpoints'} yet; starting at step 0")
+    if folder is not None:
         state = json.loads((folder / "state.json").read_text(encoding="utf-8"))
         saved = TrainConfig.from_dict(state["config"])
         if saved.stage != config.stage:

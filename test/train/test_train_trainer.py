@@ -109,6 +109,59 @@ def test_latent_cache_is_reused_and_gives_the_same_run(tmp_path: Path) -> None:
     assert len(list((tmp_path / "cache").glob("latents-*.safetensors"))) == 1
 
 
+class _Refusing:
+    """A clip source that fails on the given clip indices (a stop, or a clip that must not be
+    read again)."""
+
+    def __init__(self, source: SyntheticClips, refuse: set[int]) -> None:
+        self.source, self.refuse = source, refuse
+
+    def __len__(self) -> int:
+        return len(self.source)
+
+    def __getitem__(self, i: int) -> Clip:
+        if i in self.refuse:
+            raise RuntimeError(f"clip {i} read")
+        return self.source[i]
+
+
+def test_a_stopped_cache_build_resumes_from_its_saved_parts(tmp_path: Path) -> None:
+    from model.checkpoint import build_model
+    from model.config import preset
+    from model.trainer import build_cache
+
+    parts, clips, cpu = build_model(preset("tiny"), seed=0), _clips(3), torch.device("cpu")
+    cfg = recipe("teacher", "tiny", steps=1)
+    whole = build_cache(parts, clips, [0, 1, 2], cfg, cpu, show=False)
+    saved = tmp_path / "parts"
+    with pytest.raises(RuntimeError, match="clip 2 read"):  # stopped in the second part
+        build_cache(parts, _Refusing(clips, {2}), [0, 1, 2], cfg, cpu, show=False,
+                    parts_dir=saved, part_clips=2)
+    assert [p.name for p in saved.iterdir()] == ["part-0000000-2.safetensors"]
+    # Clips 0 and 1 now come from the saved part, never from the source.
+    resumed = build_cache(parts, _Refusing(clips, {0, 1}), [0, 1, 2], cfg, cpu, show=False,
+                          parts_dir=saved, part_clips=2)
+    a, b = whole.tensors(), resumed.tensors()
+    assert set(a) == set(b)
+    assert all(torch.equal(a[k], b[k]) for k in a)
+
+
+def test_resume_before_the_first_checkpoint_starts_at_step_0_on_the_cache(tmp_path: Path
+                                                                          ) -> None:
+    cfg = recipe("teacher", "tiny", steps=2, checkpoint_every=2)
+    stopped = train(cfg, _clips(), tmp_path, stop_after=0, show_progress=False, log=_quiet)
+    assert not (tmp_path / "checkpoints" / "latest").exists()
+    assert not stopped.cache_hit
+    said: list[str] = []
+    rest = train(cfg, _clips(), tmp_path, resume=True, show_progress=False, log=said.append)
+    assert rest.start_step == 0
+    assert rest.cache_hit
+    assert any("no checkpoint" in line and "starting at step 0" in line for line in said)
+    fresh = train(cfg, _clips(), tmp_path / "fresh", show_progress=False, log=_quiet)
+    assert rest.losses == fresh.losses
+    assert not list((tmp_path / "cache").glob("*.parts"))  # parts go once the cache is whole
+
+
 def test_checkpoint_folder_has_every_hyper_parameter_and_no_pickle(tmp_path: Path) -> None:
     cfg = recipe("teacher", "tiny", steps=2)
     train(cfg, _clips(), tmp_path, show_progress=False, log=_quiet)
