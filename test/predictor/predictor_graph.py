@@ -75,7 +75,16 @@ def ros_graph(*nodes_factories: Callable[[Context], Node]) -> Iterator[list[Any]
     rclpy.init(context=context)
     nodes: list[Any] = []
     executor = MultiThreadedExecutor(num_threads=4, context=context)
-    thread = threading.Thread(target=executor.spin, daemon=True)
+    stop = threading.Event()
+
+    def spin() -> None:
+        # Not executor.spin(): the executor's shutdown destroys the guard condition that a
+        # spinning thread may be about to wait on (an AttributeError in that thread), so this
+        # thread is stopped and joined before the executor is shut down.
+        while not stop.is_set() and context.ok():
+            executor.spin_once(timeout_sec=0.05)
+
+    thread = threading.Thread(target=spin, daemon=True)
     try:
         for factory in nodes_factories:
             node = factory(context)
@@ -90,12 +99,13 @@ def ros_graph(*nodes_factories: Callable[[Context], Node]) -> Iterator[list[Any]
         for node in nodes:
             if hasattr(node, "close"):
                 node.close()
-        executor.shutdown(timeout_sec=10.0)
+        stop.set()
         if thread.is_alive():
             thread.join(timeout=10.0)
         if thread.is_alive():
             rclpy.try_shutdown(context=context)
-            raise RuntimeError("the test graph's executor was still spinning 10 s after shutdown")
+            raise RuntimeError("the test graph's executor was still spinning 10 s after the stop")
+        executor.shutdown(timeout_sec=10.0)
         for node in nodes:
             node.destroy_node()
         rclpy.try_shutdown(context=context)
