@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import threading
+import time
 from typing import Any
 
 import numpy as np
@@ -178,14 +180,17 @@ def test_bad_input_is_counted_and_the_node_keeps_serving() -> None:
 
 
 def test_a_burst_of_plans_is_batched_into_one_predict_many_call() -> None:
-    predictor = EncodingPredictor(max_frames=5, delay_s=1.0)
-    with start(predictor, max_batch=8, warmup=False) as (node, probe):
+    gate = threading.Event()
+    predictor = EncodingPredictor(max_frames=5, gate=gate)
+    with start(predictor, max_batch=8, max_plan_age=60.0, warmup=False) as (node, probe):
         connect(probe)
         send_image(probe, node, 1_000_000, value=3)
-        probe.send_plan(1_000_000, [0.0] * 5)  # occupies the model for 1 s
+        probe.send_plan(1_000_000, [0.0] * 5)  # holds the model until the gate opens
         wait_for(lambda: len(predictor.calls) == 1, what="the first call")
         for i in range(1, 6):
             probe.send_plan(1_000_000 + i, [0.01 * i] * 5)
+        wait_for(lambda: node.counters.get("plans_received") == 6, what="the burst")
+        gate.set()
         wait_for(lambda: len(probe.completed()) == 6, timeout_s=15.0, what="six rollouts")
         assert predictor.calls == [("predict", 1), ("predict_many", 5)]
         batched = {int(d["plan_stamp_ns"]): d for d in probe.completed()[1:]}
@@ -198,13 +203,17 @@ def test_a_burst_of_plans_is_batched_into_one_predict_many_call() -> None:
 
 
 def test_stale_plans_are_dropped_when_their_turn_comes() -> None:
-    predictor = EncodingPredictor(max_frames=5, delay_s=0.5)
+    gate = threading.Event()
+    predictor = EncodingPredictor(max_frames=5, gate=gate)
     with start(predictor, max_plan_age=0.2, warmup=False) as (node, probe):
         connect(probe)
         send_image(probe, node, 1_000, value=3)
         probe.send_plan(1_000, [0.0] * 3)
         wait_for(lambda: len(predictor.calls) == 1, what="the first call")
-        probe.send_plan(2_000, [0.0] * 3)  # waits 0.5 s > max_plan_age
+        probe.send_plan(2_000, [0.0] * 3)
+        wait_for(lambda: node.counters.get("plans_received") == 2, what="the second plan")
+        time.sleep(0.4)  # the second plan waits longer than max_plan_age for the busy model
+        gate.set()
         wait_for(lambda: node.counters.get("dropped_stale") == 1, what="the stale drop")
         wait_for(lambda: probe.dropped() == ["dropped: stale"], what="the stale notice")
         assert node.counters.get("rollouts_served") == 1
