@@ -8,6 +8,9 @@ Encodes and decodes `--clips` clips of the model's horizon (spread evenly over t
 prints the mean PSNR (dB, 0-255 frames) of each frame, then the copy-observation PSNR of frames
 1..T (clips whose frames do not change are left out of that mean). The causal VAE encodes frame
 0 alone and then steps of 4 frames; a per-frame table shows which latent steps reconstruct well.
+Where the dataset has object masks, the PSNR over the object's pixels (the mask grown by 2
+pixels, all frames) is printed too: the object is well under 1 % of a frame, so the whole-frame
+figure says little about whether the autoencoder keeps it.
 """
 
 from __future__ import annotations
@@ -25,6 +28,18 @@ def _psnr(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     mse = ((a.astype(np.float64) - b.astype(np.float64)) ** 2).mean(axis=(1, 2, 3))
     with np.errstate(divide="ignore"):
         return np.asarray(10 * np.log10(255.0**2 / mse))
+
+
+def _object_psnr(a: np.ndarray, b: np.ndarray, mask: np.ndarray, margin: int = 2) -> float | None:
+    """PSNR over the pixels of (T, H, W) ``mask`` grown by ``margin``; None without any."""
+    import cv2
+
+    kernel = np.ones((2 * margin + 1, 2 * margin + 1), np.uint8)
+    grown = np.stack([cv2.dilate(m.astype(np.uint8), kernel) > 0 for m in mask])
+    if not grown.any():
+        return None
+    err = (a.astype(np.float64) - b.astype(np.float64)) ** 2
+    return float(10 * np.log10(255.0**2 / err[grown].mean()))
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -53,20 +68,29 @@ def main(argv: list[str] | None = None) -> int:
     source = LeRobotClips(args.dataset, frames=mc.max_frames - 1, stride=1, cameras=[args.camera],
                           size=(mc.height, mc.width))
     rows = np.unique(np.linspace(0, len(source) - 1, args.clips).round().astype(int))
-    recon, copy = [], []
+    recon, copy, obj = [], [], []
     with torch.no_grad():
         for row in rows:
-            frames = source[int(row)].frames
+            clip = source[int(row)]
+            frames = clip.frames
             video = frames_to_video(frames[None])
-            out = vae.decode(vae.encode(video).latent_dist.mean, return_dict=False)[0]
-            recon.append(_psnr(video_to_frames(out)[0], frames))
+            out = video_to_frames(vae.decode(vae.encode(video).latent_dist.mean,
+                                             return_dict=False)[0])[0]
+            recon.append(_psnr(out, frames))
             copy.append(_psnr(np.repeat(frames[:1], len(frames), axis=0), frames)[1:])
+            if clip.mask is not None:
+                value = _object_psnr(out, frames, clip.mask)
+                if value is not None:
+                    obj.append(value)
     per_frame = np.mean(recon, axis=0)
     moving = [c for c in copy if np.isfinite(c).all()]
     print(f"{len(rows)} clips of {mc.max_frames} frames from {args.dataset}")
     print("reconstruction PSNR per frame: " + " ".join(f"{v:.1f}" for v in per_frame))
     print(f"reconstruction PSNR frames 1..T: {per_frame[1:].mean():.2f} dB "
           f"(frame 0: {per_frame[0]:.2f} dB)")
+    if obj:
+        print(f"reconstruction PSNR over the object's pixels: {np.mean(obj):.2f} dB "
+              f"({len(obj)} clips with a mask)")
     if moving:
         print(f"copy-observation PSNR frames 1..T: {np.mean(moving):.2f} dB "
               f"({len(moving)} clips that move)")

@@ -65,6 +65,8 @@ from dreamx_phi_ros.errors import DreamXError
 from dreamx_phi_ros.predictor.chain import predict_chained
 
 METHODS = ("student", "teacher", "copy", "blind", "vae")
+OBJECT_MARGIN = 2
+"""Pixels by which the object mask is grown for the object-region PSNR."""
 LABELS = {"student": "student (few-step)", "teacher": "teacher (N-step)",
           "copy": "copy observation", "blind": "action-blind student",
           "vae": "VAE reconstruction (bound)"}
@@ -161,6 +163,25 @@ def ssim(pred: NDArray[np.uint8], true: NDArray[np.uint8]) -> NDArray[np.float64
 # 2. Models ----------------------------------------------------------------------------------------
 
 
+def object_psnr(pred: NDArray[np.uint8], true: NDArray[np.uint8], mask: NDArray[np.bool_],
+                margin: int = OBJECT_MARGIN) -> float | None:
+    """dB over the object's pixels of (N, H, W, 3) frames: those of the (N, H, W) mask grown by
+    ``margin`` pixels (its blurred edges); None when the mask is empty. The object is well under
+    1 % of a frame, so the whole-frame PSNR hardly sees whether a prediction keeps it (identical
+    pixels give 100, as :func:`psnr`)."""
+    import cv2
+
+    if pred.shape != true.shape or mask.shape != true.shape[:3]:
+        raise EvalError(f"object_psnr: shapes differ, {pred.shape} vs {true.shape} with a mask "
+                        f"of {mask.shape}")
+    kernel = np.ones((2 * margin + 1, 2 * margin + 1), np.uint8)
+    grown = np.stack([cv2.dilate(m.astype(np.uint8), kernel) > 0 for m in mask])
+    if not grown.any():
+        return None
+    err = (pred.astype(np.float64) - true.astype(np.float64)) ** 2
+    return min(float(10 * np.log10(255.0**2 / max(float(err[grown].mean()), 1e-10))), 100.0)
+
+
 def action_blind(predictor: Any) -> Any:
     """A copy of ``predictor`` whose PRoPE branches output zero (the plan cannot reach it)."""
     import torch
@@ -201,6 +222,17 @@ def _load(path: Path) -> Any:
         raise EvalError(f"{path}: {exc}") from exc
 
 
+def _fit_mask(mask: NDArray[np.bool_], size: tuple[int, int]) -> NDArray[np.bool_]:
+    """The mask at ``size``: every pixel the object covers in part (a small object survives)."""
+    import cv2
+
+    h, w = size
+    if mask.shape[1:3] == (h, w):
+        return mask
+    return np.stack([cv2.resize(m.astype(np.float32), (w, h), interpolation=cv2.INTER_AREA) > 0
+                     for m in mask])
+
+
 def _fit(frames: NDArray[np.uint8], size: tuple[int, int]) -> NDArray[np.uint8]:
     import cv2
 
@@ -222,6 +254,8 @@ class HeldOutClip:
     instruction: str
     episode: int
     start: int
+    mask: NDArray[np.bool_] | None = None
+    """(T + 1, H, W) manipulated-object mask, where the dataset has one."""
 
 
 def held_out_clips(dataset: Path, config: EvalConfig, frames: int) -> list[HeldOutClip]:
@@ -229,7 +263,8 @@ def held_out_clips(dataset: Path, config: EvalConfig, frames: int) -> list[HeldO
     from dreamx_phi_ros.lerobot.reader import ClipConfig, ClipReader
 
     key = f"observation.images.{config.camera}"
-    reader: Any = ClipReader(dataset, ClipConfig(frames=frames - 1, video_keys=(key,)))
+    mask_key = f"observation.mask.{config.camera}"
+    reader: Any = ClipReader(dataset, ClipConfig(frames=frames - 1, video_keys=(key, mask_key)))
     if key not in reader.video_keys:
         raise EvalError(f"{dataset}: no video {key}; the dataset has {sorted(reader.video_keys)}")
     starts = reader.clip_starts()
@@ -241,9 +276,11 @@ def held_out_clips(dataset: Path, config: EvalConfig, frames: int) -> list[HeldO
     for i in dict.fromkeys(pick):
         raw = reader[i]
         e, s = starts[i]
+        mask = np.asarray(raw[mask_key]).astype(bool) if mask_key in raw else None
         out.append(HeldOutClip(frames=np.asarray(raw[key]), poses=np.asarray(raw["plan.poses"]),
                                grippers=np.asarray(raw["plan.grippers"]),
-                               instruction=str(raw["task"]), episode=int(e), start=int(s)))
+                               instruction=str(raw["task"]), episode=int(e), start=int(s),
+                               mask=mask if mask is not None and mask.ndim == 3 else None))
     return out
 
 
@@ -256,6 +293,7 @@ def frame_quality(student: Any, teacher: Any | None, blind: Any, clips: list[Hel
     size = student.image_size
     per: dict[str, dict[str, list[list[float]]]] = {
         m: {"psnr": [], "ssim": []} for m in METHODS if m != "teacher" or teacher is not None}
+    objects: dict[str, list[float]] = {m: [] for m in per}
     seconds: dict[str, float] = {m: 0.0 for m in per}
     sheet: dict[str, NDArray[np.uint8]] = {}
     for n, clip in enumerate(tqdm(clips, desc="eval clips", unit="clip", disable=not show_progress)):
@@ -275,6 +313,11 @@ def frame_quality(student: Any, teacher: Any | None, blind: Any, clips: list[Hel
             seconds[method] += time.perf_counter() - t0
             per[method]["psnr"].append(psnr(videos[method], true).tolist())
             per[method]["ssim"].append(ssim(videos[method], true).tolist())
+            if clip.mask is not None:
+                mask = _fit_mask(clip.mask, size)
+                value = object_psnr(videos[method][1:], true[1:], mask[1:])
+                if value is not None:
+                    objects[method].append(value)
         if n == 0:
             sheet = {"true": true, **videos}
     result: dict[str, Any] = {}
@@ -285,6 +328,8 @@ def frame_quality(student: Any, teacher: Any | None, blind: Any, clips: list[Hel
             "psnr_per_frame": p.mean(axis=0).tolist(), "ssim_per_frame": s.mean(axis=0).tolist(),
             "psnr_future_mean": float(p[:, 1:].mean()), "ssim_future_mean": float(s[:, 1:].mean()),
             "psnr_per_clip": p[:, 1:].mean(axis=1).tolist(),
+            "object_psnr_future_mean": _mean(objects[method]),
+            "clips_with_object_mask": len(objects[method]),
             "seconds_per_clip": seconds[method] / len(clips),
         }
     result["clips"] = [{"episode": c.episode, "start": c.start, "instruction": c.instruction}
@@ -572,12 +617,14 @@ def markdown(results: dict[str, Any]) -> str:
     q = results.get("frame_quality", {})
     lines: list[str] = []
     if q:
-        lines += ["| method | mean PSNR frames 1..T (dB) | mean SSIM frames 1..T | s per clip |",
-                  "|---|---|---|---|"]
+        lines += ["| method | mean PSNR frames 1..T (dB) | mean SSIM frames 1..T | "
+                  "object PSNR frames 1..T (dB) | s per clip |", "|---|---|---|---|---|"]
     for m in METHODS:
         if m in q:
+            o = q[m].get("object_psnr_future_mean")
             lines.append(f"| {LABELS[m]} | {q[m]['psnr_future_mean']:.2f} | "
-                         f"{q[m]['ssim_future_mean']:.3f} | {q[m]['seconds_per_clip']:.1f} |")
+                         f"{q[m]['ssim_future_mean']:.3f} | {'n/a' if o is None else f'{o:.2f}'} | "
+                         f"{q[m]['seconds_per_clip']:.1f} |")
     c = results.get("candidates")
     if c:
         f = c["faithfulness"]

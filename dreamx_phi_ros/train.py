@@ -71,6 +71,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="vae stage: train the decoder only; the encoder and the --init "
                              "model's latent statistics stay, so the result can replace a trained "
                              "model's decoder (`dreamx-phi model with-vae`)")
+    parser.add_argument("--vae-object-weight", type=float, default=None,
+                        help="vae stage: weight of the reconstruction error over the object "
+                             "mask's pixels, added to the whole frame's (default 0: off)")
     parser.add_argument("--warmup-steps", type=int, default=None,
                         help="learning-rate warm-up steps (default: the recipe's; sim-small: 500)")
     parser.add_argument("--decay-steps", type=int, default=None,
@@ -91,7 +94,8 @@ def config_from_args(args: argparse.Namespace) -> Any:
 
     overrides: dict[str, Any] = {}
     for name in ("steps", "batch_size", "seed", "checkpoint_every", "eval_every", "precision",
-                 "jepa_teacher", "motion_threshold", "parallel", "vae_frames"):
+                 "jepa_teacher", "motion_threshold", "parallel", "vae_frames",
+                 "vae_object_weight"):
         value = getattr(args, name)
         if value is not None:
             overrides[name] = value

@@ -173,6 +173,15 @@ class TrainConfig:
     """Autoencoder stage: train on a random window of this many frames (4n + 1) of each clip
     instead of the whole clip (0). Cheaper, but only the window's latent steps are trained (the
     causal cache of later ones drifts): start on windows, finish on whole clips."""
+    vae_object_weight: float = 0.0
+    """Autoencoder stage: weight of an object term, the L1 + MSE reconstruction error over the
+    manipulated object's pixels (the clip's mask, grown by ``vae_object_margin`` pixels), added
+    to the whole-frame error. The object covers well under 1 % of a frame, so an unweighted loss
+    can drop it altogether; at weight 1 its pixels count as much as the rest of the frame
+    together (the autoencoder's counterpart of the mask weighting of eq. 7). 0 turns it off;
+    clips without a mask add nothing."""
+    vae_object_margin: int = 2
+    """Pixels by which the object mask is grown for the object term (its blurred edges)."""
     vae_decoder_only: bool = False
     """Autoencoder stage: train only the decoder (``post_quant_conv`` and ``decoder``). The encoder,
     and so the latent space a transformer was trained in, stays fixed, and the exported model keeps
@@ -220,6 +229,10 @@ class TrainConfig:
                 f"OptimConfig.decay_steps = {self.optim.decay_steps} exceeds TrainConfig.steps = "
                 f"{self.steps}; expected at most the run's steps"
             )
+        if self.vae_object_weight < 0 or self.vae_object_margin < 0:
+            raise TrainingConfigError(
+                f"TrainConfig.vae_object_weight = {self.vae_object_weight}, vae_object_margin = "
+                f"{self.vae_object_margin}; expected both >= 0")
         if self.vae_decoder_only and self.stage != "vae":
             raise TrainingConfigError(
                 f"TrainConfig.vae_decoder_only = True with stage {self.stage!r}; it applies to "
@@ -1298,9 +1311,12 @@ def _with_latent_stats(parts: Any, source: ClipSource, clips: Sequence[int],
 
 def _vae_loss(vae: nn.Module, source: ClipSource, clips: Sequence[int], config: TrainConfig,
               dev: torch.device, step: int, rank: int) -> tuple[torch.Tensor, dict[str, float]]:
-    """Autoencoder stage: L1 + MSE reconstruction of the clip and a small KL (section 3.1 VAE)."""
+    """Autoencoder stage: L1 + MSE reconstruction of the clip and a small KL (section 3.1 VAE),
+    plus ``vae_object_weight`` times the same error over the object's pixels."""
     gen = _step_generator(config.seed, step, rank)
-    clips_frames = [source[i].frames for i in clips]
+    samples = [source[i] for i in clips]
+    clips_frames = [c.frames for c in samples]
+    clips_masks = [c.mask for c in samples]
     if config.vae_frames:
         shortest = min(len(f) for f in clips_frames)
         if shortest < config.vae_frames:
@@ -1309,6 +1325,8 @@ def _vae_loss(vae: nn.Module, source: ClipSource, clips: Sequence[int], config: 
                                generator=gen).tolist()
         clips_frames = [f[s: s + config.vae_frames]
                         for f, s in zip(clips_frames, starts, strict=True)]
+        clips_masks = [None if m is None else m[s: s + config.vae_frames]
+                       for m, s in zip(clips_masks, starts, strict=True)]
     video = torch.cat([_frames_to_video(f, dev) for f in clips_frames])
     posterior = vae.encode(video).latent_dist  # type: ignore[operator]
     eps = torch.randn(posterior.mean.shape, generator=gen).to(dev)
@@ -1318,8 +1336,36 @@ def _vae_loss(vae: nn.Module, source: ClipSource, clips: Sequence[int], config: 
     mse = F.mse_loss(recon, video)
     kl = posterior.kl().mean() / posterior.mean[0].numel()
     loss = l1 + mse + config.vae_kl_weight * kl
-    return loss, {"recon": float(l1.detach()), "mse": float(mse.detach()),
-                  "kl": float(kl.detach())}
+    stats = {"recon": float(l1.detach()), "mse": float(mse.detach()), "kl": float(kl.detach())}
+    if config.vae_object_weight > 0:
+        obj = object_weights(clips_masks, tuple(video.shape), config.vae_object_margin, dev)
+        if obj is not None:
+            err = recon - video
+            pixels = obj.sum() * video.shape[1]
+            obj_l1 = (err.abs() * obj).sum() / pixels
+            obj_mse = (err.square() * obj).sum() / pixels
+            loss = loss + config.vae_object_weight * (obj_l1 + obj_mse)
+            stats.update(object_recon=float(obj_l1.detach()), object_mse=float(obj_mse.detach()))
+    return loss, stats
+
+
+def object_weights(masks: Sequence[np.ndarray | None], shape: tuple[int, ...], margin: int,
+                   dev: torch.device) -> torch.Tensor | None:
+    """(B, 1, T, H, W) 0/1 weights of the object's pixels, each clip's mask (T, H, W) grown by
+    ``margin`` pixels; clips without a mask weigh 0. None when no pixel is an object's."""
+    b, _, t, h, w = shape
+    out = torch.zeros(b, 1, t, h, w, device=dev)
+    for k, m in enumerate(masks):
+        if m is None:
+            continue
+        if m.shape != (t, h, w):
+            raise DatasetError(f"object mask of shape {m.shape} for a clip of {t} frames of "
+                               f"{h}x{w}")
+        grown = torch.from_numpy(np.asarray(m, dtype=bool)).float().to(dev)[None]
+        if margin:
+            grown = F.max_pool2d(grown, 2 * margin + 1, stride=1, padding=margin)
+        out[k, 0] = grown[0]
+    return out if bool(out.any()) else None
 
 
 def _resumable_modules(stage: Stage, trained: nn.Module, objective: nn.Module | None,

@@ -16,6 +16,7 @@ from dreamx_phi_ros.evaluation import (
     action_blind,
     bars,
     candidate_figures,
+    object_psnr,
     psnr,
     read_candidate_set,
     ssim,
@@ -39,6 +40,19 @@ def test_psnr_and_ssim_against_hand_values() -> None:
     assert ssim(noisy, a).max() < 0.9
     with pytest.raises(EvalError, match="shapes differ"):
         psnr(a, a[:1])
+
+
+def test_object_psnr_counts_only_the_grown_mask() -> None:
+    true = np.zeros((1, 10, 10, 3), np.uint8)
+    pred = true.copy()
+    pred[0, 0, 0] = 255  # far from the object: not counted
+    mask = np.zeros((1, 10, 10), bool)
+    mask[0, 5, 5] = True
+    assert object_psnr(pred, true, mask, margin=1) == pytest.approx(100.0)
+    pred[0, 4, 4] = 255  # inside the grown 3x3 square: 1 of 9 pixels, all channels
+    assert object_psnr(pred, true, mask, margin=1) == pytest.approx(10 * np.log10(9))
+    assert object_psnr(pred, true, mask, margin=0) == pytest.approx(100.0)
+    assert object_psnr(pred, true, np.zeros_like(mask)) is None
 
 
 def test_eval_config_rejects_bad_values() -> None:
@@ -259,7 +273,8 @@ def test_eval_runs_on_a_tiny_held_out_subset(tmp_path: Path) -> None:
 
     topics = tmp_path / "topics.yaml"
     topics.write_text("fps: 10\ncameras:\n  angle:\n    image: {topics: "
-                      "[/observation/angle/image/compressed]}\n")
+                      "[/observation/angle/image/compressed]}\n"
+                      "    mask: {topics: [/observation/angle/mask]}\n")
     assert main(["convert", str(BAGS / "transfer_cube_clean_seed0000"), "--out",
                  str(tmp_path / "ds"), "--config", str(topics), "--workers", "1"]) == 0
     save_checkpoint(tmp_path / "tiny", build_model(preset("tiny"), seed=0))
@@ -273,6 +288,8 @@ def test_eval_runs_on_a_tiny_held_out_subset(tmp_path: Path) -> None:
     assert len(q["student"]["psnr_per_frame"]) == 9
     assert len(results["frame_quality"]["clips"]) == 2
     assert q["copy"]["psnr_per_frame"][0] == 100.0  # frame 0 of copy is the observation itself
+    assert q["student"]["clips_with_object_mask"] == 2  # the sample bag records the cube's mask
+    assert 0.0 < q["copy"]["object_psnr_future_mean"] < 100.0  # the cube moves in these clips
     c = results["candidates"]
     assert c["pairs"] > 0
     assert 0.0 <= c["faithfulness"] <= 1.0
@@ -281,3 +298,4 @@ def test_eval_runs_on_a_tiny_held_out_subset(tmp_path: Path) -> None:
     for name in ("psnr_vs_horizon.png", "contact_sheet.png", "results.md"):
         assert (out / name).stat().st_size > 0
     assert "action faithfulness" in (out / "results.md").read_text()
+    assert "object PSNR" in (out / "results.md").read_text()

@@ -324,3 +324,56 @@ def test_bf16_autocast_runs_and_stays_close_to_fp32(tmp_path: Path) -> None:
                  show_progress=False, log=_quiet)
     assert all(np.isfinite(bf16.losses))
     assert bf16.losses[0] == pytest.approx(fp32.losses[0], rel=0.05)
+
+
+def test_object_weights_grow_each_mask_and_skip_clips_without_one() -> None:
+    from model.trainer import object_weights
+
+    mask = np.zeros((2, 8, 8), bool)
+    mask[:, 4, 4] = True
+    w = object_weights([mask, None], (2, 3, 2, 8, 8), 1, torch.device("cpu"))
+    assert w is not None
+    assert w.shape == (2, 1, 2, 8, 8)
+    assert float(w[0].sum()) == 2 * 9  # a 3x3 square per frame
+    assert float(w[1].sum()) == 0
+    assert object_weights([None, np.zeros((2, 8, 8), bool)], (2, 3, 2, 8, 8), 2,
+                          torch.device("cpu")) is None
+    with pytest.raises(DatasetError, match="object mask of shape"):
+        object_weights([mask[:1]], (1, 3, 2, 8, 8), 0, torch.device("cpu"))
+
+
+def test_vae_object_term_adds_the_masked_error_to_the_loss(tmp_path: Path) -> None:
+    from model.checkpoint import build_model
+    from model.config import preset
+    from model.trainer import _vae_loss
+
+    vae = build_model(preset("tiny"), seed=0).vae.vae
+    plain = recipe("vae", "tiny")
+    weighted = dataclasses.replace(plain, vae_object_weight=3.0)
+    with pytest.raises(TrainingConfigError, match="vae_object_weight"):
+        dataclasses.replace(plain, vae_object_weight=-1.0)
+    cpu = torch.device("cpu")
+    with torch.no_grad():
+        a, sa = _vae_loss(vae, _clips(2), [0, 1], plain, cpu, step=0, rank=0)
+        b, sb = _vae_loss(vae, _clips(2), [0, 1], weighted, cpu, step=0, rank=0)
+    assert "object_recon" not in sa
+    assert sb["object_recon"] > 0
+    assert sb["recon"] == sa["recon"]
+    assert float(b - a) == pytest.approx(3.0 * (sb["object_recon"] + sb["object_mse"]), rel=1e-5)
+
+
+def test_vae_object_term_reconstructs_the_object_better(tmp_path: Path) -> None:
+    from model.checkpoint import load_checkpoint
+    from model.trainer import _vae_loss
+
+    probe = recipe("vae", "tiny", vae_object_weight=1.0)
+    errors = {}
+    for weight in (0.0, 10.0):
+        train(recipe("vae", "tiny", steps=80, held_out_episodes=0, vae_object_weight=weight,
+                     optim=OptimConfig(lr=2e-3, ema_decay=0.5)),
+              _clips(2), tmp_path / str(weight), show_progress=False, log=_quiet)
+        vae = load_checkpoint(tmp_path / str(weight) / "model").vae.vae
+        with torch.no_grad():
+            _, stats = _vae_loss(vae, _clips(2), [0, 1], probe, torch.device("cpu"), 0, 0)
+        errors[weight] = stats["object_recon"]
+    assert errors[10.0] < 0.8 * errors[0.0], errors
