@@ -265,9 +265,12 @@ def held_out_clips(dataset: Path, config: EvalConfig, frames: int) -> list[HeldO
 
     key = f"observation.images.{config.camera}"
     mask_key = f"observation.mask.{config.camera}"
-    reader: Any = ClipReader(dataset, ClipConfig(frames=frames - 1, video_keys=(key, mask_key)))
-    if key not in reader.video_keys:
-        raise EvalError(f"{dataset}: no video {key}; the dataset has {sorted(reader.video_keys)}")
+    probe: Any = ClipReader(dataset, ClipConfig(frames=frames - 1, video_keys=()))
+    videos = sorted(k for k, f in probe.info["features"].items() if f["dtype"] == "video")
+    if key not in videos:
+        raise EvalError(f"{dataset}: no video {key}; the dataset has {videos}")
+    keys = (key, mask_key) if mask_key in videos else (key,)
+    reader: Any = ClipReader(dataset, ClipConfig(frames=frames - 1, video_keys=keys))
     starts = reader.clip_starts()
     rows = [i for i, (_, s) in enumerate(starts) if s % config.clip_every == 0]
     if not rows:

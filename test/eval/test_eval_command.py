@@ -266,6 +266,22 @@ def test_bars_are_checked_not_adjusted() -> None:
 
 
 @pytest.mark.slow
+def test_held_out_clips_without_masks_or_without_the_camera(tmp_path: Path) -> None:
+    from dreamx_phi_ros.cli import main
+    from dreamx_phi_ros.evaluation import held_out_clips
+
+    topics = tmp_path / "topics.yaml"
+    topics.write_text("fps: 10\ncameras:\n  angle:\n    image: {topics: "
+                      "[/observation/angle/image/compressed]}\n")
+    assert main(["convert", str(BAGS / "transfer_cube_clean_seed0000"), "--out",
+                 str(tmp_path / "ds"), "--config", str(topics), "--workers", "1"]) == 0
+    clips = held_out_clips(tmp_path / "ds", EvalConfig(clips=2), frames=9)
+    assert len(clips) == 2
+    assert all(c.mask is None and c.frames.shape[0] == 9 for c in clips)
+    with pytest.raises(EvalError, match="no video observation.images.top"):
+        held_out_clips(tmp_path / "ds", EvalConfig(clips=2, camera="top"), frames=9)
+
+
 def test_eval_runs_on_a_tiny_held_out_subset(tmp_path: Path) -> None:
     from dreamx_phi_ros.cli import main
     from model.checkpoint import build_model, save_checkpoint
