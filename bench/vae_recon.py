@@ -30,18 +30,6 @@ def _psnr(a: np.ndarray, b: np.ndarray) -> np.ndarray:
         return np.asarray(10 * np.log10(255.0**2 / mse))
 
 
-def _object_psnr(a: np.ndarray, b: np.ndarray, mask: np.ndarray, margin: int = 2) -> float | None:
-    """PSNR over the pixels of (T, H, W) ``mask`` grown by ``margin``; None without any."""
-    import cv2
-
-    kernel = np.ones((2 * margin + 1, 2 * margin + 1), np.uint8)
-    grown = np.stack([cv2.dilate(m.astype(np.uint8), kernel) > 0 for m in mask])
-    if not grown.any():
-        return None
-    err = (a.astype(np.float64) - b.astype(np.float64)) ** 2
-    return float(10 * np.log10(255.0**2 / err[grown].mean()))
-
-
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--dataset", type=Path, required=True, help="held-out LeRobot dataset")
@@ -54,6 +42,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--threads", type=int, default=1)
     args = parser.parse_args(argv)
 
+    from dreamx_phi_ros.evaluation import object_psnr
     from dreamx_phi_ros.train import LeRobotClips
     from model.checkpoint import load_checkpoint
     from model.vae import frames_to_video, video_to_frames
@@ -79,7 +68,7 @@ def main(argv: list[str] | None = None) -> int:
             recon.append(_psnr(out, frames))
             copy.append(_psnr(np.repeat(frames[:1], len(frames), axis=0), frames)[1:])
             if clip.mask is not None:
-                value = _object_psnr(out, frames, clip.mask)
+                value = object_psnr(out, frames, clip.mask)
                 if value is not None:
                     obj.append(value)
     per_frame = np.mean(recon, axis=0)
