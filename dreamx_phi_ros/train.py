@@ -85,6 +85,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "steps)")
     parser.add_argument("--jepa-weight", type=float, default=None,
                         help="weight of the V-JEPA alignment term (0 turns it off)")
+    parser.add_argument("--real-guidance", type=float, default=None,
+                        help="distill stage: action guidance of the real score, v_blind + W "
+                             "(v - v_blind), with v_blind the teacher without its action branch "
+                             "(default 1: off)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
 
 
@@ -109,6 +113,9 @@ def config_from_args(args: argparse.Namespace) -> Any:
              if getattr(args, name) is not None}
     if optim:
         config = dataclasses.replace(config, optim=dataclasses.replace(config.optim, **optim))
+    if args.real_guidance is not None:
+        config = dataclasses.replace(
+            config, distill=dataclasses.replace(config.distill, real_guidance=args.real_guidance))
     if args.jepa_weight is not None:
         config = dataclasses.replace(
             config, jepa=dataclasses.replace(config.jepa, weight=args.jepa_weight))

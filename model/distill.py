@@ -73,7 +73,9 @@ class DistillConfig:
     gan_block: int = -1
     """Fake-score block whose output feeds the classification head (negative: from the end)."""
     real_guidance: float = 1.0
-    """Classifier-free guidance of the real score (1: none; > 1 needs unconditional conditions)."""
+    """Guidance of the real score, ``v_u + g (v - v_u)`` (1: none; > 1 needs unconditional
+    conditions: the trainer passes the action-blind ones, so the student is distilled towards
+    a real score that follows the plan more strongly)."""
 
     def __post_init__(self) -> None:
         ts = self.student_timesteps

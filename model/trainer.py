@@ -468,7 +468,8 @@ class VelocityNet(nn.Module):
     """``net(latents, sigma, cond) -> velocity`` around our transformer (TI2V per-token timesteps).
 
     ``cond`` is a dict with ``text`` (B, S, D) and the latent-aligned actions ``A``, ``A_inv``
-    (B, arms, F, 4, 4) and ``g`` (B, arms, F).
+    (B, arms, F, 4, 4) and ``g`` (B, arms, F); without ``A`` the action branches are skipped
+    (the action-blind velocity that action guidance subtracts).
     """
 
     def __init__(self, transformer: DreamXTransformer) -> None:
@@ -487,7 +488,8 @@ class VelocityNet(nn.Module):
         _, _, f, h, w = latents.shape
         p_t, p_h, p_w = self.transformer.patch_size
         timestep = ti2v_timesteps(sigma * 1000.0, f // p_t, (h // p_h) * (w // p_w))
-        actions = ActionInputs(A=cond["A"], A_inv=cond["A_inv"], g=cond["g"])
+        actions = (ActionInputs(A=cond["A"], A_inv=cond["A_inv"], g=cond["g"]) if "A" in cond
+                   else None)
         return self.transformer(latents, timestep.to(latents.dtype), cond["text"], actions,
                                 depth=depth)
 
@@ -839,6 +841,11 @@ def _cond(b: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
     return {"text": b["text"], "A": b["A"], "A_inv": b["A_inv"], "g": b["g"]}
 
 
+def _uncond(b: dict[str, torch.Tensor], config: TrainConfig) -> dict[str, torch.Tensor] | None:
+    """The action-blind conditions for the real score's action guidance, or None when it is off."""
+    return {"text": b["text"]} if config.distill.real_guidance != 1.0 else None
+
+
 class TeacherObjective(nn.Module):
     """Eq. 7 flow matching + depth latent MSE + V-JEPA alignment on one batch (one forward)."""
 
@@ -1173,7 +1180,8 @@ def train(config: TrainConfig, source: ClipSource, out: str | Path, *,
                 batch = cache.batch([train_rows[r] for r in mine], dev)
                 stats = _distill_fake_updates(dmd, opt_fake, batch, config, step, info)
                 gen = _step_generator(config.seed, step, info.rank, salt=1)
-                loss, gstats = dmd.generator_loss(batch["latents"], _cond(batch), generator=gen)
+                loss, gstats = dmd.generator_loss(batch["latents"], _cond(batch),
+                                                  uncond=_uncond(batch, config), generator=gen)
                 stats.update(gstats)
         opt.zero_grad(set_to_none=True)
         loss.backward()

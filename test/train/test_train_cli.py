@@ -52,3 +52,18 @@ def test_command_line_overrides_reach_the_saved_run_config(tmp_path: Path) -> No
     assert saved["jepa"]["weight"] == 0
     assert main(["train", "vae", "--dataset", "synthetic:2", "--config", "tiny", "--no-progress",
                  "--out", str(tmp_path / "w"), "--vae-frames", "4"]) == 2
+
+
+def test_real_guidance_option_sets_the_distillation_config() -> None:
+    import argparse
+
+    from dreamx_phi_ros.train import add_arguments, config_from_args
+
+    parser = argparse.ArgumentParser()
+    add_arguments(parser)
+    args = parser.parse_args(["distill", "--dataset", "synthetic:2", "--config", "tiny",
+                              "--out", "unused", "--real-guidance", "2.5"])
+    assert config_from_args(args).distill.real_guidance == 2.5
+    args = parser.parse_args(["distill", "--dataset", "synthetic:2", "--config", "tiny",
+                              "--out", "unused"])
+    assert config_from_args(args).distill.real_guidance == 1.0

@@ -13,7 +13,7 @@ from torch import nn
 from model.distill import DMD2, DistillConfig, GanHead, euler_sample, student_sigmas
 from model.losses import FlowMatchingConfig, add_noise, flow_target, sample_sigmas, shift_sigma
 from model.testing import TinyVelocityNet
-from model.train_errors import TrainingConfigError
+from model.train_errors import TrainingConfigError, TrainingInputError
 
 
 @pytest.fixture(autouse=True)
@@ -202,3 +202,27 @@ def test_tiny_distillation_moves_the_four_step_student_towards_the_teacher() -> 
     # Measured: nearest-teacher-sample error 0.028 -> 0.014, nearest-clip error 0.33 -> 0.24.
     assert after[0] < 0.75 * before[0]
     assert after[1] < 0.9 * before[1]
+
+
+class CondNet(nn.Module):
+    """A real score whose velocity is ``x - 1`` with conditions and ``x`` without them."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.blocks = nn.ModuleList([nn.Identity()])
+
+    def forward(self, x: torch.Tensor, sigma: torch.Tensor, cond: Any = None) -> torch.Tensor:
+        return x - 1.0 if cond == "plan" else x
+
+
+def test_real_guidance_extrapolates_from_the_unconditional_score() -> None:
+    x, sigma = torch.zeros(1, 2, 3, 2, 2), torch.tensor([0.5])
+    guided = DMD2(CondNet(), DistillConfig(real_guidance=3.0), feature_dim=2)
+    v = guided._real_velocity(x, sigma, "plan", "blind")
+    assert torch.allclose(v, torch.full_like(x, -3.0))  # v_u + 3 (v - v_u) = 0 + 3 (-1 - 0)
+    plain = DMD2(CondNet(), DistillConfig(), feature_dim=2)
+    assert torch.allclose(plain._real_velocity(x, sigma, "plan", None), torch.full_like(x, -1.0))
+    with pytest.raises(TrainingInputError, match="real_guidance"):
+        guided._real_velocity(x, sigma, "plan", None)
+    with pytest.raises(TrainingConfigError, match="real_guidance"):
+        DistillConfig(real_guidance=0.5)

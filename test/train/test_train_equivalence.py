@@ -58,3 +58,31 @@ def test_cached_actions_match_the_predictor_rule_for_a_missing_arm(tmp_path: obj
     ref = ActionInputs.from_plans(poses[None], grippers[None])
     assert torch.allclose(cache.A, ref.A, atol=1e-6)
     assert torch.allclose(cache.g, ref.g, atol=1e-6)
+
+
+def test_conditions_without_actions_give_the_action_blind_velocity() -> None:
+    """The real score's unconditional call (action guidance) equals zeroing every branch."""
+    torch.set_num_threads(1)
+    parts = build_model(preset("tiny"), seed=0)
+    g = torch.Generator().manual_seed(1)
+    with torch.no_grad():
+        for p in parts.transformer.parameters():
+            p.add_(0.01 * torch.randn(p.shape, generator=g))
+    net = VelocityNet(parts.transformer).eval()
+    x = torch.randn(1, 4, 3, 4, 4, generator=g)
+    sigma = torch.tensor([0.6])
+    eye = torch.eye(4).expand(1, 2, 3, 4, 4).clone()
+    eye[..., 1, 3] = torch.linspace(0, 1, 3)
+    cond = {"text": torch.randn(1, 8, 16, generator=g), "A": eye, "A_inv": torch.linalg.inv(eye),
+            "g": torch.rand(1, 2, 3, generator=g)}
+    with torch.no_grad():
+        with_plan = net(x, sigma, cond)
+        without = net(x, sigma, {"text": cond["text"]})
+        for name, module in parts.transformer.named_modules():
+            if name.endswith("action_branch"):
+                for layer in (module.to_out, module.gripper):
+                    layer.weight.zero_()
+                    layer.bias.zero_()
+        zeroed = net(x, sigma, cond)
+    assert torch.allclose(without, zeroed, atol=1e-6)
+    assert not torch.allclose(with_plan, without, atol=1e-4)  # the plan did matter

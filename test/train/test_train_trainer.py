@@ -377,3 +377,21 @@ def test_vae_object_term_reconstructs_the_object_better(tmp_path: Path) -> None:
             _, stats = _vae_loss(vae, _clips(2), [0, 1], probe, torch.device("cpu"), 0, 0)
         errors[weight] = stats["object_recon"]
     assert errors[10.0] < 0.8 * errors[0.0], errors
+
+
+def test_real_guidance_distils_against_the_action_guided_teacher(tmp_path: Path) -> None:
+    clips = _clips()
+    teacher = train(recipe("teacher", "tiny", steps=2), clips, tmp_path / "t",
+                    show_progress=False, log=_quiet)
+    plain_cfg = recipe("distill", "tiny", steps=2)
+    guided_cfg = dataclasses.replace(
+        plain_cfg, distill=dataclasses.replace(plain_cfg.distill, real_guidance=3.0))
+    plain = train(plain_cfg, clips, tmp_path / "plain", init=teacher.model_dir,
+                  show_progress=False, log=_quiet)
+    guided = train(guided_cfg, clips, tmp_path / "guided", init=teacher.model_dir,
+                   show_progress=False, log=_quiet)
+    # The same batches and noise; only the real score's target moved.
+    assert plain.stats[0]["fake_fm"] == guided.stats[0]["fake_fm"]
+    assert plain.stats[0]["dmd_gap"] != guided.stats[0]["dmd_gap"]
+    run = json.loads((tmp_path / "guided" / "run.json").read_text())
+    assert run["train"]["distill"]["real_guidance"] == 3.0
