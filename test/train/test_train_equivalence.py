@@ -2,8 +2,11 @@
 
 from __future__ import annotations
 
+from types import SimpleNamespace
+
 import torch
 
+from dreamx_phi_ros.evaluation import action_blind
 from model.checkpoint import build_model
 from model.config import preset
 from model.distill import DMD2, DistillConfig
@@ -75,14 +78,10 @@ def test_conditions_without_actions_give_the_action_blind_velocity() -> None:
     eye[..., 1, 3] = torch.linspace(0, 1, 3)
     cond = {"text": torch.randn(1, 8, 16, generator=g), "A": eye, "A_inv": torch.linalg.inv(eye),
             "g": torch.rand(1, 2, 3, generator=g)}
+    blind = action_blind(SimpleNamespace(transformer=parts.transformer))  # the eval's baseline
     with torch.no_grad():
         with_plan = net(x, sigma, cond)
         without = net(x, sigma, {"text": cond["text"]})
-        for name, module in parts.transformer.named_modules():
-            if name.endswith("action_branch"):
-                for layer in (module.to_out, module.gripper):
-                    layer.weight.zero_()
-                    layer.bias.zero_()
-        zeroed = net(x, sigma, cond)
+        zeroed = VelocityNet(blind.transformer).eval()(x, sigma, cond)
     assert torch.allclose(without, zeroed, atol=1e-6)
     assert not torch.allclose(with_plan, without, atol=1e-4)  # the plan did matter
