@@ -34,8 +34,11 @@ def test_client_predicts_one_and_many_plans_and_reports_drops() -> None:
     predictor = EncodingPredictor(max_frames=6, delay_s=0.3)
 
     def node_factory(context: Context) -> PredictorNode:
+        # A long part timeout: on a loaded CPU a plan's last part can arrive more than the
+        # default 0.5 s after its first, and this test asks about invalid plans, not partial ones.
         return PredictorNode(predictor=predictor, context=context, parameter_overrides=[
-            Parameter("image_qos", value="reliable"), Parameter("warmup", value=False)])
+            Parameter("image_qos", value="reliable"), Parameter("warmup", value=False),
+            Parameter("plan_timeout", value=5.0)])
 
     def camera_factory(context: Context) -> Node:
         return Node("camera", context=context)
