@@ -21,7 +21,9 @@ whose prediction moved the object over ``--still-px``: near 100 % for *moves* an
 is not found (fewer than ``--min-px`` red pixels in a true frame) are counted apart; so are
 predictions without it in their first or last frame (the object lost). ``--chained`` adds the
 same figures for the chained prediction's windows (``dreamx_phi_ros.predictor.chain``), whose
-first frame is the previous window's prediction rather than the truth.
+first frame is the previous window's prediction rather than the truth. The *autoencoder* rows
+measure the true window encoded and decoded by the model's VAE the same way: the floor that
+blur and the red threshold put under a prediction's displacement.
 """
 
 from __future__ import annotations
@@ -45,7 +47,7 @@ def red_centroid(frame: npt.NDArray[np.uint8], margin: int, min_px: int) -> npt.
 
 
 def main(argv: list[str] | None = None) -> int:
-    from dreamx_phi_ros.evaluation import _fit, _load, read_candidate_set
+    from dreamx_phi_ros.evaluation import _fit, _load, read_candidate_set, vae_reconstruction
     from dreamx_phi_ros.predictor.chain import chain_windows, predict_chained
 
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -91,7 +93,8 @@ def main(argv: list[str] | None = None) -> int:
                     continue
                 moved = float(np.linalg.norm(b - a))
                 cls = "moves" if moved > args.still_px else "rests"
-                ends = [("one window", pred[0], pred[-1])]
+                recon = vae_reconstruction(model, true[k, start:stop])
+                ends = [("one window", pred[0], pred[-1]), ("autoencoder", recon[0], recon[-1])]
                 if chained is not None:
                     ends.append(("chained", chained[k, start], chained[k, stop - 1]))
                 for label, first, last in ends:
