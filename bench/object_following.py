@@ -84,13 +84,13 @@ def main(argv: list[str] | None = None) -> int:
             if stop - start < 2:
                 continue
             for k in range(len(cs.kinds)):
-                pred = model.predict_many(true[k, start], cs.instruction,
-                                          cs.poses[k:k + 1, :, start:stop],
-                                          cs.grippers[k:k + 1, :, start:stop], seed=args.seed)[0]
                 a, b = find(true[k, start]), find(true[k, stop - 1])
                 if a is None or b is None:
                     unseen += 1
                     continue
+                pred = model.predict_many(true[k, start], cs.instruction,
+                                          cs.poses[k:k + 1, :, start:stop],
+                                          cs.grippers[k:k + 1, :, start:stop], seed=args.seed)[0]
                 moved = float(np.linalg.norm(b - a))
                 cls = "moves" if moved > args.still_px else "rests"
                 recon = vae_reconstruction(model, true[k, start:stop])
