@@ -21,7 +21,10 @@ whose prediction moved the object over ``--still-px``: near 100 % for *moves* an
 is not found (fewer than ``--min-px`` red pixels in a true frame) are counted apart; so are
 predictions without it in their first or last frame (the object lost). ``--chained`` adds the
 same figures for the chained prediction's windows (``dreamx_phi_ros.predictor.chain``), whose
-first frame is the previous window's prediction rather than the truth. The *autoencoder* rows
+first frame is the previous window's prediction rather than the truth. ``--by-kind`` splits every
+row by the candidate's plan kind (``nominal``, ``early_close``, ...), so that a kind whose true
+object rests while its prediction moves it (a grasp that misses, predicted as one that holds)
+stands out from the windows where nothing happens. The *autoencoder* rows
 measure the true window encoded and decoded by the model's VAE the same way: the floor that
 blur and the red threshold put under a prediction's displacement.
 """
@@ -59,6 +62,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--min-px", type=int, default=3)
     parser.add_argument("--still-px", type=float, default=3.0)
     parser.add_argument("--chained", action="store_true", help="also score the chained prediction")
+    parser.add_argument("--by-kind", action="store_true",
+                        help="split the rows by the candidate's plan kind")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--threads", type=int, default=1)
     args = parser.parse_args(argv)
@@ -97,25 +102,27 @@ def main(argv: list[str] | None = None) -> int:
                 ends = [("one window", pred[0], pred[-1]), ("autoencoder", recon[0], recon[-1])]
                 if chained is not None:
                     ends.append(("chained", chained[k, start], chained[k, stop - 1]))
+                kind = f" {cs.kinds[k]}" if args.by_kind else ""
                 for label, first, last in ends:
                     p0, p1 = find(first), find(last)
-                    stats.setdefault(f"{cls:5s} {label}", []).append(
+                    stats.setdefault(f"{cls:5s}{kind} {label}", []).append(
                         None if p0 is None or p1 is None
                         else (moved, float(np.linalg.norm(p1 - p0)), float(np.linalg.norm(p1 - b))))
         print(f"{cs.name}: done", flush=True)
 
     print(f"\nobject displacement over a window (px at {size[0]}x{size[1]}); still = "
           f"<= {args.still_px} px")
-    print(f"{'windows':22s} {'n':>4s} {'lost':>5s} {'true px':>8s} {'pred px':>8s} "
+    width = max([22, *map(len, stats)])
+    print(f"{'windows':{width}s} {'n':>4s} {'lost':>5s} {'true px':>8s} {'pred px':>8s} "
           f"{'end err':>8s} {'pred moved':>10s}")
     for name in sorted(stats):
         rows = stats[name]
         found = np.array([r for r in rows if r is not None], dtype=np.float64).reshape(-1, 3)
         if not len(found):
-            print(f"{name:22s} {len(rows):4d} {len(rows):5d}")
+            print(f"{name:{width}s} {len(rows):4d} {len(rows):5d}")
             continue
         share = float((found[:, 1] > args.still_px).mean())
-        print(f"{name:22s} {len(rows):4d} {len(rows) - len(found):5d} {found[:, 0].mean():8.1f} "
+        print(f"{name:{width}s} {len(rows):4d} {len(rows) - len(found):5d} {found[:, 0].mean():8.1f} "
               f"{found[:, 1].mean():8.1f} {found[:, 2].mean():8.1f} {100 * share:9.1f}%")
     print(f"windows without the object in a true frame: {unseen}")
     return 0
