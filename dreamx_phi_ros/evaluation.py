@@ -98,6 +98,10 @@ class EvalConfig:
     lookalike_psnr: float = 30.0
     """dB: candidates whose true frame T is at least this close (PSNR) to the goal image are its
     look-alikes for the plan-choice diagnostic."""
+    frames: int | None = None
+    """Frames of the held-out clips and of the faithfulness rollouts (pose 0 included): None =
+    the model's window (``max_frames``). A smaller value measures a longer-window model over the
+    horizon of a shorter one, so that their figures compare."""
     choice_horizon: int | None = None
     """Frames of the plan-choice rollouts (pose 0 included): None = each set's whole recorded
     future, to the episode's end where its success is decided; past the model's window the
@@ -112,6 +116,9 @@ class EvalConfig:
             raise EvalError(f"EvalConfig.seed={self.seed!r} is not valid; expected an int >= 0")
         if not self.camera:
             raise EvalError("EvalConfig.camera='' is not valid; expected a camera name")
+        if self.frames is not None and (not isinstance(self.frames, int) or self.frames < 2):
+            raise EvalError(f"EvalConfig.frames={self.frames!r} is not valid; expected None (the "
+                            "model's window) or an int >= 2")
         if self.choice_horizon is not None and (not isinstance(self.choice_horizon, int)
                                                 or self.choice_horizon < 2):
             raise EvalError(f"EvalConfig.choice_horizon={self.choice_horizon!r} is not valid; "
@@ -426,7 +433,7 @@ def candidate_figures(student: Any, sets: list[CandidateSet], config: EvalConfig
     """Action faithfulness over candidate pairs and plan-choice success vs random choice."""
     from tqdm import tqdm
 
-    T = student.max_frames
+    T = config.frames or student.max_frames
     size = student.image_size
     faithful = counted = skipped = 0
     by_kind: dict[str, list[int]] = {}  # kind of plan i -> [faithful, counted]
@@ -472,7 +479,8 @@ def candidate_figures(student: Any, sets: list[CandidateSet], config: EvalConfig
             if h > n:  # past one window: chain windows (dreamx_phi_ros.predictor.chain)
                 chained = predict_chained(student, _fit(cs.frame[None], size)[0], cs.instruction,
                                           cs.poses[:, :, :h], cs.grippers[:, :, :h],
-                                          seed=config.seed, first=pred)
+                                          seed=config.seed,
+                                          first=pred if n == student.max_frames else None)
                 true_h = np.stack([_fit(v[:h], size) for v in cs.frames])
                 entry.update(_choice(cs, chained[:, h - 1], true_h[:, h - 1], h, config))
                 entry["chained_psnr_by_frame"] = [
@@ -705,6 +713,11 @@ def evaluate(student_path: Path, out: Path, config: EvalConfig, *, teacher_path:
     started = time.perf_counter()
     student = _load(student_path)
     teacher = _load(teacher_path) if teacher_path is not None else None
+    window = config.frames or student.max_frames
+    for name, model in (("student", student), ("teacher", teacher)):
+        if model is not None and window > model.max_frames:
+            raise EvalError(f"frames = {window}: the {name} predicts at most max_frames = "
+                            f"{model.max_frames}")
     results: dict[str, Any] = {"config": asdict(config), "student": str(student_path),
                                "teacher": str(teacher_path) if teacher_path else None,
                                "dataset": str(dataset) if dataset else None,
@@ -715,7 +728,7 @@ def evaluate(student_path: Path, out: Path, config: EvalConfig, *, teacher_path:
         shutil.rmtree(tmp)
     tmp.mkdir(parents=True)
     if dataset is not None:
-        clips = held_out_clips(dataset, config, student.max_frames)
+        clips = held_out_clips(dataset, config, window)
         quality, sheet = frame_quality(student, teacher, action_blind(student), clips, config,
                                        show_progress)
         results["frame_quality"] = quality
@@ -754,6 +767,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--lookalike-psnr", type=float, default=30.0,
                         help="dB: candidates whose true frame T is this close to the goal count as "
                              "its look-alikes (plan-choice diagnostic, default 30)")
+    parser.add_argument("--frames", type=int, default=None,
+                        help="frames of the held-out clips and faithfulness rollouts (default: "
+                             "the model's max_frames)")
     parser.add_argument("--choice-horizon", type=_horizon, default=None, metavar="{N,end}",
                         help="frames of the plan-choice rollouts: 'end' (default) = each set's "
                              "whole recorded future, chaining the model's windows; N = the "
@@ -775,7 +791,7 @@ def run(args: argparse.Namespace) -> int:
     config = EvalConfig(clips=args.clips, clip_every=args.clip_every,
                         teacher_steps=args.teacher_steps, seed=args.seed, camera=args.camera,
                         min_true_diff=args.min_true_diff, lookalike_psnr=args.lookalike_psnr,
-                        choice_horizon=args.choice_horizon)
+                        choice_horizon=args.choice_horizon, frames=args.frames)
     for p in [args.student, args.teacher, args.dataset, *args.candidates]:
         if p is not None and not Path(p).exists():
             raise EvalError(f"{p} does not exist")

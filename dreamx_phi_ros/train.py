@@ -60,6 +60,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--cameras", nargs="+", default=["angle"],
                         help="camera(s); several are concatenated side by side (multi-view)")
     parser.add_argument("--stride", type=int, default=1, help="dataset frames between clip frames")
+    parser.add_argument("--frames", type=int, default=None,
+                        help="clip length = the trained model's horizon T (4n + 1); default: the "
+                             "--init model's max_frames, else the preset's. Another value than "
+                             "the init's trains a longer (or shorter) window from it")
     parser.add_argument("--motion-threshold", type=float, default=None,
                         help="drop clips whose mean frame change (0-255) is at most this")
     parser.add_argument("--action-agnostic", action="store_true",
@@ -103,6 +107,8 @@ def config_from_args(args: argparse.Namespace) -> Any:
         value = getattr(args, name)
         if value is not None:
             overrides[name] = value
+    if args.frames is not None:
+        overrides["max_frames"] = args.frames
     if args.action_agnostic:
         overrides["action_agnostic"] = True
     if args.vae_decoder_only:
@@ -120,6 +126,18 @@ def config_from_args(args: argparse.Namespace) -> Any:
         config = dataclasses.replace(
             config, jepa=dataclasses.replace(config.jepa, weight=args.jepa_weight))
     return config
+
+
+def clip_frames(args: argparse.Namespace, preset_frames: int) -> int:
+    """Frames per training clip: ``--frames``, else the ``--init`` model's horizon, else the
+    preset's (``preset_frames``)."""
+    if args.frames is not None:
+        return int(args.frames)
+    if args.init is not None and (Path(args.init) / "config.json").is_file():
+        from model.config import ModelConfig
+
+        return ModelConfig.load_json(Path(args.init) / "config.json").max_frames
+    return preset_frames
 
 
 def _resize(array: np.ndarray, size: tuple[int, int], nearest: bool) -> np.ndarray:
@@ -198,6 +216,7 @@ def run(args: argparse.Namespace) -> int:
     try:
         mc = preset(args.config)
         config = config_from_args(args)
+        frames = clip_frames(args, mc.max_frames)
         episodes = None
         if str(args.dataset).startswith("synthetic:"):
             tail = str(args.dataset).split(":", 1)[1]
@@ -205,7 +224,7 @@ def run(args: argparse.Namespace) -> int:
                 raise TrainCommandError(
                     f"--dataset {args.dataset}: expected synthetic:N with N >= 1 clips")
             count = int(tail)
-            source: Any = SyntheticClips(count, frames=mc.max_frames, height=mc.height,
+            source: Any = SyntheticClips(count, frames=frames, height=mc.height,
                                          width=mc.width)
         else:
             root = Path(args.dataset)
@@ -214,11 +233,11 @@ def run(args: argparse.Namespace) -> int:
                     f"--dataset {root}: no meta/info.json; expected a LeRobot dataset folder "
                     "written by `dreamx-phi convert`, or synthetic:N"
                 )
-            source = LeRobotClips(root, frames=mc.max_frames - 1, stride=args.stride,
+            source = LeRobotClips(root, frames=frames - 1, stride=args.stride,
                                   cameras=list(args.cameras), size=(mc.height, mc.width))
             episodes = source.episodes()
             if not len(source):
-                raise TrainCommandError(f"--dataset {root}: no clip of {mc.max_frames} frames")
+                raise TrainCommandError(f"--dataset {root}: no clip of {frames} frames")
         train(config, source, args.out, init=args.init, resume=args.resume, device=args.device,
               show_progress=not args.no_progress, episodes=episodes)
     except (TrainingError, ModelError) as exc:

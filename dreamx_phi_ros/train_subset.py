@@ -17,7 +17,7 @@ from typing import Any
 
 import numpy as np
 
-from dreamx_phi_ros.train import LeRobotClips, TrainCommandError, config_from_args
+from dreamx_phi_ros.train import LeRobotClips, TrainCommandError, clip_frames, config_from_args
 from dreamx_phi_ros.train import add_arguments as _train_arguments
 
 
@@ -67,11 +67,12 @@ def run(args: argparse.Namespace) -> int:
     try:
         mc = preset(args.config)
         config = config_from_args(args)
-        full = LeRobotClips(root, frames=mc.max_frames - 1, stride=args.stride,
+        frames = clip_frames(args, mc.max_frames)
+        full = LeRobotClips(root, frames=frames - 1, stride=args.stride,
                             cameras=list(args.cameras), size=(mc.height, mc.width))
         source = EveryNthClip(full, args.clip_every, args.max_clips)
         if not len(source):
-            raise TrainCommandError(f"--dataset {root}: no clip of {mc.max_frames} frames")
+            raise TrainCommandError(f"--dataset {root}: no clip of {frames} frames")
         print(f"train-subset: {len(source)} of {len(full)} clips (every {args.clip_every}th start)")
         train(config, source, args.out, init=args.init, resume=args.resume, device=args.device,
               show_progress=not args.no_progress, episodes=source.episodes())

@@ -6,8 +6,9 @@ checkpoint `RUN/checkpoints/step-N`) holds the weights in training layout: `ema.
 under their resume prefixes). `export_training_checkpoint` writes the folder the trainer would
 have written at that step: the parts the run started from (its `--init`, which the checkpoint
 records, or the preset built from the run's seed when it started from scratch) with the
-transformer's parameters replaced. Checkpoints of an older trainer record no `--init`: for them
-an unspecified init means the preset.
+transformer's parameters replaced, and the run's horizon (`--frames`) where it set one.
+Checkpoints of an older trainer record no `--init`: for them an unspecified init means the
+preset.
 
 VAE-stage checkpoints are refused: the trainer's VAE export also measures the latent mean and
 standard deviation on training clips, which a checkpoint does not hold (`dreamx-phi model
@@ -112,5 +113,10 @@ def export_training_checkpoint(folder: str | Path, out: str | Path, *,
     with torch.no_grad():
         for k, p in expected.items():
             p.copy_(tensors[k].to(p.dtype))
-    return save_checkpoint(out, dataclasses.replace(parts, transformer=transformer),
+    model_config = parts.config
+    horizon = int(config.get("max_frames", 0))  # the run's --frames (older runs: absent, 0)
+    if horizon and horizon != model_config.max_frames:
+        model_config = dataclasses.replace(model_config, max_frames=horizon)
+    return save_checkpoint(out, dataclasses.replace(parts, config=model_config,
+                                                    transformer=transformer),
                            overwrite=overwrite)

@@ -182,6 +182,11 @@ class TrainConfig:
     clips without a mask add nothing."""
     vae_object_margin: int = 2
     """Pixels by which the object mask is grown for the object term (its blurred edges)."""
+    max_frames: int = 0
+    """The model's horizon T (frames per window, 4n + 1) after this run: 0 keeps the init's (or
+    the preset's). Another value sets the model config's ``max_frames``, to train a longer or
+    shorter window from a checkpoint of another horizon (the transformer's weights do not depend
+    on it); the clips must then be that long."""
     vae_decoder_only: bool = False
     """Autoencoder stage: train only the decoder (``post_quant_conv`` and ``decoder``). The encoder,
     and so the latent space a transformer was trained in, stays fixed, and the exported model keeps
@@ -233,6 +238,10 @@ class TrainConfig:
             raise TrainingConfigError(
                 f"TrainConfig.vae_object_weight = {self.vae_object_weight}, vae_object_margin = "
                 f"{self.vae_object_margin}; expected both >= 0")
+        if self.max_frames < 0 or (self.max_frames and self.max_frames % 4 != 1):
+            raise TrainingConfigError(
+                f"TrainConfig.max_frames = {self.max_frames}; expected 0 (the model's) or 4n + 1"
+            )
         if self.vae_decoder_only and self.stage != "vae":
             raise TrainingConfigError(
                 f"TrainConfig.vae_decoder_only = True with stage {self.stage!r}; it applies to "
@@ -626,6 +635,11 @@ def _encode_clips(parts: Any, source: ClipSource, clips: Sequence[int], config: 
                 f"clip {i} has {t} frames; expected 1 + k * {vae.temporal_factor} (clips of T + 1 "
                 "frames with T a multiple of the VAE's temporal factor)"
             )
+        if t > mc.max_frames:
+            raise DatasetError(
+                f"clip {i} has {t} frames; model {mc.name!r} predicts at most max_frames = "
+                f"{mc.max_frames} (train a longer window with TrainConfig.max_frames, --frames)"
+            )
         h, w = clip.frames.shape[1:3]
         if (h, w) != (mc.height, mc.width):
             raise DatasetError(
@@ -1009,6 +1023,8 @@ def train(config: TrainConfig, source: ClipSource, out: str | Path, *,
         raise TrainingConfigError("distillation needs --init: the teacher's model checkpoint")
     else:
         parts = build_model(preset(config.model), seed=config.seed)
+    if config.max_frames and config.max_frames != parts.config.max_frames:
+        parts.config = dataclasses.replace(parts.config, max_frames=config.max_frames)
     mc = parts.config
     init_path = str(Path(init).resolve()) if init is not None else None
     dev = info.device

@@ -113,9 +113,10 @@ class _Replay:
         self.videos, self.blind = videos, blind
 
     def predict_many(self, frame: np.ndarray, instruction: str, poses: np.ndarray,
-                     grippers: np.ndarray, seed: int = 0) -> np.ndarray:
+                     grippers: np.ndarray, seed: int = 0, steps: int | None = None) -> np.ndarray:
         K = poses.shape[0]
-        return np.stack([self.videos[0]] * K) if self.blind else self.videos[:K]
+        T = poses.shape[2]
+        return np.stack([self.videos[0, :T]] * K) if self.blind else self.videos[:K, :T]
 
 
 def test_faithfulness_is_one_for_an_oracle_and_one_half_for_a_blind_model() -> None:
@@ -142,6 +143,38 @@ def test_faithfulness_is_one_for_an_oracle_and_one_half_for_a_blind_model() -> N
     by_kind = blind["faithfulness_by_kind"]
     assert by_kind["nominal"] == {"faithful": 2, "pairs": 2, "rate": 1.0}  # it predicts nominal
     assert sum(t["pairs"] for t in by_kind.values()) == blind["pairs"]
+
+
+def test_frames_shortens_the_faithfulness_window(tmp_path: Path,
+                                                 capsys: pytest.CaptureFixture[str]) -> None:
+    rng = np.random.default_rng(1)
+    K, N = 2, 5
+    frames = np.repeat(rng.integers(0, 256, (1, N, 8, 8, 3), dtype=np.uint8), K, axis=0)
+    frames[1, 3:] = 255 - frames[0, 3:]  # the two futures part only after frame 2
+    cs = CandidateSet(name="s", frame=frames[0, 0], instruction="x", kinds=["nominal", "wrong_arm"],
+                      success=np.array([True, False]),
+                      poses=np.broadcast_to(np.eye(4), (K, 2, N, 4, 4)).copy(),
+                      grippers=np.zeros((K, 2, N)), frames=frames)
+    whole = candidate_figures(_Replay(frames, blind=False), [cs], EvalConfig(),
+                              show_progress=False)
+    assert whole["pairs"] == 2
+    first3 = candidate_figures(_Replay(frames, blind=False), [cs], EvalConfig(frames=3),
+                               show_progress=False)
+    assert first3["pairs"] == 0
+    assert first3["pairs_skipped_similar_truth"] == 2
+    with pytest.raises(EvalError, match="frames=1"):
+        EvalConfig(frames=1)
+
+    from dreamx_phi_ros.cli import main
+    from model.checkpoint import build_model, save_checkpoint
+    from model.config import preset
+
+    tiny = preset("tiny")
+    save_checkpoint(tmp_path / "tiny", build_model(tiny, seed=0))
+    assert main(["eval", "--student", str(tmp_path / "tiny"), "--candidates", str(CANDIDATES),
+                 "--frames", str(tiny.max_frames + 4), "--out", str(tmp_path / "e"),
+                 "--no-progress"]) == 2
+    assert f"at most max_frames = {tiny.max_frames}" in capsys.readouterr().err
 
 
 def test_lookalikes_are_candidates_whose_true_frame_t_matches_the_goal() -> None:

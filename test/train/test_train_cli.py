@@ -67,3 +67,42 @@ def test_real_guidance_option_sets_the_distillation_config() -> None:
     args = parser.parse_args(["distill", "--dataset", "synthetic:2", "--config", "tiny",
                               "--out", "unused"])
     assert config_from_args(args).distill.real_guidance == 1.0
+
+
+def test_frames_trains_a_longer_window_and_the_exports_keep_it(tmp_path: Path) -> None:
+    import json
+
+    from model.config import ModelConfig, preset
+    from model.export import export_training_checkpoint
+    from model.train_errors import TrainingConfigError
+    from model.trainer import recipe
+
+    torch.set_num_threads(1)
+    longer = preset("tiny").max_frames + 4
+    base = ["--dataset", "synthetic:3", "--config", "tiny", "--no-progress"]
+    assert main(["train", "teacher", *base, "--out", str(tmp_path / "t"), "--steps", "2",
+                 "--checkpoint-every", "1", "--frames", str(longer)]) == 0
+    assert ModelConfig.load_json(tmp_path / "t" / "model" / "config.json").max_frames == longer
+    export_training_checkpoint(tmp_path / "t", tmp_path / "t_export")
+    assert ModelConfig.load_json(tmp_path / "t_export" / "config.json").max_frames == longer
+    # distillation from it takes the init's horizon without --frames
+    assert main(["train", "distill", *base, "--out", str(tmp_path / "s"), "--steps", "1",
+                 "--init", str(tmp_path / "t" / "model")]) == 0
+    assert ModelConfig.load_json(tmp_path / "s" / "model" / "config.json").max_frames == longer
+    saved = json.loads((tmp_path / "s" / "run.json").read_text())["model"]
+    assert saved["max_frames"] == longer
+    with pytest.raises(TrainingConfigError, match="max_frames = 12"):
+        recipe("teacher", "tiny", max_frames=12)
+
+
+def test_clips_longer_than_the_model_window_are_refused(tmp_path: Path) -> None:
+    from model.config import preset
+    from model.data import SyntheticClips
+    from model.train_errors import TrainingError
+    from model.trainer import recipe, train
+
+    torch.set_num_threads(1)
+    mc = preset("tiny")
+    clips = SyntheticClips(2, frames=mc.max_frames + 4, height=mc.height, width=mc.width)
+    with pytest.raises(TrainingError, match=f"predicts at most max_frames = {mc.max_frames}"):
+        train(recipe("teacher", "tiny", steps=1), clips, tmp_path / "u", show_progress=False)
