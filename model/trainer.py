@@ -186,7 +186,7 @@ class TrainConfig:
     """The model's horizon T (frames per window, 4n + 1) after this run: 0 keeps the init's (or
     the preset's). Another value sets the model config's ``max_frames``, to train a longer or
     shorter window from a checkpoint of another horizon (the transformer's weights do not depend
-    on it); the clips must then be that long."""
+    on it). Clips longer than the model's window are refused."""
     vae_decoder_only: bool = False
     """Autoencoder stage: train only the decoder (``post_quant_conv`` and ``decoder``). The encoder,
     and so the latent space a transformer was trained in, stays fixed, and the exported model keeps
@@ -238,9 +238,11 @@ class TrainConfig:
             raise TrainingConfigError(
                 f"TrainConfig.vae_object_weight = {self.vae_object_weight}, vae_object_margin = "
                 f"{self.vae_object_margin}; expected both >= 0")
-        if self.max_frames < 0 or (self.max_frames and self.max_frames % 4 != 1):
+        if self.max_frames < 0 or (self.max_frames and (self.max_frames < 5
+                                                         or self.max_frames % 4 != 1)):
             raise TrainingConfigError(
-                f"TrainConfig.max_frames = {self.max_frames}; expected 0 (the model's) or 4n + 1"
+                f"TrainConfig.max_frames = {self.max_frames}; expected 0 (the model's) or "
+                "4n + 1 >= 5"
             )
         if self.vae_decoder_only and self.stage != "vae":
             raise TrainingConfigError(

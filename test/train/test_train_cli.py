@@ -91,8 +91,16 @@ def test_frames_trains_a_longer_window_and_the_exports_keep_it(tmp_path: Path) -
     assert ModelConfig.load_json(tmp_path / "s" / "model" / "config.json").max_frames == longer
     saved = json.loads((tmp_path / "s" / "run.json").read_text())["model"]
     assert saved["max_frames"] == longer
+    # ... and its clips: latent frames 1 + (T - 1) / 4 of T = `longer` frames, not of the preset's
+    from safetensors import safe_open
+
+    (cache,) = (tmp_path / "s" / "cache").glob("*.safetensors")
+    with safe_open(str(cache), "pt") as f:
+        assert f.get_slice("latents").get_shape()[2] == 1 + (longer - 1) // 4
     with pytest.raises(TrainingConfigError, match="max_frames = 12"):
         recipe("teacher", "tiny", max_frames=12)
+    with pytest.raises(TrainingConfigError, match="max_frames = 1;"):
+        recipe("teacher", "tiny", max_frames=1)
 
 
 def test_clips_longer_than_the_model_window_are_refused(tmp_path: Path) -> None:
