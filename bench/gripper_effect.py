@@ -32,6 +32,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--camera", default="angle")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--steps", type=int, default=None,
+                        help="sampling steps (default: the checkpoint's sampler; e.g. 20 to look "
+                             "at a teacher)")
     args = parser.parse_args(argv)
     torch.set_num_threads(args.threads)
     model = _load(args.model)
@@ -50,7 +53,7 @@ def main(argv: list[str] | None = None) -> int:
         plan_g = np.stack([grips[k0], np.ones_like(grips[k0]), np.zeros_like(grips[k0]),
                            *(grips[k] for k in others)])
         pred = model.predict_many(_fit(cs.frame[None], size)[0], cs.instruction, plan_p, plan_g,
-                                  seed=args.seed)
+                                  seed=args.seed, steps=args.steps)
         names = ["grippers held open", "grippers held closed"]
         for k in others:
             moved = float(np.abs(poses[k] - poses[k0]).max()) > 1e-9

@@ -87,6 +87,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="EMA decay of the exported weights (default: the recipe's; sim-small's "
                              "0.999 keeps most of the initial weights in a run of a few hundred "
                              "steps)")
+    parser.add_argument("--gripper-lr-scale", type=float, default=None,
+                        help="factor on the learning rate of the eq.-4 gripper adapters "
+                             "(default 1: the common rate)")
     parser.add_argument("--jepa-weight", type=float, default=None,
                         help="weight of the V-JEPA alignment term (0 turns it off)")
     parser.add_argument("--real-guidance", type=float, default=None,
@@ -115,7 +118,7 @@ def config_from_args(args: argparse.Namespace) -> Any:
         overrides["vae_decoder_only"] = True
     config = recipe(args.stage, args.config, **overrides)
     optim = {name: getattr(args, name) for name in ("lr", "warmup_steps", "decay_steps",
-                                                       "ema_decay")
+                                                       "ema_decay", "gripper_lr_scale")
              if getattr(args, name) is not None}
     if optim:
         config = dataclasses.replace(config, optim=dataclasses.replace(config.optim, **optim))

@@ -111,10 +111,16 @@ class OptimConfig:
     """Clip the global gradient norm to this (0 = no clipping)."""
     ema_decay: float = 0.999
     """EMA of the trained weights (0 = EMA equals the weights)."""
+    gripper_lr_scale: float = 1.0
+    """Factor on ``lr`` for the gripper adapters of eq. 4 (``*.action_branch.gripper.*``), in a
+    parameter group of their own (1 = one group, as before). The adapter is a zero-initialised
+    width-1 input whose effect on the loss is small beside the rest of the network's, so at the
+    common rate it stays near silent (see ``bench.gripper_effect``)."""
 
     def __post_init__(self) -> None:
         checks = (
             ("lr", self.lr > 0, "> 0"), ("lr_fake", self.lr_fake > 0, "> 0"),
+            ("gripper_lr_scale", self.gripper_lr_scale > 0, "> 0"),
             ("betas", all(0 <= b < 1 for b in self.betas) and len(self.betas) == 2,
              "two values in [0, 1)"),
             ("weight_decay", self.weight_decay >= 0, ">= 0"),
@@ -983,6 +989,21 @@ def lr_scale(step: int, config: TrainConfig) -> float:
     return scale
 
 
+def param_groups(params: list[nn.Parameter], named: Sequence[tuple[str, nn.Parameter]],
+                 gripper_lr_scale: float) -> list[dict[str, Any]]:
+    """The optimizer's parameter groups: one, or (``gripper_lr_scale`` != 1) the eq.-4 gripper
+    adapters in a second group with ``lr_mult`` = the scale. ``params`` keeps its order in each."""
+    if gripper_lr_scale == 1.0:
+        return [{"params": params, "lr_mult": 1.0}]
+    grip = {id(p) for n, p in named if ".action_branch.gripper." in f".{n}"}
+    if not grip:
+        raise TrainingConfigError(
+            f"OptimConfig.gripper_lr_scale = {gripper_lr_scale}, but the trained network has no "
+            "gripper adapter (no parameter named *.action_branch.gripper.*)")
+    return [{"params": [p for p in params if id(p) not in grip], "lr_mult": 1.0},
+            {"params": [p for p in params if id(p) in grip], "lr_mult": gripper_lr_scale}]
+
+
 def latest_checkpoint(out: Path) -> Path | None:
     """`RUN/checkpoints/<latest>`, or None when the run has no checkpoint yet."""
     pointer = out / "checkpoints" / "latest"
@@ -1082,6 +1103,7 @@ def train(config: TrainConfig, source: ClipSource, out: str | Path, *,
                 frozen.requires_grad_(False)
         trained: nn.Module = net
         params = [p for p in net.parameters() if p.requires_grad]
+        named = [(n, p) for n, p in net.named_parameters() if p.requires_grad]
     elif config.stage == "teacher":
         parts.transformer.to(dev).train().requires_grad_(True)
         net = VelocityNet(parts.transformer)
@@ -1090,6 +1112,7 @@ def train(config: TrainConfig, source: ClipSource, out: str | Path, *,
             shard_teacher(net, jepa, info)
         trained = net
         params = [p for p in objective.parameters() if p.requires_grad]
+        named = [(n, p) for n, p in objective.named_parameters() if p.requires_grad]
     else:
         parts.transformer.to(dev).eval()
         teacher_net = VelocityNet(parts.transformer)
@@ -1101,11 +1124,12 @@ def train(config: TrainConfig, source: ClipSource, out: str | Path, *,
         net = dmd.student
         trained = dmd.student
         params = list(dmd.student.parameters())
+        named = list(dmd.student.named_parameters())
         fake_params = [*dmd.fake_score.parameters(), *dmd.gan_head.parameters()]
         opt_fake = torch.optim.AdamW(fake_params, lr=oc.lr_fake, betas=oc.betas,
                                      weight_decay=oc.weight_decay, foreach=True)
-    opt = torch.optim.AdamW(params, lr=oc.lr, betas=oc.betas, weight_decay=oc.weight_decay,
-                            foreach=True)
+    opt = torch.optim.AdamW(param_groups(params, named, oc.gripper_lr_scale), lr=oc.lr,
+                            betas=oc.betas, weight_decay=oc.weight_decay, foreach=True)
     ema = EMA(trained, oc.ema_decay)
     ddp_objective: nn.Module | None = objective
     if objective is not None and info.world > 1 and not sharded:
@@ -1128,6 +1152,11 @@ def train(config: TrainConfig, source: ClipSource, out: str | Path, *,
             raise CheckpointError(
                 f"{folder}: a {saved.stage!r} checkpoint; this run is {config.stage!r}"
             )
+        if (saved.optim.gripper_lr_scale == 1.0) != (oc.gripper_lr_scale == 1.0):
+            raise CheckpointError(
+                f"{folder}: saved with gripper_lr_scale = {saved.optim.gripper_lr_scale}, this run "
+                f"has {oc.gripper_lr_scale}: the optimizer's parameter groups differ (keep the "
+                "saved value to resume)")
         resumable = _resumable_modules(config.stage, trained, objective, dmd)
         weights = load_file(str(folder / "weights.safetensors"))
         for name, module in resumable.items():
@@ -1177,7 +1206,7 @@ def train(config: TrainConfig, source: ClipSource, out: str | Path, *,
     for step in bar:
         t_step = time.perf_counter()
         for group in opt.param_groups:
-            group["lr"] = oc.lr * lr_scale(step, config)
+            group["lr"] = oc.lr * group.get("lr_mult", 1.0) * lr_scale(step, config)
         rows_global = (_batch_rows(len(train_rows), config.batch_size, step, config.seed)
                        if config.stage != "vae" else
                        _batch_rows(len(train_rows_all), config.batch_size, step, config.seed))

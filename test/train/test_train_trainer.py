@@ -395,3 +395,34 @@ def test_real_guidance_distils_against_the_action_guided_teacher(tmp_path: Path)
     assert plain.stats[0]["dmd_gap"] != guided.stats[0]["dmd_gap"]
     run = json.loads((tmp_path / "guided" / "run.json").read_text())
     assert run["train"]["distill"]["real_guidance"] == 3.0
+
+
+def test_gripper_lr_scale_speeds_up_only_the_gripper_adapters(tmp_path: Path) -> None:
+    # Both the output projection and the gripper adapter start at zero, so step 0 moves the
+    # projection alone and step 1 is the adapter's first non-zero gradient: after two steps every
+    # other weight is the same in both runs and the adapter moved `scale` times as far (AdamW's
+    # normalised update).
+    def run(scale: float, out: Path) -> dict[str, torch.Tensor]:
+        cfg = recipe("teacher", "tiny", steps=2, checkpoint_every=1,
+                     optim=OptimConfig(lr=1e-3, ema_decay=0.0, gripper_lr_scale=scale))
+        result = train(cfg, _clips(), out, show_progress=False, log=_quiet)
+        return load_file(str(Path(result.model_dir) / "transformer.safetensors"))  # type: ignore[arg-type]
+
+    base, fast = run(1.0, tmp_path / "base"), run(20.0, tmp_path / "fast")
+    grip = [k for k in base if ".action_branch.gripper." in k]
+    assert grip
+    assert len(grip) < len(base)
+    for k in base:
+        if k in grip:
+            moved = float(base[k].abs().max())
+            assert moved > 0, k
+            assert float(fast[k].abs().max()) == pytest.approx(20 * moved, rel=1e-3), k
+        else:
+            assert torch.equal(base[k], fast[k]), k
+    # The parameter groups are part of the checkpoint: resuming with another grouping is refused.
+    other = recipe("teacher", "tiny", steps=3, checkpoint_every=1,
+                   optim=OptimConfig(lr=1e-3, ema_decay=0.0))
+    with pytest.raises(CheckpointError, match="gripper_lr_scale = 20.0"):
+        train(other, _clips(), tmp_path / "fast", resume=True, show_progress=False, log=_quiet)
+    with pytest.raises(TrainingConfigError, match=r"OptimConfig\.gripper_lr_scale = 0"):
+        OptimConfig(gripper_lr_scale=0)
