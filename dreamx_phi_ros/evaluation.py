@@ -9,7 +9,8 @@ Three measurements against the simulator's ground truth (seeds the training neve
    repeated) and the action-blind baseline (the student with every PRoPE branch's output
    projection and gripper adapter zeroed, so the plan cannot reach the prediction); as a reference,
    the true clip encoded and decoded by the model's VAE (the autoencoder's share of the error). The clip's
-   plan is its measured TCP trajectory (the reader's ``plan.poses`` / ``plan.grippers``). Where
+   plan is its measured TCP trajectory with the commanded gripper openings (the reader's
+   ``plan.poses`` / ``plan.grippers``), as a planner would give it. Where
    the dataset has object masks, also the PSNR over the object's pixels (:func:`object_psnr`).
 2. **Action faithfulness** on candidate sets (``--candidates``, bags of ``dreamx-phi sim
    candidates``): every candidate of a set starts from the same physics state; for each ordered

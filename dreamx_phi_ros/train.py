@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import json
 from pathlib import Path
 from typing import Any
 
@@ -64,6 +65,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="clip length = the trained model's horizon T (4n + 1); default: the "
                              "--init model's max_frames, else the preset's. Another value than "
                              "the init's trains a longer (or shorter) window from it")
+    parser.add_argument("--plan-gripper", choices=("action", "state"), default="action",
+                        help="the plans' gripper openings: the commanded ones (default, what a "
+                             "planner sends) or the measured finger opening (which reveals whether "
+                             "a grasp holds; the models of rounds up to 13 and X were trained so)")
     parser.add_argument("--motion-threshold", type=float, default=None,
                         help="drop clips whose mean frame change (0-255) is at most this")
     parser.add_argument("--action-agnostic", action="store_true",
@@ -158,7 +163,7 @@ class LeRobotClips:
     """Our LeRobot reader's clips as the trainer's `Clip`s, resized to the model's frame size."""
 
     def __init__(self, root: Path, *, frames: int, stride: int, cameras: list[str],
-                 size: tuple[int, int]) -> None:
+                 size: tuple[int, int], plan_gripper: str = "action") -> None:
         try:
             from dreamx_phi_ros.lerobot.reader import ClipConfig, ClipReader
         except ImportError as exc:
@@ -166,8 +171,13 @@ class LeRobotClips:
                 "this build has no LeRobot clip reader (dreamx_phi_ros.lerobot.reader); use "
                 "--dataset synthetic:N or install the converter"
             ) from exc
-        self.reader: Any = ClipReader(root, ClipConfig(frames=frames, stride=stride))
+        self.reader: Any = ClipReader(root, ClipConfig(frames=frames, stride=stride,
+                                                       plan_gripper=plan_gripper))  # type: ignore[arg-type]
         self.cameras, self.size = cameras, size
+        self.cache_key = json.dumps({"stride": stride, "cameras": cameras, "size": list(size),
+                                     "plan_gripper": plan_gripper})
+        """What besides the clip count decides the clips' content (the trainer's latent cache
+        fingerprint includes it, so a cache of other cameras or grippers is not reused)."""
         have = set(self.reader.video_keys)
         missing = [c for c in cameras if f"observation.images.{c}" not in have]
         if missing:
@@ -237,7 +247,8 @@ def run(args: argparse.Namespace) -> int:
                     "written by `dreamx-phi convert`, or synthetic:N"
                 )
             source = LeRobotClips(root, frames=frames - 1, stride=args.stride,
-                                  cameras=list(args.cameras), size=(mc.height, mc.width))
+                                  cameras=list(args.cameras), size=(mc.height, mc.width),
+                                  plan_gripper=args.plan_gripper)
             episodes = source.episodes()
             if not len(source):
                 raise TrainCommandError(f"--dataset {root}: no clip of {frames} frames")

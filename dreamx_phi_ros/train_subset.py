@@ -32,6 +32,7 @@ class EveryNthClip:
             picks = np.linspace(0, len(self.rows) - 1, max_clips).round().astype(int)
             self.rows = [self.rows[k] for k in dict.fromkeys(picks.tolist())]
         self.episode_ids = [int(starts[i][0]) for i in self.rows]
+        self.cache_key = source.cache_key
 
     def __len__(self) -> int:
         return len(self.rows)
@@ -69,7 +70,8 @@ def run(args: argparse.Namespace) -> int:
         config = config_from_args(args)
         frames = clip_frames(args, mc.max_frames)
         full = LeRobotClips(root, frames=frames - 1, stride=args.stride,
-                            cameras=list(args.cameras), size=(mc.height, mc.width))
+                            cameras=list(args.cameras), size=(mc.height, mc.width),
+                            plan_gripper=args.plan_gripper)
         source = EveryNthClip(full, args.clip_every, args.max_clips)
         if not len(source):
             raise TrainCommandError(f"--dataset {root}: no clip of {frames} frames")

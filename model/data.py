@@ -81,7 +81,11 @@ class Clip:
 
 
 class ClipSource(Protocol):
-    """What the trainer reads: ``len(source)`` clips, ``source[i] -> Clip``."""
+    """What the trainer reads: ``len(source)`` clips, ``source[i] -> Clip``.
+
+    A source may also have a ``cache_key`` string naming what else decides its clips' content
+    (cameras, frame size, where the plans come from); it enters the latent cache's fingerprint.
+    """
 
     def __len__(self) -> int: ...
 

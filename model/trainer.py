@@ -565,12 +565,14 @@ class LatentCache:
         return out
 
 
-def _fingerprint(parts: Any, source_len: int, config: TrainConfig, clips: Sequence[int],
+def _fingerprint(parts: Any, source: ClipSource, config: TrainConfig, clips: Sequence[int],
                  jepa: bool) -> str:
+    # A source may name what else decides its clips (cameras, plan convention) as `cache_key`.
+    extra = [str(source.cache_key)] if hasattr(source, "cache_key") else []
     h = hashlib.sha256()
-    h.update(json.dumps([parts.config.to_dict(), source_len, list(clips), config.action_agnostic,
+    h.update(json.dumps([parts.config.to_dict(), len(source), list(clips), config.action_agnostic,
                          config.depth_max_m, config.fm.mask_threshold, config.jepa_teacher,
-                         jepa]).encode())
+                         jepa, *extra]).encode())
     for v in parts.vae.vae.state_dict().values():
         h.update(v.detach().float().cpu().numpy().tobytes()[:4096])
     return h.hexdigest()[:16]
@@ -709,7 +711,7 @@ def load_or_build_cache(path: Path, parts: Any, source: ClipSource, clips: Seque
     While it is built, its parts are kept in ``latents-<key>.parts/`` (removed once the whole
     cache is saved), so a run stopped during the encoding resumes it where it stopped.
     """
-    key = _fingerprint(parts, len(source), config, clips, jepa is not None)
+    key = _fingerprint(parts, source, config, clips, jepa is not None)
     file = path / f"latents-{key}.safetensors"
     if not file.exists():
         if info.main:

@@ -7,9 +7,10 @@ time and it must lie within ``tolerance_s`` (1e-4 s, lerobot's default), else ``
 A clip never crosses an episode boundary.
 
 The plan of a clip is the trajectory the arms followed over it: for arm a and clip frame k the
-4x4 world-frame TCP pose and the gripper opening from ``observation.state`` at that frame, so
-plan pose 0 is the current state and predicted frame k is the camera image at frame k (the
-model API's convention). The commanded targets are in ``action``.
+4x4 world-frame TCP pose from ``observation.state`` at that frame, so plan pose 0 is the current
+state and predicted frame k is the camera image at frame k (the model API's convention), and the
+gripper opening commanded for that frame's time (``ClipConfig.plan_gripper``). The commanded
+targets are in ``action``.
 """
 
 from __future__ import annotations
@@ -17,7 +18,7 @@ from __future__ import annotations
 import json
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 import pyarrow as pa
@@ -39,6 +40,13 @@ class ClipConfig:
     video_keys: tuple[str, ...] | None = None
     """Videos to decode (None = all)."""
     tolerance_s: float = 1e-4
+    plan_gripper: Literal["action", "state"] = "action"
+    """Where ``plan.grippers`` comes from. ``action``: the opening commanded for the frame's time
+    t_k, i.e. the ``action`` row of dataset frame k - 1 (frame 0 of an episode, which has none,
+    takes its own row, the command for t_1), which is what a planner sends and what the node and
+    the candidate sets give the model. ``state``: the measured finger opening, which no plan knows
+    beforehand: it stops at the object's width when a grasp holds and closes fully when it
+    misses, so a model trained on it is fed the grasp's outcome."""
 
     def __post_init__(self) -> None:
         if self.frames < 1:
@@ -47,6 +55,8 @@ class ClipConfig:
             raise ConfigError(f"stride={self.stride!r}: expected a positive stride")
         if not self.tolerance_s > 0:
             raise ConfigError(f"tolerance_s={self.tolerance_s!r}: expected a positive tolerance")
+        if self.plan_gripper not in ("action", "state"):
+            raise ConfigError(f"plan_gripper={self.plan_gripper!r}: expected 'action' or 'state'")
 
 
 def state_to_plan(state: np.ndarray, arms: list[str]) -> tuple[np.ndarray, np.ndarray]:
@@ -181,6 +191,10 @@ class ClipReader:
             "task": self.tasks[int(rows["task_index"][0])],
         }
         clip["plan.poses"], clip["plan.grippers"] = state_to_plan(rows["observation.state"], self.arms)
+        if self.config.plan_gripper == "action":
+            commanded = self._rows(e, np.maximum(frames - 1, 0))["action"]
+            per_arm = commanded.reshape(len(frames), len(self.arms), 8).astype(np.float64)
+            clip["plan.grippers"] = per_arm[..., 7].T.copy()
         for key in self.video_keys:
             path, from_ts = self._video(e, key)
             times = [from_ts + float(f) / self.fps for f in frames]

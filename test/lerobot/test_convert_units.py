@@ -243,3 +243,46 @@ def test_cdr_fast_paths_match_deserialisation(frame_id: str) -> None:
         np.testing.assert_array_equal(fast[1], slow[1])
         np.testing.assert_array_equal(fast[2], slow[2])
     assert decode.cdr_posearray7(b"\x00\x00\x00\x00" + b"\x00" * 20) is None  # big-endian: no
+
+
+def _mark_action_grippers(root: Path) -> None:
+    """Give every row's commanded gripper openings a value of its own (0.2 + 0.01 * index)."""
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    for path in sorted((root / "data").glob("*/*.parquet")):
+        table = pq.read_table(path)
+        column = table.column("action").combine_chunks()
+        action = column.flatten().to_numpy().reshape(len(column), -1).copy()
+        index = table.column("index").to_numpy().astype(np.float32)
+        action[:, 7] = 0.2 + 0.01 * index
+        action[:, 15] = 0.3 + 0.01 * index
+        values = pa.FixedSizeListArray.from_arrays(pa.array(action.ravel(), pa.float32()),
+                                                   action.shape[1])
+        table = table.set_column(table.column_names.index("action"), "action", values)
+        pq.write_table(table, path)
+
+
+@pytest.mark.parametrize("fmt", ["v2.1", "v3.0"])
+def test_clip_plans_take_the_commanded_gripper_for_each_frames_time(
+    dataset: Callable[[str], Path], fmt: str
+) -> None:
+    root = dataset(fmt)
+    _mark_action_grippers(root)
+    reader = ClipReader(root, ClipConfig(frames=2, video_keys=()))
+    starts = reader.clip_starts()
+    for i, (_, start) in enumerate(starts):
+        clip = reader[i]
+        grips, action = clip["plan.grippers"], clip["action"][:, [7, 15]]
+        assert grips.shape == (2, 3)
+        # The command for frame k's time is the action row of frame k - 1 ...
+        np.testing.assert_allclose(grips[:, 1:].T, action[:-1], atol=1e-6)
+        # ... and frame 0 of an episode, which has no earlier row, takes its own.
+        first = action[0] if start == 0 else reader[i - 1]["action"][0, [7, 15]]
+        np.testing.assert_allclose(grips[:, 0], first, atol=1e-6)
+    measured = ClipReader(root, ClipConfig(frames=2, video_keys=(), plan_gripper="state"))[0]
+    np.testing.assert_allclose(measured["plan.grippers"].T,
+                               measured["observation.state"][:, [7, 15]], atol=1e-6)
+    assert not np.allclose(measured["plan.grippers"], reader[0]["plan.grippers"])
+    with pytest.raises(ConfigError, match=r"plan_gripper='measured': expected 'action' or"):
+        ClipConfig(plan_gripper="measured")  # type: ignore[arg-type]

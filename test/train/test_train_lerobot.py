@@ -29,7 +29,22 @@ def test_teacher_trains_on_a_converted_dataset(tmp_path: Path) -> None:
     assert clip.depth is not None
     assert clip.poses is not None
     assert clip.poses.shape == (2, 9, 4, 4)
+    # The plans' grippers are the commanded openings unless asked otherwise; the latent cache
+    # tells the two apart.
+    measured = LeRobotClips(data, frames=8, stride=1, cameras=["top", "angle"], size=(32, 32),
+                            plan_gripper="state")
+    raw = clips.reader[0]
+    assert clip.grippers is not None
+    assert measured[0].grippers is not None
+    assert torch.allclose(torch.as_tensor(measured[0].grippers),
+                          torch.as_tensor(raw["observation.state"][:, [7, 15]].T).double())
+    assert clips.cache_key != measured.cache_key
     out = tmp_path / "run"
     assert main(["train", "teacher", "--dataset", str(data), "--config", "tiny",
                  "--out", str(out), "--steps", "2", "--no-progress"]) == 0
     assert (out / "model" / "transformer.safetensors").exists()
+    other = tmp_path / "run_state"
+    assert main(["train", "teacher", "--dataset", str(data), "--config", "tiny",
+                 "--out", str(other), "--steps", "1", "--no-progress",
+                 "--plan-gripper", "state"]) == 0
+    assert (other / "model" / "transformer.safetensors").exists()

@@ -109,6 +109,22 @@ def test_latent_cache_is_reused_and_gives_the_same_run(tmp_path: Path) -> None:
     assert len(list((tmp_path / "cache").glob("latents-*.safetensors"))) == 1
 
 
+class _Keyed(SyntheticClips):
+    """Synthetic clips that name what else decides their content, as `LeRobotClips` does."""
+
+    def __init__(self, key: str) -> None:
+        super().__init__(3, frames=9, height=32, width=32)
+        self.cache_key = key
+
+
+def test_a_source_of_other_content_does_not_reuse_the_cache(tmp_path: Path) -> None:
+    cfg = recipe("teacher", "tiny", steps=1)
+    assert not train(cfg, _Keyed("a"), tmp_path, show_progress=False, log=_quiet).cache_hit
+    assert train(cfg, _Keyed("a"), tmp_path, show_progress=False, log=_quiet).cache_hit
+    assert not train(cfg, _Keyed("b"), tmp_path, show_progress=False, log=_quiet).cache_hit
+    assert len(list((tmp_path / "cache").glob("latents-*.safetensors"))) == 2
+
+
 class _Refusing:
     """A clip source that fails on the given clip indices (a stop, or a clip that must not be
     read again)."""
