@@ -1,16 +1,20 @@
 """How much does the gripper command change a prediction, next to a change of the arm's poses?
 
     python -m bench.gripper_effect --model dreamx_phi_ros/default_model \
-        --candidates data/cands_heldout/transfer_cube_clean*/
+        --candidates data/cands_heldout/transfer_cube_clean*/ [--start 16]
 
-For each candidate set it predicts one window (the model's T frames) from the set's observation for
-the `nominal` plan as recorded, with its grippers held open (g = 1) and held closed (g = 0), and
-for every other candidate. It prints the PSNR (frames 1..T) of each prediction against the nominal
-one: near 100 dB means the change did nothing. Candidates are tagged by what their plan changes in
-the window: `grip` (the gripper command only, as `early_close` and `late_close` do), `pose`, or
-`same plan` (nothing differs yet in this window). A model whose gripper branch (eq. 4) is silent
-scores `grip` candidates and the held-open and held-closed grippers far above the `pose` ones,
-although the simulator's futures for them differ (a grasp that closes early misses the object).
+For each candidate set it predicts one window (the model's T frames) starting at true frame
+``--start`` of each candidate's rollout (0: the set's observation), for the `nominal` plan as
+recorded, with its grippers held open (g = 1) and held closed (g = 0), and for every other
+candidate. It prints the PSNR (frames 1..T-1 of the window) of each prediction against the nominal
+one, and next to it the same PSNR between the two simulated rollouts (`true`; none for the held
+grippers, which were not simulated): near 100 dB means the change did nothing. A model that
+follows the plan predicts differences about as large as the true ones (similar dB); a model whose
+gripper branch (eq. 4) is silent scores the `grip` candidates far above their true figure.
+Candidates are tagged by what their plan changes in the window: `grip` (the gripper command only,
+as `early_close` and `late_close` do), `pose`, or `same plan` (nothing differs in this window).
+From a later start each candidate starts from its own true frame, so a difference there may come
+from the start frame as well as from the plan.
 """
 
 from __future__ import annotations
@@ -30,45 +34,63 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--candidates", type=Path, nargs="+", required=True,
                         help="candidate-set bags of `dreamx-phi sim candidates`")
     parser.add_argument("--camera", default="angle")
+    parser.add_argument("--start", type=int, default=0,
+                        help="the window's first frame in the candidates' rollouts (default 0)")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--steps", type=int, default=None,
                         help="sampling steps (default: the checkpoint's sampler; e.g. 20 to look "
                              "at a teacher)")
     args = parser.parse_args(argv)
+    if args.start < 0:
+        parser.error(f"--start {args.start}: expected a frame index >= 0")
     torch.set_num_threads(args.threads)
     model = _load(args.model)
     size = model.image_size
+    s = args.start
     rows: dict[str, list[float]] = {}
+    truths: dict[str, list[float]] = {}
     for bag in args.candidates:
         cs = read_candidate_set(bag, args.camera)
         if "nominal" not in cs.kinds:
             print(f"{cs.name}: no nominal candidate, skipped")
             continue
-        n = min(model.max_frames, cs.poses.shape[2])
+        length = cs.poses.shape[2]
+        if s + 2 > length:
+            print(f"{cs.name}: {length} frames, no window from frame {s}; skipped")
+            continue
+        n = min(model.max_frames, length - s)
         k0 = cs.kinds.index("nominal")
-        poses, grips = cs.poses[:, :, :n], cs.grippers[:, :, :n]
+        poses, grips = cs.poses[:, :, s:s + n], cs.grippers[:, :, s:s + n]
+        truth = _fit(cs.frames[:, s:s + n].reshape(-1, *cs.frames.shape[2:]), size)
+        truth = truth.reshape(len(cs.kinds), n, *truth.shape[1:])
         others = [k for k in range(len(cs.kinds)) if k != k0]
-        plan_p = np.stack([poses[k0], poses[k0], poses[k0], *(poses[k] for k in others)])
-        plan_g = np.stack([grips[k0], np.ones_like(grips[k0]), np.zeros_like(grips[k0]),
-                           *(grips[k] for k in others)])
-        pred = model.predict_many(_fit(cs.frame[None], size)[0], cs.instruction, plan_p, plan_g,
-                                  seed=args.seed, steps=args.steps)
         names = ["grippers held open", "grippers held closed"]
+        plans = [(k0, grips[k0]), (k0, np.ones_like(grips[k0])), (k0, np.zeros_like(grips[k0]))]
         for k in others:
             moved = float(np.abs(poses[k] - poses[k0]).max()) > 1e-9
             gripped = float(np.abs(grips[k] - grips[k0]).max()) > 1e-9
             tag = "pose" if moved else "grip" if gripped else "same plan"
             names.append(f"{cs.kinds[k]} ({tag})")
-        scores = [float(psnr(pred[r + 1, 1:], pred[0, 1:]).mean()) for r in range(len(names))]
-        print(f"{cs.name}: " + ", ".join(f"{a} {s:.1f}" for a, s in zip(names, scores, strict=True)),
-              flush=True)
-        for a, s in zip(names, scores, strict=True):
-            rows.setdefault(a, []).append(s)
-    print(f"\nPSNR (dB, frames 1..{model.max_frames - 1}) of each prediction against the nominal "
-          "plan's, mean over sets")
+            plans.append((k, grips[k]))
+        # The start frame is the candidate's own true frame s (the set's observation for s = 0).
+        first = _fit(cs.frame[None], size)[0] if s == 0 else None
+        pred = [model.predict(first if first is not None else truth[k, 0], cs.instruction,
+                              poses[k], g, seed=args.seed, steps=args.steps) for k, g in plans]
+        scores = [float(psnr(p[1:], pred[0][1:]).mean()) for p in pred[1:]]
+        true = [None, None, *(float(psnr(truth[k, 1:], truth[k0, 1:]).mean()) for k in others)]
+        print(f"{cs.name}: " + ", ".join(
+            f"{a} {v:.1f}" + ("" if t is None else f" (true {t:.1f})")
+            for a, v, t in zip(names, scores, true, strict=True)), flush=True)
+        for a, v, t in zip(names, scores, true, strict=True):
+            rows.setdefault(a, []).append(v)
+            if t is not None:
+                truths.setdefault(a, []).append(t)
+    print(f"\nPSNR (dB, frames {s + 1}..{s + model.max_frames - 1}) of each prediction against the "
+          "nominal plan's, and of the simulated rollouts (true), mean over sets")
     for a in sorted(rows):
-        print(f"{a:32s} {np.mean(rows[a]):6.1f}  ({len(rows[a])} sets)")
+        shown = f"{np.mean(truths[a]):6.1f}" if a in truths else "     -"
+        print(f"{a:32s} {np.mean(rows[a]):6.1f}  true {shown}  ({len(rows[a])} sets)")
     return 0
 
 
