@@ -20,7 +20,7 @@ import argparse
 import dataclasses
 import json
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 
@@ -163,7 +163,8 @@ class LeRobotClips:
     """Our LeRobot reader's clips as the trainer's `Clip`s, resized to the model's frame size."""
 
     def __init__(self, root: Path, *, frames: int, stride: int, cameras: list[str],
-                 size: tuple[int, int], plan_gripper: str = "action") -> None:
+                 size: tuple[int, int],
+                 plan_gripper: Literal["action", "state"] = "action") -> None:
         try:
             from dreamx_phi_ros.lerobot.reader import ClipConfig, ClipReader
         except ImportError as exc:
@@ -172,7 +173,7 @@ class LeRobotClips:
                 "--dataset synthetic:N or install the converter"
             ) from exc
         self.reader: Any = ClipReader(root, ClipConfig(frames=frames, stride=stride,
-                                                       plan_gripper=plan_gripper))  # type: ignore[arg-type]
+                                                       plan_gripper=plan_gripper))
         self.cameras, self.size = cameras, size
         self.cache_key = json.dumps({"stride": stride, "cameras": cameras, "size": list(size),
                                      "plan_gripper": plan_gripper})

@@ -1157,8 +1157,8 @@ def train(config: TrainConfig, source: ClipSource, out: str | Path, *,
         if (saved.optim.gripper_lr_scale == 1.0) != (oc.gripper_lr_scale == 1.0):
             raise CheckpointError(
                 f"{folder}: saved with gripper_lr_scale = {saved.optim.gripper_lr_scale}, this run "
-                f"has {oc.gripper_lr_scale}: the optimizer's parameter groups differ (keep the "
-                "saved value to resume)")
+                f"has {oc.gripper_lr_scale}: the optimizer's parameter groups differ (a scale of 1 "
+                "is one group, any other two; resume with a scale on the same side of 1)")
         resumable = _resumable_modules(config.stage, trained, objective, dmd)
         weights = load_file(str(folder / "weights.safetensors"))
         for name, module in resumable.items():
@@ -1176,6 +1176,10 @@ def train(config: TrainConfig, source: ClipSource, out: str | Path, *,
             ema.shadow = {k: v.to(dev) for k, v in
                           load_file(str(folder / "ema.safetensors")).items()}
             _load_optimizer(opt, load_file(str(folder / "optim.safetensors")), state["optim"])
+        # The loaded groups carry the saved factor; this run's applies, as its lr does.
+        for group, fresh in zip(opt.param_groups, param_groups(params, named,
+                                                               oc.gripper_lr_scale), strict=True):
+            group["lr_mult"] = fresh["lr_mult"]
         if opt_fake is not None:
             _load_optimizer(opt_fake, load_file(str(folder / "optim_fake.safetensors")),
                             state["optim_fake"])

@@ -5,6 +5,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
+import shutil
 import subprocess
 import sys
 from collections.abc import Iterator
@@ -435,6 +436,24 @@ def test_gripper_lr_scale_speeds_up_only_the_gripper_adapters(tmp_path: Path) ->
             assert float(fast[k].abs().max()) == pytest.approx(20 * moved, rel=1e-3), k
         else:
             assert torch.equal(base[k], fast[k]), k
+    # Resumed with another factor, the run takes it (as it takes another lr): from the same
+    # step-2 checkpoint, step 3 moves the adapters twice as far at 40 as at 20, the rest alike.
+    for name in ("same", "double"):
+        shutil.copytree(tmp_path / "fast", tmp_path / name)
+    stepped = {}
+    for name, scale in (("same", 20.0), ("double", 40.0)):
+        cfg = recipe("teacher", "tiny", steps=3, checkpoint_every=1,
+                     optim=OptimConfig(lr=1e-3, ema_decay=0.0, gripper_lr_scale=scale))
+        result = train(cfg, _clips(), tmp_path / name, resume=True, show_progress=False,
+                       log=_quiet)
+        stepped[name] = load_file(str(Path(result.model_dir) / "transformer.safetensors"))  # type: ignore[arg-type]
+    for k in base:
+        same, double = stepped["same"][k] - fast[k], stepped["double"][k] - fast[k]
+        if k in grip:
+            assert float(same.abs().max()) > 0, k
+            torch.testing.assert_close(double, 2 * same, rtol=1e-3, atol=1e-9)
+        else:
+            assert torch.equal(stepped["same"][k], stepped["double"][k]), k
     # The parameter groups are part of the checkpoint: resuming with another grouping is refused.
     other = recipe("teacher", "tiny", steps=3, checkpoint_every=1,
                    optim=OptimConfig(lr=1e-3, ema_decay=0.0))
