@@ -8,9 +8,11 @@ For each candidate set it predicts one window (the model's T frames) starting at
 recorded, with its grippers held open (g = 1) and held closed (g = 0), and for every other
 candidate. It prints the PSNR (frames 1..T-1 of the window) of each prediction against the nominal
 one, and next to it the same PSNR between the two simulated rollouts (`true`; none for the held
-grippers, which were not simulated): near 100 dB means the change did nothing. A model that
-follows the plan predicts differences about as large as the true ones (similar dB); a model whose
-gripper branch (eq. 4) is silent scores the `grip` candidates far above their true figure.
+grippers, which were not simulated) and between the two rollouts encoded and decoded by the
+model's autoencoder (`vae`: the largest difference its decoder shows, the floor under any
+prediction): near 100 dB means the change did nothing. A model that follows the plan predicts
+differences about as large as the autoencoded ones; a model whose gripper branch (eq. 4) is
+silent scores the `grip` candidates far above them.
 Candidates are tagged by what their plan changes in the window: `grip` (the gripper command only,
 as `early_close` and `late_close` do), `pose`, or `same plan` (nothing differs in this window).
 From a later start each candidate starts from its own true frame, so a difference there may come
@@ -28,6 +30,8 @@ import torch
 
 def main(argv: list[str] | None = None) -> int:
     from dreamx_phi_ros.evaluation import _fit, _load, psnr, read_candidate_set
+    from model.checkpoint import load_checkpoint
+    from model.vae import frames_to_video, video_to_frames
 
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--model", type=Path, required=True, help="model checkpoint folder")
@@ -46,10 +50,18 @@ def main(argv: list[str] | None = None) -> int:
         parser.error(f"--start {args.start}: expected a frame index >= 0")
     torch.set_num_threads(args.threads)
     model = _load(args.model)
+    vae = load_checkpoint(args.model).vae.vae.eval()
     size = model.image_size
+
+    def autoencoded(frames: np.ndarray) -> np.ndarray:
+        with torch.no_grad():
+            latents = vae.encode(frames_to_video(frames[None])).latent_dist.mean
+            return video_to_frames(vae.decode(latents, return_dict=False)[0])[0]
+
     s = args.start
     rows: dict[str, list[float]] = {}
     truths: dict[str, list[float]] = {}
+    floors: dict[str, list[float]] = {}
     for bag in args.candidates:
         cs = read_candidate_set(bag, args.camera)
         if "nominal" not in cs.kinds:
@@ -79,17 +91,23 @@ def main(argv: list[str] | None = None) -> int:
                               poses[k], g, seed=args.seed, steps=args.steps) for k, g in plans]
         scores = [float(psnr(p[1:], pred[0][1:]).mean()) for p in pred[1:]]
         true = [None, None, *(float(psnr(truth[k, 1:], truth[k0, 1:]).mean()) for k in others)]
+        coded = {k: autoencoded(truth[k]) for k in range(len(cs.kinds))}
+        floor = [None, None,
+                 *(float(psnr(coded[k][1:], coded[k0][1:]).mean()) for k in others)]
         print(f"{cs.name}: " + ", ".join(
-            f"{a} {v:.1f}" + ("" if t is None else f" (true {t:.1f})")
-            for a, v, t in zip(names, scores, true, strict=True)), flush=True)
-        for a, v, t in zip(names, scores, true, strict=True):
+            f"{a} {v:.1f}" + ("" if t is None else f" (true {t:.1f}, vae {f:.1f})")
+            for a, v, t, f in zip(names, scores, true, floor, strict=True)), flush=True)
+        for a, v, t, f in zip(names, scores, true, floor, strict=True):
             rows.setdefault(a, []).append(v)
-            if t is not None:
+            if t is not None and f is not None:
                 truths.setdefault(a, []).append(t)
+                floors.setdefault(a, []).append(f)
     print(f"\nPSNR (dB, frames {s + 1}..{s + model.max_frames - 1}) of each prediction against the "
-          "nominal plan's, and of the simulated rollouts (true), mean over sets")
+          "nominal plan's, of the simulated rollouts (true) and of the rollouts autoencoded (vae), "
+          "mean over sets")
     for a in sorted(rows):
-        shown = f"{np.mean(truths[a]):6.1f}" if a in truths else "     -"
+        shown = (f"{np.mean(truths[a]):6.1f}  vae {np.mean(floors[a]):6.1f}" if a in truths
+                 else "     -  vae      -")
         print(f"{a:32s} {np.mean(rows[a]):6.1f}  true {shown}  ({len(rows[a])} sets)")
     return 0
 
