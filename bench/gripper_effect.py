@@ -50,13 +50,17 @@ def main(argv: list[str] | None = None) -> int:
         parser.error(f"--start {args.start}: expected a frame index >= 0")
     torch.set_num_threads(args.threads)
     model = _load(args.model)
-    vae = load_checkpoint(args.model).vae.vae.eval()
+    codec = load_checkpoint(args.model).vae
+    vae, factor = codec.vae.eval(), codec.temporal_factor
     size = model.image_size
 
     def autoencoded(frames: np.ndarray) -> np.ndarray:
+        # Padded to 1 + k * factor frames by holding the last one, as the model's windows are.
+        pad = -(len(frames) - 1) % factor
+        held = np.concatenate([frames, np.repeat(frames[-1:], pad, axis=0)])
         with torch.no_grad():
-            latents = vae.encode(frames_to_video(frames[None])).latent_dist.mean
-            return video_to_frames(vae.decode(latents, return_dict=False)[0])[0]
+            latents = vae.encode(frames_to_video(held[None])).latent_dist.mean
+            return video_to_frames(vae.decode(latents, return_dict=False)[0])[0][:len(frames)]
 
     s = args.start
     rows: dict[str, list[float]] = {}
@@ -102,7 +106,8 @@ def main(argv: list[str] | None = None) -> int:
             if t is not None and f is not None:
                 truths.setdefault(a, []).append(t)
                 floors.setdefault(a, []).append(f)
-    print(f"\nPSNR (dB, frames {s + 1}..{s + model.max_frames - 1}) of each prediction against the "
+    print(f"\nPSNR (dB, frames {s + 1}..{s + model.max_frames - 1} or to the rollout's end) of each "
+          "prediction against the "
           "nominal plan's, of the simulated rollouts (true) and of the rollouts autoencoded (vae), "
           "mean over sets")
     for a in sorted(rows):
