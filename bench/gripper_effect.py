@@ -29,9 +29,7 @@ import torch
 
 
 def main(argv: list[str] | None = None) -> int:
-    from dreamx_phi_ros.evaluation import _fit, _load, psnr, read_candidate_set
-    from model.checkpoint import load_checkpoint
-    from model.vae import frames_to_video, video_to_frames
+    from dreamx_phi_ros.evaluation import _fit, _load, psnr, read_candidate_set, vae_reconstruction
 
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--model", type=Path, required=True, help="model checkpoint folder")
@@ -50,18 +48,7 @@ def main(argv: list[str] | None = None) -> int:
         parser.error(f"--start {args.start}: expected a frame index >= 0")
     torch.set_num_threads(args.threads)
     model = _load(args.model)
-    codec = load_checkpoint(args.model).vae
-    vae, factor = codec.vae.eval(), codec.temporal_factor
     size = model.image_size
-
-    def autoencoded(frames: np.ndarray) -> np.ndarray:
-        # Padded to 1 + k * factor frames by holding the last one, as the model's windows are.
-        pad = -(len(frames) - 1) % factor
-        held = np.concatenate([frames, np.repeat(frames[-1:], pad, axis=0)])
-        with torch.no_grad():
-            latents = vae.encode(frames_to_video(held[None])).latent_dist.mean
-            return video_to_frames(vae.decode(latents, return_dict=False)[0])[0][:len(frames)]
-
     s = args.start
     rows: dict[str, list[float]] = {}
     truths: dict[str, list[float]] = {}
@@ -95,7 +82,7 @@ def main(argv: list[str] | None = None) -> int:
                               poses[k], g, seed=args.seed, steps=args.steps) for k, g in plans]
         scores = [float(psnr(p[1:], pred[0][1:]).mean()) for p in pred[1:]]
         true = [None, None, *(float(psnr(truth[k, 1:], truth[k0, 1:]).mean()) for k in others)]
-        coded = {k: autoencoded(truth[k]) for k in range(len(cs.kinds))}
+        coded = {k: vae_reconstruction(model, truth[k]) for k in range(len(cs.kinds))}
         floor = [None, None,
                  *(float(psnr(coded[k][1:], coded[k0][1:]).mean()) for k in others)]
         print(f"{cs.name}: " + ", ".join(

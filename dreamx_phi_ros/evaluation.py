@@ -211,13 +211,16 @@ def action_blind(predictor: Any) -> Any:
 
 def vae_reconstruction(predictor: Any, frames: NDArray[np.uint8]) -> NDArray[np.uint8]:
     """The true clip through the model's VAE (encode, decode): no prediction can beat its PSNR
-    by much, so it tells how much of the error is the autoencoder's."""
+    by much, so it tells how much of the error is the autoencoder's. A clip of other than 4n + 1
+    frames is padded by holding its last frame, as the model's windows are, and cropped back."""
     import torch
 
     from model.vae import frames_to_video
 
+    pad = -(len(frames) - 1) % predictor.vae.temporal_factor
+    held = np.concatenate([frames, np.repeat(frames[-1:], pad, axis=0)])
     with torch.no_grad():
-        x = frames_to_video(frames, device=predictor.device, dtype=predictor.dtype)[None]
+        x = frames_to_video(held, device=predictor.device, dtype=predictor.dtype)[None]
         return np.asarray(predictor.decode(predictor.vae.encode(x), len(frames))[0])
 
 
