@@ -65,6 +65,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--by-kind", action="store_true",
                         help="split the rows by the candidate's plan kind")
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--steps", type=int, default=None,
+                        help="sampling steps (default: the checkpoint's sampler; e.g. 20 to look "
+                             "at a teacher quickly)")
     parser.add_argument("--threads", type=int, default=1)
     args = parser.parse_args(argv)
     torch.set_num_threads(args.threads)
@@ -84,7 +87,8 @@ def main(argv: list[str] | None = None) -> int:
         chained = None
         if args.chained:
             chained = predict_chained(model, _fit(cs.frame[None], size)[0], cs.instruction,
-                                      cs.poses[:, :, :n], cs.grippers[:, :, :n], seed=args.seed)
+                                      cs.poses[:, :, :n], cs.grippers[:, :, :n], seed=args.seed,
+                                      steps=args.steps)
         for start, stop in chain_windows(n, T):
             if stop - start < 2:
                 continue
@@ -95,7 +99,8 @@ def main(argv: list[str] | None = None) -> int:
                     continue
                 pred = model.predict_many(true[k, start], cs.instruction,
                                           cs.poses[k:k + 1, :, start:stop],
-                                          cs.grippers[k:k + 1, :, start:stop], seed=args.seed)[0]
+                                          cs.grippers[k:k + 1, :, start:stop], seed=args.seed,
+                                          steps=args.steps)[0]
                 moved = float(np.linalg.norm(b - a))
                 cls = "moves" if moved > args.still_px else "rests"
                 recon = vae_reconstruction(model, true[k, start:stop])
