@@ -28,10 +28,15 @@ class ModelCommandError(DreamXError):
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     sub = parser.add_subparsers(dest="action", metavar="ACTION", required=True)
-    init = sub.add_parser("init", help="write a randomly initialised checkpoint of a preset")
+    init = sub.add_parser("init", help="write a randomly initialised checkpoint of a preset "
+                                       "or of a model config file")
     init.add_argument("out", type=Path, help="checkpoint folder to create")
-    init.add_argument("--preset", default="sim-small",
-                      help="tiny | sim-small | wan2.2-ti2v-5b (default: sim-small)")
+    source = init.add_mutually_exclusive_group()
+    source.add_argument("--preset", default="sim-small",
+                        help="tiny | sim-small | wan2.2-ti2v-5b (default: sim-small)")
+    source.add_argument("--config", type=Path, default=None,
+                        help="a model config file in the format of a checkpoint's config.json "
+                             "(e.g. sim-small's with a wider VAE) instead of a preset")
     init.add_argument("--seed", type=int, default=0)
     init.add_argument("--overwrite", action="store_true")
     conv = sub.add_parser("convert-diffusers",
@@ -95,14 +100,16 @@ def with_vae(checkpoint: Path, vae: Path, out: Path, *, overwrite: bool = False)
 
 def run(args: argparse.Namespace) -> int:
     from model.checkpoint import build_model, convert_diffusers_wan, load_checkpoint, save_checkpoint
-    from model.config import preset
+    from model.config import ModelConfig, preset
     from model.errors import ModelError
 
     try:
         if args.action == "init":
-            path = save_checkpoint(args.out, build_model(preset(args.preset), seed=args.seed),
+            config = (ModelConfig.load_json(args.config) if args.config is not None
+                      else preset(args.preset))
+            path = save_checkpoint(args.out, build_model(config, seed=args.seed),
                                    overwrite=args.overwrite)
-            print(f"wrote {args.preset} checkpoint (random weights) to {path}")
+            print(f"wrote {args.config or args.preset} checkpoint (random weights) to {path}")
         elif args.action == "convert-diffusers":
             path = convert_diffusers_wan(args.src, args.out, base=preset(args.base),
                                          overwrite=args.overwrite)

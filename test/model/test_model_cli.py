@@ -24,6 +24,33 @@ def test_model_init_and_info(tmp_path, capsys) -> None:
     assert "unknown model preset 'nope'" in capsys.readouterr().err
 
 
+def test_model_init_from_a_config_file(tmp_path, capsys) -> None:
+    """A config.json with a wider VAE gives a checkpoint of that architecture; a config that
+    breaks the latent interface (z_dim vs the transformer's channels) is refused by name."""
+    cfg = preset("tiny").to_dict()
+    cfg["vae"]["base_dim"] = 8
+    (tmp_path / "wide.json").write_text(json.dumps(cfg))
+    out = tmp_path / "wide"
+    assert main(["model", "init", str(out), "--config", str(tmp_path / "wide.json")]) == 0
+    parts = load_checkpoint(out)
+    assert parts.config.vae.base_dim == 8
+    assert parts.config.transformer == preset("tiny").transformer
+    assert (sum(p.numel() for p in parts.vae.parameters())
+            > sum(p.numel() for p in _preset_checkpoint(tmp_path, "tiny").vae.parameters()))
+    cfg["vae"]["z_dim"] = 8
+    (tmp_path / "bad.json").write_text(json.dumps(cfg))
+    assert main(["model", "init", str(tmp_path / "bad"), "--config", str(tmp_path / "bad.json")]) == 2
+    assert "transformer.in_channels" in capsys.readouterr().err
+    assert main(["model", "init", str(tmp_path / "none"), "--config", str(tmp_path / "no.json")]) == 2
+    assert "cannot read the model config" in capsys.readouterr().err
+
+
+def _preset_checkpoint(tmp_path, name: str):
+    out = tmp_path / f"preset-{name}"
+    assert main(["model", "init", "--preset", name, str(out)]) == 0
+    return load_checkpoint(out)
+
+
 def test_model_convert_diffusers(tmp_path) -> None:
     cfg = preset("tiny")
     torch.manual_seed(0)

@@ -1,0 +1,21 @@
+"""bench.vae_width runs and prints one line per width (on the tiny preset, seconds)."""
+
+from __future__ import annotations
+
+import pytest
+
+from bench import vae_width
+
+
+def test_vae_width_prints_each_width(capsys: pytest.CaptureFixture[str]) -> None:
+    assert vae_width.main(["--preset", "tiny", "--widths", "4", "8", "--steps", "1",
+                           "--batch-size", "1", "--threads", "1"]) == 0
+    lines = [ln for ln in capsys.readouterr().out.splitlines() if ln.startswith("base width")]
+    assert [ln.split(":")[0] for ln in lines] == ["base width   4", "base width   8"]
+    params = [int(ln.split(":")[1].split("parameters")[0].replace(",", "")) for ln in lines]
+    assert params[1] > params[0]  # the wider autoencoder has more parameters
+
+
+def test_vae_width_refuses_a_zero_width() -> None:
+    with pytest.raises(SystemExit):
+        vae_width.main(["--preset", "tiny", "--widths", "0"])
