@@ -40,7 +40,7 @@ def main(argv: list[str] | None = None) -> int:
     mc = preset(args.preset)
     shape = (args.batch_size, 3, mc.max_frames, mc.height, mc.width)
     print(f"{args.preset}: clips of {mc.max_frames} frames at {mc.height}x{mc.width}, batch "
-          f"{args.batch_size}, {args.threads} threads")
+          f"{args.batch_size}, torch threads: {args.threads}")
     for width in args.widths:
         torch.manual_seed(0)
         vae: Any = build_vae(dataclasses.replace(mc.vae, base_dim=width))  # diffusers module
