@@ -38,7 +38,11 @@ Three measurements against the simulator's ground truth (seeds the training neve
    is the goal's own), and the expected success of a random choice among the goal's
    *look-alikes*, the candidates whose true frame there is within ``--lookalike-psnr`` dB of the
    goal (30 by default: an RMS difference under 8 grey levels, half a 24 dB model's error). Both
-   describe the set; neither lowers the bar. ``chained_psnr_by_frame`` is the chained prediction's
+   describe the set; neither lowers the bar. The model's own choice among those look-alikes
+   (``lookalike_model_choice_success``) is the part of plan choice that needs the object's fate:
+   it can beat the random figure only by telling a held grasp from a missed one, where the whole
+   set's figure can also be won by ranking an unlike successful plan first (a prediction that does
+   not follow that plan, for one). ``chained_psnr_by_frame`` is the chained prediction's
    PSNR against each candidate's own truth, frame by frame: how fast the chain drifts.
 
 Outputs (``--out``, written atomically): ``results.json`` (every figure, per frame and per
@@ -127,9 +131,10 @@ class EvalConfig:
         if not (math.isfinite(self.min_true_diff) and self.min_true_diff >= 0):
             raise EvalError(
                 f"EvalConfig.min_true_diff={self.min_true_diff!r} is not valid; expected >= 0")
-        if not (math.isfinite(self.lookalike_psnr) and self.lookalike_psnr > 0):
-            raise EvalError(
-                f"EvalConfig.lookalike_psnr={self.lookalike_psnr!r} is not valid; expected > 0 dB")
+        if not (math.isfinite(self.lookalike_psnr) and 0 < self.lookalike_psnr <= 100):
+            raise EvalError(  # 100 dB is psnr()'s cap: the goal is always its own look-alike
+                f"EvalConfig.lookalike_psnr={self.lookalike_psnr!r} is not valid; expected a "
+                "PSNR in (0, 100] dB")
 
 
 # 1. Metrics ---------------------------------------------------------------------------------------
@@ -444,6 +449,7 @@ def candidate_figures(student: Any, sets: list[CandidateSet], config: EvalConfig
     choice_success: list[float] = []
     random_success: list[float] = []
     lookalike_success: list[float] = []
+    lookalike_model_success: list[float] = []
     oracle_success_all: list[float] = []
     window_success: list[float] = []
     window_oracle: list[float] = []
@@ -493,6 +499,7 @@ def candidate_figures(student: Any, sets: list[CandidateSet], config: EvalConfig
             choice_success.append(entry["chosen_success"])
             oracle_success_all.append(entry["oracle_success"])
             lookalike_success.append(entry["lookalike_success"])
+            lookalike_model_success.append(entry["lookalike_chosen_success"])
             window_success.append(window["chosen_success"])
             window_oracle.append(window["oracle_success"])
             random_success.append(float(cs.success.mean()))
@@ -506,6 +513,7 @@ def candidate_figures(student: Any, sets: list[CandidateSet], config: EvalConfig
         "random_choice_success": _mean(random_success),
         "oracle_choice_success": _mean(oracle_success_all),
         "lookalike_choice_success": _mean(lookalike_success),
+        "lookalike_model_choice_success": _mean(lookalike_model_success),
         "lookalikes_per_set": _mean([len(e["lookalikes"]) for e in per_set if "lookalikes" in e]),
         "lookalike_psnr": config.lookalike_psnr,
         "window_plan_choice_success": _mean(window_success),
@@ -542,7 +550,8 @@ def _choice(cs: CandidateSet, pred_last: NDArray[np.uint8], true_last: NDArray[n
     chosen, success = choose(scores, cs.success)
     true_scores = [float(psnr(true_last[k:k + 1], goal)[0]) for k in range(K)]
     oracle, oracle_success = choose(true_scores, cs.success)
-    alike = [k for k in range(K) if true_scores[k] >= config.lookalike_psnr]
+    alike = [k for k in range(K) if true_scores[k] >= config.lookalike_psnr]  # the goal among them
+    alike_top, alike_success = choose([scores[k] for k in alike], cs.success[alike])
     same = [k for k in range(K)
             if np.array_equal(cs.poses[k, :, :horizon], cs.poses[goal_idx, :, :horizon])
             and np.array_equal(cs.grippers[k, :, :horizon], cs.grippers[goal_idx, :, :horizon])]
@@ -551,6 +560,8 @@ def _choice(cs: CandidateSet, pred_last: NDArray[np.uint8], true_last: NDArray[n
             "true_scores": true_scores, "oracle_chosen": [cs.kinds[k] for k in oracle],
             "oracle_success": oracle_success, "lookalikes": [cs.kinds[k] for k in alike],
             "lookalike_success": float(cs.success[alike].mean()),
+            "lookalike_chosen": [cs.kinds[alike[k]] for k in alike_top],
+            "lookalike_chosen_success": alike_success,
             "same_plan_as_goal": [cs.kinds[k] for k in same]}
 
 
@@ -671,6 +682,10 @@ def markdown(results: dict[str, Any]) -> str:
                              f"(frame T >= {c['lookalike_psnr']:g} dB; "
                              f"{c['lookalikes_per_set']:.1f} per set, goal included) | "
                              f"{100 * c['lookalike_choice_success']:.1f} % |")
+            if c.get("lookalike_model_choice_success") is not None:
+                lines.append(f"| model's first among those look-alikes (telling a held grasp "
+                             f"from a missed one) | "
+                             f"{100 * c['lookalike_model_choice_success']:.1f} % |")
     bars = results.get("bars", {})
     if bars:
         lines += ["", "| bar | required | measured | met |", "|---|---|---|---|"]

@@ -192,8 +192,46 @@ def test_lookalikes_are_candidates_whose_true_frame_t_matches_the_goal() -> None
     assert out["sets"][0]["lookalikes"] == ["nominal", "stop_short"]
     assert out["lookalike_choice_success"] == 0.5
     assert out["lookalikes_per_set"] == 2.0
-    with pytest.raises(EvalError, match="lookalike_psnr"):
-        EvalConfig(lookalike_psnr=0.0)
+    # true futures: stop_short ends exactly as the goal does, a tie the choice shares
+    assert out["sets"][0]["lookalike_chosen"] == ["nominal", "stop_short"]
+    assert out["lookalike_model_choice_success"] == 0.5
+    for bad in (0.0, 101.0):
+        with pytest.raises(EvalError, match="lookalike_psnr"):
+            EvalConfig(lookalike_psnr=bad)
+
+
+def test_the_model_among_look_alikes_ignores_an_unlike_success() -> None:
+    """A model that predicts nominal's future for high_meet (an unlike success) and for the
+    failing look-alike wins the whole set's choice, but not the choice among look-alikes."""
+    rng = np.random.default_rng(4)
+    K, N = 3, 5
+    frames = rng.integers(0, 256, (K, N, 8, 8, 3), dtype=np.uint8)
+    frames[:, 0] = frames[0, 0]
+    frames[1, -1] = frames[0, -1]  # late_close ends as the goal does (the cube aside)
+    frames[1, -1, 0, 0] ^= 1
+    predicted = frames.copy()
+    predicted[0] = 255 - frames[0]  # nominal's prediction is wrong
+    predicted[1] = frames[0]  # late_close's comes out nearly as the goal's future ...
+    predicted[1, -1, 0, 0] ^= 2
+    predicted[2] = frames[0]  # ... and high_meet's exactly so, though its true future is unlike
+    cs = CandidateSet(name="s", frame=frames[0, 0], instruction="x",
+                      kinds=["nominal", "late_close", "high_meet"],
+                      success=np.array([True, False, True]),
+                      poses=np.broadcast_to(np.eye(4), (K, 2, N, 4, 4)).copy(),
+                      grippers=np.zeros((K, 2, N)), frames=frames)
+    out = candidate_figures(_Replay(predicted, blind=False), [cs], EvalConfig(),
+                            show_progress=False)
+    entry = out["sets"][0]
+    assert entry["lookalikes"] == ["nominal", "late_close"]
+    assert entry["chosen"] == ["high_meet"]
+    assert out["plan_choice_success"] == 1.0
+    assert entry["lookalike_chosen"] == ["late_close"]
+    assert out["lookalike_model_choice_success"] == 0.0
+    assert out["lookalike_choice_success"] == 0.5
+    from dreamx_phi_ros.evaluation import markdown
+
+    assert "model's first among those look-alikes (telling a held grasp from a missed one) | 0.0 %" \
+        in markdown({"candidates": out})
 
 
 def test_plan_choice_shares_a_tie_and_the_true_futures_give_the_perfect_predictor() -> None:
