@@ -382,6 +382,8 @@ def test_eval_runs_on_a_tiny_held_out_subset(tmp_path: Path) -> None:
     assert 0.0 <= c["faithfulness"] <= 1.0
     assert sum(t["faithful"] for t in c["faithfulness_by_kind"].values()) == c["faithful_pairs"]
     assert 0.0 < c["random_choice_success"] < 1.0
+    assert 0.0 <= c["lookalike_model_choice_success"] <= 1.0
+    assert "model's first among those look-alikes" in (out / "results.md").read_text()
     for name in ("psnr_vs_horizon.png", "contact_sheet.png", "results.md"):
         assert (out / name).stat().st_size > 0
     assert "action faithfulness" in (out / "results.md").read_text()
