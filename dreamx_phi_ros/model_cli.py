@@ -57,6 +57,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                       help="checkpoint folder, or ema.safetensors / weights.safetensors of a VAE "
                            "training checkpoint")
     swap.add_argument("--overwrite", action="store_true")
+    gate = sub.add_parser("with-gripper-gate",
+                          help="a checkpoint with zero-initialised gripper gates in its PRoPE "
+                               "branches (ActionConfig.gripper_gate): predicts as before until "
+                               "trained")
+    gate.add_argument("checkpoint", type=Path)
+    gate.add_argument("out", type=Path)
+    gate.add_argument("--overwrite", action="store_true")
     exp = sub.add_parser("export", help="a training checkpoint (teacher or distill stage) as a "
                                         "model folder, without resuming the run")
     exp.add_argument("checkpoint", type=Path,
@@ -98,6 +105,35 @@ def with_vae(checkpoint: Path, vae: Path, out: Path, *, overwrite: bool = False)
     return save_checkpoint(out, parts, overwrite=overwrite)
 
 
+def with_gripper_gate(checkpoint: Path, out: Path, *, overwrite: bool = False) -> Path:
+    """Write ``checkpoint`` with ``action.gripper_gate`` on to ``out``: every tensor is copied,
+    and the new gates start at zero (the identity), so the copy predicts exactly as the original."""
+    import dataclasses
+
+    import torch
+
+    from model.checkpoint import check_state, fresh_transformer, load_checkpoint, save_checkpoint
+
+    parts = load_checkpoint(checkpoint)
+    if parts.config.action.gripper_gate:
+        raise ModelCommandError(f"{checkpoint}: already has gripper gates (action.gripper_gate)")
+    config = dataclasses.replace(
+        parts.config, action=dataclasses.replace(parts.config.action, gripper_gate=True))
+    dtype = next(parts.transformer.parameters()).dtype
+    gated = fresh_transformer(config, dtype)
+    state = parts.transformer.state_dict()
+    new = gated.state_dict()
+    check_state(new, state, checkpoint, may_miss=lambda k: ".action_branch.gripper_gate." in k)
+    with torch.no_grad():
+        for key, tensor in new.items():
+            if key in state:
+                tensor.copy_(state[key])
+            else:  # a gate: zero weight and bias, 1 + W_s g = 1
+                tensor.zero_()
+    parts = dataclasses.replace(parts, config=config, transformer=gated)
+    return save_checkpoint(out, parts, overwrite=overwrite)
+
+
 def run(args: argparse.Namespace) -> int:
     from model.checkpoint import build_model, convert_diffusers_wan, load_checkpoint, save_checkpoint
     from model.config import ModelConfig, preset
@@ -117,6 +153,9 @@ def run(args: argparse.Namespace) -> int:
         elif args.action == "with-vae":
             path = with_vae(args.checkpoint, args.vae, args.out, overwrite=args.overwrite)
             print(f"wrote {args.checkpoint} with the VAE of {args.vae} to {path}")
+        elif args.action == "with-gripper-gate":
+            path = with_gripper_gate(args.checkpoint, args.out, overwrite=args.overwrite)
+            print(f"wrote {args.checkpoint} with zero-initialised gripper gates to {path}")
         elif args.action == "export":
             from model.export import export_training_checkpoint
 

@@ -141,9 +141,16 @@ class ActionConfig:
     """Branch head width (None: the trunk's); must be divisible by 4 (D = I_{d_h/4} (x) A)."""
     epsilon: float = 1e-6
     """Motion-amplitude threshold of eq. 2: gamma <= epsilon leaves translations unscaled."""
+    gripper_gate: bool = False
+    """Besides eq. 4's bias, scale the branch's attention output per channel by 1 + W_s g_t^k
+    (zero-initialised; not in the paper). The bias is one vector per frame and arm, the same on
+    every spatial token; the gate multiplies token-dependent outputs, so the opening can act
+    where the branch attends (the fingers) rather than on the whole frame."""
 
     def __post_init__(self) -> None:
         c = "ActionConfig"
+        _require(isinstance(self.gripper_gate, bool), c, "gripper_gate", self.gripper_gate,
+                 "true or false")
         _positive_int(c, "num_arms", self.num_arms)
         if self.heads is not None:
             _positive_int(c, "heads", self.heads)

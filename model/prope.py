@@ -13,7 +13,10 @@ b_t^k = W_g g_t^k + b_g (one adapter shared by the arms, one width-|H_k| d_h vec
 latent frame, broadcast over the frame's spatial tokens) is added to arm k's heads, and the output
 projection maps back to the model width. `to_out` and the gripper adapter are zero-initialised, so
 a fresh branch is silent; the block adds the branch output to the pretrained self-attention output
-before the block's gate (as the authors' DreamX-World code does).
+before the block's gate (as the authors' DreamX-World code does). Optionally
+(`ActionConfig.gripper_gate`, not in the paper) the attention output is also scaled per channel
+by 1 + W_s g_t^k before the bias, zero-initialised as well: eq. 4's bias is the same on every
+spatial token of a frame, the gate scales outputs that differ from token to token.
 
 Design notes: the branch carries no rotary embedding (the paper's D has only the action transform;
 spatial position comes from the pretrained path it is added to). Its width is configurable
@@ -108,7 +111,8 @@ class ActionInputs:
 class PRoPEBranch(nn.Module):
     """Arm-grouped PRoPE attention with the gripper bias (eq. 3-4); silent at initialisation."""
 
-    def __init__(self, dim: int, heads: int, head_dim: int, num_arms: int, eps: float = 1e-6):
+    def __init__(self, dim: int, heads: int, head_dim: int, num_arms: int, eps: float = 1e-6,
+                 *, gripper_gate: bool = False):
         super().__init__()
         if heads % num_arms != 0 or head_dim % 4 != 0:
             raise ModelInputError(f"PRoPEBranch: heads {heads} must be a multiple of num_arms "
@@ -124,15 +128,19 @@ class PRoPEBranch(nn.Module):
         self.norm_q = nn.RMSNorm(inner, eps=eps, elementwise_affine=True)
         self.norm_k = nn.RMSNorm(inner, eps=eps, elementwise_affine=True)
         self.gripper = nn.Linear(1, self.heads_per_arm * head_dim, bias=True)
+        self.gripper_gate = (nn.Linear(1, self.heads_per_arm * head_dim, bias=True)
+                             if gripper_gate else None)
         self.to_out = nn.Linear(inner, dim, bias=True)
         self.reset_output()
 
     @torch.no_grad()
     def reset_output(self) -> None:
-        """Zero the output projection and the gripper adapter: the branch contributes nothing."""
-        for layer in (self.to_out, self.gripper):
-            layer.weight.zero_()
-            layer.bias.zero_()
+        """Zero the output projection and the gripper adapters: the branch contributes nothing
+        (and the gate, if any, is the identity)."""
+        for layer in (self.to_out, self.gripper, self.gripper_gate):
+            if layer is not None:
+                layer.weight.zero_()
+                layer.bias.zero_()
 
     def _grouped(self, x: torch.Tensor, frames: int) -> torch.Tensor:
         # (B, L, heads * d) -> (B, F, S, arms, heads_per_arm, d / 4, 4)
@@ -176,7 +184,11 @@ class PRoPEBranch(nn.Module):
         o = o @ self._per_token(actions.A.to(x.dtype)).transpose(-1, -2)
         # eq. 4: per-arm, per-frame bias on the arm's heads:
         # (B, arms, F, hpa * d) -> (B, F, 1, arms, hpa * d)
-        bias = self.gripper(actions.g.to(x.dtype).unsqueeze(-1)).permute(0, 2, 1, 3).unsqueeze(2)
+        g = actions.g.to(x.dtype).unsqueeze(-1)
+        bias = self.gripper(g).permute(0, 2, 1, 3).unsqueeze(2)
         s = L // frames
-        o = o.reshape(b, frames, s, self.num_arms, -1) + bias
+        o = o.reshape(b, frames, s, self.num_arms, -1)
+        if self.gripper_gate is not None:  # optional: 1 + W_s g, per channel of the arm's heads
+            o = o * (1.0 + self.gripper_gate(g).permute(0, 2, 1, 3).unsqueeze(2))
+        o = o + bias
         return self.to_out(o.reshape(b, L, self.heads * self.head_dim))

@@ -994,10 +994,12 @@ def lr_scale(step: int, config: TrainConfig) -> float:
 def param_groups(params: list[nn.Parameter], named: Sequence[tuple[str, nn.Parameter]],
                  gripper_lr_scale: float) -> list[dict[str, Any]]:
     """The optimizer's parameter groups: one, or (``gripper_lr_scale`` != 1) the eq.-4 gripper
-    adapters in a second group with ``lr_mult`` = the scale. ``params`` keeps its order in each."""
+    adapters (and gates, ``ActionConfig.gripper_gate``) in a second group with ``lr_mult`` = the
+    scale. ``params`` keeps its order in each."""
     if gripper_lr_scale == 1.0:
         return [{"params": params, "lr_mult": 1.0}]
-    grip = {id(p) for n, p in named if ".action_branch.gripper." in f".{n}"}
+    grip = {id(p) for n, p in named
+            if ".action_branch.gripper." in f".{n}" or ".action_branch.gripper_gate." in f".{n}"}
     if not grip:
         raise TrainingConfigError(
             f"OptimConfig.gripper_lr_scale = {gripper_lr_scale}, but the trained network has no "

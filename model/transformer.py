@@ -85,10 +85,12 @@ class DreamXWanBlock(WanTransformerBlock):
     """A Wan block with the PRoPE action branch; optionally a depth block reading RGB K/V."""
 
     def __init__(self, dim: int, ffn_dim: int, num_heads: int, *, cross_attn_norm: bool,
-                 eps: float, action_heads: int, action_head_dim: int, num_arms: int):
+                 eps: float, action_heads: int, action_head_dim: int, num_arms: int,
+                 gripper_gate: bool = False):
         super().__init__(dim, ffn_dim, num_heads, "rms_norm_across_heads", cross_attn_norm, eps,
                          None)
-        self.action_branch = PRoPEBranch(dim, action_heads, action_head_dim, num_arms, eps)
+        self.action_branch = PRoPEBranch(dim, action_heads, action_head_dim, num_arms, eps,
+                                         gripper_gate=gripper_gate)
 
     def forward(  # type: ignore[override]
         self,
@@ -215,11 +217,12 @@ class DreamXTransformer(nn.Module):
             tc.inner_dim, tc.ffn_dim, tc.num_attention_heads, cross_attn_norm=tc.cross_attn_norm,
             eps=tc.eps, action_heads=self.config.action_heads,
             action_head_dim=self.config.action_head_dim, num_arms=self.config.action.num_arms,
+            gripper_gate=self.config.action.gripper_gate,
         )
 
     @torch.no_grad()
     def reset_action_branches(self) -> None:
-        """Zero every PRoPE branch's output projection and gripper adapter (eq. 3-4 init)."""
+        """Zero every PRoPE branch's output projection and gripper adapters (eq. 3-4 init)."""
         for module in self.modules():
             if isinstance(module, PRoPEBranch):
                 module.reset_output()

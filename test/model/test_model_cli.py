@@ -146,3 +146,40 @@ def test_model_export_matches_the_trainers_own_export(tmp_path, capsys) -> None:
     assert "which is not a folder any more; pass --init" in capsys.readouterr().err
     assert main(["model", "export", str(run), str(tmp_path / "w"), "--init",
                  str(tmp_path / "moved")]) == 0
+
+
+def test_model_with_gripper_gate_copies_every_tensor_and_predicts_as_before(tmp_path,
+                                                                            capsys) -> None:
+    from model_helpers import tiny_inputs
+
+    from model.checkpoint import build_model, save_checkpoint
+    from model.prope import PRoPEBranch
+
+    parts = build_model(preset("tiny"), seed=3)
+    g = torch.Generator().manual_seed(0)
+    with torch.no_grad():  # live branches, as after training: the copy must keep them
+        for m in parts.transformer.modules():
+            if isinstance(m, PRoPEBranch):
+                for p in (m.to_out.weight, m.gripper.weight, m.gripper.bias):
+                    p.copy_(torch.randn(p.shape, generator=g) * 0.3)
+    a = save_checkpoint(tmp_path / "a", parts)
+    assert main(["model", "with-gripper-gate", str(a), str(tmp_path / "gated")]) == 0
+    base, got = load_checkpoint(a), load_checkpoint(tmp_path / "gated")
+    assert not base.config.action.gripper_gate
+    assert got.config.action.gripper_gate
+    own = base.transformer.state_dict()
+    gates = [k for k in got.transformer.state_dict() if ".gripper_gate." in k]
+    assert gates
+    for k, v in got.transformer.state_dict().items():
+        if k in gates:
+            assert not v.any(), k
+        else:
+            assert torch.equal(v, own[k]), k
+    latents, timestep, text, actions, _ = tiny_inputs(base.config)
+    with torch.no_grad():
+        torch.testing.assert_close(got.transformer.eval()(latents, timestep, text, actions).sample,
+                                   base.transformer.eval()(latents, timestep, text,
+                                                           actions).sample, atol=0, rtol=0)
+    capsys.readouterr()
+    assert main(["model", "with-gripper-gate", str(tmp_path / "gated"), str(tmp_path / "x")]) == 2
+    assert "already has gripper gates" in capsys.readouterr().err

@@ -202,3 +202,69 @@ def test_hidden_states_are_returned_per_block(tiny: ModelConfig) -> None:
     assert len(out.hidden_states) == tiny.transformer.num_layers
     assert out.hidden_states[-1].shape == (2, 3 * tiny.tokens_per_frame(), 32)
     torch.testing.assert_close(out.sample, plain.sample, atol=0, rtol=0)
+
+
+def test_gripper_gate_is_silent_at_init_and_acts_per_token_once_trained() -> None:
+    """ActionConfig.gripper_gate: identity when fresh; trained, a change of the opening changes
+    the frame's tokens by different amounts (eq. 4's bias alone changes them all alike)."""
+    torch.manual_seed(0)
+    plain = PRoPEBranch(dim=16, heads=4, head_dim=8, num_arms=2).double()
+    gated = PRoPEBranch(dim=16, heads=4, head_dim=8, num_arms=2, gripper_gate=True).double()
+    assert plain.gripper_gate is None
+    assert gated.gripper_gate is not None
+    missing, unexpected = gated.load_state_dict(plain.state_dict(), strict=False)
+    assert unexpected == []
+    assert set(missing) == {"gripper_gate.weight", "gripper_gate.bias"}
+    with torch.no_grad():  # the same live output projection; the gate stays at its zero init
+        plain.to_out.weight.normal_()
+        gated.to_out.weight.copy_(plain.to_out.weight)
+    x = torch.randn(1, 2 * 3, 16, dtype=torch.float64)
+    A = np.broadcast_to(np.eye(4), (1, 2, 2, 4, 4)).copy()
+    A[0, :, 1, :3, 3] = [0.1, -0.2, 0.05]  # a move, so the branch's outputs differ per token
+    g = np.zeros((1, 2, 2))
+    g2 = g.copy()
+    g2[0, 1, 1] = 0.8  # right arm, latent frame 1
+    acts, acts2 = (ActionInputs.from_arrays(A, v, dtype=torch.float64) for v in (g, g2))
+    with torch.no_grad():
+        torch.testing.assert_close(gated(x, acts), plain(x, acts), atol=0, rtol=0)
+        torch.testing.assert_close(gated(x, acts2), gated(x, acts), atol=0, rtol=0)  # fresh
+        gated.gripper_gate.weight.normal_()
+    captured: list[torch.Tensor] = []
+    gated.to_out.register_forward_hook(lambda _m, inp, _o: captured.append(inp[0]))
+    with torch.no_grad():
+        gated(x, acts)
+        gated(x, acts2)
+    delta = (captured[1] - captured[0]).view(1, 2, 3, 4, 8)  # (B, F, S, heads, d)
+    assert delta[:, :, :, :2].abs().max() == 0  # arm 0's heads untouched
+    assert delta[:, 0].abs().max() == 0  # other frame untouched
+    assert (delta[0, 1, 0, 2:] - delta[0, 1, 2, 2:]).abs().max() > 1e-6  # per token, not a bias
+
+
+def test_gripper_gate_config_and_model(tiny: ModelConfig) -> None:
+    import dataclasses
+
+    from model.errors import ModelConfigError
+
+    with pytest.raises(ModelConfigError, match="gripper_gate"):
+        dataclasses.replace(tiny.action, gripper_gate="yes")  # type: ignore[arg-type]
+    cfg = dataclasses.replace(tiny, action=dataclasses.replace(tiny.action, gripper_gate=True))
+    assert ModelConfig.from_dict(cfg.to_dict()).action.gripper_gate
+    model = DreamXTransformer(cfg).eval()
+    names = [n for n, _ in model.named_parameters() if ".action_branch.gripper_gate." in n]
+    assert len(names) == 2 * (cfg.transformer.num_layers + cfg.depth.num_blocks)  # depth too
+    latents, timestep, text, actions, _ = tiny_inputs(cfg)
+    torch.manual_seed(0)
+    fresh = DreamXTransformer(tiny).eval()
+    missing, _ = model.load_state_dict(fresh.state_dict(), strict=False)
+    assert sorted(missing) == sorted(names)
+    model.reset_action_branches()
+    for m in (model, fresh):
+        randomise_branches(m)  # the same live branches; the gate stays at zero
+    with torch.no_grad():
+        ref = fresh(latents, timestep, text, actions).sample
+        torch.testing.assert_close(model(latents, timestep, text, actions).sample, ref,
+                                   atol=0, rtol=0)  # a zero gate is the identity
+        for n, p in model.named_parameters():
+            if n in names:
+                p.normal_()
+        assert (model(latents, timestep, text, actions).sample - ref).abs().max() > 1e-6

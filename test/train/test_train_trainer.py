@@ -461,3 +461,23 @@ def test_gripper_lr_scale_speeds_up_only_the_gripper_adapters(tmp_path: Path) ->
         train(other, _clips(), tmp_path / "fast", resume=True, show_progress=False, log=_quiet)
     with pytest.raises(TrainingConfigError, match=r"OptimConfig\.gripper_lr_scale = 0"):
         OptimConfig(gripper_lr_scale=0)
+
+
+def test_gripper_gates_join_the_gripper_adapters_learning_rate() -> None:
+    from model.config import preset
+    from model.trainer import param_groups
+    from model.transformer import DreamXTransformer
+
+    tiny = preset("tiny")
+    cfg = dataclasses.replace(tiny, action=dataclasses.replace(tiny.action, gripper_gate=True))
+    named = list(DreamXTransformer(cfg).named_parameters())
+    params = [p for _, p in named]
+    rest, grip = param_groups(params, named, 30.0)
+    fast = {id(p) for p in grip["params"]}
+    names = {n for n, p in named if id(p) in fast}
+    assert grip["lr_mult"] == 30.0
+    assert rest["lr_mult"] == 1.0
+    assert any(".gripper_gate." in n for n in names)
+    assert any(".gripper." in n for n in names)
+    assert all(".gripper." in n or ".gripper_gate." in n for n in names)
+    assert len(rest["params"]) + len(grip["params"]) == len(params)
