@@ -112,8 +112,9 @@ class OptimConfig:
     ema_decay: float = 0.999
     """EMA of the trained weights (0 = EMA equals the weights)."""
     gripper_lr_scale: float = 1.0
-    """Factor on ``lr`` for the gripper adapters of eq. 4 (``*.action_branch.gripper.*``), in a
-    parameter group of their own (1 = one group, as before). The adapter is a zero-initialised
+    """Factor on ``lr`` for the gripper adapters of eq. 4 (``*.action_branch.gripper.*``, and
+    the optional gates ``*.action_branch.gripper_gate.*``), in a parameter group of their own
+    (1 = one group, as before). The adapter is a zero-initialised
     width-1 input whose effect on the loss is small beside the rest of the network's, so at the
     common rate it stays near silent (see ``bench.gripper_effect``)."""
 
