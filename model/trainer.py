@@ -570,8 +570,12 @@ def _fingerprint(parts: Any, source: ClipSource, config: TrainConfig, clips: Seq
                  jepa: bool) -> str:
     # A source may name what else decides its clips (cameras, plan convention) as `cache_key`.
     extra = [str(source.cache_key)] if hasattr(source, "cache_key") else []
+    model = parts.config.to_dict()
+    # The gate is the transformer's, not the latents': a gated copy of a model (`dreamx-phi model
+    # with-gripper-gate`) reuses its cache, and caches from before the option keep their key.
+    model["action"].pop("gripper_gate", None)
     h = hashlib.sha256()
-    h.update(json.dumps([parts.config.to_dict(), len(source), list(clips), config.action_agnostic,
+    h.update(json.dumps([model, len(source), list(clips), config.action_agnostic,
                          config.depth_max_m, config.fm.mask_threshold, config.jepa_teacher,
                          jepa, *extra]).encode())
     for v in parts.vae.vae.state_dict().values():

@@ -481,3 +481,17 @@ def test_gripper_gates_join_the_gripper_adapters_learning_rate() -> None:
     assert any(".gripper." in n for n in names)
     assert all(".gripper." in n or ".gripper_gate." in n for n in names)
     assert len(rest["params"]) + len(grip["params"]) == len(params)
+
+
+def test_a_gated_copy_of_the_init_reuses_its_latent_cache(tmp_path: Path) -> None:
+    from dreamx_phi_ros.model_cli import with_gripper_gate
+    from model.checkpoint import build_model, save_checkpoint
+    from model.config import preset
+
+    plain = save_checkpoint(tmp_path / "plain", build_model(preset("tiny"), seed=0))
+    gated = with_gripper_gate(plain, tmp_path / "gated")
+    cfg = recipe("teacher", "tiny", steps=1)
+    run = tmp_path / "run"
+    assert not train(cfg, _clips(), run, init=plain, show_progress=False, log=_quiet).cache_hit
+    assert train(cfg, _clips(), run, init=gated, show_progress=False, log=_quiet).cache_hit
+    assert len(list((run / "cache").glob("latents-*.safetensors"))) == 1
