@@ -119,16 +119,20 @@ class _Replay:
         return np.stack([self.videos[0, :T]] * K) if self.blind else self.videos[:K, :T]
 
 
+def _still_set(frames: np.ndarray, kinds: list[str], success: np.ndarray) -> CandidateSet:
+    """A candidate set of the given true futures (K, N, H, W, 3) whose plans hold every pose."""
+    K, N = frames.shape[:2]
+    return CandidateSet(name="s", frame=frames[0, 0], instruction="x", kinds=kinds,
+                        success=success, poses=np.broadcast_to(np.eye(4), (K, 2, N, 4, 4)).copy(),
+                        grippers=np.zeros((K, 2, N)), frames=frames)
+
+
 def test_faithfulness_is_one_for_an_oracle_and_one_half_for_a_blind_model() -> None:
     rng = np.random.default_rng(0)
     K, N = 3, 5
     frames = rng.integers(0, 256, (K, N, 8, 8, 3), dtype=np.uint8)
     frames[:, 0] = frames[0, 0]  # one start state
-    cs = CandidateSet(name="s", frame=frames[0, 0], instruction="x",
-                      kinds=["nominal", "wrong_arm", "stop_short"],
-                      success=np.array([True, False, False]),
-                      poses=np.broadcast_to(np.eye(4), (K, 2, N, 4, 4)).copy(),
-                      grippers=np.zeros((K, 2, N)), frames=frames)
+    cs = _still_set(frames, ["nominal", "wrong_arm", "stop_short"], np.array([True, False, False]))
     oracle = candidate_figures(_Replay(frames, blind=False), [cs], EvalConfig(),
                                show_progress=False)
     assert oracle["faithfulness"] == 1.0
@@ -151,10 +155,7 @@ def test_frames_shortens_the_faithfulness_window(tmp_path: Path,
     K, N = 2, 5
     frames = np.repeat(rng.integers(0, 256, (1, N, 8, 8, 3), dtype=np.uint8), K, axis=0)
     frames[1, 3:] = 255 - frames[0, 3:]  # the two futures part only after frame 2
-    cs = CandidateSet(name="s", frame=frames[0, 0], instruction="x", kinds=["nominal", "wrong_arm"],
-                      success=np.array([True, False]),
-                      poses=np.broadcast_to(np.eye(4), (K, 2, N, 4, 4)).copy(),
-                      grippers=np.zeros((K, 2, N)), frames=frames)
+    cs = _still_set(frames, ["nominal", "wrong_arm"], np.array([True, False]))
     whole = candidate_figures(_Replay(frames, blind=False), [cs], EvalConfig(),
                               show_progress=False)
     assert whole["pairs"] == 2
@@ -183,11 +184,7 @@ def test_lookalikes_are_candidates_whose_true_frame_t_matches_the_goal() -> None
     frames = rng.integers(0, 256, (K, N, 8, 8, 3), dtype=np.uint8)
     frames[:, 0] = frames[0, 0]
     frames[2, -1] = frames[0, -1]  # a failing plan that only differs before the horizon's end
-    cs = CandidateSet(name="s", frame=frames[0, 0], instruction="x",
-                      kinds=["nominal", "grasp_offset", "stop_short"],
-                      success=np.array([True, False, False]),
-                      poses=np.broadcast_to(np.eye(4), (K, 2, N, 4, 4)).copy(),
-                      grippers=np.zeros((K, 2, N)), frames=frames)
+    cs = _still_set(frames, ["nominal", "grasp_offset", "stop_short"], np.array([True, False, False]))
     out = candidate_figures(_Replay(frames, blind=False), [cs], EvalConfig(), show_progress=False)
     assert out["sets"][0]["lookalikes"] == ["nominal", "stop_short"]
     assert out["lookalike_choice_success"] == 0.5
@@ -214,11 +211,7 @@ def test_the_model_among_look_alikes_ignores_an_unlike_success() -> None:
     predicted[1] = frames[0]  # late_close's comes out nearly as the goal's future ...
     predicted[1, -1, 0, 0] ^= 2
     predicted[2] = frames[0]  # ... and high_meet's exactly so, though its true future is unlike
-    cs = CandidateSet(name="s", frame=frames[0, 0], instruction="x",
-                      kinds=["nominal", "late_close", "high_meet"],
-                      success=np.array([True, False, True]),
-                      poses=np.broadcast_to(np.eye(4), (K, 2, N, 4, 4)).copy(),
-                      grippers=np.zeros((K, 2, N)), frames=frames)
+    cs = _still_set(frames, ["nominal", "late_close", "high_meet"], np.array([True, False, True]))
     out = candidate_figures(_Replay(predicted, blind=False), [cs], EvalConfig(),
                             show_progress=False)
     entry = out["sets"][0]
