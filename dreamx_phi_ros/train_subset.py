@@ -6,12 +6,21 @@ run, so this command keeps the clips that start at frames 0, N, 2N, ... of each 
 runs the trainer exactly as `dreamx-phi train` does (same options, same run folder, `--resume`);
 `--max-clips M` then keeps M of those, evenly spread (so every episode keeps some).
 
+Episodes that follow one scripted timeline put every kept window at the same times of it: at
+`--clip-every 16` and 10 fps the windows start at 0, 1.6, 3.2 ... s, so in the simulator's
+transfer task the window of the lift (3.4-4.0 s) always opens with the grasp (2.6-3.4 s) nearly
+shut, and the clips never show a close deciding whether the cube rises.
+`--stagger` gives episode e the phase e mod N instead (starts e mod N, e mod N + N, ...), for
+about the same number of clips.
+
     dreamx-phi train-subset teacher --clip-every 16 --dataset DATA --config sim-small --out RUN
 """
 
 from __future__ import annotations
 
 import argparse
+import hashlib
+import json
 from pathlib import Path
 from typing import Any
 
@@ -22,17 +31,26 @@ from dreamx_phi_ros.train import add_arguments as _train_arguments
 
 
 class EveryNthClip:
-    """The clips of ``source`` whose start frame within their episode is a multiple of ``every``."""
+    """The clips of ``source`` whose start frame within their episode is a multiple of ``every``.
 
-    def __init__(self, source: LeRobotClips, every: int, max_clips: int | None = None) -> None:
+    With ``stagger``, the start frames of the episode at position e are e mod ``every`` plus a
+    multiple of ``every``: each episode keeps one phase, and the phases cycle over the episodes.
+    """
+
+    def __init__(self, source: LeRobotClips, every: int, max_clips: int | None = None,
+                 stagger: bool = False) -> None:
         starts = source.reader.clip_starts()
         self.source = source
-        self.rows = [i for i, (_, start) in enumerate(starts) if start % every == 0]
+        self.rows = [i for i, (e, start) in enumerate(starts)
+                     if start % every == (e % every if stagger else 0)]
         if max_clips is not None and len(self.rows) > max_clips:
             picks = np.linspace(0, len(self.rows) - 1, max_clips).round().astype(int)
             self.rows = [self.rows[k] for k in dict.fromkeys(picks.tolist())]
         self.episode_ids = [int(starts[i][0]) for i in self.rows]
-        self.cache_key = source.cache_key
+        # The trainer's latent cache is keyed by the clip count, not by which clips: name them,
+        # so two subsets of the same size (another N, phase or cap) never share a cache.
+        rows = hashlib.sha256(json.dumps(self.rows).encode()).hexdigest()[:16]
+        self.cache_key = json.dumps({"source": source.cache_key, "rows": rows})
 
     def __len__(self) -> int:
         return len(self.rows)
@@ -50,6 +68,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="keep clips starting at every N-th frame of an episode (default 16)")
     parser.add_argument("--max-clips", type=int, default=None,
                         help="then keep at most this many, evenly spread over the dataset")
+    parser.add_argument("--stagger", action="store_true",
+                        help="episode e keeps the starts e mod N + k N instead of k N, so the "
+                             "windows do not all begin at the same times of the episodes")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -72,10 +93,12 @@ def run(args: argparse.Namespace) -> int:
         full = LeRobotClips(root, frames=frames - 1, stride=args.stride,
                             cameras=list(args.cameras), size=(mc.height, mc.width),
                             plan_gripper=args.plan_gripper)
-        source = EveryNthClip(full, args.clip_every, args.max_clips)
+        source = EveryNthClip(full, args.clip_every, args.max_clips, stagger=args.stagger)
         if not len(source):
             raise TrainCommandError(f"--dataset {root}: no clip of {frames} frames")
-        print(f"train-subset: {len(source)} of {len(full)} clips (every {args.clip_every}th start)")
+        phase = "staggered phases" if args.stagger else "phase 0"
+        print(f"train-subset: {len(source)} of {len(full)} clips "
+              f"(every {args.clip_every}th start, {phase})")
         train(config, source, args.out, init=args.init, resume=args.resume, device=args.device,
               show_progress=not args.no_progress, episodes=source.episodes())
     except (TrainingError, ModelError) as exc:

@@ -1,0 +1,73 @@
+"""`dreamx-phi train-subset`'s clip selection: every N-th start, staggered phases, the cap."""
+
+from __future__ import annotations
+
+from types import SimpleNamespace
+from typing import Any, cast
+
+import pytest
+
+from dreamx_phi_ros.train_subset import EveryNthClip
+
+
+class _Source:
+    """A clip source of ``episodes`` episodes with ``starts`` clip starts each (0..starts-1)."""
+
+    def __init__(self, episodes: int, starts: int) -> None:
+        pairs = [(e, s) for e in range(episodes) for s in range(starts)]
+        self.reader = SimpleNamespace(clip_starts=lambda: list(pairs))
+        self.cache_key = "source"
+        self._pairs = pairs
+
+    def __getitem__(self, index: int) -> Any:
+        return self._pairs[index]
+
+
+def _subset(source: _Source, every: int, max_clips: int | None = None,
+            stagger: bool = False) -> EveryNthClip:
+    return EveryNthClip(cast(Any, source), every, max_clips, stagger=stagger)
+
+
+def _starts(subset: EveryNthClip) -> dict[int, list[int]]:
+    out: dict[int, list[int]] = {}
+    for i in range(len(subset)):
+        e, s = subset[i]
+        out.setdefault(e, []).append(s)
+    return out
+
+
+def test_every_nth_start_keeps_phase_zero_in_every_episode() -> None:
+    subset = _subset(_Source(3, 65), 16)
+    assert _starts(subset) == {e: [0, 16, 32, 48, 64] for e in range(3)}
+    assert subset.episodes() == [e for e in range(3) for _ in range(5)]
+
+
+def test_stagger_gives_each_episode_its_own_phase() -> None:
+    subset = _subset(_Source(18, 65), 16, stagger=True)
+    starts = _starts(subset)
+    assert starts[0] == [0, 16, 32, 48, 64]
+    assert starts[5] == [5, 21, 37, 53]
+    assert starts[15] == [15, 31, 47, 63]
+    assert starts[16] == starts[0]
+    assert starts[17] == [1, 17, 33, 49]
+    # Every phase of the window appears, where the plain subset has one.
+    assert {s % 16 for ss in starts.values() for s in ss} == set(range(16))
+
+
+@pytest.mark.parametrize("stagger", [False, True])
+def test_max_clips_caps_and_spreads_over_the_episodes(stagger: bool) -> None:
+    subset = _subset(_Source(10, 65), 4, max_clips=30, stagger=stagger)
+    assert len(subset) == 30
+    assert set(subset.episodes()) == set(range(10))
+
+
+def test_subsets_of_one_size_do_not_share_a_cache_key() -> None:
+    # 5 clips per episode both ways: the trainer's cache fingerprint counts clips, so the
+    # subset must name which ones.
+    source = _Source(4, 65)
+    plain = _subset(source, 16)
+    capped = _subset(source, 8, max_clips=len(plain))
+    assert len(plain) == len(capped)
+    assert plain.cache_key != capped.cache_key
+    assert plain.cache_key == _subset(source, 16).cache_key
+    assert "source" in plain.cache_key
