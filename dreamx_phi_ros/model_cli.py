@@ -6,6 +6,8 @@
     dreamx-phi model with-vae CKPT --vae VAE OUT        # CKPT with another VAE (a checkpoint
                                                         # folder, or a training checkpoint's
                                                         # ema.safetensors / weights.safetensors)
+    dreamx-phi model widen-vae CKPT OUT --base-dim N   # CKPT with a wider VAE that computes
+                                                        # what its VAE computes (model.widen)
     dreamx-phi model export RUN/checkpoints/step-N OUT [--init INIT]
                                                         # a teacher / distillation checkpoint's
                                                         # EMA weights as a model folder
@@ -64,6 +66,19 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     gate.add_argument("checkpoint", type=Path)
     gate.add_argument("out", type=Path)
     gate.add_argument("--overwrite", action="store_true")
+    widen = sub.add_parser("widen-vae",
+                           help="a checkpoint whose VAE has more channels but encodes and decodes "
+                                "as before (new channels start silent), to train further")
+    widen.add_argument("checkpoint", type=Path)
+    widen.add_argument("out", type=Path)
+    widen.add_argument("--base-dim", type=int, required=True,
+                       help="the encoder's (and, without --decoder-base-dim, the decoder's) "
+                            "base width")
+    widen.add_argument("--decoder-base-dim", type=int, default=None,
+                       help="the decoder's base width (default: --base-dim)")
+    widen.add_argument("--seed", type=int, default=0,
+                       help="draws the new channels' outgoing weights")
+    widen.add_argument("--overwrite", action="store_true")
     exp = sub.add_parser("export", help="a training checkpoint (teacher or distill stage) as a "
                                         "model folder, without resuming the run")
     exp.add_argument("checkpoint", type=Path,
@@ -134,6 +149,25 @@ def with_gripper_gate(checkpoint: Path, out: Path, *, overwrite: bool = False) -
     return save_checkpoint(out, parts, overwrite=overwrite)
 
 
+def widen_vae(checkpoint: Path, out: Path, *, base_dim: int, decoder_base_dim: int | None,
+              seed: int = 0, overwrite: bool = False) -> Path:
+    """Write ``checkpoint`` with its VAE widened to ``base_dim`` / ``decoder_base_dim`` (see
+    `model.widen`); the transformer, the text encoder and the latent statistics are unchanged."""
+    import dataclasses
+
+    from model.checkpoint import load_checkpoint, save_checkpoint
+    from model.vae import VideoVAE
+    from model.widen import widen_vae as widen
+
+    parts = load_checkpoint(checkpoint)
+    old = parts.config.vae
+    new = dataclasses.replace(old, base_dim=base_dim, decoder_base_dim=decoder_base_dim)
+    module = widen(parts.vae.vae, old, new, seed=seed)
+    config = dataclasses.replace(parts.config, vae=new)
+    parts = dataclasses.replace(parts, config=config, vae=VideoVAE(new, module))
+    return save_checkpoint(out, parts, overwrite=overwrite)
+
+
 def run(args: argparse.Namespace) -> int:
     from model.checkpoint import build_model, convert_diffusers_wan, load_checkpoint, save_checkpoint
     from model.config import ModelConfig, preset
@@ -156,6 +190,12 @@ def run(args: argparse.Namespace) -> int:
         elif args.action == "with-gripper-gate":
             path = with_gripper_gate(args.checkpoint, args.out, overwrite=args.overwrite)
             print(f"wrote {args.checkpoint} with zero-initialised gripper gates to {path}")
+        elif args.action == "widen-vae":
+            path = widen_vae(args.checkpoint, args.out, base_dim=args.base_dim,
+                             decoder_base_dim=args.decoder_base_dim, seed=args.seed,
+                             overwrite=args.overwrite)
+            print(f"wrote {args.checkpoint} with its VAE widened to base_dim {args.base_dim}, "
+                  f"decoder_base_dim {args.decoder_base_dim or args.base_dim} to {path}")
         elif args.action == "export":
             from model.export import export_training_checkpoint
 
