@@ -35,7 +35,9 @@ Three measurements against the simulator's ground truth (seeds the training neve
    first window, not the choice. Two more figures say how hard a
    set is at the horizon: the same rule applied to the simulator's true futures (a perfect
    predictor; the per-set ``same_plan_as_goal`` lists the candidates whose plan up to the horizon
-   is the goal's own), and the expected success of a random choice among the goal's
+   is the goal's own; ``autoencoded_choice_success`` applies it to those futures encoded and
+   decoded by the model's VAE, about the best a transformer on its latents can do), and the
+   expected success of a random choice among the goal's
    *look-alikes*, the candidates whose true frame there is within ``--lookalike-psnr`` dB of the
    goal (30 by default: an RMS difference under 8 grey levels, half a 24 dB model's error). Both
    describe the set; neither lowers the bar. The model's own choice among those look-alikes
@@ -111,6 +113,10 @@ class EvalConfig:
     """Frames of the plan-choice rollouts (pose 0 included): None = each set's whole recorded
     future, to the episode's end where its success is decided; past the model's window the
     prediction chains windows (dreamx_phi_ros.predictor.chain)."""
+
+    autoencoded: bool = True
+    """Also rank each set's true end frames as the model's VAE draws them (:func:`autoencoded_ends`):
+    the plan choice the autoencoder allows. Needs a model with a VAE (not a test double)."""
 
     def __post_init__(self) -> None:
         for name in ("clips", "clip_every", "teacher_steps"):
@@ -227,6 +233,16 @@ def vae_reconstruction(predictor: Any, frames: NDArray[np.uint8]) -> NDArray[np.
     with torch.no_grad():
         x = frames_to_video(held, device=predictor.device, dtype=predictor.dtype)[None]
         return np.asarray(predictor.decode(predictor.vae.encode(x), len(frames))[0])
+
+
+def autoencoded_ends(predictor: Any, frames: NDArray[np.uint8], horizon: int) -> NDArray[np.uint8]:
+    """Frame ``horizon - 1`` of each candidate's true rollout (K, N, H, W, 3) as the model's VAE
+    draws it: the window of the model's length that ends there, encoded and decoded, its last
+    frame (K, H, W, 3). A predicted window's last frame is decoded the same way, so a plan choice
+    on these frames is the best a prediction through this autoencoder can do: what the VAE does
+    not draw (a cube's fate, say) no transformer on its latents can rank."""
+    first = max(0, horizon - predictor.max_frames)
+    return np.stack([vae_reconstruction(predictor, v[first:horizon])[-1] for v in frames])
 
 
 def _load(path: Path) -> Any:
@@ -451,6 +467,8 @@ def candidate_figures(student: Any, sets: list[CandidateSet], config: EvalConfig
     lookalike_success: list[float] = []
     lookalike_model_success: list[float] = []
     oracle_success_all: list[float] = []
+    autoencoded_success: list[float] = []  # the choice on the VAE's drawing of the truth
+    autoencoded_lookalike: list[float] = []
     window_success: list[float] = []
     window_oracle: list[float] = []
     per_set = []
@@ -495,6 +513,16 @@ def candidate_figures(student: Any, sets: list[CandidateSet], config: EvalConfig
                 entry.update(_choice(cs, chained[:, h - 1], true_h[:, h - 1], h, config))
                 entry["chained_psnr_by_frame"] = [
                     float(psnr(chained[:, k], true_h[:, k]).mean()) for k in range(h)]
+            else:
+                true_h = true
+            if config.autoencoded:
+                auto = _choice(cs, autoencoded_ends(student, true_h, h), true_h[:, h - 1], h,
+                               config)
+                entry["autoencoded"] = {k: auto[k] for k in (
+                    "scores", "chosen", "chosen_success", "lookalike_chosen",
+                    "lookalike_chosen_success")}
+                autoencoded_success.append(auto["chosen_success"])
+                autoencoded_lookalike.append(auto["lookalike_chosen_success"])
             entry["window"] = window
             choice_success.append(entry["chosen_success"])
             oracle_success_all.append(entry["oracle_success"])
@@ -512,6 +540,8 @@ def candidate_figures(student: Any, sets: list[CandidateSet], config: EvalConfig
         "plan_choice_success": _mean(choice_success),
         "random_choice_success": _mean(random_success),
         "oracle_choice_success": _mean(oracle_success_all),
+        "autoencoded_choice_success": _mean(autoencoded_success),
+        "autoencoded_lookalike_choice_success": _mean(autoencoded_lookalike),
         "lookalike_choice_success": _mean(lookalike_success),
         "lookalike_model_choice_success": _mean(lookalike_model_success),
         "lookalikes_per_set": _mean([len(e["lookalikes"]) for e in per_set if "lookalikes" in e]),
@@ -672,6 +702,10 @@ def markdown(results: dict[str, Any]) -> str:
             if c.get("oracle_choice_success") is not None:
                 lines.append(f"| plan choice success of the true futures (a perfect predictor) | "
                              f"{100 * c['oracle_choice_success']:.1f} % |")
+            if c.get("autoencoded_choice_success") is not None:
+                lines.append(f"| plan choice success of the true futures through the model's "
+                             f"VAE (the autoencoder's ceiling) | "
+                             f"{100 * c['autoencoded_choice_success']:.1f} % |")
             if c.get("window_plan_choice_success") is not None and max(hs) > c["horizon"]:
                 lines.append(f"| plan choice at one window's end (frame {c['horizon'] - 1}): "
                              f"model / perfect predictor | "
@@ -686,6 +720,9 @@ def markdown(results: dict[str, Any]) -> str:
                 lines.append(f"| model's first among those look-alikes (telling a held grasp "
                              f"from a missed one) | "
                              f"{100 * c['lookalike_model_choice_success']:.1f} % |")
+            if c.get("autoencoded_lookalike_choice_success") is not None:
+                lines.append(f"| the VAE-drawn truth's first among those look-alikes | "
+                             f"{100 * c['autoencoded_lookalike_choice_success']:.1f} % |")
     bars = results.get("bars", {})
     if bars:
         lines += ["", "| bar | required | measured | met |", "|---|---|---|---|"]

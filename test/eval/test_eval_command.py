@@ -24,6 +24,7 @@ from dreamx_phi_ros.evaluation import (
 
 BAGS = Path(__file__).resolve().parents[2] / "bags"
 CANDIDATES = BAGS / "transfer_cube_clean_seed0002_candidates"
+NO_VAE = EvalConfig(autoencoded=False)  # the test doubles below predict without an autoencoder
 
 
 def test_psnr_and_ssim_against_hand_values() -> None:
@@ -133,7 +134,7 @@ def test_faithfulness_is_one_for_an_oracle_and_one_half_for_a_blind_model() -> N
     frames = rng.integers(0, 256, (K, N, 8, 8, 3), dtype=np.uint8)
     frames[:, 0] = frames[0, 0]  # one start state
     cs = _still_set(frames, ["nominal", "wrong_arm", "stop_short"], np.array([True, False, False]))
-    oracle = candidate_figures(_Replay(frames, blind=False), [cs], EvalConfig(),
+    oracle = candidate_figures(_Replay(frames, blind=False), [cs], NO_VAE,
                                show_progress=False)
     assert oracle["faithfulness"] == 1.0
     assert oracle["pairs"] == K * (K - 1)
@@ -141,7 +142,7 @@ def test_faithfulness_is_one_for_an_oracle_and_one_half_for_a_blind_model() -> N
     assert oracle["random_choice_success"] == pytest.approx(1 / 3)
     assert oracle["lookalike_choice_success"] == 1.0  # only the goal itself looks like the goal
     assert oracle["sets"][0]["lookalikes"] == ["nominal"]
-    blind = candidate_figures(_Replay(frames, blind=True), [cs], EvalConfig(),
+    blind = candidate_figures(_Replay(frames, blind=True), [cs], NO_VAE,
                               show_progress=False)
     assert blind["faithfulness"] == 0.5  # each ordered pair (i, j) and (j, i): exactly one wins
     by_kind = blind["faithfulness_by_kind"]
@@ -156,10 +157,11 @@ def test_frames_shortens_the_faithfulness_window(tmp_path: Path,
     frames = np.repeat(rng.integers(0, 256, (1, N, 8, 8, 3), dtype=np.uint8), K, axis=0)
     frames[1, 3:] = 255 - frames[0, 3:]  # the two futures part only after frame 2
     cs = _still_set(frames, ["nominal", "wrong_arm"], np.array([True, False]))
-    whole = candidate_figures(_Replay(frames, blind=False), [cs], EvalConfig(),
+    whole = candidate_figures(_Replay(frames, blind=False), [cs], NO_VAE,
                               show_progress=False)
     assert whole["pairs"] == 2
-    first3 = candidate_figures(_Replay(frames, blind=False), [cs], EvalConfig(frames=3),
+    first3 = candidate_figures(_Replay(frames, blind=False), [cs],
+                               EvalConfig(frames=3, autoencoded=False),
                                show_progress=False)
     assert first3["pairs"] == 0
     assert first3["pairs_skipped_similar_truth"] == 2
@@ -185,7 +187,7 @@ def test_lookalikes_are_candidates_whose_true_frame_t_matches_the_goal() -> None
     frames[:, 0] = frames[0, 0]
     frames[2, -1] = frames[0, -1]  # a failing plan that only differs before the horizon's end
     cs = _still_set(frames, ["nominal", "grasp_offset", "stop_short"], np.array([True, False, False]))
-    out = candidate_figures(_Replay(frames, blind=False), [cs], EvalConfig(), show_progress=False)
+    out = candidate_figures(_Replay(frames, blind=False), [cs], NO_VAE, show_progress=False)
     assert out["sets"][0]["lookalikes"] == ["nominal", "stop_short"]
     assert out["lookalike_choice_success"] == 0.5
     assert out["lookalikes_per_set"] == 2.0
@@ -212,7 +214,7 @@ def test_the_model_among_look_alikes_ignores_an_unlike_success() -> None:
     predicted[1, -1, 0, 0] ^= 2
     predicted[2] = frames[0]  # ... and high_meet's exactly so, though its true future is unlike
     cs = _still_set(frames, ["nominal", "late_close", "high_meet"], np.array([True, False, True]))
-    out = candidate_figures(_Replay(predicted, blind=False), [cs], EvalConfig(),
+    out = candidate_figures(_Replay(predicted, blind=False), [cs], NO_VAE,
                             show_progress=False)
     entry = out["sets"][0]
     assert entry["lookalikes"] == ["nominal", "late_close"]
@@ -243,7 +245,7 @@ def test_plan_choice_shares_a_tie_and_the_true_futures_give_the_perfect_predicto
                       kinds=["nominal", "grasp_offset", "stop_short"],
                       success=np.array([True, False, False]), poses=poses,
                       grippers=np.zeros((K, 2, N)), frames=frames)
-    out = candidate_figures(_Replay(frames, blind=False), [cs], EvalConfig(), show_progress=False)
+    out = candidate_figures(_Replay(frames, blind=False), [cs], NO_VAE, show_progress=False)
     entry = out["sets"][0]
     assert entry["same_plan_as_goal"] == ["nominal", "stop_short"]
     assert entry["chosen"] == ["nominal", "stop_short"]  # identical futures: a coin flip
@@ -290,7 +292,7 @@ def test_plan_choice_at_the_episode_end_chains_windows_past_a_look_alike() -> No
                       success=np.array([True, False, False]), poses=poses,
                       grippers=np.zeros((K, 2, N)), frames=frames)
     model = _TrueFutures(frames)
-    out = candidate_figures(model, [cs], EvalConfig(), show_progress=False)
+    out = candidate_figures(model, [cs], NO_VAE, show_progress=False)
     entry = out["sets"][0]
     assert entry["horizon"] == N
     assert out["choice_horizons"] == [N]
@@ -299,7 +301,8 @@ def test_plan_choice_at_the_episode_end_chains_windows_past_a_look_alike() -> No
     assert entry["window"]["chosen"] == ["nominal", "stop_short"]
     assert out["window_plan_choice_success"] == 0.5
     assert out["chained_psnr_by_frame"] == [100.0] * N  # the chain carried the true frames
-    one = candidate_figures(model, [cs], EvalConfig(choice_horizon=3), show_progress=False)
+    one = candidate_figures(model, [cs], EvalConfig(choice_horizon=3, autoencoded=False),
+                            show_progress=False)
     assert one["plan_choice_success"] == 0.5
     assert one["sets"][0]["horizon"] == 3
     assert one["chained_psnr_by_frame"] is None
@@ -377,7 +380,30 @@ def test_eval_runs_on_a_tiny_held_out_subset(tmp_path: Path) -> None:
     assert 0.0 < c["random_choice_success"] < 1.0
     assert 0.0 <= c["lookalike_model_choice_success"] <= 1.0
     assert "model's first among those look-alikes" in (out / "results.md").read_text()
+    assert 0.0 <= c["autoencoded_choice_success"] <= 1.0
+    drawn = [s for s in c["sets"] if "autoencoded" in s]
+    assert drawn
+    assert all(len(s["autoencoded"]["scores"]) == len(s["kinds"]) for s in drawn)
+    assert "through the model's VAE (the autoencoder's ceiling)" in (out / "results.md").read_text()
     for name in ("psnr_vs_horizon.png", "contact_sheet.png", "results.md"):
         assert (out / name).stat().st_size > 0
     assert "action faithfulness" in (out / "results.md").read_text()
     assert "object PSNR" in (out / "results.md").read_text()
+
+
+def test_autoencoded_ends_are_the_last_frame_of_the_window_ending_at_the_horizon() -> None:
+    from dreamx_phi_ros.evaluation import autoencoded_ends, vae_reconstruction
+    from model.config import preset
+    from model.predictor import Predictor
+
+    predictor = Predictor.from_config(preset("tiny"), seed=0)
+    T = predictor.max_frames
+    H, W = predictor.image_size
+    rng = np.random.default_rng(5)
+    frames = rng.integers(0, 256, (2, T + 6, H, W, 3), dtype=np.uint8)
+    late = autoencoded_ends(predictor, frames, T + 6)
+    assert late.shape == (2, H, W, 3)
+    np.testing.assert_array_equal(late[1], vae_reconstruction(predictor, frames[1, 6:])[-1])
+    early = autoencoded_ends(predictor, frames, 5)
+    np.testing.assert_array_equal(early[0], vae_reconstruction(predictor, frames[0, :5])[-1])
+    assert not np.array_equal(early[0], late[0])  # a different frame of the rollout
