@@ -97,6 +97,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "(default 1: the common rate)")
     parser.add_argument("--jepa-weight", type=float, default=None,
                         help="weight of the V-JEPA alignment term (0 turns it off)")
+    parser.add_argument("--lambda-mask", type=float, default=None,
+                        help="teacher stage: lambda_m of eq. 7, the object tokens' weight in the "
+                             "flow-matching loss against the background's (default: the recipe's, "
+                             "3 for sim-small)")
     parser.add_argument("--real-guidance", type=float, default=None,
                         help="distill stage: action guidance of the real score, v_blind + W "
                              "(v - v_blind), with v_blind the teacher without its action branch "
@@ -130,6 +134,9 @@ def config_from_args(args: argparse.Namespace) -> Any:
     if args.real_guidance is not None:
         config = dataclasses.replace(
             config, distill=dataclasses.replace(config.distill, real_guidance=args.real_guidance))
+    if args.lambda_mask is not None:
+        config = dataclasses.replace(
+            config, fm=dataclasses.replace(config.fm, lambda_mask=args.lambda_mask))
     if args.jepa_weight is not None:
         config = dataclasses.replace(
             config, jepa=dataclasses.replace(config.jepa, weight=args.jepa_weight))

@@ -69,6 +69,21 @@ def test_real_guidance_option_sets_the_distillation_config() -> None:
     assert config_from_args(args).distill.real_guidance == 1.0
 
 
+def test_lambda_mask_option_sets_the_eq7_weight_and_is_validated() -> None:
+    import argparse
+
+    from dreamx_phi_ros.train import add_arguments, config_from_args
+    from model.train_errors import TrainingConfigError
+
+    parser = argparse.ArgumentParser()
+    add_arguments(parser)
+    base = ["teacher", "--dataset", "synthetic:2", "--config", "tiny", "--out", "unused"]
+    assert config_from_args(parser.parse_args(base)).fm.lambda_mask == 3.0
+    assert config_from_args(parser.parse_args([*base, "--lambda-mask", "30"])).fm.lambda_mask == 30
+    with pytest.raises(TrainingConfigError, match="lambda_mask = 0.5"):
+        config_from_args(parser.parse_args([*base, "--lambda-mask", "0.5"]))
+
+
 def test_frames_trains_a_longer_window_and_the_exports_keep_it(tmp_path: Path) -> None:
     import json
 
