@@ -1,0 +1,44 @@
+"""The plan-choice benches: the autoencoder's ceiling and the fate-region difference."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from bench import choice_ceiling, fate_difference
+
+CANDIDATES = Path(__file__).resolve().parents[2] / "bags" / "transfer_cube_clean_seed0002_candidates"
+
+
+def test_fate_region_and_its_differences_against_hand_values() -> None:
+    a = np.zeros((4, 5, 3), np.uint8)
+    b = a.copy()
+    b[1, 2] = (30, 30, 30)  # 90 summed: in the region at 60
+    b[3, 4] = (10, 10, 10)  # 30 summed: not
+    region = fate_difference.fate_region(a, b, 60.0)
+    assert region.sum() == 1
+    assert region[1, 2]
+    inside, outside = fate_difference.region_difference(a, b, region)
+    assert inside == pytest.approx(90.0)
+    assert outside == pytest.approx(30.0 / 19)
+
+
+def test_benches_run_on_the_sample_candidate_set(tmp_path: Path,
+                                                 capsys: pytest.CaptureFixture[str]) -> None:
+    from model.checkpoint import build_model, save_checkpoint
+    from model.config import preset
+
+    save_checkpoint(tmp_path / "tiny", build_model(preset("tiny"), seed=0))
+    args = ["--model", str(tmp_path / "tiny"), "--candidates", str(CANDIDATES)]
+    assert choice_ceiling.main(args) == 0
+    out = capsys.readouterr().out
+    assert "plan choice,   true: 100.0 %" in out  # the true futures rank the goal's own plan first
+    assert "VAE-drawn" in out
+    assert fate_difference.main([*args, "--frames", "16", "32"]) == 0
+    rows = [line.split() for line in capsys.readouterr().out.splitlines()
+            if line.split()[:1] in (["16"], ["32"])]
+    assert rows
+    # a fresh model's action branch is zero-initialised (eq. 3-4): every plan gets one prediction
+    assert all(float(r[8]) == 0.0 for r in rows)  # columns: ... vae / out, pred / out, ratio
