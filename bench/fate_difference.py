@@ -64,7 +64,12 @@ def main(argv: list[str] | None = None) -> int:
                         help="a frame whose fate region is smaller is not counted")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--steps", type=int, default=None,
+                        help="sampling steps (default: the checkpoint's sampler; e.g. 10 to look "
+                             "at a teacher)")
     args = parser.parse_args(argv)
+    if args.steps is not None and args.steps < 1:
+        parser.error(f"--steps {args.steps}: expected an int >= 1")
     if any(f < 1 for f in args.frames):
         parser.error(f"--frames {args.frames}: expected frame indices >= 1")
     torch.set_num_threads(args.threads)
@@ -84,7 +89,8 @@ def main(argv: list[str] | None = None) -> int:
         if not alike:
             continue
         pred = predict_chained(model, _fit(cs.frame[None], model.image_size)[0], cs.instruction,
-                               cs.poses[:, :, :h], cs.grippers[:, :, :h], seed=args.seed)
+                               cs.poses[:, :, :h], cs.grippers[:, :, :h], seed=args.seed,
+                               steps=args.steps)
         drawn = {k: vae_reconstruction(model, true[k]) for k in [g, *alike]}
         for k in alike:
             for f in sorted({*(f for f in args.frames if f < h), h - 1}):
