@@ -239,8 +239,8 @@ def autoencoded_ends(predictor: Any, frames: NDArray[np.uint8], horizon: int) ->
     """Frame ``horizon - 1`` of each candidate's true rollout (K, N, H, W, 3) as the model's VAE
     draws it: the window of the model's length that ends there, encoded and decoded, its last
     frame (K, H, W, 3). A predicted window's last frame is decoded the same way, so a plan choice
-    on these frames is the best a prediction through this autoencoder can do: what the VAE does
-    not draw (a cube's fate, say) no transformer on its latents can rank."""
+    on these frames is about the best a prediction through this autoencoder can do: what the
+    VAE does not draw (a cube's fate, say), a transformer on its latents can hardly rank."""
     first = max(0, horizon - predictor.max_frames)
     return np.stack([vae_reconstruction(predictor, v[first:horizon])[-1] for v in frames])
 
