@@ -19,6 +19,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import re
 from pathlib import Path
 from typing import Any, Literal
 
@@ -105,6 +106,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="distill stage: action guidance of the real score, v_blind + W "
                              "(v - v_blind), with v_blind the teacher without its action branch "
                              "(default 1: off)")
+    parser.add_argument("--pairs", type=int, default=None,
+                        help="teacher stage: pairs of clips per batch that open on the same start "
+                             "under different plans (bags of one seed recorded with `dreamx-phi "
+                             "dataset --every-kind`), noised alike (default 0: none)")
+    parser.add_argument("--pair-weight", type=float, default=None,
+                        help="teacher stage: weight of the paired-plan term on those pairs, the "
+                             "loss of the difference of their velocity errors (default 0: off)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
 
 
@@ -115,7 +123,7 @@ def config_from_args(args: argparse.Namespace) -> Any:
     overrides: dict[str, Any] = {}
     for name in ("steps", "batch_size", "seed", "checkpoint_every", "eval_every", "precision",
                  "jepa_teacher", "motion_threshold", "parallel", "vae_frames",
-                 "vae_object_weight"):
+                 "vae_object_weight", "pairs"):
         value = getattr(args, name)
         if value is not None:
             overrides[name] = value
@@ -137,6 +145,9 @@ def config_from_args(args: argparse.Namespace) -> Any:
     if args.lambda_mask is not None:
         config = dataclasses.replace(
             config, fm=dataclasses.replace(config.fm, lambda_mask=args.lambda_mask))
+    if args.pair_weight is not None:
+        config = dataclasses.replace(
+            config, fm=dataclasses.replace(config.fm, pair_weight=args.pair_weight))
     if args.jepa_weight is not None:
         config = dataclasses.replace(
             config, jepa=dataclasses.replace(config.jepa, weight=args.jepa_weight))
@@ -153,6 +164,23 @@ def clip_frames(args: argparse.Namespace, preset_frames: int) -> int:
 
         return ModelConfig.load_json(Path(args.init) / "config.json").max_frames
     return preset_frames
+
+
+_EPISODE_NAME = re.compile(r"^(?P<start>.+_seed\d{5})_(?P<kind>[a-z_]+?)(?:_switched)?$")
+
+
+def start_key(bag: str, start_s: float, start_frame: int) -> str | None:
+    """The start a clip opens on, as the teacher's paired-plan term groups clips (``pair_keys``).
+
+    The simulator's bags of one task, variant and seed (``<task>_<variant>_seed<NNNNN>_<kind>``,
+    ``_switched`` appended for a mid-episode switch: `dreamx_phi_ros.sim.dataset.episode_name`)
+    share their scene and initial state, so their clips that start at the same frame of the same
+    episode start open on one start under different plans. None for a bag not named so.
+    """
+    match = _EPISODE_NAME.match(Path(bag).name)
+    if match is None:
+        return None
+    return f"{match['start']}@{start_s:.3f}@{start_frame}"
 
 
 def _resize(array: np.ndarray, size: tuple[int, int], nearest: bool) -> np.ndarray:
@@ -199,6 +227,26 @@ class LeRobotClips:
     def episodes(self) -> list[int]:
         return self.reader.clip_episodes()
 
+    def pair_keys(self) -> list[str | None]:
+        """Each clip's :func:`start_key`, from the converter's report of which bag gave which
+        episode (``meta/conversion.json``)."""
+        report = self.reader.root / "meta/conversion.json"
+        if not report.is_file():
+            raise TrainCommandError(
+                f"{report}: missing; pairs of clips need the converter's report to tell which "
+                "episodes share a start")
+        try:
+            listed = json.loads(report.read_text(encoding="utf-8"))["episodes"]
+            bags = {int(e["episode_index"]): (str(e["bag"]), float(e.get("start_s", 0.0)))
+                    for e in listed}
+        except (ValueError, KeyError, TypeError) as exc:
+            raise TrainCommandError(f"{report}: unreadable episode list ({exc})") from exc
+        keys: list[str | None] = []
+        for e, start in self.reader.clip_starts():
+            found = bags.get(int(self.reader.episodes[e]["episode_index"]))
+            keys.append(None if found is None else start_key(found[0], found[1], start))
+        return keys
+
     def __getitem__(self, index: int) -> Any:
         from model.data import Clip, concat_views
 
@@ -238,7 +286,7 @@ def run(args: argparse.Namespace) -> int:
         mc = preset(args.config)
         config = config_from_args(args)
         frames = clip_frames(args, mc.max_frames)
-        episodes = None
+        episodes = pair_keys = None
         if str(args.dataset).startswith("synthetic:"):
             tail = str(args.dataset).split(":", 1)[1]
             if not tail.isdigit() or int(tail) < 1:
@@ -260,8 +308,10 @@ def run(args: argparse.Namespace) -> int:
             episodes = source.episodes()
             if not len(source):
                 raise TrainCommandError(f"--dataset {root}: no clip of {frames} frames")
+            if config.pairs:
+                pair_keys = source.pair_keys()
         train(config, source, args.out, init=args.init, resume=args.resume, device=args.device,
-              show_progress=not args.no_progress, episodes=episodes)
+              show_progress=not args.no_progress, episodes=episodes, pair_keys=pair_keys)
     except (TrainingError, ModelError) as exc:
         raise TrainCommandError(str(exc)) from exc
     return 0

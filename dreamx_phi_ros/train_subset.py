@@ -61,6 +61,10 @@ class EveryNthClip:
     def episodes(self) -> list[int]:
         return list(self.episode_ids)
 
+    def pair_keys(self) -> list[str | None]:
+        keys = self.source.pair_keys()
+        return [keys[i] for i in self.rows]
+
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     _train_arguments(parser)
@@ -100,7 +104,8 @@ def run(args: argparse.Namespace) -> int:
         print(f"train-subset: {len(source)} of {len(full)} clips "
               f"(every {args.clip_every}th start, {phase})")
         train(config, source, args.out, init=args.init, resume=args.resume, device=args.device,
-              show_progress=not args.no_progress, episodes=source.episodes())
+              show_progress=not args.no_progress, episodes=source.episodes(),
+              pair_keys=source.pair_keys() if config.pairs else None)
     except (TrainingError, ModelError) as exc:
         raise TrainCommandError(str(exc)) from exc
     return 0

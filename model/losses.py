@@ -29,6 +29,7 @@ __all__ = [
     "flow_matching_loss",
     "flow_target",
     "object_token_weights",
+    "paired_difference_loss",
     "per_token_error",
     "project_mask_to_tokens",
     "sample_sigmas",
@@ -55,6 +56,9 @@ class FlowMatchingConfig:
     """A token is object (m_i = 1) when the mask covers more than this fraction of its pixels."""
     depth_weight: float = 0.1
     """Weight of the depth latent MSE (section 3.3); 0 turns the depth objective off."""
+    pair_weight: float = 0.0
+    """Weight of the paired-plan term (:func:`paired_difference_loss`; not in the paper) on the
+    batch's pairs of clips that open on the same start; 0 turns it off."""
 
     def __post_init__(self) -> None:
         if not self.shift > 0:
@@ -80,6 +84,10 @@ class FlowMatchingConfig:
         if not self.depth_weight >= 0.0:
             raise TrainingConfigError(
                 f"FlowMatchingConfig.depth_weight = {self.depth_weight}; expected >= 0"
+            )
+        if not self.pair_weight >= 0.0:
+            raise TrainingConfigError(
+                f"FlowMatchingConfig.pair_weight = {self.pair_weight}; expected >= 0"
             )
 
 
@@ -261,6 +269,30 @@ def flow_matching_loss(error: torch.Tensor, weights: torch.Tensor) -> torch.Tens
     dims = tuple(range(1, error.ndim))
     count = (weights > 0).float().sum(dim=dims).clamp_min(1.0)
     return ((weights * error).sum(dim=dims) / count).mean()
+
+
+def paired_difference_loss(
+    pred: torch.Tensor, target: torch.Tensor, weights: torch.Tensor, patch: tuple[int, int, int]
+) -> torch.Tensor:
+    """The paired-plan term (not in the paper): eq. 7 on the difference of two clips' errors.
+
+    Rows 2i and 2i + 1 of the batch are a pair: two plans from one start, noised with the same
+    noise and sigma. Their velocity errors share whatever does not depend on the plan; the
+    difference ``(v_hat_a - v_a) - (v_hat_b - v_b)`` keeps the plan-dependent part only, so a
+    small effect of the action (a gripper that closes early, 80 pixels of a cube that stays) is
+    not outweighed by the error the two clips share. Tokens are weighted as in eq. 7 with the mean
+    of the pair's weights. Where the future is determined by the start and the plan (as in the
+    simulator), the exact velocity makes this term and eq. 7 zero together, so it does not move
+    their optimum.
+    """
+    if pred.shape != target.shape or pred.ndim != 5 or pred.shape[0] % 2:
+        raise TrainingInputError(
+            f"paired term: prediction {tuple(pred.shape)} vs target {tuple(target.shape)}: "
+            "expected equal (2n, C, F, H, W), pairs in rows 2i and 2i + 1")
+    residual = pred.float() - target.float()
+    diff = residual[0::2] - residual[1::2]
+    err = F.avg_pool3d(diff.pow(2).mean(dim=1).unsqueeze(1), kernel_size=patch).squeeze(1)
+    return flow_matching_loss(err, 0.5 * (weights[0::2] + weights[1::2]))
 
 
 def depth_latent_loss(

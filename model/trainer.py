@@ -67,6 +67,7 @@ from model.losses import (
     flow_target,
     future_token_mask,
     object_token_weights,
+    paired_difference_loss,
     per_token_error,
     project_mask_to_tokens,
     sample_sigmas,
@@ -199,6 +200,10 @@ class TrainConfig:
     and so the latent space a transformer was trained in, stays fixed, and the exported model keeps
     the init's latent statistics: the result can replace a trained model's decoder
     (`dreamx-phi model with-vae`) without retraining the transformer."""
+    pairs: int = 0
+    """Teacher stage: pairs of clips per global batch (2 rows each; the rest of the batch is drawn
+    as usual) that open on the same start under different plans, noised alike for
+    ``fm.pair_weight``'s paired term. Needs ``train``'s ``pair_keys``; 0: no pairs."""
     fm: FlowMatchingConfig = field(default_factory=FlowMatchingConfig)
     jepa: JepaConfig = field(default_factory=JepaConfig)
     distill: DistillConfig = field(default_factory=DistillConfig)
@@ -255,6 +260,14 @@ class TrainConfig:
             raise TrainingConfigError(
                 f"TrainConfig.vae_decoder_only = True with stage {self.stage!r}; it applies to "
                 "the 'vae' stage only")
+        if self.pairs < 0 or 2 * self.pairs > self.batch_size:
+            raise TrainingConfigError(
+                f"TrainConfig.pairs = {self.pairs}; expected 0 .. batch_size / 2 "
+                f"({self.batch_size // 2}): each pair takes two rows of the batch")
+        if self.pairs and self.stage != "teacher":
+            raise TrainingConfigError(
+                f"TrainConfig.pairs = {self.pairs} with stage {self.stage!r}; pairs apply to the "
+                "'teacher' stage only")
         if self.parallel not in ("ddp", "fsdp"):
             raise TrainingConfigError(
                 f"TrainConfig.parallel = {self.parallel!r}; expected 'ddp' or 'fsdp'"
@@ -866,6 +879,33 @@ def _batch_rows(n: int, batch: int, step: int, seed: int) -> list[int]:
     return rows
 
 
+def plan_pairs(keys: Sequence[str | None]) -> list[tuple[int, int]]:
+    """Every pair (i, j), i < j, of rows whose keys are equal and not None, in row order."""
+    groups: dict[str, list[int]] = {}
+    for row, key in enumerate(keys):
+        if key is not None:
+            groups.setdefault(key, []).append(row)
+    return sorted((a, b) for rows in groups.values()
+                  for k, a in enumerate(rows) for b in rows[k + 1:])
+
+
+def _rank_rows(config: TrainConfig, n_rows: int, pairs: Sequence[tuple[int, int]], step: int,
+               rank: int, world: int) -> list[int]:
+    """This rank's rows of the batch of ``step``: its share of the pairs (a0, b0, a1, b1, ...),
+    then its share of the rows drawn as usual."""
+    n_pairs = config.pairs // world
+    rest = (config.batch_size - 2 * config.pairs) // world
+    out: list[int] = []
+    if n_pairs:
+        picked = _batch_rows(len(pairs), config.pairs, step, config.seed + 7_919)
+        for p in picked[rank * n_pairs:(rank + 1) * n_pairs]:
+            out += list(pairs[p])
+    if rest:
+        drawn = _batch_rows(n_rows, config.batch_size - 2 * config.pairs, step, config.seed)
+        out += drawn[rank * rest:(rank + 1) * rest]
+    return out
+
+
 def _cond(b: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
     return {"text": b["text"], "A": b["A"], "A_inv": b["A_inv"], "g": b["g"]}
 
@@ -886,8 +926,9 @@ class TeacherObjective(nn.Module):
         self.config = config
         self.use_depth = has_depth_branch and config.fm.depth_weight > 0
 
-    def forward(self, batch: dict[str, torch.Tensor], step: int, seed: int, rank: int
-                ) -> tuple[torch.Tensor, dict[str, float]]:
+    def forward(self, batch: dict[str, torch.Tensor], step: int, seed: int, rank: int,
+                pairs: int = 0) -> tuple[torch.Tensor, dict[str, float]]:
+        """The loss of one batch; its first ``2 * pairs`` rows are pairs (rows 2i, 2i + 1)."""
         cfg = self.config
         gen = _step_generator(seed, step, rank)
         x0 = batch["latents"]
@@ -896,19 +937,30 @@ class TeacherObjective(nn.Module):
         grid = (f // p[0], h // p[1], w // p[2])
         sigma = sample_sigmas(b, cfg.fm, generator=gen).to(x0.device)
         noise = torch.randn(x0.shape, generator=gen).to(x0.device)
+        if pairs:  # a pair's second clip is noised exactly as its first
+            n = 2 * pairs
+            sigma[1:n:2] = sigma[0:n:2]
+            noise[1:n:2] = noise[0:n:2]
         xt = add_noise(x0, noise, sigma)
         block = self.net.blocks[cfg.jepa.hidden_block % len(self.net.blocks)]
         tap: AbstractContextManager[list[torch.Tensor]] = (
             capture_output(block) if self.jepa is not None else nullcontext([]))
         with tap as seen:
             out = self.net.full(xt, sigma, _cond(batch), depth=self.use_depth)
-        err = per_token_error(out.sample, flow_target(x0, noise), p)  # type: ignore[arg-type]
+        target = flow_target(x0, noise)
+        err = per_token_error(out.sample, target, p)  # type: ignore[arg-type]
         valid = future_token_mask(b, grid, x0.device)
         weights = object_token_weights(batch["mask_tokens"], valid,
                                        lambda_mask=cfg.fm.lambda_mask, has_mask=batch["has_mask"])
         fm = flow_matching_loss(err, weights)
         loss = fm
         stats = {"fm": float(fm.detach())}
+        if pairs and cfg.fm.pair_weight > 0:
+            n = 2 * pairs
+            pair = paired_difference_loss(out.sample[:n], target[:n], weights[:n],
+                                          p)  # type: ignore[arg-type]
+            loss = loss + cfg.fm.pair_weight * pair
+            stats["pair"] = float(pair.detach())
         if self.use_depth and out.depth is not None:
             depth = depth_latent_loss(out.depth, batch["depth"], batch["has_depth"])
             loss = loss + cfg.fm.depth_weight * depth
@@ -1028,8 +1080,13 @@ def train(config: TrainConfig, source: ClipSource, out: str | Path, *,
           init: str | Path | None = None, resume: bool = False, device: str | None = None,
           stop_after: int | None = None, show_progress: bool = True,
           episodes: Sequence[int] | None = None,
+          pair_keys: Sequence[str | None] | None = None,
           log: Callable[[str], None] = print) -> TrainResult:
-    """Run one stage and return what it did; ``stop_after`` ends early after that many steps."""
+    """Run one stage and return what it did; ``stop_after`` ends early after that many steps.
+
+    ``pair_keys[i]`` names clip i's start (None: no pair): with ``config.pairs``, clips of equal
+    keys are drawn in pairs (:func:`plan_pairs`).
+    """
     from tqdm import tqdm
 
     from model.checkpoint import build_model, load_checkpoint, save_checkpoint
@@ -1047,6 +1104,15 @@ def train(config: TrainConfig, source: ClipSource, out: str | Path, *,
         raise TrainingConfigError(
             f"batch_size = {config.batch_size} does not split over {info.world} ranks"
         )
+    if config.pairs and (config.pairs % info.world
+                         or (config.batch_size - 2 * config.pairs) % info.world):
+        raise TrainingConfigError(
+            f"pairs = {config.pairs} and the other {config.batch_size - 2 * config.pairs} rows of "
+            f"the batch do not both split over {info.world} ranks")
+    if config.pairs and (pair_keys is None or len(pair_keys) != len(source)):
+        raise TrainingConfigError(
+            f"pairs = {config.pairs} needs a pair key per clip ({len(source)}); got "
+            f"{'none' if pair_keys is None else len(pair_keys)}")
     torch.manual_seed(config.seed)
     # 8.1 Model parts: from a checkpoint (the teacher for distillation) or freshly built.
     if init is not None:
@@ -1080,6 +1146,15 @@ def train(config: TrainConfig, source: ClipSource, out: str | Path, *,
     position = {c: k for k, c in enumerate(clip_ids)}
     train_rows = [position[c] for c in train_rows_all]
     eval_rows = [position[c] for c in eval_rows_all[: config.eval_clips]]
+    pairs: list[tuple[int, int]] = []
+    if config.pairs and pair_keys is not None:
+        pairs = plan_pairs([pair_keys[c] for c in train_rows_all])
+        if not pairs:
+            raise DatasetError(
+                f"pairs = {config.pairs}, but no two training clips share a pair key (clips that "
+                "open on the same start under different plans)")
+        if info.main:
+            log(f"pairs: {len(pairs)} pairs of clips that share a start")
 
     use_jepa = config.stage == "teacher" and config.jepa.weight > 0
     jepa: JepaAlignment | None = None
@@ -1220,10 +1295,13 @@ def train(config: TrainConfig, source: ClipSource, out: str | Path, *,
         t_step = time.perf_counter()
         for group in opt.param_groups:
             group["lr"] = oc.lr * group.get("lr_mult", 1.0) * lr_scale(step, config)
-        rows_global = (_batch_rows(len(train_rows), config.batch_size, step, config.seed)
-                       if config.stage != "vae" else
-                       _batch_rows(len(train_rows_all), config.batch_size, step, config.seed))
-        mine = rows_global[info.rank * per_rank:(info.rank + 1) * per_rank]
+        if config.pairs:
+            mine = _rank_rows(config, len(train_rows), pairs, step, info.rank, info.world)
+        else:
+            rows_global = (_batch_rows(len(train_rows), config.batch_size, step, config.seed)
+                           if config.stage != "vae" else
+                           _batch_rows(len(train_rows_all), config.batch_size, step, config.seed))
+            mine = rows_global[info.rank * per_rank:(info.rank + 1) * per_rank]
         with _autocast(config, dev):
             if config.stage == "vae":
                 loss, stats = _vae_loss(net, source, [train_rows_all[r] for r in mine], config,
@@ -1233,7 +1311,8 @@ def train(config: TrainConfig, source: ClipSource, out: str | Path, *,
                 if run_objective is None:
                     raise TrainingConfigError("internal: teacher objective missing")
                 batch = cache.batch([train_rows[r] for r in mine], dev)
-                loss, stats = run_objective(batch, step, config.seed, info.rank)
+                loss, stats = run_objective(batch, step, config.seed, info.rank,
+                                            pairs=config.pairs // info.world)
             else:
                 if dmd is None or opt_fake is None:
                     raise TrainingConfigError("internal: distillation players missing")
@@ -1264,7 +1343,7 @@ def train(config: TrainConfig, source: ClipSource, out: str | Path, *,
         done = step + 1
         if info.main and (done % config.log_every == 0 or done == end):
             bar.set_postfix({k: f"{v:.4g}" for k, v in stats.items()
-                             if k in ("loss", "fm", "depth", "jepa", "dmd", "fake_fm", "adv_d",
+                             if k in ("loss", "fm", "pair", "depth", "jepa", "dmd", "fake_fm", "adv_d",
                                       "recon")})
             with (out / "log.jsonl").open("a", encoding="utf-8") as fh:
                 fh.write(json.dumps({"step": done, **stats}) + "\n")

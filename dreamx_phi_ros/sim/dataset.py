@@ -103,6 +103,10 @@ class DatasetConfig:
     uniformly in [lo, hi]; None: they run from t = 0."""
     switch_blend: float = 0.5
     """Seconds over which a switched plan fades in (the candidate generator's default)."""
+    every_kind: bool = False
+    """True: each seed is recorded once under every kind of positive weight that applies to the
+    task, instead of under one drawn kind. The episodes of a seed then share their scene and
+    start, and (for the gripper kinds) their poses: paired plans for the trainer."""
 
     def __post_init__(self) -> None:
         if not self.tasks:
@@ -162,6 +166,14 @@ class DatasetConfig:
             if u < acc:
                 return k
         return kinds[-1][0]
+
+    def kinds_for(self, task: str, seed: int) -> tuple[str, ...]:
+        """The plan kinds recorded for ``seed``: the drawn one, or with ``every_kind`` all of
+        positive weight that apply to ``task``, in the order of ``weights``."""
+        if not self.every_kind:
+            return (self.kind_for(task, seed),)
+        return tuple(k for k, w in self.weights
+                     if w > 0 and not (k == "no_receive" and task != "transfer_cube"))
 
 
 def _idle(traj: ArmTrajectory) -> ArmTrajectory:
@@ -263,7 +275,8 @@ def planned_episodes(config: DatasetConfig) -> Iterator[tuple[str, str, int, str
         seed = config.first_seed + i
         for task in config.tasks:
             for variant in config.variants:
-                yield task, variant, seed, config.kind_for(task, seed)
+                for kind in config.kinds_for(task, seed):
+                    yield task, variant, seed, kind
 
 
 def record_one(out: Path, task: Task, variant: Variant, seed: int, kind: str,

@@ -46,6 +46,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--switch-time", nargs=2, type=float, metavar=("LO", "HI"), default=None,
                         help="perturbed plans take over from the scripted plan at a time drawn "
                              "in [LO, HI] s, as candidates do (default: from t = 0)")
+    parser.add_argument("--every-kind", action="store_true",
+                        help="record each seed under every kind of --weights (positive weight) "
+                             "instead of one drawn kind: episodes that share a start")
     parser.add_argument("--no-progress", action="store_true")
 
 
@@ -89,6 +92,8 @@ def run(args: argparse.Namespace) -> int:
         config = replace(config, weights=(("scripted", 1.0),))
     if args.weights:
         config = replace(config, weights=parse_weights(args.weights))
+    if args.every_kind:
+        config = replace(config, every_kind=True)
     if args.switch_time is not None:
         config = replace(config, switch_time=(args.switch_time[0], args.switch_time[1]))
     render = RenderConfig(cameras=tuple(args.cameras), height=args.height, width=args.width)

@@ -17,6 +17,7 @@ from dreamx_phi_ros.sim.dataset import (
     TRAIN_SEEDS,
     DatasetConfig,
     make_plan,
+    planned_episodes,
     record_dataset,
 )
 from dreamx_phi_ros.sim.errors import SimError
@@ -192,3 +193,17 @@ def test_manifest_update_waits_for_the_folder_lock(tmp_path: Path) -> None:
     worker.join(timeout=60)
     assert not worker.is_alive()
     assert len(json.loads((tmp_path / "dataset.json").read_text())["runs"]) == 1
+
+
+def test_every_kind_records_each_seed_under_every_weighted_kind() -> None:
+    weights = (("scripted", 1.0), ("early_close", 1.0), ("no_receive", 2.0), ("wrong_arm", 0.0))
+    config = DatasetConfig(episodes=2, weights=weights, every_kind=True)
+    planned = list(planned_episodes(config))
+    transfer = [(s, k) for t, v, s, k in planned if t == "transfer_cube" and v == "clean"]
+    insertion = [(s, k) for t, v, s, k in planned if t == "insertion" and v == "clean"]
+    assert transfer == [(10_000, "scripted"), (10_000, "early_close"), (10_000, "no_receive"),
+                        (10_001, "scripted"), (10_001, "early_close"), (10_001, "no_receive")]
+    assert insertion == [(10_000, "scripted"), (10_000, "early_close"),
+                         (10_001, "scripted"), (10_001, "early_close")]  # no_receive: transfer only
+    drawn = list(planned_episodes(DatasetConfig(episodes=2, weights=weights)))
+    assert len(drawn) == 2 * len(config.tasks) * len(config.variants)

@@ -129,3 +129,34 @@ def test_clips_longer_than_the_model_window_are_refused(tmp_path: Path) -> None:
     clips = SyntheticClips(2, frames=mc.max_frames + 4, height=mc.height, width=mc.width)
     with pytest.raises(TrainingError, match=f"predicts at most max_frames = {mc.max_frames}"):
         train(recipe("teacher", "tiny", steps=1), clips, tmp_path / "u", show_progress=False)
+
+
+def test_pair_options_set_the_paired_term_and_are_validated() -> None:
+    import argparse
+
+    from dreamx_phi_ros.train import add_arguments, config_from_args
+    from model.train_errors import TrainingConfigError
+
+    parser = argparse.ArgumentParser()
+    add_arguments(parser)
+    base = ["teacher", "--dataset", "synthetic:2", "--config", "tiny", "--out", "unused",
+            "--batch-size", "4"]
+    default = config_from_args(parser.parse_args(base))
+    assert (default.pairs, default.fm.pair_weight) == (0, 0.0)
+    config = config_from_args(parser.parse_args([*base, "--pairs", "2", "--pair-weight", "3"]))
+    assert (config.pairs, config.fm.pair_weight) == (2, 3.0)
+    with pytest.raises(TrainingConfigError, match="pairs = 3"):
+        config_from_args(parser.parse_args([*base, "--pairs", "3"]))
+
+
+def test_start_keys_group_the_bags_of_one_seed() -> None:
+    from dreamx_phi_ros.sim.dataset import episode_name
+    from dreamx_phi_ros.train import start_key
+
+    a = start_key(f"/d/{episode_name('transfer_cube', 'clean', 10800, 'early_close')}/", 0.0, 8)
+    b = start_key(episode_name("transfer_cube", "clean", 10800, "no_receive", switched=True), 0, 8)
+    assert a == b == "transfer_cube_clean_seed10800@0.000@8"
+    assert start_key(episode_name("transfer_cube", "clean", 10800, "scripted"), 0.0, 16) != a
+    assert start_key(episode_name("transfer_cube", "randomised", 10800, "scripted"), 0, 8) != a
+    assert start_key(episode_name("insertion", "clean", 10800, "scripted"), 0.0, 8) != a
+    assert start_key("/bags/run_2026_12_01", 0.0, 8) is None

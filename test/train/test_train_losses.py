@@ -13,6 +13,7 @@ from model.losses import (
     flow_target,
     future_token_mask,
     object_token_weights,
+    paired_difference_loss,
     per_token_error,
     project_mask_to_tokens,
     shift_sigma,
@@ -116,3 +117,23 @@ def test_config_errors_name_the_field() -> None:
         FlowMatchingConfig(lambda_mask=0.5)
     with pytest.raises(TrainingConfigError, match="shift = 0"):
         FlowMatchingConfig(shift=0)
+
+
+def test_paired_term_is_the_weighted_error_of_the_difference_of_errors() -> None:
+    target = torch.randn(4, 2, 2, 2, 2)
+    shared = torch.randn(1, 2, 2, 2, 2)  # an error both clips of a pair make
+    pred = target + shared
+    shared_only = paired_difference_loss(pred, target, torch.ones(4, 2, 2, 2), (1, 1, 1))
+    assert shared_only.item() == pytest.approx(0.0, abs=1e-12)
+    pred = target.clone()
+    pred[0, :, 1, 0, 0] += 2.0  # pair 0's first clip alone is wrong at one token: diff^2 = 4
+    loss = paired_difference_loss(pred, target, torch.ones(4, 2, 2, 2), (1, 1, 1))
+    assert loss.item() == pytest.approx(4.0 / 8 / 2)  # one token of 8, mean over 2 pairs
+    w = torch.ones(4, 2, 2, 2)
+    w[0:2, 1, 0, 0] = 3.0
+    weighted = paired_difference_loss(pred, target, w, (1, 1, 1))
+    assert weighted.item() == pytest.approx(3 * 4.0 / 8 / 2)  # the pair's mean weight, 3
+    with pytest.raises(TrainingInputError, match="pairs in rows 2i and 2i \\+ 1"):
+        paired_difference_loss(pred[:3], target[:3], w[:3], (1, 1, 1))
+    with pytest.raises(TrainingConfigError, match="pair_weight = -1"):
+        FlowMatchingConfig(pair_weight=-1.0)

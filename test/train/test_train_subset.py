@@ -71,3 +71,11 @@ def test_subsets_of_one_size_do_not_share_a_cache_key() -> None:
     assert plain.cache_key != capped.cache_key
     assert plain.cache_key == _subset(source, 16).cache_key
     assert "source" in plain.cache_key
+
+
+def test_pair_keys_follow_the_kept_clips() -> None:
+    source = _Source(2, 33)
+    source.pair_keys = lambda: [f"k{s}" if e == 0 else None  # type: ignore[attr-defined]
+                                for e, s in source._pairs]
+    subset = _subset(source, 16)
+    assert subset.pair_keys() == ["k0", "k16", "k32", None, None, None]

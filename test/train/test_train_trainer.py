@@ -495,3 +495,59 @@ def test_a_gated_copy_of_the_init_reuses_its_latent_cache(tmp_path: Path) -> Non
     assert not train(cfg, _clips(), run, init=plain, show_progress=False, log=_quiet).cache_hit
     assert train(cfg, _clips(), run, init=gated, show_progress=False, log=_quiet).cache_hit
     assert len(list((run / "cache").glob("latents-*.safetensors"))) == 1
+
+
+class _Twinned:
+    """Three synthetic clips as four: clips 0 and 1 are one clip (a pair whose plans agree)."""
+
+    def __init__(self) -> None:
+        self.base = _clips(3)
+        self.index = [0, 0, 1, 2]
+
+    def __len__(self) -> int:
+        return len(self.index)
+
+    def __getitem__(self, i: int) -> Clip:
+        return self.base[self.index[i]]
+
+
+def test_plan_pairs_and_pair_rows_come_first_in_the_batch() -> None:
+    from model.trainer import _rank_rows, plan_pairs
+
+    assert plan_pairs(["a", None, "a", "b", "a", None]) == [(0, 2), (0, 4), (2, 4)]
+    assert plan_pairs([None, "a", "b"]) == []
+    cfg = recipe("teacher", "tiny", batch_size=6, pairs=2)
+    pairs = [(0, 1), (2, 3), (4, 5)]
+    for step in range(5):
+        rows = _rank_rows(cfg, 8, pairs, step, 0, 1)
+        assert len(rows) == 6
+        assert {(rows[0], rows[1]), (rows[2], rows[3])} <= set(pairs)
+        halves = _rank_rows(cfg, 8, pairs, step, 0, 2) + _rank_rows(cfg, 8, pairs, step, 1, 2)
+        assert sorted(halves) == sorted(rows)  # two ranks split the same global batch
+    with pytest.raises(TrainingConfigError, match=r"pairs = 2; expected 0 \.\. batch_size / 2"):
+        recipe("teacher", "tiny", batch_size=2, pairs=2)
+    with pytest.raises(TrainingConfigError, match="'teacher' stage only"):
+        recipe("distill", "tiny", pairs=1)
+
+
+def test_paired_clips_are_noised_alike_and_the_pair_term_trains(tmp_path: Path) -> None:
+    cfg = recipe("teacher", "tiny", steps=4, batch_size=2, pairs=1, held_out_episodes=0,
+                 fm=dataclasses.replace(recipe("teacher", "tiny").fm, pair_weight=1.0))
+    # Clips 0 and 1 are the same clip: noised alike, their errors are equal, the term is 0.
+    same = train(cfg, _Twinned(), tmp_path / "same", pair_keys=["s", "s", None, None],
+                 show_progress=False, log=_quiet)
+    assert [s["pair"] for s in same.stats] == [0.0] * 4
+    # Clips 1 and 2 differ: the term is positive and enters the loss.
+    other = train(cfg, _Twinned(), tmp_path / "other", pair_keys=[None, "s", "s", None],
+                  show_progress=False, log=_quiet)
+    assert all(s["pair"] > 0 for s in other.stats)
+    assert all(s["loss"] > s["fm"] + s["pair"] * 0.99 for s in other.stats)
+
+
+def test_pairs_need_keys_that_pair_clips(tmp_path: Path) -> None:
+    cfg = recipe("teacher", "tiny", steps=2, pairs=1, held_out_episodes=0)
+    with pytest.raises(TrainingConfigError, match=r"needs a pair key per clip \(3\); got none"):
+        train(cfg, _clips(), tmp_path / "a", show_progress=False, log=_quiet)
+    with pytest.raises(DatasetError, match="no two training clips share a pair key"):
+        train(cfg, _clips(), tmp_path / "b", pair_keys=["a", "b", None], show_progress=False,
+              log=_quiet)
