@@ -11,7 +11,9 @@ Episodes that follow one scripted timeline put every kept window at the same tim
 transfer task the window of the lift (3.4-4.0 s) always opens with the grasp (2.6-3.4 s) nearly
 shut, and the clips never show a close deciding whether the cube rises.
 `--stagger` gives episode e the phase e mod N instead (starts e mod N, e mod N + N, ...), for
-about the same number of clips.
+about the same number of clips. The teacher's `--pairs` needs clips of a seed's episodes that
+open on the same frame, which phase 0 keeps and `--stagger` (or a `--max-clips` spread) mostly
+does not; the trainer refuses a run whose clips form no pair.
 
     dreamx-phi train-subset teacher --clip-every 16 --dataset DATA --config sim-small --out RUN
 """
