@@ -5,6 +5,8 @@ frames, overlapping by up to 16 frames). Encoding all of them into the latent ca
 run, so this command keeps the clips that start at frames 0, N, 2N, ... of each episode and then
 runs the trainer exactly as `dreamx-phi train` does (same options, same run folder, `--resume`);
 `--max-clips M` then keeps M of those, evenly spread (so every episode keeps some).
+`--start-range A B` keeps only the starts from frame A to frame B, for a run that looks at one
+part of the tasks (the frames where a grasp is decided, say).
 
 Episodes that follow one scripted timeline put every kept window at the same times of it: at
 `--clip-every 16` and 10 fps the windows start at 0, 1.6, 3.2 ... s, so in the simulator's
@@ -37,14 +39,17 @@ class EveryNthClip:
 
     With ``stagger``, the start frames of the episode at position e are e mod ``every`` plus a
     multiple of ``every``: each episode keeps one phase, and the phases cycle over the episodes.
+    With ``start_range`` (first, last), only start frames from first to last are kept.
     """
 
     def __init__(self, source: LeRobotClips, every: int, max_clips: int | None = None,
-                 stagger: bool = False) -> None:
+                 stagger: bool = False, start_range: tuple[int, int] | None = None) -> None:
         starts = source.reader.clip_starts()
+        first, last = start_range if start_range is not None else (0, None)
         self.source = source
         self.rows = [i for i, (e, start) in enumerate(starts)
-                     if start % every == (e % every if stagger else 0)]
+                     if start % every == (e % every if stagger else 0)
+                     and first <= start and (last is None or start <= last)]
         if max_clips is not None and len(self.rows) > max_clips:
             picks = np.linspace(0, len(self.rows) - 1, max_clips).round().astype(int)
             self.rows = [self.rows[k] for k in dict.fromkeys(picks.tolist())]
@@ -77,6 +82,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--stagger", action="store_true",
                         help="episode e keeps the starts e mod N + k N instead of k N, so the "
                              "windows do not all begin at the same times of the episodes")
+    parser.add_argument("--start-range", type=int, nargs=2, default=None,
+                        metavar=("FIRST", "LAST"),
+                        help="keep only clips whose first frame is from FIRST to LAST of its "
+                             "episode (default: all)")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -89,6 +98,11 @@ def run(args: argparse.Namespace) -> int:
         raise TrainCommandError(f"--clip-every {args.clip_every}: expected an int >= 1")
     if args.max_clips is not None and args.max_clips < 1:
         raise TrainCommandError(f"--max-clips {args.max_clips}: expected an int >= 1")
+    start_range = None if args.start_range is None else (int(args.start_range[0]),
+                                                         int(args.start_range[1]))
+    if start_range is not None and not 0 <= start_range[0] <= start_range[1]:
+        raise TrainCommandError(f"--start-range {start_range[0]} {start_range[1]}: expected "
+                                "0 <= FIRST <= LAST")
     root = Path(args.dataset)
     if not (root / "meta" / "info.json").exists():
         raise TrainCommandError(f"--dataset {root}: no meta/info.json; expected a LeRobot dataset")
@@ -99,12 +113,16 @@ def run(args: argparse.Namespace) -> int:
         full = LeRobotClips(root, frames=frames - 1, stride=args.stride,
                             cameras=list(args.cameras), size=(mc.height, mc.width),
                             plan_gripper=args.plan_gripper)
-        source = EveryNthClip(full, args.clip_every, args.max_clips, stagger=args.stagger)
+        source = EveryNthClip(full, args.clip_every, args.max_clips, stagger=args.stagger,
+                              start_range=start_range)
         if not len(source):
-            raise TrainCommandError(f"--dataset {root}: no clip of {frames} frames")
+            within = ("" if start_range is None
+                      else f" starting at frames {start_range[0]}-{start_range[1]}")
+            raise TrainCommandError(f"--dataset {root}: no clip of {frames} frames{within}")
         phase = "staggered phases" if args.stagger else "phase 0"
+        within = "" if start_range is None else f", frames {start_range[0]}-{start_range[1]}"
         print(f"train-subset: {len(source)} of {len(full)} clips "
-              f"(every {args.clip_every}th start, {phase})")
+              f"(every {args.clip_every}th start, {phase}{within})")
         train(config, source, args.out, init=args.init, resume=args.resume, device=args.device,
               show_progress=not args.no_progress, episodes=source.episodes(),
               pair_keys=source.pair_keys() if config.pairs else None)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from pathlib import Path
 from types import SimpleNamespace
 from typing import Any, cast
 
@@ -79,3 +80,21 @@ def test_pair_keys_follow_the_kept_clips() -> None:
                                 for e, s in source._pairs]
     subset = _subset(source, 16)
     assert subset.pair_keys() == ["k0", "k16", "k32", None, None, None]
+
+
+def test_start_range_keeps_only_those_first_frames() -> None:
+    source = _Source(3, 65)
+    subset = EveryNthClip(cast(Any, source), 8, start_range=(8, 40))
+    assert _starts(subset) == {e: [8, 16, 24, 32, 40] for e in range(3)}
+    staggered = EveryNthClip(cast(Any, source), 8, stagger=True, start_range=(8, 40))
+    assert _starts(staggered)[1] == [9, 17, 25, 33]
+    assert subset.cache_key != _subset(source, 8).cache_key
+
+
+def test_a_reversed_start_range_is_refused_by_name(tmp_path: Path,
+                                                   capsys: pytest.CaptureFixture[str]) -> None:
+    from dreamx_phi_ros.cli import main
+
+    assert main(["train-subset", "teacher", "--dataset", str(tmp_path), "--config", "tiny",
+                 "--out", str(tmp_path / "o"), "--start-range", "40", "8"]) == 2
+    assert "--start-range 40 8: expected 0 <= FIRST <= LAST" in capsys.readouterr().err
