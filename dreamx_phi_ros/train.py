@@ -183,6 +183,13 @@ def start_key(bag: str, start_s: float, start_frame: int) -> str | None:
     return f"{match['start']}@{start_s:.3f}@{start_frame}"
 
 
+def episode_kind(bag: str) -> str | None:
+    """The kind of plan a simulator bag executed (``scripted``, ``early_close``, ...), from its
+    name as :func:`start_key` reads it; None for a bag not named so."""
+    match = _EPISODE_NAME.match(Path(bag).name)
+    return None if match is None else match["kind"]
+
+
 def _resize(array: np.ndarray, size: tuple[int, int], nearest: bool) -> np.ndarray:
     import cv2
 
@@ -230,6 +237,11 @@ class LeRobotClips:
     def pair_keys(self) -> list[str | None]:
         """Each clip's :func:`start_key`, from the converter's report of which bag gave which
         episode (``meta/conversion.json``)."""
+        return [None if src is None else start_key(*src) for src in self.clip_sources()]
+
+    def clip_sources(self) -> list[tuple[str, float, int] | None]:
+        """Each clip's bag, the bag time its episode starts at and the clip's first frame, from
+        the converter's report (``meta/conversion.json``); None for an episode it does not list."""
         report = self.reader.root / "meta/conversion.json"
         if not report.is_file():
             raise TrainCommandError(
@@ -241,11 +253,11 @@ class LeRobotClips:
                     for e in listed}
         except (ValueError, KeyError, TypeError) as exc:
             raise TrainCommandError(f"{report}: unreadable episode list ({exc})") from exc
-        keys: list[str | None] = []
+        sources: list[tuple[str, float, int] | None] = []
         for e, start in self.reader.clip_starts():
             found = bags.get(int(self.reader.episodes[e]["episode_index"]))
-            keys.append(None if found is None else start_key(found[0], found[1], start))
-        return keys
+            sources.append(None if found is None else (found[0], found[1], int(start)))
+        return sources
 
     def __getitem__(self, index: int) -> Any:
         from model.data import Clip, concat_views

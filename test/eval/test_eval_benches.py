@@ -42,3 +42,19 @@ def test_benches_run_on_the_sample_candidate_set(tmp_path: Path,
     assert rows
     # a fresh model's action branch is zero-initialised (eq. 3-4): every plan gets one prediction
     assert all(float(r[8]) == 0.0 for r in rows)  # columns: ... vae / out, pred / out, ratio
+
+
+def test_fate_fit_pairs_each_start_with_its_scripted_clip() -> None:
+    from bench.fate_fit import paired_starts
+
+    seed = "data/b/transfer_cube_clean_seed10800"
+    sources = [(f"{seed}_scripted", 0.0, 0), (f"{seed}_scripted", 0.0, 8),
+               (f"{seed}_early_close", 0.0, 0), (f"{seed}_early_close", 0.0, 8),
+               (f"{seed}_late_close", 0.0, 4),  # off the every-8 grid
+               ("data/b/insertion_clean_seed10801_early_close", 0.0, 8),  # no scripted partner
+               ("data/b/recorded_on_a_robot", 0.0, 8), None]
+    found = paired_starts(sources, 8, (0, None), ["early_close", "late_close"])
+    assert found == {f"{seed[7:]}@0.000@0": {"scripted": 0, "early_close": 2},
+                     f"{seed[7:]}@0.000@8": {"scripted": 1, "early_close": 3}}
+    assert list(paired_starts(sources, 8, (4, 8), ["early_close"])) == [f"{seed[7:]}@0.000@8"]
+    assert paired_starts(sources, 4, (0, None), ["late_close"]) == {}  # its start has no scripted
