@@ -12,12 +12,12 @@ window's last frame (the pixels where the two clips' true frames differ by more 
 ``--threshold`` grey levels, RGB summed, as `bench.fate_difference` does) and prints the mean
 difference there between the two clips' true frames (`true`), their drawings by the model's
 autoencoder (`vae`) and the model's one-window predictions, each from its own clip's first frame
-(`pred`); outside the region the same figure says how much of a difference is noise. The pairs
-are split by their first frames: where these already differ inside the region (by
-``--decided-below`` grey levels or more, `opens apart`) a prediction need only carry the
-difference on; where they do not (`decided`), the gripper command must make it. Run on the
-dataset a teacher trained on, `pred / vae` says whether it fits the fate at all; on seeds it
-never saw, whether what it fitted carries over.
+(`pred`); outside the region the same figure says how much of a difference is noise. The rows
+are per task, kind and start frame, with the same mean difference between the two clips' true
+*first* frames over that region (`first`): where it is already large the prediction need only
+carry a difference on, where it is near 0 the gripper command must make it. Run on the dataset a
+teacher trained on, `pred / vae` says whether it fits the fate at all; on seeds it never saw,
+whether what it fitted carries over.
 """
 
 from __future__ import annotations
@@ -66,9 +66,6 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--start-range", type=int, nargs=2, default=None,
                         metavar=("FIRST", "LAST"),
                         help="only clips whose first frame is from FIRST to LAST (default: all)")
-    parser.add_argument("--decided-below", type=float, default=30.0,
-                        help="a pair whose first frames differ by less than this inside the fate "
-                             "region (grey levels, RGB summed) counts as decided in the window")
     parser.add_argument("--kinds", nargs="+", default=["early_close", "late_close"],
                         help="kinds compared with the scripted clip of their start")
     parser.add_argument("--threshold", type=float, default=60.0,
@@ -96,7 +93,7 @@ def main(argv: list[str] | None = None) -> int:
         sources = clips.clip_sources()
     except TrainCommandError as exc:
         parser.error(str(exc))
-    rows: list[tuple[str, str, int, float, float, float, float, float]] = []
+    rows: list[tuple[str, str, int, float, int, float, float, float, float, float]] = []
     for key, kinds in paired_starts(sources, args.every, (first, last), args.kinds).items():
         wanted = [k for k in args.kinds if k in kinds]
         ref = clips[kinds["scripted"]]
@@ -121,8 +118,9 @@ def main(argv: list[str] | None = None) -> int:
             t_in, _ = region_difference(clip.frames[-1], ref.frames[-1], region)
             v_in, v_out = region_difference(vae, ref_vae, region)
             p_in, p_out = region_difference(pred, ref_pred, region)
-            group = "decided" if opening < args.decided_below else "opens apart"
-            rows.append((group, kind, int(region.sum()), t_in, v_in, v_out, p_in, p_out))
+            task = key.split("@")[0].rsplit("_", 2)[0]  # <task>_<variant>_seed<NNNNN>@...
+            rows.append((task, kind, int(key.rsplit("@", 1)[1]), opening, int(region.sum()),
+                         t_in, v_in, v_out, p_in, p_out))
             print(f"{key} {kind}: region {int(region.sum())} px, first frames {opening:.1f}, "
                   f"true {t_in:.1f}, vae {v_in:.1f} / {v_out:.1f}, pred {p_in:.1f} / "
                   f"{p_out:.1f}", flush=True)
@@ -130,18 +128,19 @@ def main(argv: list[str] | None = None) -> int:
         print(f"{args.dataset}: no start with a scripted clip and one of {args.kinds} whose last "
               f"frames differ in {args.min_pixels} pixels or more")
         return 1
-    print("\nmean |difference| from the scripted clip at the window's last frame, grey levels "
-          "summed over RGB (inside the fate region / outside it)")
-    print(f"{'pairs':>11} {'kind':>13} {'n':>4} {'region px':>9} {'true':>6} {'vae':>13} "
-          f"{'pred':>13} {'pred / vae':>10}")
-    for group in ("decided", "opens apart"):
-        for kind in ["all", *sorted({r[1] for r in rows})]:
-            sel = [r[2:] for r in rows if r[0] == group and kind in ("all", r[1])]
-            if not sel:
-                continue
+    print("\nmean |difference| from the scripted clip inside the fate region of the window's "
+          "last frame, grey levels summed over RGB (vae, pred: inside / outside the region)")
+    print(f"{'task':>13} {'kind':>11} {'start':>5} {'n':>3} {'px':>4} {'first':>6} {'true':>6} "
+          f"{'vae':>13} {'pred':>13} {'pred / vae':>10}")
+    groups = sorted({(r[0], r[1]) for r in rows})
+    for task, kind in groups:
+        for at in [*sorted({r[2] for r in rows if r[:2] == (task, kind)}), None]:
+            sel = [r[3:] for r in rows if r[:2] == (task, kind) and at in (None, r[2])]
             m = np.mean(sel, axis=0)
-            print(f"{group:>11} {kind:>13} {len(sel):>4} {m[0]:>9.0f} {m[1]:>6.1f} "
-                  f"{m[2]:>6.1f} / {m[3]:<4.1f} {m[4]:>6.1f} / {m[5]:<4.1f} {m[4] / m[2]:>10.2f}")
+            label = "all" if at is None else str(at)
+            print(f"{task:>13} {kind:>11} {label:>5} {len(sel):>3} {m[1]:>4.0f} {m[0]:>6.1f} "
+                  f"{m[2]:>6.1f} {m[3]:>6.1f} / {m[4]:<4.1f} {m[5]:>6.1f} / {m[6]:<4.1f} "
+                  f"{m[5] / m[3]:>10.2f}")
     return 0
 
 
