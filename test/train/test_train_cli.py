@@ -160,3 +160,14 @@ def test_start_keys_group_the_bags_of_one_seed() -> None:
     assert start_key(episode_name("transfer_cube", "randomised", 10800, "scripted"), 0, 8) != a
     assert start_key(episode_name("insertion", "clean", 10800, "scripted"), 0.0, 8) != a
     assert start_key("/bags/run_2026_12_01", 0.0, 8) is None
+
+
+def test_episode_kind_reads_the_plan_kind_from_a_bag_name() -> None:
+    from dreamx_phi_ros.sim.dataset import episode_name
+    from dreamx_phi_ros.train import episode_kind
+
+    for kind in ("scripted", "early_close", "late_close", "no_receive", "grasp_offset"):
+        assert episode_kind(f"/d/{episode_name('insertion', 'randomised', 10801, kind)}") == kind
+        assert episode_kind(episode_name("transfer_cube", "clean", 10800, kind,
+                                         switched=True)) == kind
+    assert episode_kind("/bags/run_2026_12_01") is None
