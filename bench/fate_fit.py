@@ -93,6 +93,13 @@ def main(argv: list[str] | None = None) -> int:
         sources = clips.clip_sources()
     except TrainCommandError as exc:
         parser.error(str(exc))
+
+    def drawn(c: Clip) -> tuple[np.ndarray, np.ndarray]:
+        """The clip's last frame as the autoencoder draws it and as the model predicts it."""
+        pred = model.predict(c.frames[0], c.instruction, c.poses, c.grippers,
+                             seed=args.seed, steps=args.steps)
+        return vae_reconstruction(model, c.frames)[-1], pred[-1]
+
     rows: list[tuple[str, str, int, float, int, float, float, float, float, float]] = []
     for key, kinds in paired_starts(sources, args.every, (first, last), args.kinds).items():
         wanted = [k for k in args.kinds if k in kinds]
@@ -103,13 +110,6 @@ def main(argv: list[str] | None = None) -> int:
         others = {k: c for k, c in others.items() if regions[k].sum() >= args.min_pixels}
         if not others:
             continue
-
-        def drawn(c: Clip) -> tuple[np.ndarray, np.ndarray]:
-            """The clip's last frame as the autoencoder draws it and as the model predicts it."""
-            pred = model.predict(c.frames[0], c.instruction, c.poses, c.grippers,
-                                 seed=args.seed, steps=args.steps)
-            return vae_reconstruction(model, c.frames)[-1], pred[-1]
-
         ref_vae, ref_pred = drawn(ref)
         for kind, clip in others.items():
             region = regions[kind]
