@@ -121,7 +121,15 @@ def test_signal_shuts_the_node_down_cleanly(sig: signal.Signals) -> None:
                 continue
         time.sleep(0.3)
         process.send_signal(sig)
-        process.wait(timeout=30)
+        try:
+            process.wait(timeout=30)
+        except subprocess.TimeoutExpired:
+            process.send_signal(signal.SIGUSR1)  # the double dumps its threads' stacks
+            time.sleep(2.0)
+            while not lines.empty():
+                seen.append(lines.get())
+            raise AssertionError(f"the node did not exit within 30 s of {sig.name}; its "
+                                 f"stderr and stacks:\n{''.join(seen)}") from None
         reader.join(timeout=10)
     finally:
         if process.poll() is None:
