@@ -39,6 +39,21 @@ def region_difference(a: NDArray[np.uint8], b: NDArray[np.uint8],
     return float(d[region].mean()), float(d[~region].mean()) if (~region).any() else 0.0
 
 
+def add_region_arguments(parser: argparse.ArgumentParser, counted: str) -> None:
+    """The fate region's options (``--threshold``, ``--min-pixels``) and the sampling ones
+    (``--seed``, ``--threads``, ``--steps``), shared by this bench and `bench.fate_fit`;
+    ``counted`` names what a too-small region leaves out ("a frame", "a pair")."""
+    parser.add_argument("--threshold", type=float, default=60.0,
+                        help="grey levels, RGB summed, that put a pixel in the fate region")
+    parser.add_argument("--min-pixels", type=int, default=10,
+                        help=f"{counted} whose fate region is smaller is not counted")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--steps", type=int, default=None,
+                        help="sampling steps (default: the checkpoint's sampler; e.g. 10 to look "
+                             "at a teacher)")
+
+
 def main(argv: list[str] | None = None) -> int:
     from dreamx_phi_ros.evaluation import (
         EvalConfig,
@@ -58,15 +73,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--frames", type=int, nargs="*", default=[16, 32, 48],
                         help="frames to measure besides each set's last (default 16 32 48: the "
                              "ends of the chained windows)")
-    parser.add_argument("--threshold", type=float, default=60.0,
-                        help="grey levels, RGB summed, that put a pixel in the fate region")
-    parser.add_argument("--min-pixels", type=int, default=10,
-                        help="a frame whose fate region is smaller is not counted")
-    parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--threads", type=int, default=1)
-    parser.add_argument("--steps", type=int, default=None,
-                        help="sampling steps (default: the checkpoint's sampler; e.g. 10 to look "
-                             "at a teacher)")
+    add_region_arguments(parser, "a frame")
     args = parser.parse_args(argv)
     if args.steps is not None and args.steps < 1:
         parser.error(f"--steps {args.steps}: expected an int >= 1")

@@ -51,7 +51,7 @@ def paired_starts(sources: Sequence[tuple[str, float, int] | None], every: int,
 
 
 def main(argv: list[str] | None = None) -> int:
-    from bench.fate_difference import fate_region, region_difference
+    from bench.fate_difference import add_region_arguments, fate_region, region_difference
     from dreamx_phi_ros.evaluation import _load, vae_reconstruction
     from dreamx_phi_ros.train import LeRobotClips, TrainCommandError
     from model.data import Clip
@@ -68,15 +68,7 @@ def main(argv: list[str] | None = None) -> int:
                         help="only clips whose first frame is from FIRST to LAST (default: all)")
     parser.add_argument("--kinds", nargs="+", default=["early_close", "late_close"],
                         help="kinds compared with the scripted clip of their start")
-    parser.add_argument("--threshold", type=float, default=60.0,
-                        help="grey levels, RGB summed, that put a pixel in the fate region")
-    parser.add_argument("--min-pixels", type=int, default=10,
-                        help="a pair whose fate region is smaller is not counted")
-    parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--threads", type=int, default=1)
-    parser.add_argument("--steps", type=int, default=None,
-                        help="sampling steps (default: the checkpoint's sampler; e.g. 10 to look "
-                             "at a teacher)")
+    add_region_arguments(parser, "a pair")
     args = parser.parse_args(argv)
     if args.every < 1:
         parser.error(f"--every {args.every}: expected an int >= 1")
