@@ -8,6 +8,8 @@
                                                         # ema.safetensors / weights.safetensors)
     dreamx-phi model widen-vae CKPT OUT --base-dim N   # CKPT with a wider VAE that computes
                                                         # what its VAE computes (model.widen)
+    dreamx-phi model deepen CKPT OUT --layers N         # CKPT with N transformer blocks that
+                                                        # predicts as CKPT does (model.deepen)
     dreamx-phi model export RUN/checkpoints/step-N OUT [--init INIT]
                                                         # a teacher / distillation checkpoint's
                                                         # EMA weights as a model folder
@@ -79,6 +81,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     widen.add_argument("--seed", type=int, default=0,
                        help="draws the new channels' outgoing weights")
     widen.add_argument("--overwrite", action="store_true")
+    deepen = sub.add_parser("deepen",
+                            help="a checkpoint with more transformer blocks that predicts as "
+                                 "before (each new block a silenced copy of the trained block "
+                                 "after it), to train further")
+    deepen.add_argument("checkpoint", type=Path)
+    deepen.add_argument("out", type=Path)
+    deepen.add_argument("--layers", type=int, required=True,
+                        help="the new number of blocks, a multiple of the current one")
+    deepen.add_argument("--overwrite", action="store_true")
     exp = sub.add_parser("export", help="a training checkpoint (teacher or distill stage) as a "
                                         "model folder, without resuming the run")
     exp.add_argument("checkpoint", type=Path,
@@ -168,6 +179,20 @@ def widen_vae(checkpoint: Path, out: Path, *, base_dim: int, decoder_base_dim: i
     return save_checkpoint(out, parts, overwrite=overwrite)
 
 
+def deepen(checkpoint: Path, out: Path, *, layers: int, overwrite: bool = False) -> Path:
+    """Write ``checkpoint`` with ``layers`` transformer blocks (see `model.deepen`); the VAE and
+    the text encoder are unchanged."""
+    import dataclasses
+
+    from model.checkpoint import load_checkpoint, save_checkpoint
+    from model.deepen import deepen_transformer
+
+    parts = load_checkpoint(checkpoint)
+    config, transformer = deepen_transformer(parts.transformer, layers)
+    parts = dataclasses.replace(parts, config=config, transformer=transformer)
+    return save_checkpoint(out, parts, overwrite=overwrite)
+
+
 def run(args: argparse.Namespace) -> int:
     from model.checkpoint import build_model, convert_diffusers_wan, load_checkpoint, save_checkpoint
     from model.config import ModelConfig, preset
@@ -196,6 +221,10 @@ def run(args: argparse.Namespace) -> int:
                              overwrite=args.overwrite)
             print(f"wrote {args.checkpoint} with its VAE widened to base_dim {args.base_dim}, "
                   f"decoder_base_dim {args.decoder_base_dim or args.base_dim} to {path}")
+        elif args.action == "deepen":
+            path = deepen(args.checkpoint, args.out, layers=args.layers,
+                          overwrite=args.overwrite)
+            print(f"wrote {args.checkpoint} with {args.layers} transformer blocks to {path}")
         elif args.action == "export":
             from model.export import export_training_checkpoint
 

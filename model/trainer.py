@@ -584,9 +584,11 @@ def _fingerprint(parts: Any, source: ClipSource, config: TrainConfig, clips: Seq
     # A source may name what else decides its clips (cameras, plan convention) as `cache_key`.
     extra = [str(source.cache_key)] if hasattr(source, "cache_key") else []
     model = parts.config.to_dict()
-    # The gate is the transformer's, not the latents': a gated copy of a model (`dreamx-phi model
-    # with-gripper-gate`) reuses its cache, and caches from before the option keep their key.
+    # The gate and the depth are the transformer's, not the latents': a gated or deepened copy of
+    # a model (`dreamx-phi model with-gripper-gate`, `... deepen`) reuses its cache. Caches from
+    # before the gate option keep their key; those from before the depth was left out do not.
     model["action"].pop("gripper_gate", None)
+    model["transformer"].pop("num_layers", None)
     h = hashlib.sha256()
     h.update(json.dumps([model, len(source), list(clips), config.action_agnostic,
                          config.depth_max_m, config.fm.mask_threshold, config.jepa_teacher,

@@ -483,8 +483,8 @@ def test_gripper_gates_join_the_gripper_adapters_learning_rate() -> None:
     assert len(rest["params"]) + len(grip["params"]) == len(params)
 
 
-def test_a_gated_copy_of_the_init_reuses_its_latent_cache(tmp_path: Path) -> None:
-    from dreamx_phi_ros.model_cli import with_gripper_gate
+def test_a_gated_or_deepened_copy_of_the_init_reuses_its_latent_cache(tmp_path: Path) -> None:
+    from dreamx_phi_ros.model_cli import deepen, with_gripper_gate
     from model.checkpoint import build_model, save_checkpoint
     from model.config import preset
 
@@ -494,6 +494,8 @@ def test_a_gated_copy_of_the_init_reuses_its_latent_cache(tmp_path: Path) -> Non
     run = tmp_path / "run"
     assert not train(cfg, _clips(), run, init=plain, show_progress=False, log=_quiet).cache_hit
     assert train(cfg, _clips(), run, init=gated, show_progress=False, log=_quiet).cache_hit
+    deeper = deepen(gated, tmp_path / "deeper", layers=4)
+    assert train(cfg, _clips(), run, init=deeper, show_progress=False, log=_quiet).cache_hit
     assert len(list((run / "cache").glob("latents-*.safetensors"))) == 1
 
 
