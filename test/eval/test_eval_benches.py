@@ -58,3 +58,21 @@ def test_fate_fit_pairs_each_start_with_its_scripted_clip() -> None:
                      f"{seed[7:]}@0.000@8": {"scripted": 1, "early_close": 3}}
     assert list(paired_starts(sources, 8, (4, 8), ["early_close"])) == [f"{seed[7:]}@0.000@8"]
     assert paired_starts(sources, 4, (0, None), ["late_close"]) == {}  # its start has no scripted
+
+
+def test_plan_denoise_pools_the_region_and_projects_on_the_true_difference() -> None:
+    import torch
+
+    from bench.plan_denoise import along, latent_region
+
+    region = np.zeros((16, 24), bool)
+    region[9, 17] = True  # one pixel: latent token (1, 2) of an 8x8 grid
+    tokens = latent_region(region, (2, 3))
+    assert tokens.tolist() == [[False, False, False], [False, False, True]]
+    with pytest.raises(ValueError, match="does not tile"):
+        latent_region(np.zeros((15, 24), bool), (2, 3))
+    truth = torch.tensor([2.0, 0.0, -1.0])
+    assert along(truth, truth) == pytest.approx(1.0)
+    assert along(0.5 * truth + torch.tensor([0.0, 3.0, 0.0]), truth) == pytest.approx(0.5)
+    assert along(-truth, truth) == pytest.approx(-1.0)
+    assert np.isnan(along(truth, torch.zeros(3)))
