@@ -70,6 +70,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="the plans' gripper openings: the commanded ones (default, what a "
                              "planner sends) or the measured finger opening (which reveals whether "
                              "a grasp holds; the models of rounds up to 13 and X were trained so)")
+    parser.add_argument("--plan-poses", choices=("action", "state"), default="state",
+                        help="the plans' TCP poses: the measured ones (default, as every shipped "
+                             "model was trained) or the commanded ones (what a planner sends; the "
+                             "measured arm shows a little of whether a grasp holds)")
     parser.add_argument("--motion-threshold", type=float, default=None,
                         help="drop clips whose mean frame change (0-255) is at most this")
     parser.add_argument("--action-agnostic", action="store_true",
@@ -206,7 +210,8 @@ class LeRobotClips:
 
     def __init__(self, root: Path, *, frames: int, stride: int, cameras: list[str],
                  size: tuple[int, int],
-                 plan_gripper: Literal["action", "state"] = "action") -> None:
+                 plan_gripper: Literal["action", "state"] = "action",
+                 plan_poses: Literal["action", "state"] = "state") -> None:
         try:
             from dreamx_phi_ros.lerobot.reader import ClipConfig, ClipReader
         except ImportError as exc:
@@ -215,10 +220,14 @@ class LeRobotClips:
                 "--dataset synthetic:N or install the converter"
             ) from exc
         self.reader: Any = ClipReader(root, ClipConfig(frames=frames, stride=stride,
-                                                       plan_gripper=plan_gripper))
+                                                       plan_gripper=plan_gripper,
+                                                       plan_poses=plan_poses))
         self.cameras, self.size = cameras, size
-        self.cache_key = json.dumps({"stride": stride, "cameras": cameras, "size": list(size),
-                                     "plan_gripper": plan_gripper})
+        key: dict[str, Any] = {"stride": stride, "cameras": cameras, "size": list(size),
+                               "plan_gripper": plan_gripper}
+        if plan_poses != "state":  # named only when not the default, so older caches keep their key
+            key["plan_poses"] = plan_poses
+        self.cache_key = json.dumps(key)
         """What besides the clip count decides the clips' content (the trainer's latent cache
         fingerprint includes it, so a cache of other cameras or grippers is not reused)."""
         have = set(self.reader.video_keys)
@@ -316,7 +325,7 @@ def run(args: argparse.Namespace) -> int:
                 )
             source = LeRobotClips(root, frames=frames - 1, stride=args.stride,
                                   cameras=list(args.cameras), size=(mc.height, mc.width),
-                                  plan_gripper=args.plan_gripper)
+                                  plan_gripper=args.plan_gripper, plan_poses=args.plan_poses)
             episodes = source.episodes()
             if not len(source):
                 raise TrainCommandError(f"--dataset {root}: no clip of {frames} frames")

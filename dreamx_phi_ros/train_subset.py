@@ -112,7 +112,7 @@ def run(args: argparse.Namespace) -> int:
         frames = clip_frames(args, mc.max_frames)
         full = LeRobotClips(root, frames=frames - 1, stride=args.stride,
                             cameras=list(args.cameras), size=(mc.height, mc.width),
-                            plan_gripper=args.plan_gripper)
+                            plan_gripper=args.plan_gripper, plan_poses=args.plan_poses)
         source = EveryNthClip(full, args.clip_every, args.max_clips, stagger=args.stagger,
                               start_range=start_range)
         if not len(source):

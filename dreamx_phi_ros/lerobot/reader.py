@@ -10,7 +10,7 @@ The plan of a clip is the trajectory the arms followed over it: for arm a and cl
 4x4 world-frame TCP pose from ``observation.state`` at that frame, so plan pose 0 is the current
 state and predicted frame k is the camera image at frame k (the model API's convention), and the
 gripper opening commanded for that frame's time (``ClipConfig.plan_gripper``). The commanded
-targets are in ``action``.
+targets are in ``action``; ``ClipConfig.plan_poses`` takes the poses from there too.
 """
 
 from __future__ import annotations
@@ -47,6 +47,13 @@ class ClipConfig:
     the candidate sets give the model. ``state``: the measured finger opening, which no plan knows
     beforehand: it stops at the object's width when a grasp holds and closes fully when it
     misses, so a model trained on it is fed the grasp's outcome."""
+    plan_poses: Literal["action", "state"] = "state"
+    """Where ``plan.poses`` comes from. ``state`` (the default, what every shipped model was
+    trained on): the measured TCP poses. They carry some of the outcome too: after a grasp that
+    holds, the measured arm is up to a few centimetres from where an empty one is under the same
+    commands. ``action``: the TCP poses commanded for each frame's time, read as
+    ``plan_gripper = "action"`` reads the opening, which is what the node and the candidate sets
+    give the model."""
 
     def __post_init__(self) -> None:
         if self.frames < 1:
@@ -57,6 +64,8 @@ class ClipConfig:
             raise ConfigError(f"tolerance_s={self.tolerance_s!r}: expected a positive tolerance")
         if self.plan_gripper not in ("action", "state"):
             raise ConfigError(f"plan_gripper={self.plan_gripper!r}: expected 'action' or 'state'")
+        if self.plan_poses not in ("action", "state"):
+            raise ConfigError(f"plan_poses={self.plan_poses!r}: expected 'action' or 'state'")
 
 
 def state_to_plan(state: np.ndarray, arms: list[str]) -> tuple[np.ndarray, np.ndarray]:
@@ -191,10 +200,14 @@ class ClipReader:
             "task": self.tasks[int(rows["task_index"][0])],
         }
         clip["plan.poses"], clip["plan.grippers"] = state_to_plan(rows["observation.state"], self.arms)
-        if self.config.plan_gripper == "action":
+        if "action" in (self.config.plan_gripper, self.config.plan_poses):
+            # the command for frame k's time: the action row of frame k - 1
             commanded = self._rows(e, np.maximum(frames - 1, 0))["action"]
-            per_arm = commanded.reshape(len(frames), len(self.arms), 8).astype(np.float64)
-            clip["plan.grippers"] = per_arm[..., 7].T.copy()
+            poses, grippers = state_to_plan(commanded, self.arms)
+            if self.config.plan_gripper == "action":
+                clip["plan.grippers"] = grippers.copy()
+            if self.config.plan_poses == "action":
+                clip["plan.poses"] = poses
         for key in self.video_keys:
             path, from_ts = self._video(e, key)
             times = [from_ts + float(f) / self.fps for f in frames]

@@ -245,8 +245,9 @@ def test_cdr_fast_paths_match_deserialisation(frame_id: str) -> None:
     assert decode.cdr_posearray7(b"\x00\x00\x00\x00" + b"\x00" * 20) is None  # big-endian: no
 
 
-def _mark_action_grippers(root: Path) -> None:
-    """Give every row's commanded gripper openings a value of its own (0.2 + 0.01 * index)."""
+def _mark_action_grippers(root: Path, *, positions: bool = False) -> None:
+    """Give every row's commanded gripper openings a value of its own (0.2 + 0.01 * index), and
+    with ``positions`` its commanded TCP x too (0.1 + 0.001 * index; the quaternions are kept)."""
     import pyarrow as pa
     import pyarrow.parquet as pq
 
@@ -257,6 +258,9 @@ def _mark_action_grippers(root: Path) -> None:
         index = table.column("index").to_numpy().astype(np.float32)
         action[:, 7] = 0.2 + 0.01 * index
         action[:, 15] = 0.3 + 0.01 * index
+        if positions:
+            action[:, 0] = 0.1 + 0.001 * index
+            action[:, 8] = -0.1 - 0.001 * index
         values = pa.FixedSizeListArray.from_arrays(pa.array(action.ravel(), pa.float32()),
                                                    action.shape[1])
         table = table.set_column(table.column_names.index("action"), "action", values)
@@ -286,3 +290,30 @@ def test_clip_plans_take_the_commanded_gripper_for_each_frames_time(
     assert not np.allclose(measured["plan.grippers"], reader[0]["plan.grippers"])
     with pytest.raises(ConfigError, match=r"plan_gripper='measured': expected 'action' or"):
         ClipConfig(plan_gripper="measured")  # type: ignore[arg-type]
+
+
+@pytest.mark.parametrize("fmt", ["v2.1", "v3.0"])
+def test_clip_plans_take_the_commanded_poses_when_asked(dataset: Callable[[str], Path],
+                                                         fmt: str) -> None:
+    from dreamx_phi_ros.lerobot.reader import state_to_plan
+
+    root = dataset(fmt)
+    _mark_action_grippers(root, positions=True)
+    measured = ClipReader(root, ClipConfig(frames=2, video_keys=()))
+    commanded = ClipReader(root, ClipConfig(frames=2, video_keys=(), plan_poses="action"))
+    starts = commanded.clip_starts()
+    for i, (_, start) in enumerate(starts):
+        clip, own = commanded[i], measured[i]
+        poses, _ = state_to_plan(clip["action"], commanded.arms)
+        assert clip["plan.poses"].shape == (2, 3, 4, 4)
+        # The pose commanded for frame k's time is the action row of frame k - 1, as the
+        # gripper's; frame 0 of an episode takes its own row.
+        np.testing.assert_allclose(clip["plan.poses"][:, 1:], poses[:, :-1], atol=1e-6)
+        if start == 0:
+            np.testing.assert_allclose(clip["plan.poses"][:, 0], poses[:, 0], atol=1e-6)
+        np.testing.assert_allclose(clip["plan.grippers"], own["plan.grippers"])
+        np.testing.assert_allclose(own["plan.poses"],
+                                   state_to_plan(own["observation.state"], measured.arms)[0])
+        assert not np.allclose(clip["plan.poses"], own["plan.poses"])
+    with pytest.raises(ConfigError, match=r"plan_poses='planned': expected 'action' or"):
+        ClipConfig(plan_poses="planned")  # type: ignore[arg-type]

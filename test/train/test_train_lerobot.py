@@ -39,6 +39,13 @@ def test_teacher_trains_on_a_converted_dataset(tmp_path: Path) -> None:
     assert torch.allclose(torch.as_tensor(measured[0].grippers),
                           torch.as_tensor(raw["observation.state"][:, [7, 15]].T).double())
     assert clips.cache_key != measured.cache_key
+    # The commanded poses come from the action rows and are told apart as well; the default's
+    # key does not name them, so caches from before the option keep their key.
+    commanded = LeRobotClips(data, frames=8, stride=1, cameras=["top", "angle"], size=(32, 32),
+                             plan_poses="action")
+    assert commanded[0].poses is not None
+    assert "plan_poses" not in clips.cache_key
+    assert commanded.cache_key != clips.cache_key
     out = tmp_path / "run"
     assert main(["train", "teacher", "--dataset", str(data), "--config", "tiny",
                  "--out", str(out), "--steps", "2", "--no-progress"]) == 0
@@ -46,5 +53,5 @@ def test_teacher_trains_on_a_converted_dataset(tmp_path: Path) -> None:
     other = tmp_path / "run_state"
     assert main(["train", "teacher", "--dataset", str(data), "--config", "tiny",
                  "--out", str(other), "--steps", "1", "--no-progress",
-                 "--plan-gripper", "state"]) == 0
+                 "--plan-gripper", "state", "--plan-poses", "action"]) == 0
     assert (other / "model" / "transformer.safetensors").exists()
