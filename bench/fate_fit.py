@@ -5,8 +5,9 @@
 
 `dreamx-phi dataset --every-kind` records each seed once under every kind of plan, so the clips
 of one seed that open on the same frame share their start, and `early_close` / `late_close`
-share the scripted poses as well: the gripper command alone decides whether the object goes with
-the arm. For each clip of a kind in ``--kinds`` and the `scripted` clip of its start (clip starts
+share the scripted poses as commanded: the gripper command alone decides whether the object goes
+with the arm. (The measured poses, which the plans take unless ``--plan-poses action``, part
+by a few centimetres once one grasp holds and the other does not.) For each clip of a kind in ``--kinds`` and the `scripted` clip of its start (clip starts
 every ``--every`` frames, one model window long), the bench takes the *fate region* at the
 window's last frame (the pixels where the two clips' true frames differ by more than
 ``--threshold`` grey levels, RGB summed, as `bench.fate_difference` does) and prints the mean
@@ -66,6 +67,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--start-range", type=int, nargs=2, default=None,
                         metavar=("FIRST", "LAST"),
                         help="only clips whose first frame is from FIRST to LAST (default: all)")
+    parser.add_argument("--plan-poses", choices=("action", "state"), default="state",
+                        help="the plans' TCP poses, as the model was trained (`--plan-poses` of "
+                             "train-subset): measured (default) or commanded")
     parser.add_argument("--kinds", nargs="+", default=["early_close", "late_close"],
                         help="kinds compared with the scripted clip of their start")
     add_region_arguments(parser, "a pair")
@@ -81,7 +85,8 @@ def main(argv: list[str] | None = None) -> int:
     model = _load(args.model)
     try:
         clips = LeRobotClips(args.dataset, frames=model.max_frames - 1, stride=1,
-                             cameras=[args.camera], size=model.image_size)
+                             cameras=[args.camera], size=model.image_size,
+                             plan_poses=args.plan_poses)
         sources = clips.clip_sources()
     except TrainCommandError as exc:
         parser.error(str(exc))

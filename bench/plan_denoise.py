@@ -65,6 +65,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--start-range", type=int, nargs=2, default=None,
                         metavar=("FIRST", "LAST"),
                         help="only clips whose first frame is from FIRST to LAST (default: all)")
+    parser.add_argument("--plan-poses", choices=("action", "state"), default="state",
+                        help="the plans' TCP poses, as the model was trained (`--plan-poses` of "
+                             "train-subset): measured (default) or commanded")
     parser.add_argument("--kinds", nargs="+", default=["early_close", "late_close"],
                         help="kinds compared with the scripted clip of their start")
     parser.add_argument("--sigma-steps", type=int, default=10,
@@ -87,7 +90,8 @@ def main(argv: list[str] | None = None) -> int:
     model = _load(args.model)
     try:
         clips = LeRobotClips(args.dataset, frames=model.max_frames - 1, stride=1,
-                             cameras=[args.camera], size=model.image_size)
+                             cameras=[args.camera], size=model.image_size,
+                             plan_poses=args.plan_poses)
         sources = clips.clip_sources()
     except TrainCommandError as exc:
         parser.error(str(exc))
