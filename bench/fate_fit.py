@@ -7,8 +7,9 @@
 of one seed that open on the same frame share their start, and `early_close` / `late_close`
 share the scripted poses as commanded: the gripper command alone decides whether the object goes
 with the arm. (The measured poses, which the plans take unless ``--plan-poses action``, part
-by a few centimetres once one grasp holds and the other does not.) For each clip of a kind in ``--kinds`` and the `scripted` clip of its start (clip starts
-every ``--every`` frames, one model window long), the bench takes the *fate region* at the
+by a few centimetres once one grasp holds and the other does not.) For each clip of a kind in
+``--kinds`` and the `scripted` clip of its start (clip starts every ``--every`` frames, one
+model window long), the bench takes the *fate region* at the
 window's last frame (the pixels where the two clips' true frames differ by more than
 ``--threshold`` grey levels, RGB summed, as `bench.fate_difference` does) and prints the mean
 difference there between the two clips' true frames (`true`), their drawings by the model's

@@ -43,6 +43,7 @@ __all__ = [
     "padded_length",
     "pose_matrices",
     "quaternion_to_matrix",
+    "with_gripper_offset",
 ]
 
 F64 = NDArray[np.float64]
@@ -213,6 +214,17 @@ def align_to_latents(A: F64, g: F64, temporal_factor: int = 4) -> tuple[F64, F64
     return A[:, src].copy(), g[:, src].copy()
 
 
+def with_gripper_offset(poses: ArrayLikeF, grippers: ArrayLikeF, offset_m: float) -> F64:
+    """Poses (arms, T, 4, 4) with each TCP frame moved by g_t^k * ``offset_m`` along its own x
+    axis (`ActionConfig.gripper_offset_m`; not in the paper): G_t^k Trans(g_t^k offset_m e_x)."""
+    G = np.array(poses, dtype=np.float64)
+    g = np.asarray(grippers, dtype=np.float64)
+    _check(G, g)
+    if offset_m:
+        G[..., :3, 3] += G[..., :3, 0] * (g * offset_m)[..., None]
+    return G
+
+
 def latent_actions(
     poses: ArrayLikeF,
     grippers: ArrayLikeF,
@@ -220,8 +232,12 @@ def latent_actions(
     present: Sequence[bool] | None = None,
     epsilon: float = 1e-6,
     temporal_factor: int = 4,
+    gripper_offset_m: float = 0.0,
 ) -> ActionSequence:
-    """Eq. 1-2, inversion and latent alignment: A (arms, T_lat, 4, 4), g (arms, T_lat)."""
+    """Eq. 1-2, inversion and latent alignment: A (arms, T_lat, 4, 4), g (arms, T_lat); with
+    ``gripper_offset_m``, the poses are first moved by the opening (`with_gripper_offset`)."""
+    if gripper_offset_m:
+        poses = with_gripper_offset(poses, grippers, gripper_offset_m)
     seq = action_representation(poses, grippers, present=present, epsilon=epsilon)
     A, g = align_to_latents(seq.A, seq.g, temporal_factor)
     return ActionSequence(A=A, g=g, gamma=seq.gamma, scale=seq.scale, present=seq.present)

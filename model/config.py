@@ -146,6 +146,11 @@ class ActionConfig:
     (zero-initialised; not in the paper). The bias is one vector per frame and arm, the same on
     every spatial token; the gate multiplies token-dependent outputs, so the opening can act
     where the branch attends (the fingers) rather than on the whole frame."""
+    gripper_offset_m: float = 0.0
+    """Not in the paper: before eq. 1, move each TCP frame by g_t^k times this many metres along
+    its own x axis (`model.actions.with_gripper_offset`), so that the opening also reaches the
+    PRoPE transforms of eq. 3 as a pose, as a frame of the fingers would. 0 (the default and the
+    paper) leaves the poses as they are."""
 
     def __post_init__(self) -> None:
         c = "ActionConfig"
@@ -162,6 +167,9 @@ class ActionConfig:
                      "a multiple of 4 (D = I_{d_h/4} kron A acts on 4-vectors)")
         _require(self.epsilon >= 0 and math.isfinite(self.epsilon), c, "epsilon", self.epsilon,
                  "a finite number >= 0")
+        _require(isinstance(self.gripper_offset_m, (int, float))
+                 and math.isfinite(self.gripper_offset_m) and self.gripper_offset_m >= 0, c,
+                 "gripper_offset_m", self.gripper_offset_m, "a finite number of metres >= 0")
 
 
 @dataclass(frozen=True, kw_only=True, slots=True)

@@ -198,6 +198,7 @@ class Predictor:
                     ) -> ActionInputs:
         """Latent-aligned ActionInputs for plans (K, arms, T, 4, 4), (K, arms, T)."""
         return ActionInputs.from_plans(poses, grippers, epsilon=self.config.action.epsilon,
+                                       gripper_offset_m=self.config.action.gripper_offset_m,
                                        temporal_factor=self.config.vae.scale_factor_temporal,
                                        device=self.device, dtype=self.dtype)
 

@@ -82,14 +82,16 @@ class ActionInputs:
         *,
         epsilon: float = 1e-6,
         temporal_factor: int = 4,
+        gripper_offset_m: float = 0.0,
         device: torch.device | str = "cpu",
         dtype: torch.dtype = torch.float32,
     ) -> ActionInputs:
         """From world-frame plans (B, arms, T, 4, 4) and grippers (B, arms, T): eq. 1-2 per plan,
-        missing arms (identity poses with g = 0) detected, aligned with the latent frames."""
+        missing arms (identity poses with g = 0) detected, aligned with the latent frames
+        (``gripper_offset_m``: `ActionConfig.gripper_offset_m`)."""
         seqs = [
             latent_actions(p, g, present=missing_arms(p, g), epsilon=epsilon,
-                           temporal_factor=temporal_factor)
+                           temporal_factor=temporal_factor, gripper_offset_m=gripper_offset_m)
             for p, g in zip(np.asarray(poses, dtype=np.float64),
                             np.asarray(grippers, dtype=np.float64), strict=True)
         ]

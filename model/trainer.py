@@ -588,6 +588,8 @@ def _fingerprint(parts: Any, source: ClipSource, config: TrainConfig, clips: Seq
     # a model (`dreamx-phi model with-gripper-gate`, `... deepen`) reuses its cache. Caches from
     # before the gate option keep their key; those from before the depth was left out do not.
     model["action"].pop("gripper_gate", None)
+    if not model["action"].get("gripper_offset_m"):  # the paper's poses: older caches' key
+        model["action"].pop("gripper_offset_m", None)
     model["transformer"].pop("num_layers", None)
     h = hashlib.sha256()
     h.update(json.dumps([model, len(source), list(clips), config.action_agnostic,
@@ -697,7 +699,8 @@ def _encode_clips(parts: Any, source: ClipSource, clips: Sequence[int], config: 
         # The same rule as inference (ActionInputs.from_plans): identity poses with g = 0 mark
         # a missing arm, which takes no part in the reference frame or in gamma (eq. 1-2).
         seq = latent_actions(poses, grippers, present=missing_arms(poses, grippers),
-                             epsilon=mc.action.epsilon, temporal_factor=vae.temporal_factor)
+                             epsilon=mc.action.epsilon, temporal_factor=vae.temporal_factor,
+                             gripper_offset_m=mc.action.gripper_offset_m)
         a64 = torch.from_numpy(seq.A)
         rows["A"].append(a64.float())
         rows["A_inv"].append(torch.linalg.inv(a64).float())

@@ -15,6 +15,7 @@ from model.actions import (
     padded_length,
     pose_matrices,
     quaternion_to_matrix,
+    with_gripper_offset,
 )
 from model.config import ActionConfig, ModelConfig, TransformerConfig, VAEConfig, preset
 from model.errors import ModelConfigError, ModelInputError
@@ -205,3 +206,31 @@ def test_from_dict_rejects_missing_required_keys() -> None:
     del data["height"]
     with pytest.raises(ModelConfigError, match=r"missing required key\(s\) \[.height.\]"):
         ModelConfig.from_dict(data)
+
+
+def test_the_gripper_offset_moves_each_tcp_along_its_own_x_by_the_opening() -> None:
+    rng = np.random.default_rng(4)
+    poses, grips = random_plan(rng, T=5)
+    moved = with_gripper_offset(poses, grips, 0.03)
+    for k in range(2):
+        for t in range(5):
+            want = poses[k, t] @ np.array([[1, 0, 0, 0.03 * grips[k, t]], [0, 1, 0, 0],
+                                           [0, 0, 1, 0], [0, 0, 0, 1.0]])
+            np.testing.assert_allclose(moved[k, t], want, atol=1e-12)
+    np.testing.assert_array_equal(with_gripper_offset(poses, grips, 0.0), poses)
+    # latent_actions applies it before eq. 1; 0 is the paper's representation
+    plain = latent_actions(poses, grips)
+    np.testing.assert_array_equal(latent_actions(poses, grips, gripper_offset_m=0.0).A, plain.A)
+    np.testing.assert_allclose(latent_actions(poses, grips, gripper_offset_m=0.03).A,
+                               latent_actions(moved, grips).A, atol=1e-12)
+    assert not np.allclose(latent_actions(poses, grips, gripper_offset_m=0.03).A, plain.A)
+
+
+def test_the_gripper_offset_is_validated_and_older_configs_load_without_it() -> None:
+    with pytest.raises(ModelConfigError, match="gripper_offset_m"):
+        ActionConfig(gripper_offset_m=-0.01)
+    with pytest.raises(ModelConfigError, match="gripper_offset_m"):
+        ActionConfig(gripper_offset_m=float("nan"))
+    data = preset("sim-small").to_dict()
+    del data["action"]["gripper_offset_m"]  # a config.json written before the option
+    assert ModelConfig.from_dict(data).action.gripper_offset_m == 0.0

@@ -553,3 +553,30 @@ def test_pairs_need_keys_that_pair_clips(tmp_path: Path) -> None:
     with pytest.raises(DatasetError, match="no two training clips share a pair key"):
         train(cfg, _clips(), tmp_path / "b", pair_keys=["a", "b", None], show_progress=False,
               log=_quiet)
+
+
+def test_the_cache_and_the_predictor_move_the_poses_by_the_gripper_offset() -> None:
+    import dataclasses
+
+    from model.actions import latent_actions, missing_arms
+    from model.checkpoint import build_model
+    from model.config import preset
+    from model.predictor import Predictor
+    from model.trainer import build_cache
+
+    tiny = preset("tiny")
+    offset = dataclasses.replace(tiny, action=dataclasses.replace(tiny.action,
+                                                                  gripper_offset_m=0.05))
+    clips, cpu, cfg = _clips(1), torch.device("cpu"), recipe("teacher", "tiny", steps=1)
+    clip = clips[0]
+    assert clip.poses is not None
+    assert clip.grippers is not None
+    want = latent_actions(clip.poses, clip.grippers, gripper_offset_m=0.05,
+                          present=missing_arms(clip.poses, clip.grippers))
+    got = build_cache(build_model(offset, seed=0), clips, [0], cfg, cpu, show=False)
+    plain = build_cache(build_model(tiny, seed=0), clips, [0], cfg, cpu, show=False)
+    np.testing.assert_allclose(got.tensors()["A"][0].double().numpy(), want.A, atol=1e-5)
+    assert not torch.allclose(got.tensors()["A"], plain.tensors()["A"])
+    predictor = Predictor.from_config(offset)
+    actions = predictor.actions_for(clip.poses[None], clip.grippers[None])
+    np.testing.assert_allclose(actions.A[0].double().numpy(), want.A, atol=1e-5)
