@@ -7,7 +7,7 @@ On `--every-kind` data (as `bench.fate_fit`), each clip of a kind in ``--kinds``
 `scripted` clip of its start are encoded by the model's autoencoder (latents x_a, x_b) and noised
 with one noise to each sigma of the teacher's sampling grid (``--sigma-steps`` Euler steps of the
 checkpoint's shift), the observation latent kept clean as in sampling. The network's clean
-estimate x0 = x_sigma - sigma v (eq. 5's velocity) is taken three times: from each clip's own
+estimate x0 = x_sigma - sigma v (v its velocity, `model.sampler`) is taken three times: from each clip's own
 noisy latents under its own plan, and from the scripted clip's noisy latents under the other
 plan. Over the latent tokens of the fate region (the pixels where the two clips' true last
 frames differ, as in `bench.fate_difference`, pooled to the latent grid) of the last latent
@@ -53,6 +53,7 @@ def main(argv: list[str] | None = None) -> int:
     from dreamx_phi_ros.evaluation import _load
     from dreamx_phi_ros.train import LeRobotClips, TrainCommandError
     from model.sampler import add_noise, clean_from_velocity, teacher_sigmas
+    from model.transformer import ti2v_timesteps
     from model.vae import frames_to_video
 
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -98,7 +99,6 @@ def main(argv: list[str] | None = None) -> int:
     sc = model.config.sampler
     sigmas = [float(s) for s in teacher_sigmas(args.sigma_steps, sc.teacher_shift)[:-1]]
     tokens = model.config.tokens_per_frame()
-    from model.transformer import ti2v_timesteps
 
     @torch.no_grad()
     def encoded(frames: np.ndarray) -> torch.Tensor:
