@@ -64,7 +64,7 @@ import shutil
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 from numpy.typing import NDArray
@@ -114,6 +114,11 @@ class EvalConfig:
     future, to the episode's end where its success is decided; past the model's window the
     prediction chains windows (dreamx_phi_ros.predictor.chain)."""
 
+    plan_poses: Literal["action", "state"] = "state"
+    """Where the held-out clips' plan poses come from (``ClipConfig.plan_poses``): the measured
+    TCP poses (``state``) or the commanded ones (``action``, what the candidate sets and a
+    planner give). Read them as the model was trained on them."""
+
     autoencoded: bool = True
     """Also rank each set's true end frames as the model's VAE draws them (:func:`autoencoded_ends`):
     the plan choice the autoencoder allows. Needs a model with a VAE (not a test double)."""
@@ -141,6 +146,9 @@ class EvalConfig:
             raise EvalError(  # 100 dB is psnr()'s cap: the goal is always its own look-alike
                 f"EvalConfig.lookalike_psnr={self.lookalike_psnr!r} is not valid; expected a "
                 "PSNR in (0, 100] dB")
+        if self.plan_poses not in ("action", "state"):
+            raise EvalError(f"EvalConfig.plan_poses={self.plan_poses!r} is not valid; expected "
+                            "'action' or 'state'")
 
 
 # 1. Metrics ---------------------------------------------------------------------------------------
@@ -302,7 +310,8 @@ def held_out_clips(dataset: Path, config: EvalConfig, frames: int) -> list[HeldO
     if key not in videos:
         raise EvalError(f"{dataset}: no video {key}; the dataset has {videos}")
     keys = (key, mask_key) if mask_key in videos else (key,)
-    reader: Any = ClipReader(dataset, ClipConfig(frames=frames - 1, video_keys=keys))
+    reader: Any = ClipReader(dataset, ClipConfig(frames=frames - 1, video_keys=keys,
+                                                 plan_poses=config.plan_poses))
     starts = reader.clip_starts()
     rows = [i for i, (_, s) in enumerate(starts) if s % config.clip_every == 0]
     if not rows:
@@ -830,6 +839,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="frames of the plan-choice rollouts: 'end' (default) = each set's "
                              "whole recorded future, chaining the model's windows; N = the "
                              "first N frames (the model's max_frames = one window)")
+    parser.add_argument("--plan-poses", choices=("state", "action"), default="state",
+                        help="the held-out clips' plan poses: measured (state, default) or "
+                             "commanded (action); as the model was trained")
     parser.add_argument("--no-progress", action="store_true")
 
 
@@ -847,7 +859,8 @@ def run(args: argparse.Namespace) -> int:
     config = EvalConfig(clips=args.clips, clip_every=args.clip_every,
                         teacher_steps=args.teacher_steps, seed=args.seed, camera=args.camera,
                         min_true_diff=args.min_true_diff, lookalike_psnr=args.lookalike_psnr,
-                        choice_horizon=args.choice_horizon, frames=args.frames)
+                        choice_horizon=args.choice_horizon, frames=args.frames,
+                        plan_poses=args.plan_poses)
     for p in [args.student, args.teacher, args.dataset, *args.candidates]:
         if p is not None and not Path(p).exists():
             raise EvalError(f"{p} does not exist")

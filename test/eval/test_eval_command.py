@@ -345,6 +345,12 @@ def test_held_out_clips_without_masks_or_without_the_camera(tmp_path: Path) -> N
     clips = held_out_clips(tmp_path / "ds", EvalConfig(clips=2), frames=9)
     assert len(clips) == 2
     assert all(c.mask is None and c.frames.shape[0] == 9 for c in clips)
+    commanded = held_out_clips(tmp_path / "ds", EvalConfig(clips=2, plan_poses="action"), frames=9)
+    assert [(c.episode, c.start) for c in commanded] == [(c.episode, c.start) for c in clips]
+    assert not np.allclose(commanded[1].poses, clips[1].poses)  # commanded, not measured
+    np.testing.assert_array_equal(commanded[1].frames, clips[1].frames)
+    with pytest.raises(EvalError, match="plan_poses='planned' is not valid"):
+        EvalConfig(plan_poses="planned")  # type: ignore[arg-type]
     with pytest.raises(EvalError, match="no video observation.images.top"):
         held_out_clips(tmp_path / "ds", EvalConfig(clips=2, camera="top"), frames=9)
 
