@@ -211,7 +211,8 @@ def object_psnr(pred: NDArray[np.uint8], true: NDArray[np.uint8], mask: NDArray[
 
 
 def action_blind(predictor: Any) -> Any:
-    """A copy of ``predictor`` whose PRoPE branches output zero (the plan cannot reach it)."""
+    """A copy of ``predictor`` whose PRoPE branches (and gripper tokens, if any) output zero:
+    the plan cannot reach it."""
     import torch
 
     blind = copy.deepcopy(predictor)
@@ -223,6 +224,8 @@ def action_blind(predictor: Any) -> Any:
                     layer.weight.zero_()
                     layer.bias.zero_()
                 zeroed += 1
+            elif name.endswith("gripper_tokens"):
+                module.reset_output()
     if zeroed == 0:
         raise EvalError("the model has no action branch to zero (no '*.action_branch' module)")
     return blind

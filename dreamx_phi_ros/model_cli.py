@@ -68,6 +68,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     gate.add_argument("checkpoint", type=Path)
     gate.add_argument("out", type=Path)
     gate.add_argument("--overwrite", action="store_true")
+    toks = sub.add_parser("with-gripper-tokens",
+                          help="a checkpoint with a zero-initialised gripper-token "
+                               "cross-attention in every block (ActionConfig.gripper_tokens): "
+                               "predicts as before until trained")
+    toks.add_argument("checkpoint", type=Path)
+    toks.add_argument("out", type=Path)
+    toks.add_argument("--seed", type=int, default=0,
+                      help="seed of the new module's random (input-side) weights")
+    toks.add_argument("--overwrite", action="store_true")
     widen = sub.add_parser("widen-vae",
                            help="a checkpoint whose VAE has more channels but encodes and decodes "
                                 "as before (new channels start silent), to train further")
@@ -160,6 +169,45 @@ def with_gripper_gate(checkpoint: Path, out: Path, *, overwrite: bool = False) -
     return save_checkpoint(out, parts, overwrite=overwrite)
 
 
+def with_gripper_tokens(checkpoint: Path, out: Path, *, seed: int = 0,
+                        overwrite: bool = False) -> Path:
+    """Write ``checkpoint`` with ``action.gripper_tokens`` on to ``out``: every tensor is copied;
+    the new modules' input-side weights are drawn from ``seed`` and their output projections are
+    zero, so the copy predicts exactly as the original."""
+    import dataclasses
+
+    import torch
+
+    from model.checkpoint import check_state, fresh_transformer, load_checkpoint, save_checkpoint
+    from model.gripper_tokens import GripperTokenAttention
+
+    parts = load_checkpoint(checkpoint)
+    if parts.config.action.gripper_tokens:
+        raise ModelCommandError(f"{checkpoint}: already has gripper tokens "
+                                "(action.gripper_tokens)")
+    config = dataclasses.replace(
+        parts.config, action=dataclasses.replace(parts.config.action, gripper_tokens=True))
+    dtype = next(parts.transformer.parameters()).dtype
+    grown = fresh_transformer(config, dtype)
+    state = parts.transformer.state_dict()
+    new = grown.state_dict()
+    check_state(new, state, checkpoint, may_miss=lambda k: ".gripper_tokens." in k)
+    tc = config.transformer
+    with torch.random.fork_rng(devices=[]), torch.no_grad():
+        torch.manual_seed(seed)
+        for prefix, module in grown.named_modules():  # the RGB blocks and the depth branch's
+            if isinstance(module, GripperTokenAttention):
+                init = GripperTokenAttention(tc.inner_dim, tc.num_attention_heads,
+                                             config.action.num_arms, eps=tc.eps).to(dtype)
+                for name, tensor in init.state_dict().items():
+                    new[f"{prefix}.{name}"].copy_(tensor)
+        for key, tensor in new.items():
+            if key in state:
+                tensor.copy_(state[key])
+    parts = dataclasses.replace(parts, config=config, transformer=grown)
+    return save_checkpoint(out, parts, overwrite=overwrite)
+
+
 def widen_vae(checkpoint: Path, out: Path, *, base_dim: int, decoder_base_dim: int | None,
               seed: int = 0, overwrite: bool = False) -> Path:
     """Write ``checkpoint`` with its VAE widened to ``base_dim`` / ``decoder_base_dim`` (see
@@ -215,6 +263,10 @@ def run(args: argparse.Namespace) -> int:
         elif args.action == "with-gripper-gate":
             path = with_gripper_gate(args.checkpoint, args.out, overwrite=args.overwrite)
             print(f"wrote {args.checkpoint} with zero-initialised gripper gates to {path}")
+        elif args.action == "with-gripper-tokens":
+            path = with_gripper_tokens(args.checkpoint, args.out, seed=args.seed,
+                                       overwrite=args.overwrite)
+            print(f"wrote {args.checkpoint} with zero-initialised gripper tokens to {path}")
         elif args.action == "widen-vae":
             path = widen_vae(args.checkpoint, args.out, base_dim=args.base_dim,
                              decoder_base_dim=args.decoder_base_dim, seed=args.seed,

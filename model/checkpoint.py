@@ -300,7 +300,8 @@ def _vae_config(file: Path) -> VAEConfig:
 
 
 def _is_branch_key(key: str) -> bool:
-    return ".action_branch." in key or key.startswith("depth.")
+    return (".action_branch." in key or ".gripper_tokens." in key
+            or key.startswith("depth."))
 
 
 @torch.no_grad()

@@ -146,6 +146,11 @@ class ActionConfig:
     (zero-initialised; not in the paper). The bias is one vector per frame and arm, the same on
     every spatial token; the gate multiplies token-dependent outputs, so the opening can act
     where the branch attends (the fingers) rather than on the whole frame."""
+    gripper_tokens: bool = False
+    """Not in the paper: a cross-attention in every block from each spatial token to one token per
+    arm and latent frame carrying the commanded opening (`model.gripper_tokens`), zero-initialised.
+    Eq. 4's bias is the same on every token of a frame; here each token decides how much of the
+    command it takes, and when (relative frame embeddings)."""
     gripper_offset_m: float = 0.0
     """Not in the paper: before eq. 1, move each TCP frame by g_t^k times this many metres along
     its own x axis (`model.actions.with_gripper_offset`), so that the opening also reaches the
@@ -155,6 +160,8 @@ class ActionConfig:
     def __post_init__(self) -> None:
         c = "ActionConfig"
         _require(isinstance(self.gripper_gate, bool), c, "gripper_gate", self.gripper_gate,
+                 "true or false")
+        _require(isinstance(self.gripper_tokens, bool), c, "gripper_tokens", self.gripper_tokens,
                  "true or false")
         _positive_int(c, "num_arms", self.num_arms)
         if self.heads is not None:

@@ -37,6 +37,8 @@ def _output_layers(block: DreamXWanBlock) -> list[nn.Linear]:
         raise DeepenError("internal: the block's feed-forward has no output projection")
     layers = [block.attn1.to_out[0], block.action_branch.to_out, block.attn2.to_out[0],
               ffn_out[-1]]
+    if block.gripper_tokens is not None:
+        layers.append(block.gripper_tokens.to_out)
     return [layer for layer in layers if isinstance(layer, nn.Linear)]
 
 

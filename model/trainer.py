@@ -588,6 +588,7 @@ def _fingerprint(parts: Any, source: ClipSource, config: TrainConfig, clips: Seq
     # a model (`dreamx-phi model with-gripper-gate`, `... deepen`) reuses its cache. Caches from
     # before the gate option keep their key; those from before the depth was left out do not.
     model["action"].pop("gripper_gate", None)
+    model["action"].pop("gripper_tokens", None)
     if not model["action"].get("gripper_offset_m"):  # the paper's poses: older caches' key
         model["action"].pop("gripper_offset_m", None)
     model["transformer"].pop("num_layers", None)

@@ -39,6 +39,7 @@ from torch.utils.checkpoint import checkpoint
 from model.config import ModelConfig
 from model.depth import DepthBranch
 from model.errors import ModelInputError
+from model.gripper_tokens import GripperTokenAttention
 from model.prope import ActionInputs, PRoPEBranch
 
 __all__ = ["DreamXTransformer", "DreamXWanBlock", "TransformerOutput", "ti2v_timesteps"]
@@ -86,11 +87,13 @@ class DreamXWanBlock(WanTransformerBlock):
 
     def __init__(self, dim: int, ffn_dim: int, num_heads: int, *, cross_attn_norm: bool,
                  eps: float, action_heads: int, action_head_dim: int, num_arms: int,
-                 gripper_gate: bool = False):
+                 gripper_gate: bool = False, gripper_tokens: bool = False):
         super().__init__(dim, ffn_dim, num_heads, "rms_norm_across_heads", cross_attn_norm, eps,
                          None)
         self.action_branch = PRoPEBranch(dim, action_heads, action_head_dim, num_arms, eps,
                                          gripper_gate=gripper_gate)
+        self.gripper_tokens = (GripperTokenAttention(dim, num_heads, num_arms, eps=eps)
+                               if gripper_tokens else None)
 
     def forward(  # type: ignore[override]
         self,
@@ -142,6 +145,9 @@ class DreamXWanBlock(WanTransformerBlock):
         # 2. Cross-attention
         norm_hidden_states = self.norm2(hidden_states.float()).type_as(hidden_states)
         attn_output = self.attn2(norm_hidden_states, encoder_hidden_states, None, None)
+        if self.gripper_tokens is not None and actions is not None:
+            # 2b. the gripper tokens (ActionConfig.gripper_tokens), beside the text's
+            attn_output = attn_output + self.gripper_tokens(norm_hidden_states, actions.g)
         hidden_states = hidden_states + attn_output
 
         # 3. Feed-forward
@@ -218,13 +224,15 @@ class DreamXTransformer(nn.Module):
             eps=tc.eps, action_heads=self.config.action_heads,
             action_head_dim=self.config.action_head_dim, num_arms=self.config.action.num_arms,
             gripper_gate=self.config.action.gripper_gate,
+            gripper_tokens=self.config.action.gripper_tokens,
         )
 
     @torch.no_grad()
     def reset_action_branches(self) -> None:
-        """Zero every PRoPE branch's output projection and gripper adapters (eq. 3-4 init)."""
+        """Zero every PRoPE branch's output projection and gripper adapters (eq. 3-4 init), and
+        the gripper tokens' output projections."""
         for module in self.modules():
-            if isinstance(module, PRoPEBranch):
+            if isinstance(module, (PRoPEBranch, GripperTokenAttention)):
                 module.reset_output()
 
     @torch.no_grad()
@@ -338,4 +346,5 @@ class DreamXTransformer(nn.Module):
     def pretrained_state_dict(self) -> dict[str, torch.Tensor]:
         """The entries that correspond to a stock WanTransformer3DModel (no branch weights)."""
         return {k: v for k, v in self.state_dict().items()
-                if ".action_branch." not in k and not k.startswith("depth.")}
+                if ".action_branch." not in k and ".gripper_tokens." not in k
+                and not k.startswith("depth.")}

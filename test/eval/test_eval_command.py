@@ -61,22 +61,30 @@ def test_eval_config_rejects_bad_values() -> None:
         EvalConfig(teacher_steps=0)
 
 
-def _tiny_predictor_with_live_branch() -> object:
+def _tiny_predictor_with_live_branch(gripper_tokens: bool = False) -> object:
+    import dataclasses
+
     from model.config import preset
     from model.predictor import Predictor
 
-    p = Predictor.from_config(preset("tiny"), seed=0)
+    cfg = preset("tiny")
+    cfg = dataclasses.replace(cfg, action=dataclasses.replace(cfg.action,
+                                                              gripper_tokens=gripper_tokens))
+    p = Predictor.from_config(cfg, seed=0)
     torch.manual_seed(1)
     with torch.no_grad():
         for name, m in p.transformer.named_modules():
             if name.endswith("action_branch"):
                 for layer in (m.to_out, m.gripper):
                     layer.weight.normal_(0, 0.5)
+            elif name.endswith("gripper_tokens"):
+                m.to_out.weight.normal_(0, 0.5)
     return p
 
 
-def test_action_blind_ignores_the_plan() -> None:
-    p = _tiny_predictor_with_live_branch()
+@pytest.mark.parametrize("gripper_tokens", [False, True])
+def test_action_blind_ignores_the_plan(gripper_tokens: bool) -> None:
+    p = _tiny_predictor_with_live_branch(gripper_tokens)
     blind = action_blind(p)
     frame = np.random.default_rng(0).integers(0, 256, (32, 32, 3), dtype=np.uint8)
     poses = np.tile(np.eye(4), (2, 9, 1, 1))
