@@ -114,7 +114,8 @@ class OptimConfig:
     """EMA of the trained weights (0 = EMA equals the weights)."""
     gripper_lr_scale: float = 1.0
     """Factor on ``lr`` for the gripper adapters of eq. 4 (``*.action_branch.gripper.*``, and
-    the optional gates ``*.action_branch.gripper_gate.*``), in a parameter group of their own
+    the optional gates ``*.action_branch.gripper_gate.*`` and the gripper tokens' zero-initialised
+    output projections ``*.gripper_tokens.to_out.*``), in a parameter group of their own
     (1 = one group, as before). The adapter is a zero-initialised
     width-1 input whose effect on the loss is small beside the rest of the network's, so at the
     common rate it stays near silent (see ``bench.gripper_effect``)."""
@@ -1056,13 +1057,16 @@ def lr_scale(step: int, config: TrainConfig) -> float:
 
 def param_groups(params: list[nn.Parameter], named: Sequence[tuple[str, nn.Parameter]],
                  gripper_lr_scale: float) -> list[dict[str, Any]]:
-    """The optimizer's parameter groups: one, or (``gripper_lr_scale`` != 1) the eq.-4 gripper
-    adapters (and gates, ``ActionConfig.gripper_gate``) in a second group with ``lr_mult`` = the
+    """The optimizer's parameter groups: one, or (``gripper_lr_scale`` != 1) the zero-initialised
+    gripper pathways (eq.-4 adapters, the gates of ``ActionConfig.gripper_gate``, the output
+    projections of ``ActionConfig.gripper_tokens``) in a second group with ``lr_mult`` = the
     scale. ``params`` keeps its order in each."""
     if gripper_lr_scale == 1.0:
         return [{"params": params, "lr_mult": 1.0}]
     grip = {id(p) for n, p in named
-            if ".action_branch.gripper." in f".{n}" or ".action_branch.gripper_gate." in f".{n}"}
+            if any(part in f".{n}" for part in (".action_branch.gripper.",
+                                                ".action_branch.gripper_gate.",
+                                                ".gripper_tokens.to_out."))}
     if not grip:
         raise TrainingConfigError(
             f"OptimConfig.gripper_lr_scale = {gripper_lr_scale}, but the trained network has no "

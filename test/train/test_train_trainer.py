@@ -483,8 +483,23 @@ def test_gripper_gates_join_the_gripper_adapters_learning_rate() -> None:
     assert len(rest["params"]) + len(grip["params"]) == len(params)
 
 
+def test_the_gripper_tokens_output_joins_the_adapters_learning_rate_and_nothing_else() -> None:
+    from model.config import preset
+    from model.trainer import param_groups
+    from model.transformer import DreamXTransformer
+
+    tiny = preset("tiny")
+    cfg = dataclasses.replace(tiny, action=dataclasses.replace(tiny.action, gripper_tokens=True))
+    named = list(DreamXTransformer(cfg).named_parameters())
+    rest, grip = param_groups([p for _, p in named], named, 30.0)
+    fast = {n for n, p in named if any(p is q for q in grip["params"])}
+    tokens = {n for n, _ in named if ".gripper_tokens." in n}
+    assert {n for n in tokens if ".to_out." in n} <= fast
+    assert not {n for n in tokens if ".to_out." not in n} & fast  # random-init inputs: 1x
+
+
 def test_a_gated_or_deepened_copy_of_the_init_reuses_its_latent_cache(tmp_path: Path) -> None:
-    from dreamx_phi_ros.model_cli import deepen, with_gripper_gate
+    from dreamx_phi_ros.model_cli import deepen, with_gripper_gate, with_gripper_tokens
     from model.checkpoint import build_model, save_checkpoint
     from model.config import preset
 
@@ -496,6 +511,8 @@ def test_a_gated_or_deepened_copy_of_the_init_reuses_its_latent_cache(tmp_path: 
     assert train(cfg, _clips(), run, init=gated, show_progress=False, log=_quiet).cache_hit
     deeper = deepen(gated, tmp_path / "deeper", layers=4)
     assert train(cfg, _clips(), run, init=deeper, show_progress=False, log=_quiet).cache_hit
+    tokens = with_gripper_tokens(plain, tmp_path / "tokens")
+    assert train(cfg, _clips(), run, init=tokens, show_progress=False, log=_quiet).cache_hit
     assert len(list((run / "cache").glob("latents-*.safetensors"))) == 1
 
 
