@@ -491,7 +491,7 @@ def test_the_gripper_tokens_output_joins_the_adapters_learning_rate_and_nothing_
     tiny = preset("tiny")
     cfg = dataclasses.replace(tiny, action=dataclasses.replace(tiny.action, gripper_tokens=True))
     named = list(DreamXTransformer(cfg).named_parameters())
-    rest, grip = param_groups([p for _, p in named], named, 30.0)
+    _, grip = param_groups([p for _, p in named], named, 30.0)
     fast = {n for n, p in named if any(p is q for q in grip["params"])}
     tokens = {n for n, _ in named if ".gripper_tokens." in n}
     assert {n for n in tokens if ".to_out." in n} <= fast
