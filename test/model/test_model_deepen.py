@@ -18,9 +18,10 @@ from model.transformer import DreamXTransformer
 
 def _trained_looking(seed: int = 3) -> DreamXTransformer:
     """The tiny preset's transformer with every parameter off its initial value, so that the
-    action branches and gripper adapters are live (as after training)."""
+    action branches, gripper adapters, gates and gripper tokens are live (as after training)."""
     parts = build_model(dataclasses.replace(
-        preset("tiny"), action=dataclasses.replace(preset("tiny").action, gripper_gate=True)),
+        preset("tiny"), action=dataclasses.replace(preset("tiny").action, gripper_gate=True,
+                                                   gripper_tokens=True)),
         seed=seed)
     g = torch.Generator().manual_seed(seed)
     with torch.no_grad():
