@@ -21,7 +21,9 @@ to a temporary folder and renamed into place.
 from __future__ import annotations
 
 import argparse
+from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 from dreamx_phi_ros.errors import DreamXError
 
@@ -140,9 +142,14 @@ def with_vae(checkpoint: Path, vae: Path, out: Path, *, overwrite: bool = False)
     return save_checkpoint(out, parts, overwrite=overwrite)
 
 
-def with_gripper_gate(checkpoint: Path, out: Path, *, overwrite: bool = False) -> Path:
-    """Write ``checkpoint`` with ``action.gripper_gate`` on to ``out``: every tensor is copied,
-    and the new gates start at zero (the identity), so the copy predicts exactly as the original."""
+def _with_action_option(checkpoint: Path, out: Path, *, option: str, what: str,
+                        is_new: Callable[[str], bool],
+                        init_new: Callable[[Any, dict[str, Any]], None],
+                        overwrite: bool) -> Path:
+    """Write ``checkpoint`` with the boolean ``action.<option>`` on to ``out``: every tensor of the
+    original is copied, and ``init_new(transformer, tensors)`` fills the ones the option adds
+    (``tensors``: name -> tensor of the new state, for the names ``is_new`` accepts that the
+    original lacks; any other missing name is an error)."""
     import dataclasses
 
     import torch
@@ -150,23 +157,36 @@ def with_gripper_gate(checkpoint: Path, out: Path, *, overwrite: bool = False) -
     from model.checkpoint import check_state, fresh_transformer, load_checkpoint, save_checkpoint
 
     parts = load_checkpoint(checkpoint)
-    if parts.config.action.gripper_gate:
-        raise ModelCommandError(f"{checkpoint}: already has gripper gates (action.gripper_gate)")
+    if getattr(parts.config.action, option):
+        raise ModelCommandError(f"{checkpoint}: already has {what} (action.{option})")
     config = dataclasses.replace(
-        parts.config, action=dataclasses.replace(parts.config.action, gripper_gate=True))
+        parts.config, action=dataclasses.replace(parts.config.action, **{option: True}))
     dtype = next(parts.transformer.parameters()).dtype
-    gated = fresh_transformer(config, dtype)
+    grown = fresh_transformer(config, dtype)
     state = parts.transformer.state_dict()
-    new = gated.state_dict()
-    check_state(new, state, checkpoint, may_miss=lambda k: ".action_branch.gripper_gate." in k)
+    new = grown.state_dict()
+    check_state(new, state, checkpoint, may_miss=is_new)
+    added = {k for k in new if k not in state}
     with torch.no_grad():
+        init_new(grown, {k: new[k] for k in added})
         for key, tensor in new.items():
             if key in state:
                 tensor.copy_(state[key])
-            else:  # a gate: zero weight and bias, 1 + W_s g = 1
-                tensor.zero_()
-    parts = dataclasses.replace(parts, config=config, transformer=gated)
+    parts = dataclasses.replace(parts, config=config, transformer=grown)
     return save_checkpoint(out, parts, overwrite=overwrite)
+
+
+def with_gripper_gate(checkpoint: Path, out: Path, *, overwrite: bool = False) -> Path:
+    """Write ``checkpoint`` with ``action.gripper_gate`` on to ``out``: every tensor is copied,
+    and the new gates start at zero (the identity), so the copy predicts exactly as the original."""
+
+    def zero(_transformer: Any, tensors: dict[str, Any]) -> None:
+        for tensor in tensors.values():  # zero weight and bias: 1 + W_s g = 1
+            tensor.zero_()
+
+    return _with_action_option(checkpoint, out, option="gripper_gate", what="gripper gates",
+                               is_new=lambda k: ".action_branch.gripper_gate." in k,
+                               init_new=zero, overwrite=overwrite)
 
 
 def with_gripper_tokens(checkpoint: Path, out: Path, *, seed: int = 0,
@@ -174,38 +194,24 @@ def with_gripper_tokens(checkpoint: Path, out: Path, *, seed: int = 0,
     """Write ``checkpoint`` with ``action.gripper_tokens`` on to ``out``: every tensor is copied;
     the new modules' input-side weights are drawn from ``seed`` and their output projections are
     zero, so the copy predicts exactly as the original."""
-    import dataclasses
-
     import torch
 
-    from model.checkpoint import check_state, fresh_transformer, load_checkpoint, save_checkpoint
     from model.gripper_tokens import GripperTokenAttention
 
-    parts = load_checkpoint(checkpoint)
-    if parts.config.action.gripper_tokens:
-        raise ModelCommandError(f"{checkpoint}: already has gripper tokens "
-                                "(action.gripper_tokens)")
-    config = dataclasses.replace(
-        parts.config, action=dataclasses.replace(parts.config.action, gripper_tokens=True))
-    dtype = next(parts.transformer.parameters()).dtype
-    grown = fresh_transformer(config, dtype)
-    state = parts.transformer.state_dict()
-    new = grown.state_dict()
-    check_state(new, state, checkpoint, may_miss=lambda k: ".gripper_tokens." in k)
-    tc = config.transformer
-    with torch.random.fork_rng(devices=[]), torch.no_grad():
-        torch.manual_seed(seed)
-        for prefix, module in grown.named_modules():  # the RGB blocks and the depth branch's
-            if isinstance(module, GripperTokenAttention):
-                init = GripperTokenAttention(tc.inner_dim, tc.num_attention_heads,
-                                             config.action.num_arms, eps=tc.eps).to(dtype)
-                for name, tensor in init.state_dict().items():
-                    new[f"{prefix}.{name}"].copy_(tensor)
-        for key, tensor in new.items():
-            if key in state:
-                tensor.copy_(state[key])
-    parts = dataclasses.replace(parts, config=config, transformer=grown)
-    return save_checkpoint(out, parts, overwrite=overwrite)
+    def draw(transformer: Any, tensors: dict[str, Any]) -> None:
+        tc, arms = transformer.config.transformer, transformer.config.action.num_arms
+        with torch.random.fork_rng(devices=[]):
+            torch.manual_seed(seed)
+            for prefix, module in transformer.named_modules():  # RGB and depth blocks
+                if isinstance(module, GripperTokenAttention):
+                    init = GripperTokenAttention(tc.inner_dim, tc.num_attention_heads, arms,
+                                                 eps=tc.eps)
+                    for name, tensor in init.state_dict().items():
+                        tensors[f"{prefix}.{name}"].copy_(tensor)
+
+    return _with_action_option(checkpoint, out, option="gripper_tokens", what="gripper tokens",
+                               is_new=lambda k: ".gripper_tokens." in k,
+                               init_new=draw, overwrite=overwrite)
 
 
 def widen_vae(checkpoint: Path, out: Path, *, base_dim: int, decoder_base_dim: int | None,
