@@ -6,7 +6,9 @@ run, so this command keeps the clips that start at frames 0, N, 2N, ... of each 
 runs the trainer exactly as `dreamx-phi train` does (same options, same run folder, `--resume`);
 `--max-clips M` then keeps M of those, evenly spread (so every episode keeps some).
 `--start-range A B` keeps only the starts from frame A to frame B, for a run that looks at one
-part of the tasks (the frames where a grasp is decided, say).
+part of the tasks (the frames where a grasp is decided, say). `--pair-start-range A B` keeps
+every clip but draws the teacher's `--pairs` only from clips that start from frame A to frame B,
+so each batch holds pairs of one part of the tasks and, in its other rows, clips of all of it.
 
 Episodes that follow one scripted timeline put every kept window at the same times of it: at
 `--clip-every 16` and 10 fps the windows start at 0, 1.6, 3.2 ... s, so in the simulator's
@@ -39,11 +41,13 @@ class EveryNthClip:
 
     With ``stagger``, the start frames of the episode at position e are e mod ``every`` plus a
     multiple of ``every``: each episode keeps one phase, and the phases cycle over the episodes.
-    With ``start_range`` (first, last), only start frames from first to last are kept.
+    With ``start_range`` (first, last), only start frames from first to last are kept; with
+    ``pair_start_range``, all are kept but only those starts keep their pair keys.
     """
 
     def __init__(self, source: LeRobotClips, every: int, max_clips: int | None = None,
-                 stagger: bool = False, start_range: tuple[int, int] | None = None) -> None:
+                 stagger: bool = False, start_range: tuple[int, int] | None = None,
+                 pair_start_range: tuple[int, int] | None = None) -> None:
         starts = source.reader.clip_starts()
         first, last = start_range if start_range is not None else (0, None)
         self.source = source
@@ -54,6 +58,8 @@ class EveryNthClip:
             picks = np.linspace(0, len(self.rows) - 1, max_clips).round().astype(int)
             self.rows = [self.rows[k] for k in dict.fromkeys(picks.tolist())]
         self.episode_ids = [int(starts[i][0]) for i in self.rows]
+        self.start_frames = [int(starts[i][1]) for i in self.rows]
+        self.pair_start_range = pair_start_range
         # The trainer's latent cache is keyed by the clip count, not by which clips: name them,
         # so two subsets of the same size (another N, phase or cap) never share a cache.
         rows = hashlib.sha256(json.dumps(self.rows).encode()).hexdigest()[:16]
@@ -70,7 +76,11 @@ class EveryNthClip:
 
     def pair_keys(self) -> list[str | None]:
         keys = self.source.pair_keys()
-        return [keys[i] for i in self.rows]
+        if self.pair_start_range is None:
+            return [keys[i] for i in self.rows]
+        first, last = self.pair_start_range
+        return [keys[i] if first <= start <= last else None
+                for i, start in zip(self.rows, self.start_frames, strict=True)]
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -86,6 +96,21 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         metavar=("FIRST", "LAST"),
                         help="keep only clips whose first frame is from FIRST to LAST of its "
                              "episode (default: all)")
+    parser.add_argument("--pair-start-range", type=int, nargs=2, default=None,
+                        metavar=("FIRST", "LAST"),
+                        help="teacher stage: draw --pairs only from clips whose first frame is "
+                             "from FIRST to LAST; the other rows of a batch still come from "
+                             "every kept clip (default: pairs from any start)")
+
+
+def _frame_range(flag: str, value: list[int] | None) -> tuple[int, int] | None:
+    """A (FIRST, LAST) option as a tuple, refused by name unless 0 <= FIRST <= LAST."""
+    if value is None:
+        return None
+    first, last = int(value[0]), int(value[1])
+    if not 0 <= first <= last:
+        raise TrainCommandError(f"{flag} {first} {last}: expected 0 <= FIRST <= LAST")
+    return first, last
 
 
 def run(args: argparse.Namespace) -> int:
@@ -98,11 +123,11 @@ def run(args: argparse.Namespace) -> int:
         raise TrainCommandError(f"--clip-every {args.clip_every}: expected an int >= 1")
     if args.max_clips is not None and args.max_clips < 1:
         raise TrainCommandError(f"--max-clips {args.max_clips}: expected an int >= 1")
-    start_range = None if args.start_range is None else (int(args.start_range[0]),
-                                                         int(args.start_range[1]))
-    if start_range is not None and not 0 <= start_range[0] <= start_range[1]:
-        raise TrainCommandError(f"--start-range {start_range[0]} {start_range[1]}: expected "
-                                "0 <= FIRST <= LAST")
+    start_range = _frame_range("--start-range", args.start_range)
+    pair_start_range = _frame_range("--pair-start-range", args.pair_start_range)
+    if pair_start_range is not None and not args.pairs:
+        raise TrainCommandError("--pair-start-range without --pairs N: it only chooses where "
+                                "the teacher's pairs are drawn from")
     root = Path(args.dataset)
     if not (root / "meta" / "info.json").exists():
         raise TrainCommandError(f"--dataset {root}: no meta/info.json; expected a LeRobot dataset")
@@ -114,7 +139,7 @@ def run(args: argparse.Namespace) -> int:
                             cameras=list(args.cameras), size=(mc.height, mc.width),
                             plan_gripper=args.plan_gripper, plan_poses=args.plan_poses)
         source = EveryNthClip(full, args.clip_every, args.max_clips, stagger=args.stagger,
-                              start_range=start_range)
+                              start_range=start_range, pair_start_range=pair_start_range)
         if not len(source):
             within = ("" if start_range is None
                       else f" starting at frames {start_range[0]}-{start_range[1]}")

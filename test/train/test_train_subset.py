@@ -82,6 +82,30 @@ def test_pair_keys_follow_the_kept_clips() -> None:
     assert subset.pair_keys() == ["k0", "k16", "k32", None, None, None]
 
 
+def test_pair_start_range_keeps_every_clip_but_pairs_only_there() -> None:
+    source = _Source(2, 33)
+    source.pair_keys = lambda: [f"k{s}" if e == 0 else None  # type: ignore[attr-defined]
+                                for e, s in source._pairs]
+    subset = EveryNthClip(cast(Any, source), 16, pair_start_range=(16, 40))
+    assert _starts(subset) == _starts(_subset(source, 16))  # no clip is dropped
+    assert subset.pair_keys() == [None, "k16", "k32", None, None, None]
+    assert subset.cache_key == _subset(source, 16).cache_key  # the same latents
+
+
+@pytest.mark.parametrize(("extra", "message"), [
+    (["--pairs", "2", "--pair-start-range", "30", "10"],
+     "--pair-start-range 30 10: expected 0 <= FIRST <= LAST"),
+    (["--pair-start-range", "10", "30"], "--pair-start-range without --pairs N"),
+])
+def test_a_bad_pair_start_range_is_refused_by_name(tmp_path: Path, extra: list[str], message: str,
+                                                   capsys: pytest.CaptureFixture[str]) -> None:
+    from dreamx_phi_ros.cli import main
+
+    assert main(["train-subset", "teacher", "--dataset", str(tmp_path), "--config", "tiny",
+                 "--out", str(tmp_path / "o"), *extra]) == 2
+    assert message in capsys.readouterr().err
+
+
 def test_start_range_keeps_only_those_first_frames() -> None:
     source = _Source(3, 65)
     subset = EveryNthClip(cast(Any, source), 8, start_range=(8, 40))
