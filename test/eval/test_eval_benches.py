@@ -1,4 +1,4 @@
-"""The plan-choice benches: the autoencoder's ceiling and the fate-region difference."""
+"""The plan-choice benches: the autoencoder's ceiling, the fate-region difference, the margins."""
 
 from __future__ import annotations
 
@@ -76,3 +76,54 @@ def test_plan_denoise_pools_the_region_and_projects_on_the_true_difference() -> 
     assert along(0.5 * truth + torch.tensor([0.0, 3.0, 0.0]), truth) == pytest.approx(0.5)
     assert along(-truth, truth) == pytest.approx(-1.0)
     assert np.isnan(along(truth, torch.zeros(3)))
+
+
+def _set(name: str, kinds: list[str], success: list[bool], scores: list[float],
+         goal: str = "nominal") -> dict[str, object]:
+    return {"set": name, "kinds": kinds, "success": success, "goal": goal, "scores": scores}
+
+
+def test_choice_margins_counts_the_sets_where_a_failing_plan_beats_the_goals() -> None:
+    from bench.choice_margins import margins
+
+    kinds = ["nominal", "late_close", "high_meet"]
+    results = {"candidates": {"sets": [
+        _set("a", kinds, [True, False, True], [22.60, 22.65, 17.0]),  # late_close by 0.05
+        _set("b", kinds, [True, False, True], [23.0, 21.0, 23.0]),  # a tie of two successes
+        {"set": "c", "kinds": kinds, "success": [False] * 3},  # no success: not counted
+    ]}}
+    m = margins(results, tie_db=0.1)
+    assert m.sets == 2
+    assert m.first == {"late_close": 1.0, "nominal": 0.5, "high_meet": 0.5}
+    assert m.goal_beaten == 1
+    assert m.beaten_by == {"late_close": 1}
+    assert m.margins_db == pytest.approx((0.05,))
+    assert m.near_ties == 2  # 0.05 dB apart in a, equal in b
+    assert margins(results, tie_db=0.01).near_ties == 1
+
+
+def test_choice_margins_names_a_file_that_is_not_eval_results(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    import json
+
+    from bench.choice_margins import main
+
+    good = tmp_path / "results.json"
+    good.write_text(json.dumps({"candidates": {"sets": [
+        _set("a", ["nominal", "early_close"], [True, False], [20.0, 20.3])]}}))
+    assert main([str(good)]) == 0
+    out = capsys.readouterr().out
+    assert "1 of 1 sets" in out
+    assert "early_close 1" in out
+    assert "0.300 to 0.300 dB" in out
+    bad = tmp_path / "other.json"
+    bad.write_text(json.dumps({"frame_quality": {}}))
+    with pytest.raises(SystemExit):
+        main([str(bad)])
+    assert "other.json" in capsys.readouterr().err
+    broken = tmp_path / "broken.json"
+    broken.write_text(json.dumps({"candidates": {"sets": [
+        _set("z", ["nominal"], [True], [1.0, 2.0])]}}))
+    with pytest.raises(SystemExit):
+        main([str(broken)])
+    assert "1 kinds, 2 scores" in capsys.readouterr().err
