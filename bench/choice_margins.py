@@ -19,6 +19,10 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
+from dreamx_phi_ros.evaluation import choose
+
 
 class ResultsError(ValueError):
     """A file that is not the results of `dreamx-phi eval` with candidate sets."""
@@ -66,8 +70,7 @@ def margins(results: dict[str, Any], *, tie_db: float = 0.1) -> Margins:
             raise ResultsError(f"set {entry.get('set', '?')!r}: {len(kinds)} kinds, "
                                f"{len(scores)} scores and {len(success)} outcomes")
         sets += 1
-        best = max(scores)
-        tied = [k for k, s in enumerate(scores) if s == best]
+        tied, _ = choose(scores, np.asarray(success))  # the evaluation's own rule
         for k in tied:
             first[kinds[k]] = first.get(kinds[k], 0.0) + 1 / len(tied)
         above = [k for k, s in enumerate(scores) if not success[k] and s > scores[goal]]
