@@ -40,12 +40,16 @@ def main(argv: list[str] | None = None) -> int:
                         help="model checkpoint folder (only its VAE is used)")
     parser.add_argument("--candidates", type=Path, nargs="+", required=True,
                         help="candidate-set bags of `dreamx-phi sim candidates`")
-    parser.add_argument("--camera", default="angle")
+    parser.add_argument("--camera", default=None,
+                        help="default: the camera the model was trained on (angle if none)")
     parser.add_argument("--horizon", type=int, default=None,
                         help="frames from the start, pose 0 included (default: each set's whole "
                              "recorded future, as `dreamx-phi eval --choice-horizon end`)")
     parser.add_argument("--threads", type=int, default=1)
+    from dreamx_phi_ros.trained_on import camera_of
+
     args = parser.parse_args(argv)
+    args.camera = camera_of(args.model, args.camera)
     if args.horizon is not None and args.horizon < 2:
         parser.error(f"--horizon {args.horizon}: expected an int >= 2")
     torch.set_num_threads(args.threads)

@@ -69,12 +69,16 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--model", type=Path, required=True, help="model checkpoint folder")
     parser.add_argument("--candidates", type=Path, nargs="+", required=True,
                         help="candidate-set bags of `dreamx-phi sim candidates`")
-    parser.add_argument("--camera", default="angle")
+    parser.add_argument("--camera", default=None,
+                        help="default: the camera the model was trained on (angle if none)")
     parser.add_argument("--frames", type=int, nargs="*", default=[16, 32, 48],
                         help="frames to measure besides each set's last (default 16 32 48: the "
                              "ends of the chained windows)")
     add_region_arguments(parser, "a frame")
+    from dreamx_phi_ros.trained_on import camera_of
+
     args = parser.parse_args(argv)
+    args.camera = camera_of(args.model, args.camera)
     if args.steps is not None and args.steps < 1:
         parser.error(f"--steps {args.steps}: expected an int >= 1")
     if any(f < 1 for f in args.frames):

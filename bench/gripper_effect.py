@@ -35,7 +35,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--model", type=Path, required=True, help="model checkpoint folder")
     parser.add_argument("--candidates", type=Path, nargs="+", required=True,
                         help="candidate-set bags of `dreamx-phi sim candidates`")
-    parser.add_argument("--camera", default="angle")
+    parser.add_argument("--camera", default=None,
+                        help="default: the camera the model was trained on (angle if none)")
     parser.add_argument("--start", type=int, default=0,
                         help="the window's first frame in the candidates' rollouts (default 0)")
     parser.add_argument("--seed", type=int, default=0)
@@ -43,7 +44,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--steps", type=int, default=None,
                         help="sampling steps (default: the checkpoint's sampler; e.g. 20 to look "
                              "at a teacher)")
+    from dreamx_phi_ros.trained_on import camera_of
+
     args = parser.parse_args(argv)
+    args.camera = camera_of(args.model, args.camera)
     if args.start < 0:
         parser.error(f"--start {args.start}: expected a frame index >= 0")
     torch.set_num_threads(args.threads)

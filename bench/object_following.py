@@ -57,7 +57,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--model", type=Path, required=True, help="model checkpoint folder")
     parser.add_argument("--candidates", type=Path, nargs="+", required=True,
                         help="candidate-set bags of `dreamx-phi sim candidates`")
-    parser.add_argument("--camera", default="angle")
+    parser.add_argument("--camera", default=None,
+                        help="default: the camera the model was trained on (angle if none)")
     parser.add_argument("--red-margin", type=int, default=40)
     parser.add_argument("--min-px", type=int, default=3)
     parser.add_argument("--still-px", type=float, default=3.0)
@@ -69,7 +70,10 @@ def main(argv: list[str] | None = None) -> int:
                         help="sampling steps (default: the checkpoint's sampler; e.g. 20 to look "
                              "at a teacher quickly)")
     parser.add_argument("--threads", type=int, default=1)
+    from dreamx_phi_ros.trained_on import camera_of
+
     args = parser.parse_args(argv)
+    args.camera = camera_of(args.model, args.camera)
     torch.set_num_threads(args.threads)
     model = _load(args.model)
     T, size = model.max_frames, model.image_size

@@ -60,13 +60,14 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--model", type=Path, required=True, help="model checkpoint folder")
     parser.add_argument("--dataset", type=Path, required=True,
                         help="LeRobot dataset converted from `dreamx-phi dataset --every-kind` bags")
-    parser.add_argument("--camera", default="angle")
+    parser.add_argument("--camera", default=None,
+                        help="default: the camera the model was trained on (angle if none)")
     parser.add_argument("--every", type=int, default=8,
                         help="clip starts every N frames of each episode (default 8)")
     parser.add_argument("--start-range", type=int, nargs=2, default=None,
                         metavar=("FIRST", "LAST"),
                         help="only clips whose first frame is from FIRST to LAST (default: all)")
-    parser.add_argument("--plan-poses", choices=("action", "state"), default="state",
+    parser.add_argument("--plan-poses", choices=("action", "state"), default=None,
                         help="the plans' TCP poses, as the model was trained (`--plan-poses` of "
                              "train-subset): measured (default) or commanded")
     parser.add_argument("--kinds", nargs="+", default=["early_close", "late_close"],
@@ -79,7 +80,11 @@ def main(argv: list[str] | None = None) -> int:
                         help="a pair whose fate region is smaller is not counted")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--threads", type=int, default=1)
+    from dreamx_phi_ros.trained_on import camera_of, plan_poses_of
+
     args = parser.parse_args(argv)
+    args.camera = camera_of(args.model, args.camera)
+    args.plan_poses = plan_poses_of(args.model, args.plan_poses)
     if args.every < 1:
         parser.error(f"--every {args.every}: expected an int >= 1")
     if args.sigma_steps < 1:

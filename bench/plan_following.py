@@ -30,9 +30,13 @@ def main(argv: list[str] | None = None) -> int:
                         help="candidate-set bags of `dreamx-phi sim candidates`")
     parser.add_argument("--kind", default="grasp_offset")
     parser.add_argument("--against", default="nominal")
-    parser.add_argument("--camera", default="angle")
+    parser.add_argument("--camera", default=None,
+                        help="default: the camera the model was trained on (angle if none)")
     parser.add_argument("--threads", type=int, default=1)
+    from dreamx_phi_ros.trained_on import camera_of
+
     args = parser.parse_args(argv)
+    args.camera = camera_of(args.model, args.camera)
     torch.set_num_threads(args.threads)
     model = _load(args.model)
     T, size = model.max_frames, model.image_size

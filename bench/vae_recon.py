@@ -38,9 +38,13 @@ def main(argv: list[str] | None = None) -> int:
                         help="VAE weights to load instead (a training checkpoint's "
                              "ema.safetensors or weights.safetensors)")
     parser.add_argument("--clips", type=int, default=8)
-    parser.add_argument("--camera", default="angle")
+    parser.add_argument("--camera", default=None,
+                        help="default: the camera the model was trained on (angle if none)")
     parser.add_argument("--threads", type=int, default=1)
+    from dreamx_phi_ros.trained_on import camera_of
+
     args = parser.parse_args(argv)
+    args.camera = camera_of(args.model, args.camera)
 
     from dreamx_phi_ros.evaluation import object_psnr
     from dreamx_phi_ros.train import LeRobotClips

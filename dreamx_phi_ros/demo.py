@@ -54,7 +54,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", type=Path, default=None,
                         help="output folder (default out/demo-<time>)")
     parser.add_argument("--seconds", type=float, default=20.0, help="live: how long to run")
-    parser.add_argument("--camera", default="angle")
+    parser.add_argument("--camera", default=None,
+                        help="camera (default: the one the model was trained on, `angle` where "
+                             "it records none)")
     parser.add_argument("--task", default="transfer_cube", help="live: simulator task")
 
 
@@ -70,8 +72,10 @@ def run(args: argparse.Namespace) -> int:
     checkpoint = checkpoint_of(args)
     out = Path(args.out or Path("out") / f"demo-{time.strftime('%Y%m%d-%H%M%S')}")
     if args.live:
-        return run_live(checkpoint, out, seconds=args.seconds, camera=args.camera,
-                        task=args.task)
+        from dreamx_phi_ros.trained_on import camera_of
+
+        return run_live(checkpoint, out, seconds=args.seconds,
+                        camera=camera_of(checkpoint, args.camera), task=args.task)
     from dreamx_phi_ros.scoring import score
 
     if not Path(args.bag).is_dir():

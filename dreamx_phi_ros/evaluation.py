@@ -830,7 +830,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--clip-every", type=int, default=32)
     parser.add_argument("--teacher-steps", type=int, default=50)
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--camera", default="angle")
+    parser.add_argument("--camera", default=None,
+                        help="camera of the clips and candidate sets (default: the one the "
+                             "student was trained on, `angle` where it records none)")
     parser.add_argument("--min-true-diff", type=float, default=2.0)
     parser.add_argument("--lookalike-psnr", type=float, default=30.0,
                         help="dB: candidates whose true frame T is this close to the goal count as "
@@ -842,9 +844,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="frames of the plan-choice rollouts: 'end' (default) = each set's "
                              "whole recorded future, chaining the model's windows; N = the "
                              "first N frames (the model's max_frames = one window)")
-    parser.add_argument("--plan-poses", choices=("state", "action"), default="state",
-                        help="the held-out clips' plan poses: measured (state, default) or "
-                             "commanded (action); as the model was trained")
+    parser.add_argument("--plan-poses", choices=("state", "action"), default=None,
+                        help="the held-out clips' plan poses: measured (state) or commanded "
+                             "(action); default: as the student was trained (state where it "
+                             "records nothing)")
     parser.add_argument("--no-progress", action="store_true")
 
 
@@ -859,14 +862,17 @@ def _horizon(text: str) -> int | None:
 
 
 def run(args: argparse.Namespace) -> int:
-    config = EvalConfig(clips=args.clips, clip_every=args.clip_every,
-                        teacher_steps=args.teacher_steps, seed=args.seed, camera=args.camera,
-                        min_true_diff=args.min_true_diff, lookalike_psnr=args.lookalike_psnr,
-                        choice_horizon=args.choice_horizon, frames=args.frames,
-                        plan_poses=args.plan_poses)
+    from dreamx_phi_ros.trained_on import camera_of, plan_poses_of
+
     for p in [args.student, args.teacher, args.dataset, *args.candidates]:
         if p is not None and not Path(p).exists():
             raise EvalError(f"{p} does not exist")
+    config = EvalConfig(clips=args.clips, clip_every=args.clip_every,
+                        teacher_steps=args.teacher_steps, seed=args.seed,
+                        camera=camera_of(args.student, args.camera),
+                        min_true_diff=args.min_true_diff, lookalike_psnr=args.lookalike_psnr,
+                        choice_horizon=args.choice_horizon, frames=args.frames,
+                        plan_poses=plan_poses_of(args.student, args.plan_poses))
     results = evaluate(args.student, args.out, config, teacher_path=args.teacher,
                        dataset=args.dataset, candidates=list(args.candidates),
                        show_progress=not args.no_progress)

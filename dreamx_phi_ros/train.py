@@ -223,6 +223,12 @@ class LeRobotClips:
                                                        plan_gripper=plan_gripper,
                                                        plan_poses=plan_poses))
         self.cameras, self.size = cameras, size
+        from model.config import TrainedOnConfig
+
+        self.trained_on = TrainedOnConfig(cameras=tuple(cameras), plan_poses=plan_poses,
+                                          plan_gripper=plan_gripper)
+        """What the trained model records of how these clips were read (its config's
+        ``trained_on``), so that evaluation and scoring read their inputs the same way."""
         key: dict[str, Any] = {"stride": stride, "cameras": cameras, "size": list(size),
                                "plan_gripper": plan_gripper}
         if plan_poses != "state":  # named only when not the default, so older caches keep their key

@@ -35,6 +35,7 @@ __all__ = [
     "ModelConfig",
     "SamplerConfig",
     "TextConfig",
+    "TrainedOnConfig",
     "TransformerConfig",
     "VAEConfig",
     "preset",
@@ -328,6 +329,31 @@ class SamplerConfig:
 
 
 @dataclass(frozen=True, kw_only=True, slots=True)
+class TrainedOnConfig:
+    """How the training clips were read, so that tools read their inputs the same way.
+
+    Written by the trainer from its clip source (`dreamx-phi train`, `train-subset`); empty in a
+    preset and in checkpoints from before it was recorded, where tools keep their own defaults.
+    """
+
+    cameras: tuple[str, ...] = ()
+    """Dataset cameras (``observation.images.<name>``), side by side in this order."""
+    plan_poses: Literal["", "state", "action"] = ""
+    """The plans' TCP poses: measured (``state``) or commanded (``action``); "" not recorded."""
+    plan_gripper: Literal["", "state", "action"] = ""
+    """The plans' gripper openings, likewise."""
+
+    def __post_init__(self) -> None:
+        c = "TrainedOnConfig"
+        _require(isinstance(self.cameras, tuple) and len(set(self.cameras)) == len(self.cameras)
+                 and all(isinstance(v, str) and v != "" for v in self.cameras), c, "cameras",
+                 self.cameras, "a tuple of distinct non-empty camera names")
+        for name in ("plan_poses", "plan_gripper"):
+            _require(getattr(self, name) in ("", "state", "action"), c, name,
+                     getattr(self, name), "'state', 'action' or '' (not recorded)")
+
+
+@dataclass(frozen=True, kw_only=True, slots=True)
 class ModelConfig:
     """The whole world model: resolution, horizon, arms and every component."""
 
@@ -347,6 +373,8 @@ class ModelConfig:
     vae: VAEConfig = field(default_factory=VAEConfig)
     text: TextConfig = field(default_factory=TextConfig)
     sampler: SamplerConfig = field(default_factory=SamplerConfig)
+    trained_on: TrainedOnConfig = field(default_factory=TrainedOnConfig)
+    """What the weights were trained on (cameras, plan conventions); not part of the network."""
 
     def __post_init__(self) -> None:
         c = "ModelConfig"
@@ -427,6 +455,7 @@ class ModelConfig:
         nested: dict[str, type] = {
             "transformer": TransformerConfig, "action": ActionConfig, "depth": DepthConfig,
             "vae": VAEConfig, "text": TextConfig, "sampler": SamplerConfig,
+            "trained_on": TrainedOnConfig,
         }
         kwargs: dict[str, Any] = {}
         for key, value in _checked_keys(cls, data, "ModelConfig").items():

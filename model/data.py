@@ -85,6 +85,8 @@ class ClipSource(Protocol):
 
     A source may also have a ``cache_key`` string naming what else decides its clips' content
     (cameras, frame size, where the plans come from); it enters the latent cache's fingerprint.
+    And a ``trained_on`` (`model.config.TrainedOnConfig`), which the trained model's config
+    records so that tools read their inputs as the clips were read.
     """
 
     def __len__(self) -> int: ...

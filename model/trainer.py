@@ -50,6 +50,7 @@ import torch.nn.functional as F
 from safetensors.torch import load_file, save_file
 from torch import nn
 
+from model.config import TrainedOnConfig
 from model.data import Clip, ClipSource, split_by_episode
 from model.distill import DMD2, DistillConfig, capture_output, euler_sample
 from model.jepa import (
@@ -593,6 +594,7 @@ def _fingerprint(parts: Any, source: ClipSource, config: TrainConfig, clips: Seq
     if not model["action"].get("gripper_offset_m"):  # the paper's poses: older caches' key
         model["action"].pop("gripper_offset_m", None)
     model["transformer"].pop("num_layers", None)
+    model.pop("trained_on", None)  # a record for tools; the source's cache_key names the clips
     h = hashlib.sha256()
     h.update(json.dumps([model, len(source), list(clips), config.action_agnostic,
                          config.depth_max_m, config.fm.mask_threshold, config.jepa_teacher,
@@ -1133,6 +1135,11 @@ def train(config: TrainConfig, source: ClipSource, out: str | Path, *,
         parts = build_model(preset(config.model), seed=config.seed)
     if config.max_frames and config.max_frames != parts.config.max_frames:
         parts.config = dataclasses.replace(parts.config, max_frames=config.max_frames)
+    # A source that says how it reads its clips (cameras, plan conventions) has the exported
+    # model record it; others (synthetic clips) leave the init's record as it is.
+    trained_on = getattr(source, "trained_on", None)
+    if isinstance(trained_on, TrainedOnConfig):
+        parts.config = dataclasses.replace(parts.config, trained_on=trained_on)
     mc = parts.config
     init_path = str(Path(init).resolve()) if init is not None else None
     dev = info.device
@@ -1369,7 +1376,8 @@ def train(config: TrainConfig, source: ClipSource, out: str | Path, *,
             _barrier(info)
         if (config.checkpoint_every and done % config.checkpoint_every == 0) or done == end:
             _save_train_state(out, done, config, trained, objective, dmd, ema, opt, opt_fake,
-                              info, sharded=sharded, init=init_path)
+                              info, sharded=sharded, init=init_path,
+                              trained_on=mc.trained_on)
     bar.close()
 
     # 8.6 Export the EMA model for the Predictor (after the last step only).
@@ -1542,7 +1550,8 @@ def _save_train_state(out: Path, step: int, config: TrainConfig, trained: nn.Mod
                       objective: nn.Module | None, dmd: DMD2 | None, ema: EMA,
                       opt: torch.optim.Optimizer, opt_fake: torch.optim.Optimizer | None,
                       info: DistInfo, *, sharded: bool = False,
-                      init: str | None = None) -> None:
+                      init: str | None = None,
+                      trained_on: TrainedOnConfig | None = None) -> None:
     modules = _resumable_modules(config.stage, trained, objective, dmd)
     # Sharded: every rank joins the gathers; rank 0 receives the full tensors and writes them.
     gathered: dict[str, dict[str, torch.Tensor]] = {}
@@ -1568,6 +1577,8 @@ def _save_train_state(out: Path, step: int, config: TrainConfig, trained: nn.Mod
             save_file(tensors, str(tmp / "optim.safetensors"))
             state: dict[str, Any] = {"step": step, "config": config.to_dict(), "optim": meta,
                                      "init": init}
+            if trained_on is not None and trained_on != TrainedOnConfig():
+                state["trained_on"] = dataclasses.asdict(trained_on)
             if opt_fake is not None:
                 tensors, meta = _optimizer_tensors(opt_fake)
                 save_file(tensors, str(tmp / "optim_fake.safetensors"))

@@ -197,11 +197,16 @@ class PredictorNode(Node):
         self._wake = self.create_guard_condition(self._serve, callback_group=model_group)
         self.create_timer(min(cfg.plan_timeout / 4, 0.05), self._expire, input_group)
         self.create_timer(cfg.diagnostics_period, self._publish_diagnostics, diagnostics_group)
+        # Which view the weights learnt (a checkpoint's record; test doubles have none): the
+        # image topic is the user's remapping, so say it rather than guess from frame ids.
+        trained_on = getattr(getattr(predictor, "config", None), "trained_on", None)
+        views = list(getattr(trained_on, "cameras", ()) or ())
         self.get_logger().info(
             f"serving {self.model_name} ({predictor.image_size[0]}x{predictor.image_size[1]}, "
             f"{predictor.max_frames} frames per window, plans up to {self.max_horizon} poses) "
             f"for arms {list(cfg.arms)}, "
             f"{cfg.image_transport} camera"
+            + (f"; trained on camera {', '.join(views)}" if views else "")
         )
 
     # -- inputs (input group) --------------------------------------------------------------

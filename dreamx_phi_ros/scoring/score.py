@@ -82,7 +82,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--checkpoint", type=Path, required=True, help="model checkpoint folder")
     parser.add_argument("--out", type=Path, default=None,
                         help="report folder to create (default out/score-<bag name>)")
-    parser.add_argument("--camera", default="angle", help="observation camera (default angle)")
+    parser.add_argument("--camera", default=None,
+                        help="observation camera (default: the one the model was trained on, "
+                             "`angle` where it records none)")
     parser.add_argument("--limit", type=int, default=4,
                         help="observation times, evenly spaced over the plans (0 = all)")
     parser.add_argument("--at", type=float, nargs="+", default=(), metavar="SECONDS",
@@ -100,13 +102,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from dreamx_phi_ros.predictor.api import load_predictor
+    from dreamx_phi_ros.trained_on import camera_of
 
     out = args.out or Path("out") / f"score-{Path(args.bag).name}"
-    config = ScoreConfig(bag=Path(args.bag), out=Path(out), camera=args.camera,
-                         limit=args.limit, at_s=tuple(args.at), candidates_file=args.candidates,
-                         goal=args.goal, seed=args.seed, horizon=args.horizon)
     if not Path(args.checkpoint).is_dir():
         raise ScoreError(f"--checkpoint {args.checkpoint}: no such folder")
+    config = ScoreConfig(bag=Path(args.bag), out=Path(out),
+                         camera=camera_of(Path(args.checkpoint), args.camera),
+                         limit=args.limit, at_s=tuple(args.at), candidates_file=args.candidates,
+                         goal=args.goal, seed=args.seed, horizon=args.horizon)
     predictor = load_predictor(str(args.checkpoint), device=args.device, dtype=args.dtype)
     results = score_bag(config, predictor)
     best = [o["candidates"][0]["name"] for o in results["observations"] if o["candidates"]]

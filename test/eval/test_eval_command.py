@@ -341,7 +341,8 @@ def test_bars_are_checked_not_adjusted() -> None:
 
 
 @pytest.mark.slow
-def test_held_out_clips_without_masks_or_without_the_camera(tmp_path: Path) -> None:
+def test_held_out_clips_without_masks_or_without_the_camera(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     from dreamx_phi_ros.cli import main
     from dreamx_phi_ros.evaluation import held_out_clips
 
@@ -361,6 +362,20 @@ def test_held_out_clips_without_masks_or_without_the_camera(tmp_path: Path) -> N
         EvalConfig(plan_poses="planned")  # type: ignore[arg-type]
     with pytest.raises(EvalError, match="no video observation.images.top"):
         held_out_clips(tmp_path / "ds", EvalConfig(clips=2, camera="top"), frames=9)
+    # The command reads the camera the student was trained on unless told otherwise.
+    import dataclasses
+
+    from model.checkpoint import build_model, save_checkpoint
+    from model.config import TrainedOnConfig, preset
+
+    parts = build_model(preset("tiny"), seed=0)
+    parts.config = dataclasses.replace(parts.config, trained_on=TrainedOnConfig(cameras=("top",)))
+    save_checkpoint(tmp_path / "top_model", parts)
+    capsys.readouterr()
+    assert main(["eval", "--student", str(tmp_path / "top_model"), "--dataset",
+                 str(tmp_path / "ds"), "--clips", "1", "--out", str(tmp_path / "eval"),
+                 "--no-progress"]) == 2
+    assert "no video observation.images.top" in capsys.readouterr().err
 
 
 def test_eval_runs_on_a_tiny_held_out_subset(tmp_path: Path) -> None:

@@ -216,6 +216,33 @@ def test_score_command_end_to_end_on_the_tiny_model(tmp_path: Path,
     assert all(c["psnr_db"] is not None for c in results["observations"][0]["candidates"])
 
 
+def test_score_reads_the_camera_the_model_was_trained_on(tmp_path: Path,
+                                                        capsys: pytest.CaptureFixture[str]) -> None:
+    pytest.importorskip("torch")
+    import dataclasses
+
+    from model.checkpoint import build_model, save_checkpoint
+    from model.config import TrainedOnConfig, preset
+
+    parts = build_model(preset("tiny"), seed=0)
+    parts.config = dataclasses.replace(parts.config,
+                                       trained_on=TrainedOnConfig(cameras=("front_close",)))
+    save_checkpoint(tmp_path / "tiny", parts)
+    bag = tmp_path / "bag"
+    write_bag(bag, camera="front_close")
+    assert main(["score", str(bag), "--checkpoint", str(tmp_path / "tiny"), "--out",
+                 str(tmp_path / "r"), "--limit", "1"]) == 0
+    assert json.loads((tmp_path / "r" / "results.json").read_text())["camera"] == "front_close"
+    assert "warning" not in capsys.readouterr().err
+    # Another camera is the user's to choose, and is warned about.
+    assert main(["score", str(bag), "--checkpoint", str(tmp_path / "tiny"), "--out",
+                 str(tmp_path / "r2"), "--limit", "1", "--camera", "angle"]) == 2
+    err = capsys.readouterr().err
+    assert "--camera angle:" in err
+    assert "trained on ['front_close']" in err
+    assert "lacks /observation/angle/image" in err
+
+
 def test_simulator_candidate_sets_are_scored_against_their_own_rollout(tmp_path: Path) -> None:
     bag = tmp_path / "cands"
     write_bag(bag, frames=1, sim_layout=True)

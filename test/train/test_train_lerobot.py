@@ -52,6 +52,25 @@ def test_teacher_trains_on_a_converted_dataset(tmp_path: Path) -> None:
     assert (out / "model" / "transformer.safetensors").exists()
     other = tmp_path / "run_state"
     assert main(["train", "teacher", "--dataset", str(data), "--config", "tiny",
-                 "--out", str(other), "--steps", "1", "--no-progress",
-                 "--plan-gripper", "state", "--plan-poses", "action"]) == 0
+                 "--out", str(other), "--steps", "1", "--no-progress", "--cameras", "top",
+                 "--plan-gripper", "state", "--plan-poses", "action",
+                 "--checkpoint-every", "1"]) == 0
     assert (other / "model" / "transformer.safetensors").exists()
+    # Each model records how its clips were read, for the tools to read theirs alike; so does a
+    # model exported from a checkpoint, and a run on clips that say nothing (synthetic ones)
+    # keeps its init's record.
+    from model.config import ModelConfig, TrainedOnConfig
+    from model.export import export_training_checkpoint
+
+    def record(folder: Path) -> TrainedOnConfig:
+        return ModelConfig.load_json(folder / "config.json").trained_on
+
+    assert record(out / "model") == TrainedOnConfig(cameras=("angle",), plan_poses="state",
+                                                    plan_gripper="action")
+    wanted = TrainedOnConfig(cameras=("top",), plan_poses="action", plan_gripper="state")
+    assert record(other / "model") == wanted
+    assert record(export_training_checkpoint(other, tmp_path / "exported")) == wanted
+    assert main(["train", "distill", "--dataset", "synthetic:2", "--config", "tiny",
+                 "--init", str(other / "model"), "--out", str(tmp_path / "student"),
+                 "--steps", "1", "--no-progress"]) == 0
+    assert record(tmp_path / "student" / "model") == wanted
