@@ -51,7 +51,7 @@ class EveryNthClip:
         starts = source.reader.clip_starts()
         first, last = start_range if start_range is not None else (0, None)
         self.source = source
-        self.trained_on = source.trained_on
+        self.trained_on = getattr(source, "trained_on", None)
         self.rows = [i for i, (e, start) in enumerate(starts)
                      if start % every == (e % every if stagger else 0)
                      and first <= start and (last is None or start <= last)]

@@ -19,16 +19,35 @@ REPO = Path(__file__).resolve().parents[2]
 PACKAGE = "dreamx_phi_ros"
 
 
+def _installed_here() -> str | None:
+    """The RECORD of this environment's installation of the package, if it has one (looked up
+    in its site-packages: the source tree's egg-info would answer importlib.metadata first)."""
+    records = sorted(Path(sysconfig.get_path("purelib")).glob(f"{PACKAGE}-*.dist-info/RECORD"))
+    return records[-1].read_text(encoding="utf-8") if records else None
+
+
+BEFORE: dict[str, str | None] = {}
+
+
 @pytest.fixture(scope="module")
 def pip_prefix(tmp_path_factory: pytest.TempPathFactory) -> Path:
     prefix = tmp_path_factory.mktemp("prefix")
     build = tmp_path_factory.mktemp("build")
+    BEFORE["record"] = _installed_here()
+    # --ignore-installed: without it pip first uninstalls the copy in the running environment
+    # (the venv's console script and launchers), since it is "already installed".
     subprocess.run(
         [sys.executable, "-m", "pip", "install", "--quiet", "--no-deps", "--no-build-isolation",
-         "--prefix", str(prefix), str(REPO)],
+         "--ignore-installed", "--prefix", str(prefix), str(REPO)],
         check=True, cwd=build, env={**os.environ, "PIP_NO_WARN_SCRIPT_LOCATION": "1"},
     )
     return prefix
+
+
+def test_installing_into_a_prefix_leaves_this_environment_alone(pip_prefix: Path) -> None:
+    if BEFORE["record"] is None:
+        pytest.skip("the package is not installed in this environment (tests run from source)")
+    assert _installed_here() == BEFORE["record"]
 
 
 def _env(prefix: Path) -> dict[str, str]:
