@@ -13,6 +13,9 @@
     dreamx-phi model export RUN/checkpoints/step-N OUT [--init INIT]
                                                         # a teacher / distillation checkpoint's
                                                         # EMA weights as a model folder
+    dreamx-phi model with-trained-on CKPT OUT --cameras angle --plan-poses state
+                                                        # CKPT recording what it was trained on
+                                                        # (for checkpoints from before the record)
 
 Checkpoints are folders of config.json + *.safetensors (see docs/model.md); outputs are written
 to a temporary folder and renamed into place.
@@ -101,6 +104,17 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     deepen.add_argument("--layers", type=int, required=True,
                         help="the new number of blocks, a multiple of the current one")
     deepen.add_argument("--overwrite", action="store_true")
+    rec = sub.add_parser("with-trained-on",
+                         help="a checkpoint that records which cameras and plan conventions it "
+                              "was trained on (config.json trained_on), for the tools' defaults; "
+                              "the weights are copied unchanged")
+    rec.add_argument("checkpoint", type=Path)
+    rec.add_argument("out", type=Path)
+    rec.add_argument("--cameras", nargs="+", required=True,
+                     help="dataset camera(s), side by side in this order, as `train --cameras`")
+    rec.add_argument("--plan-poses", choices=("state", "action"), required=True)
+    rec.add_argument("--plan-gripper", choices=("state", "action"), required=True)
+    rec.add_argument("--overwrite", action="store_true")
     exp = sub.add_parser("export", help="a training checkpoint (teacher or distill stage) as a "
                                         "model folder, without resuming the run")
     exp.add_argument("checkpoint", type=Path,
@@ -247,6 +261,29 @@ def deepen(checkpoint: Path, out: Path, *, layers: int, overwrite: bool = False)
     return save_checkpoint(out, parts, overwrite=overwrite)
 
 
+def with_trained_on(checkpoint: Path, out: Path, *, cameras: tuple[str, ...], plan_poses: str,
+                    plan_gripper: str, overwrite: bool = False) -> Path:
+    """Write ``checkpoint`` to ``out`` with ``config.trained_on`` set; the weights are unchanged."""
+    import dataclasses
+
+    from model.checkpoint import load_checkpoint, save_checkpoint
+    from model.config import TrainedOnConfig
+
+    parts = load_checkpoint(checkpoint)
+    record = TrainedOnConfig(cameras=cameras, plan_poses=plan_poses,  # type: ignore[arg-type]
+                             plan_gripper=plan_gripper)  # type: ignore[arg-type]
+    parts = dataclasses.replace(parts, config=dataclasses.replace(parts.config,
+                                                                   trained_on=record))
+    return save_checkpoint(out, parts, overwrite=overwrite)
+
+
+def _describe(record: Any) -> str:
+    if not record.cameras and not record.plan_poses and not record.plan_gripper:
+        return "trained on: not recorded"
+    return (f"trained on: cameras {list(record.cameras)}, plan poses {record.plan_poses or '?'}, "
+            f"plan gripper {record.plan_gripper or '?'}")
+
+
 def run(args: argparse.Namespace) -> int:
     from model.checkpoint import build_model, convert_diffusers_wan, load_checkpoint, save_checkpoint
     from model.config import ModelConfig, preset
@@ -289,6 +326,12 @@ def run(args: argparse.Namespace) -> int:
             path = export_training_checkpoint(args.checkpoint, args.out, init=args.init,
                                               weights=args.weights, overwrite=args.overwrite)
             print(f"wrote the {args.weights} weights of {args.checkpoint} to {path}")
+        elif args.action == "with-trained-on":
+            path = with_trained_on(args.checkpoint, args.out, cameras=tuple(args.cameras),
+                                   plan_poses=args.plan_poses, plan_gripper=args.plan_gripper,
+                                   overwrite=args.overwrite)
+            record = load_checkpoint(path).config.trained_on
+            print(f"wrote {args.checkpoint} to {path}, {_describe(record)}")
         else:
             parts = load_checkpoint(args.checkpoint)
             cfg = parts.config
@@ -300,7 +343,8 @@ def run(args: argparse.Namespace) -> int:
             print(f"{args.checkpoint}: {cfg.name}, {cfg.height}x{cfg.width}, up to "
                   f"{cfg.max_frames} frames, arms {list(cfg.arm_names)}, sampler "
                   f"{cfg.sampler.kind}, text {cfg.text.kind}; parameters: "
-                  + ", ".join(f"{k} {v / 1e6:.2f} M" for k, v in counts.items()))
+                  + ", ".join(f"{k} {v / 1e6:.2f} M" for k, v in counts.items())
+                  + f"; {_describe(cfg.trained_on)}")
     except ModelError as error:
         raise ModelCommandError(str(error)) from error
     return 0

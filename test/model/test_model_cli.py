@@ -24,6 +24,28 @@ def test_model_init_and_info(tmp_path, capsys) -> None:
     assert "unknown model preset 'nope'" in capsys.readouterr().err
 
 
+def test_model_with_trained_on_records_and_keeps_the_weights(tmp_path, capsys) -> None:
+    from model.config import TrainedOnConfig
+
+    src, out = tmp_path / "ckpt", tmp_path / "recorded"
+    assert main(["model", "init", "--preset", "tiny", str(src)]) == 0
+    assert main(["model", "info", str(src)]) == 0
+    assert "trained on: not recorded" in capsys.readouterr().out
+    assert main(["model", "with-trained-on", str(src), str(out), "--cameras", "front_close",
+                 "--plan-poses", "action", "--plan-gripper", "action"]) == 0
+    assert "trained on: cameras ['front_close'], plan poses action" in capsys.readouterr().out
+    before, after = load_checkpoint(src), load_checkpoint(out)
+    assert after.config.trained_on == TrainedOnConfig(cameras=("front_close",),
+                                                      plan_poses="action", plan_gripper="action")
+    for a, b in zip(before.transformer.state_dict().values(),
+                    after.transformer.state_dict().values(), strict=True):
+        assert torch.equal(a, b)
+    assert main(["model", "with-trained-on", str(src), str(tmp_path / "bad"), "--cameras", "a",
+                 "a", "--plan-poses", "state", "--plan-gripper", "state"]) == 2
+    assert "TrainedOnConfig.cameras" in capsys.readouterr().err
+    assert not (tmp_path / "bad").exists()
+
+
 def test_model_init_from_a_config_file(tmp_path, capsys) -> None:
     """A config.json with a wider VAE gives a checkpoint of that architecture; a config that
     breaks the latent interface (z_dim vs the transformer's channels) is refused by name."""
