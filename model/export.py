@@ -25,7 +25,7 @@ from typing import Any, Literal
 import torch
 
 from model.checkpoint import ModelParts, build_model, check_state, load_checkpoint, save_checkpoint
-from model.config import TrainedOnConfig, preset
+from model.config import ModelConfig, preset
 from model.errors import CheckpointError, ModelConfigError
 
 __all__ = ["export_training_checkpoint"]
@@ -118,13 +118,11 @@ def export_training_checkpoint(folder: str | Path, out: str | Path, *,
     if horizon and horizon != model_config.max_frames:
         model_config = dataclasses.replace(model_config, max_frames=horizon)
     if isinstance(state.get("trained_on"), dict):  # how the run read its clips (newer runs)
-        try:
-            fields: dict[str, Any] = {k: tuple(v) if isinstance(v, list) else v
-                                      for k, v in state["trained_on"].items()}
-            trained_on = TrainedOnConfig(**fields)
-        except (TypeError, ModelConfigError) as exc:
+        try:  # through from_dict: the same key checks and list-to-tuple as config.json's
+            model_config = ModelConfig.from_dict({**model_config.to_dict(),
+                                                  "trained_on": state["trained_on"]})
+        except ModelConfigError as exc:
             raise CheckpointError(f"{folder / 'state.json'}: trained_on: {exc}") from exc
-        model_config = dataclasses.replace(model_config, trained_on=trained_on)
     return save_checkpoint(out, dataclasses.replace(parts, config=model_config,
                                                     transformer=transformer),
                            overwrite=overwrite)
