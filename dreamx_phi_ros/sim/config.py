@@ -18,7 +18,8 @@ VARIANTS: tuple[Variant, ...] = ("clean", "randomised")
 TRANSPORTS: tuple[Transport, ...] = ("compressed", "raw")
 STORAGES: tuple[Storage, ...] = ("mcap", "sqlite3")
 CAMERAS: tuple[str, ...] = (
-    "top", "angle", "left_pillar", "right_pillar", "front_close", "left_wrist", "right_wrist"
+    "top", "angle", "angle_close", "left_pillar", "right_pillar", "front_close", "left_wrist",
+    "right_wrist",
 )
 INSTRUCTIONS: dict[str, str] = {
     "transfer_cube": "pick up the red cube with the right arm and hand it over to the left arm",

@@ -8,6 +8,12 @@ each gripper link is welded to a mocap body, so moving the mocap moves the arm. 
 - the mocap marker sites are hidden (alpha 0) so they never show in the images;
 - shadows off and no multi-sampling, which makes rendering about 5x faster.
 
+One camera is added, ``angle_close``: the position of the scene's ``angle`` camera, aimed at the
+objects and the hand-over instead of the table's centre, with a narrower field of view (52 deg
+against 78), so the objects are about 1.6 times larger in the image. Like ``angle`` and ``top``
+it is fixed in the world; the scene's ``front_close`` is not: it turns to follow the left arm's
+gripper (MuJoCo ``targetbody`` mode), by 36-48 deg over an episode.
+
 The randomised variant (the clean vs domain-randomised split of the paper's benchmark) draws the
 lights, the table colour and texture, the sky and a few distractor objects from the seed. The
 distractors are visual only (no collisions), so the physics, and with it every outcome, is the
@@ -37,6 +43,10 @@ SCENE_FILES: dict[str, str] = {
     "transfer_cube": "bimanual_viperx_end_effector_transfer_cube.xml",
     "insertion": "bimanual_viperx_end_effector_insertion.xml",
 }
+# `angle_close`: a fixed camera at `angle`'s position (world frame, metres), its aim and fovy.
+ANGLE_CLOSE_POS = (0.0, 0.0, 0.6)
+ANGLE_CLOSE_TARGET = (0.0, 0.5, 0.15)
+ANGLE_CLOSE_FOVY = 52.0
 # Seed offset for the look of a randomised scene, so it is not correlated with object poses.
 _LOOK_SEED_OFFSET = 7919
 
@@ -128,6 +138,27 @@ def _randomise_look(spec: mujoco.MjSpec, seed: int) -> None:
         )
 
 
+def look_at_quat(pos: tuple[float, float, float],
+                 target: tuple[float, float, float]) -> np.ndarray:
+    """The wxyz orientation of a MuJoCo camera at ``pos`` looking at ``target``, image x along
+    world +x (the camera looks along its -z, y up in the image)."""
+    forward = np.subtract(target, pos, dtype=np.float64)
+    forward /= np.linalg.norm(forward)
+    z = -forward
+    x = np.array([1.0, 0.0, 0.0])
+    y = np.cross(z, x)
+    rot = np.stack([x, y / np.linalg.norm(y), z], axis=1)
+    quat = np.zeros(4)
+    mujoco.mju_mat2Quat(quat, rot.flatten())
+    return quat
+
+
+def _add_cameras(spec: mujoco.MjSpec) -> None:
+    spec.worldbody.add_camera(name="angle_close", pos=list(ANGLE_CLOSE_POS),
+                              quat=list(look_at_quat(ANGLE_CLOSE_POS, ANGLE_CLOSE_TARGET)),
+                              fovy=ANGLE_CLOSE_FOVY)
+
+
 def load_scene(config: SceneConfig, seed: int = 0) -> Scene:
     """Compile the scene of ``config.task``; ``seed`` only matters for the randomised variant."""
     path = assets_dir() / SCENE_FILES[config.task]
@@ -136,6 +167,7 @@ def load_scene(config: SceneConfig, seed: int = 0) -> Scene:
     except Exception as error:  # mujoco raises plain ValueError with the parser's message
         raise SimError(f"cannot load the scene {path}: {error}") from error
     spec.visual.quality.offsamples = 0
+    _add_cameras(spec)
     for site in spec.sites:
         if site.name.startswith("mocap_"):
             site.rgba = [site.rgba[0], site.rgba[1], site.rgba[2], 0.0]

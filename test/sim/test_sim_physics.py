@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import mujoco
 import numpy as np
 import pytest
 
@@ -145,3 +146,54 @@ def test_randomised_scene_changes_pixels_not_physics() -> None:
     assert np.array_equal(qpos["clean"], qpos["randomised"])
     assert not np.array_equal(images["clean"].rgb, images["randomised"].rgb)
     assert np.array_equal(images["clean"].mask, images["randomised"].mask)
+
+
+def _camera_rotations(names: tuple[str, ...]) -> dict[str, float]:
+    """Degrees each camera turns over 2.4 s of the scripted transfer (a fixed one: 0)."""
+    from dreamx_phi_ros.sim.config import RenderConfig
+    from dreamx_phi_ros.sim.render import SceneRenderer
+
+    scene = SceneConfig()
+    world = World(load_scene(scene, 4), scene)
+    world.reset(4)
+    with SceneRenderer(world, RenderConfig(cameras=names, height=32, width=48)) as r:
+        start = {name: r.camera(name) for name in names}
+        plan = scripted_plan(world)
+        for i in range(120):
+            command(world, plan, (i + 1) * scene.control_period)
+            world.step()
+        turned = {}
+        for name in names:
+            end = r.camera(name)
+            assert np.allclose(end.pos, start[name].pos)
+            cos = min(1.0, abs(float(np.dot(end.quat_wxyz, start[name].quat_wxyz))))
+            turned[name] = float(np.degrees(2 * np.arccos(cos)))
+    return turned
+
+
+def test_angle_close_is_fixed_and_front_close_follows_the_left_arm() -> None:
+    turned = _camera_rotations(("angle", "angle_close", "front_close"))
+    assert turned["angle"] < 1e-3
+    assert turned["angle_close"] < 1e-3
+    assert turned["front_close"] > 10.0
+
+
+def test_look_at_reproduces_the_angle_camera_and_angle_close_shows_the_object_larger() -> None:
+    from dreamx_phi_ros.sim.config import RenderConfig
+    from dreamx_phi_ros.sim.render import SceneRenderer
+    from dreamx_phi_ros.sim.scene import ANGLE_CLOSE_POS, look_at_quat
+
+    scene = SceneConfig()
+    world = World(load_scene(scene, 4), scene)
+    world.reset(4)
+    with SceneRenderer(world, RenderConfig(cameras=("angle", "angle_close"), height=48,
+                                           width=64)) as r:
+        angle, close = r.camera("angle"), r.camera("angle_close")
+        # `angle` aims at the table body, at (0, 0.6, 0) in the world.
+        rot = np.zeros(9)
+        mujoco.mju_quat2Mat(rot, look_at_quat((0.0, 0.0, 0.6), (0.0, 0.6, 0.0)))
+        assert np.allclose(rot, world.data.cam_xmat[world.model.camera("angle").id], atol=1e-9)
+        assert np.allclose(close.pos, ANGLE_CLOSE_POS)
+        assert close.k[0, 0] > 1.5 * angle.k[0, 0]
+        pixels = {name: int((r.render(name).mask > 0).sum()) for name in ("angle", "angle_close")}
+    assert pixels["angle_close"] > 2 * pixels["angle"] > 0
