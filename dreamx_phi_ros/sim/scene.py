@@ -140,14 +140,16 @@ def _randomise_look(spec: mujoco.MjSpec, seed: int) -> None:
 
 def look_at_quat(pos: tuple[float, float, float],
                  target: tuple[float, float, float]) -> np.ndarray:
-    """The wxyz orientation of a MuJoCo camera at ``pos`` looking at ``target``, image x along
-    world +x (the camera looks along its -z, y up in the image)."""
+    """The wxyz orientation of a MuJoCo camera at ``pos`` looking at ``target``, level: image x
+    horizontal, image up towards world +z (a MuJoCo camera looks along its -z, y up)."""
     forward = np.subtract(target, pos, dtype=np.float64)
-    forward /= np.linalg.norm(forward)
-    z = -forward
-    x = np.array([1.0, 0.0, 0.0])
-    y = np.cross(z, x)
-    rot = np.stack([x, y / np.linalg.norm(y), z], axis=1)
+    right = np.cross(forward, [0.0, 0.0, 1.0])
+    if np.linalg.norm(forward) < 1e-9 or np.linalg.norm(right) < 1e-9 * np.linalg.norm(forward):
+        raise SimError(f"cannot aim a camera at {target} from {pos}: the view must not be "
+                       "vertical or empty")
+    z = -forward / np.linalg.norm(forward)
+    x = right / np.linalg.norm(right)
+    rot = np.stack([x, np.cross(z, x), z], axis=1)
     quat = np.zeros(4)
     mujoco.mju_mat2Quat(quat, rot.flatten())
     return quat

@@ -197,3 +197,18 @@ def test_look_at_reproduces_the_angle_camera_and_angle_close_shows_the_object_la
         assert close.k[0, 0] > 1.5 * angle.k[0, 0]
         pixels = {name: int((r.render(name).mask > 0).sum()) for name in ("angle", "angle_close")}
     assert pixels["angle_close"] > 2 * pixels["angle"] > 0
+
+
+def test_look_at_is_a_level_rotation_towards_the_target() -> None:
+    from dreamx_phi_ros.sim.scene import look_at_quat
+
+    rot = np.zeros(9)
+    mujoco.mju_quat2Mat(rot, look_at_quat((0.3, -0.2, 0.5), (-0.1, 0.6, 0.05)))
+    r = rot.reshape(3, 3)
+    assert np.allclose(r.T @ r, np.eye(3), atol=1e-12)
+    forward = np.subtract((-0.1, 0.6, 0.05), (0.3, -0.2, 0.5))
+    assert np.allclose(-r[:, 2], forward / np.linalg.norm(forward))
+    assert abs(r[2, 0]) < 1e-12  # image x is horizontal
+    assert r[2, 1] > 0  # image up points up
+    with pytest.raises(SimError, match="vertical"):
+        look_at_quat((0.0, 0.0, 1.0), (0.0, 0.0, 0.0))
