@@ -28,6 +28,6 @@ def test_the_sample_bags_cameras_are_fixed(capsys: pytest.CaptureFixture[str]) -
     assert all("turns 0.0-0.0°" in line for line in summary)
 
 
-def test_a_folder_without_pose_topics_is_named(tmp_path: Path) -> None:
+def test_a_missing_bag_folder_is_refused(tmp_path: Path) -> None:
     with pytest.raises(SystemExit):
         camera_motion.main([str(tmp_path / "missing")])
