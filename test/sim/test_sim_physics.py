@@ -150,6 +150,7 @@ def test_randomised_scene_changes_pixels_not_physics() -> None:
 
 def _camera_rotations(names: tuple[str, ...]) -> dict[str, float]:
     """Degrees each camera turns over 2.4 s of the scripted transfer (a fixed one: 0)."""
+    from bench.camera_motion import rotation_deg
     from dreamx_phi_ros.sim.config import RenderConfig
     from dreamx_phi_ros.sim.render import SceneRenderer
 
@@ -166,8 +167,7 @@ def _camera_rotations(names: tuple[str, ...]) -> dict[str, float]:
         for name in names:
             end = r.camera(name)
             assert np.allclose(end.pos, start[name].pos)
-            cos = min(1.0, abs(float(np.dot(end.quat_wxyz, start[name].quat_wxyz))))
-            turned[name] = float(np.degrees(2 * np.arccos(cos)))
+            turned[name] = float(rotation_deg(end.quat_wxyz, start[name].quat_wxyz))
     return turned
 
 
