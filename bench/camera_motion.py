@@ -28,10 +28,12 @@ def rotation_deg(q: np.ndarray, r: np.ndarray) -> np.ndarray:
 def read_poses(bag: Path) -> dict[str, tuple[np.ndarray, np.ndarray, np.ndarray]]:
     """Camera -> (stamps s, positions (N, 3), quaternions xyzw (N, 4)) from a bag's pose topics."""
     from rosbags.highlevel import AnyReader
+    from rosbags.typesys import Stores, get_typestore
 
     rows: dict[str, list[tuple[float, float, float, float, float, float, float, float]]]
     rows = defaultdict(list)
-    with AnyReader([bag]) as reader:
+    # as dreamx_phi_ros.scoring.replay: bags without message definitions read as Jazzy's
+    with AnyReader([bag], default_typestore=get_typestore(Stores.ROS2_JAZZY)) as reader:
         conns = [c for c in reader.connections
                  if c.topic.startswith("/observation/") and c.topic.endswith("/pose")]
         for conn, stamp, raw in reader.messages(connections=conns):
