@@ -10,7 +10,7 @@
     seed: 0                    # noise seed: the same plan and frame give the same rollout
     warmup: true               # one rollout at start, before subscribing
     arms: [left, right]        # one arm for a single-arm robot; the other is identity, g = 0
-    plan_period: 0.1           # seconds between planned poses = between predicted frames
+    plan_period: 0.0           # s between planned poses = between predicted frames; 0 = the model's
     max_horizon: 0             # longest plan in poses; 0 = the model's max_frames; longer: chained
     plan_frame: world          # required header.frame_id of plan/<arm>; "" accepts any one
     plan_timeout: 0.5          # s a partial plan waits for its other parts

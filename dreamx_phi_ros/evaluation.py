@@ -47,6 +47,10 @@ Three measurements against the simulator's ground truth (seeds the training neve
    not follow that plan, for one). ``chained_psnr_by_frame`` is the chained prediction's
    PSNR against each candidate's own truth, frame by frame: how fast the chain drifts.
 
+Frame k of every input must be k model frame periods after frame 0 (``trained_on.frame_period_s``,
+0.1 s for a model that records none): a dataset at another fps, or a set of another plan period,
+is measured but warned about, and ``frame_period_s`` in ``results.json`` lists all of them.
+
 Outputs (``--out``, written atomically): ``results.json`` (every figure, per frame and per
 clip), ``results.md`` (the table), ``psnr_vs_horizon.png`` and ``contact_sheet.png`` (true frames
 over the four predictions of the first clip).
@@ -71,6 +75,7 @@ from numpy.typing import NDArray
 
 from dreamx_phi_ros.errors import DreamXError
 from dreamx_phi_ros.predictor.chain import predict_chained
+from dreamx_phi_ros.trained_on import frame_period_for, warn_frame_period
 
 METHODS = ("student", "teacher", "copy", "blind", "vae")
 OBJECT_MARGIN = 2
@@ -401,6 +406,8 @@ class CandidateSet:
     """(K, 2, N)."""
     frames: NDArray[np.uint8]
     """(K, N, H, W, 3) true frames."""
+    period_s: float = 0.1
+    """Seconds between the planned poses, and between the true frames."""
 
 
 def choose(scores: list[float], success: NDArray[np.bool_]) -> tuple[list[int], float]:
@@ -462,7 +469,8 @@ def read_candidate_set(bag: Path, camera: str) -> CandidateSet:
     return CandidateSet(name=bag.name, frame=start, instruction=instruction,
                         kinds=[c["kind"] for c in cands],
                         success=np.array([bool(c["success"]) for c in cands]),
-                        poses=np.stack(poses), grippers=np.stack(grips), frames=np.stack(videos))
+                        poses=np.stack(poses), grippers=np.stack(grips), frames=np.stack(videos),
+                        period_s=float(index["period_ns"]) / 1e9)
 
 
 def candidate_figures(student: Any, sets: list[CandidateSet], config: EvalConfig,
@@ -769,6 +777,26 @@ def bars(results: dict[str, Any]) -> dict[str, Any]:
     return out
 
 
+def _frame_periods(student: Any, student_path: Path, dataset: Path | None,
+                   candidates: list[Path]) -> dict[str, Any]:
+    """The model's frame period and the held-out dataset's (1 / fps), warning where they differ;
+    the candidate sets' are added as they are read."""
+    periods: dict[str, Any] = {"model": frame_period_for(student.config.trained_on),
+                               "dataset": None, "candidates": {}}
+    if dataset is not None:
+        info = dataset / "meta" / "info.json"
+        try:
+            fps = float(json.loads(info.read_text(encoding="utf-8"))["fps"])
+        except (OSError, ValueError, KeyError, TypeError) as exc:
+            raise EvalError(f"{info}: cannot read the dataset's fps ({exc})") from exc
+        if not fps > 0:
+            raise EvalError(f"{info}: fps = {fps}: expected a positive number")
+        periods["dataset"] = 1.0 / fps
+        warn_frame_period(student.config.trained_on, 1.0 / fps, what=f"dataset {dataset}",
+                          model=str(student_path))
+    return periods
+
+
 def evaluate(student_path: Path, out: Path, config: EvalConfig, *, teacher_path: Path | None,
              dataset: Path | None, candidates: list[Path], show_progress: bool = True
              ) -> dict[str, Any]:
@@ -795,6 +823,8 @@ def evaluate(student_path: Path, out: Path, config: EvalConfig, *, teacher_path:
     if tmp.exists():
         shutil.rmtree(tmp)
     tmp.mkdir(parents=True)
+    periods = _frame_periods(student, student_path, dataset, candidates)
+    results["frame_period_s"] = periods
     if dataset is not None:
         clips = held_out_clips(dataset, config, window)
         quality, sheet = frame_quality(student, teacher, action_blind(student), clips, config,
@@ -804,6 +834,10 @@ def evaluate(student_path: Path, out: Path, config: EvalConfig, *, teacher_path:
         contact_sheet(sheet, tmp / "contact_sheet.png")
     if candidates:
         sets = [read_candidate_set(b, config.camera) for b in candidates]
+        for cs in sets:
+            periods["candidates"][cs.name] = cs.period_s
+            warn_frame_period(student.config.trained_on, cs.period_s,
+                              what=f"candidate set {cs.name}", model=str(student_path))
         results["candidates"] = candidate_figures(student, sets, config, show_progress)
     results["bars"] = bars(results)
     results["seconds"] = time.perf_counter() - started

@@ -13,8 +13,8 @@
     dreamx-phi model export RUN/checkpoints/step-N OUT [--init INIT]
                                                         # a teacher / distillation checkpoint's
                                                         # EMA weights as a model folder
-    dreamx-phi model with-trained-on CKPT OUT --cameras angle --plan-poses state
-                                                        # CKPT recording what it was trained on
+    dreamx-phi model with-trained-on CKPT OUT --cameras angle --plan-poses state \
+        --plan-gripper state --frame-period 0.1         # CKPT recording what it was trained on
                                                         # (for checkpoints from before the record)
 
 Checkpoints are folders of config.json + *.safetensors (see docs/model.md); outputs are written
@@ -114,6 +114,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                      help="dataset camera(s), side by side in this order, as `train --cameras`")
     rec.add_argument("--plan-poses", choices=("state", "action"), required=True)
     rec.add_argument("--plan-gripper", choices=("state", "action"), required=True)
+    rec.add_argument("--frame-period", type=float, default=0.0, metavar="SECONDS",
+                     help="seconds between the training clips' frames (1 / the dataset's fps, "
+                          "times the clip stride); 0 = not recorded (the tools take 0.1)")
     rec.add_argument("--overwrite", action="store_true")
     exp = sub.add_parser("export", help="a training checkpoint (teacher or distill stage) as a "
                                         "model folder, without resuming the run")
@@ -262,7 +265,8 @@ def deepen(checkpoint: Path, out: Path, *, layers: int, overwrite: bool = False)
 
 
 def with_trained_on(checkpoint: Path, out: Path, *, cameras: tuple[str, ...], plan_poses: str,
-                    plan_gripper: str, overwrite: bool = False) -> Path:
+                    plan_gripper: str, frame_period_s: float = 0.0,
+                    overwrite: bool = False) -> Path:
     """Write ``checkpoint`` to ``out`` with ``config.trained_on`` set; the weights are unchanged."""
     import dataclasses
 
@@ -271,17 +275,20 @@ def with_trained_on(checkpoint: Path, out: Path, *, cameras: tuple[str, ...], pl
 
     parts = load_checkpoint(checkpoint)
     record = TrainedOnConfig(cameras=cameras, plan_poses=plan_poses,  # type: ignore[arg-type]
-                             plan_gripper=plan_gripper)  # type: ignore[arg-type]
+                             plan_gripper=plan_gripper,  # type: ignore[arg-type]
+                             frame_period_s=frame_period_s)
     parts = dataclasses.replace(parts, config=dataclasses.replace(parts.config,
                                                                    trained_on=record))
     return save_checkpoint(out, parts, overwrite=overwrite)
 
 
 def _describe(record: Any) -> str:
-    if not record.cameras and not record.plan_poses and not record.plan_gripper:
+    if (not record.cameras and not record.plan_poses and not record.plan_gripper
+            and not record.frame_period_s):
         return "trained on: not recorded"
+    period = f"{record.frame_period_s:g} s" if record.frame_period_s else "?"
     return (f"trained on: cameras {list(record.cameras)}, plan poses {record.plan_poses or '?'}, "
-            f"plan gripper {record.plan_gripper or '?'}")
+            f"plan gripper {record.plan_gripper or '?'}, frames {period} apart")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -329,7 +336,7 @@ def run(args: argparse.Namespace) -> int:
         elif args.action == "with-trained-on":
             path = with_trained_on(args.checkpoint, args.out, cameras=tuple(args.cameras),
                                    plan_poses=args.plan_poses, plan_gripper=args.plan_gripper,
-                                   overwrite=args.overwrite)
+                                   frame_period_s=args.frame_period, overwrite=args.overwrite)
             record = load_checkpoint(path).config.trained_on
             print(f"wrote {args.checkpoint} to {path}, {_describe(record)}")
         else:

@@ -226,7 +226,8 @@ class LeRobotClips:
         from model.config import TrainedOnConfig
 
         self.trained_on = TrainedOnConfig(cameras=tuple(cameras), plan_poses=plan_poses,
-                                          plan_gripper=plan_gripper)
+                                          plan_gripper=plan_gripper,
+                                          frame_period_s=stride / self.reader.fps)
         """What the trained model records of how these clips were read (its config's
         ``trained_on``), so that evaluation and scoring read their inputs the same way."""
         key: dict[str, Any] = {"stride": stride, "cameras": cameras, "size": list(size),

@@ -1,10 +1,12 @@
 """Read a tool's inputs as the model's training clips were read (`ModelConfig.trained_on`).
 
 `dreamx-phi eval`, `score`, `demo` and the benches default `--camera` (and `--plan-poses` where
-they take it) to what the checkpoint records. A model that records nothing (a preset, a checkpoint
-from before the record) keeps the tools' earlier defaults, `angle` and `state`, which is how every
-such model here was trained. Naming another value than the recorded one is allowed, since
-measuring a model on a view it never saw is an experiment, but it is warned about on stderr.
+they take it) to what the checkpoint records, and `eval` and `score` warn when their inputs' frames
+are not the model's frame period apart. A model that records nothing (a preset, a checkpoint from
+before the record) keeps the tools' earlier defaults, `angle`, `state` and 0.1 s between frames,
+which is how every such model here was trained. Naming another value than the recorded one is
+allowed, since measuring a model on a view it never saw is an experiment, but it is warned about
+on stderr.
 """
 
 from __future__ import annotations
@@ -17,13 +19,18 @@ from dreamx_phi_ros.errors import DreamXError
 from model.config import ModelConfig, TrainedOnConfig
 from model.errors import ModelConfigError
 
-__all__ = ["FALLBACK_CAMERA", "FALLBACK_PLAN_POSES", "TrainedOnError", "camera_for",
-           "camera_of", "plan_poses_for", "plan_poses_of", "read_trained_on"]
+__all__ = ["FALLBACK_CAMERA", "FALLBACK_FRAME_PERIOD_S", "FALLBACK_PLAN_POSES", "TrainedOnError",
+           "camera_for", "camera_of", "frame_period_for", "frame_period_matches", "plan_poses_for",
+           "plan_poses_of", "read_trained_on", "warn_frame_period"]
 
 FALLBACK_CAMERA = "angle"
 """The camera of a model that records none: the view every such model here was trained on."""
 FALLBACK_PLAN_POSES: Literal["state"] = "state"
 """The plan poses of a model that records none: the measured ones, as those were trained."""
+FALLBACK_FRAME_PERIOD_S = 0.1
+"""The frame period of a model that records none: every such model here was trained at 10 fps."""
+FRAME_PERIOD_TOLERANCE = 0.01
+"""Relative difference under which two frame periods are the same (the node's plan tolerance)."""
 
 
 class TrainedOnError(DreamXError):
@@ -75,6 +82,31 @@ def plan_poses_for(trained_on: TrainedOnConfig, requested: str | None, *,
         _warn(f"--plan-poses {requested}: {model} was trained on plan poses read as "
               f"{recorded!r}")
     return cast(Literal["state", "action"], requested)
+
+
+def frame_period_for(trained_on: TrainedOnConfig) -> float:
+    """Seconds between the frames the model predicts: as recorded, else
+    `FALLBACK_FRAME_PERIOD_S`."""
+    return trained_on.frame_period_s or FALLBACK_FRAME_PERIOD_S
+
+
+def frame_period_matches(trained_on: TrainedOnConfig, period_s: float) -> bool:
+    """Whether frames ``period_s`` apart are the model's (within `FRAME_PERIOD_TOLERANCE`)."""
+    expected = frame_period_for(trained_on)
+    return abs(period_s - expected) <= FRAME_PERIOD_TOLERANCE * expected
+
+
+def warn_frame_period(trained_on: TrainedOnConfig, period_s: float, *, what: str,
+                      model: str) -> bool:
+    """Warn (and return True) when ``what``, whose frames are ``period_s`` apart, does not have
+    the model's frame period: the model's frame k would then be read as another time."""
+    if frame_period_matches(trained_on, period_s):
+        return False
+    expected = frame_period_for(trained_on)
+    how = "" if trained_on.frame_period_s else " (it records none; every such model is 10 fps)"
+    _warn(f"{what} has frames {period_s:g} s apart; {model} was trained on frames "
+          f"{expected:g} s apart{how}, so its figures there are outside what it learnt")
+    return True
 
 
 def camera_of(checkpoint: Path, requested: str | None) -> str:

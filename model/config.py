@@ -342,9 +342,16 @@ class TrainedOnConfig:
     """The plans' TCP poses: measured (``state``) or commanded (``action``); "" not recorded."""
     plan_gripper: Literal["", "state", "action"] = ""
     """The plans' gripper openings, likewise."""
+    frame_period_s: float = 0.0
+    """Seconds between a clip's frames (the dataset's frame period times the clip stride), which
+    is the period a plan's poses must have; 0 = not recorded."""
 
     def __post_init__(self) -> None:
         c = "TrainedOnConfig"
+        _require(isinstance(self.frame_period_s, (int, float))
+                 and not isinstance(self.frame_period_s, bool)
+                 and math.isfinite(self.frame_period_s) and self.frame_period_s >= 0, c,
+                 "frame_period_s", self.frame_period_s, "seconds >= 0 (0 = not recorded)")
         _require(isinstance(self.cameras, tuple) and len(set(self.cameras)) == len(self.cameras)
                  and all(isinstance(v, str) and v != "" for v in self.cameras), c, "cameras",
                  self.cameras, "a tuple of distinct non-empty camera names")

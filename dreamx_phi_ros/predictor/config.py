@@ -44,8 +44,9 @@ PARAMETERS: tuple[ParameterSpec, ...] = (
     ParameterSpec("warmup", True, "run one rollout at start so the first plan is served at speed"),
     ParameterSpec("arms", list(ARM_NAMES), "arms whose plan/<arm> PoseArray is part of a plan; "
                   "an arm not listed is identity poses with gripper 0"),
-    ParameterSpec("plan_period", 0.1, "seconds between planned poses (the model's frame period)",
-                  1e-3, 10.0),
+    ParameterSpec("plan_period", 0.0, "seconds between planned poses = between predicted "
+                  "frames; 0 = the model's frame period (config.json trained_on.frame_period_s, "
+                  "0.1 where it records none)", 0.0, 10.0),
     ParameterSpec("max_horizon", 0, "longest plan served, in poses; 0 = the model's max_frames. "
                   "A longer plan is predicted in chained windows (docs/node.md): about one "
                   "rollout's time per window, and less accurate", 0, 100000),
@@ -87,7 +88,7 @@ class NodeConfig:
     seed: int = 0
     warmup: bool = True
     arms: tuple[str, ...] = ARM_NAMES
-    plan_period: float = 0.1
+    plan_period: float = 0.0
     max_horizon: int = 0
     plan_frame: str = "world"
     plan_timeout: float = 0.5
@@ -124,6 +125,9 @@ class NodeConfig:
         ):
             raise ConfigError(f"parameter arms={list(self.arms)}: expected distinct names from "
                               f"{list(ARM_NAMES)}")
+        if 0 < self.plan_period < 1e-3:
+            raise ConfigError(f"parameter plan_period={self.plan_period!r}: expected 0 (the "
+                              "model's frame period) or at least 0.001 s")
         if self.max_horizon == 1:
             raise ConfigError("parameter max_horizon=1: expected 0 (the model's max_frames) or "
                               "at least 2 poses (pose 0 and one future pose)")

@@ -70,6 +70,8 @@ from dreamx_phi_ros.predictor.core import (
     RateLimiter,
 )
 from dreamx_phi_ros.scoring import metrics
+from dreamx_phi_ros.trained_on import frame_period_for, frame_period_matches
+from model.config import TrainedOnConfig
 
 DIAGNOSTIC_NAME = "dreamx_phi/predictor"
 
@@ -150,8 +152,20 @@ class PredictorNode(Node):
         self._limiter = RateLimiter(cfg.warn_period)
         self._lock = threading.Lock()
         self.max_horizon = cfg.max_horizon or int(predictor.max_frames)
+        # Which view and frame period the weights learnt (a checkpoint's record; test doubles
+        # have none): the image topic is the user's remapping, so say it rather than guess.
+        trained_on = getattr(getattr(predictor, "config", None), "trained_on", None)
+        if not isinstance(trained_on, TrainedOnConfig):
+            trained_on = TrainedOnConfig()
+        self.plan_period = cfg.plan_period or frame_period_for(trained_on)
+        """Seconds between planned poses: the parameter, or the model's frame period."""
+        if cfg.plan_period and not frame_period_matches(trained_on, cfg.plan_period):
+            self.get_logger().warning(
+                f"plan_period={cfg.plan_period} s, but {self.model_name} was trained on frames "
+                f"{frame_period_for(trained_on)} s apart: its frame k is then not at k * "
+                "plan_period; leave plan_period at 0 to take the model's")
         self._assembler = PlanAssembler(AssemblyConfig(
-            arms=cfg.arms, period_s=cfg.plan_period, max_frames=self.max_horizon,
+            arms=cfg.arms, period_s=self.plan_period, max_frames=self.max_horizon,
             frame_id=cfg.plan_frame, timeout_s=cfg.plan_timeout,
         ))
         self._queue = PlanQueue(cfg.plan_queue_depth)
@@ -197,13 +211,11 @@ class PredictorNode(Node):
         self._wake = self.create_guard_condition(self._serve, callback_group=model_group)
         self.create_timer(min(cfg.plan_timeout / 4, 0.05), self._expire, input_group)
         self.create_timer(cfg.diagnostics_period, self._publish_diagnostics, diagnostics_group)
-        # Which view the weights learnt (a checkpoint's record; test doubles have none): the
-        # image topic is the user's remapping, so say it rather than guess from frame ids.
-        trained_on = getattr(getattr(predictor, "config", None), "trained_on", None)
-        views = list(getattr(trained_on, "cameras", ()) or ())
+        views = list(trained_on.cameras)
         self.get_logger().info(
             f"serving {self.model_name} ({predictor.image_size[0]}x{predictor.image_size[1]}, "
-            f"{predictor.max_frames} frames per window, plans up to {self.max_horizon} poses) "
+            f"{predictor.max_frames} frames per window, plans up to {self.max_horizon} poses "
+            f"{self.plan_period:g} s apart) "
             f"for arms {list(cfg.arms)}, "
             f"{cfg.image_transport} camera"
             + (f"; trained on camera {', '.join(views)}" if views else "")

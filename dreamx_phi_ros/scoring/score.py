@@ -137,6 +137,8 @@ def score_bag(config: ScoreConfig, predictor: PredictorLike) -> dict[str, Any]:
     if not chosen:
         raise ScoreError(f"bag {config.bag}: no plan stamp matches the chosen times; plans span "
                          f"{_span(recording)}")
+    _warn_periods(predictor, {c.plan.period_ns for s in chosen for c in recording.plans[s]}
+                  | {c.plan.period_ns for c in extra}, config.bag)
     t0 = recording.stamps_ns[0]
     tmp = config.out.parent / f".{config.out.name}.partial-{os.getpid()}"
     config.out.parent.mkdir(parents=True, exist_ok=True)
@@ -176,6 +178,20 @@ def score_bag(config: ScoreConfig, predictor: PredictorLike) -> dict[str, Any]:
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
     return results
+
+
+def _warn_periods(predictor: PredictorLike, periods_ns: set[int], bag: Path) -> None:
+    """Warn for each plan period that is not the model's frame period (a model that records
+    none, or a test double without a config, is taken as 10 fps)."""
+    from dreamx_phi_ros.trained_on import warn_frame_period
+    from model.config import TrainedOnConfig
+
+    trained_on = getattr(getattr(predictor, "config", None), "trained_on", None)
+    if not isinstance(trained_on, TrainedOnConfig):
+        trained_on = TrainedOnConfig()
+    for period_ns in sorted(periods_ns):
+        warn_frame_period(trained_on, period_ns / 1e9, what=f"a plan in {bag}",
+                          model=predictor.name)
 
 
 def _score_time(index: int, stamp: int, t0: int, candidates: list[Candidate],

@@ -418,6 +418,28 @@ def test_eval_runs_on_a_tiny_held_out_subset(tmp_path: Path) -> None:
         assert (out / name).stat().st_size > 0
     assert "action faithfulness" in (out / "results.md").read_text()
     assert "object PSNR" in (out / "results.md").read_text()
+    # Every input is at the 0.1 s of a model that records no frame period.
+    assert results["frame_period_s"] == {"model": 0.1, "dataset": 0.1,
+                                         "candidates": {CANDIDATES.name: 0.1}}
+
+
+def test_inputs_at_another_frame_period_are_named(tmp_path: Path,
+                                                   capsys: pytest.CaptureFixture[str]) -> None:
+    from types import SimpleNamespace
+
+    from dreamx_phi_ros.evaluation import _frame_periods
+    from model.config import TrainedOnConfig
+
+    (tmp_path / "ds" / "meta").mkdir(parents=True)
+    (tmp_path / "ds" / "meta" / "info.json").write_text(json.dumps({"fps": 10}))
+    five = SimpleNamespace(config=SimpleNamespace(trained_on=TrainedOnConfig(frame_period_s=0.2)))
+    periods = _frame_periods(five, Path("m"), tmp_path / "ds", [])
+    assert periods == {"model": 0.2, "dataset": 0.1, "candidates": {}}
+    assert f"dataset {tmp_path / 'ds'} has frames 0.1 s apart; m was trained on frames 0.2 s" in (
+        capsys.readouterr().err)
+    (tmp_path / "ds" / "meta" / "info.json").write_text(json.dumps({"fps": 0}))
+    with pytest.raises(EvalError, match="fps = 0.0: expected a positive number"):
+        _frame_periods(five, Path("m"), tmp_path / "ds", [])
 
 
 def test_autoencoded_ends_are_the_last_frame_of_the_window_ending_at_the_horizon() -> None:

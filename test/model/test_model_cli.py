@@ -32,11 +32,14 @@ def test_model_with_trained_on_records_and_keeps_the_weights(tmp_path, capsys) -
     assert main(["model", "info", str(src)]) == 0
     assert "trained on: not recorded" in capsys.readouterr().out
     assert main(["model", "with-trained-on", str(src), str(out), "--cameras", "front_close",
-                 "--plan-poses", "action", "--plan-gripper", "action"]) == 0
-    assert "trained on: cameras ['front_close'], plan poses action" in capsys.readouterr().out
+                 "--plan-poses", "action", "--plan-gripper", "action",
+                 "--frame-period", "0.2"]) == 0
+    assert ("trained on: cameras ['front_close'], plan poses action, plan gripper action, "
+            "frames 0.2 s apart") in capsys.readouterr().out
     before, after = load_checkpoint(src), load_checkpoint(out)
     assert after.config.trained_on == TrainedOnConfig(cameras=("front_close",),
-                                                      plan_poses="action", plan_gripper="action")
+                                                      plan_poses="action", plan_gripper="action",
+                                                      frame_period_s=0.2)
     for a, b in zip(before.transformer.state_dict().values(),
                     after.transformer.state_dict().values(), strict=True):
         assert torch.equal(a, b)

@@ -11,8 +11,11 @@ from dreamx_phi_ros.trained_on import (
     TrainedOnError,
     camera_for,
     camera_of,
+    frame_period_for,
+    frame_period_matches,
     plan_poses_for,
     read_trained_on,
+    warn_frame_period,
 )
 from model.config import ModelConfig, TrainedOnConfig, preset
 from model.errors import ModelConfigError
@@ -29,7 +32,11 @@ def test_the_record_validates_and_survives_the_json_round_trip(tmp_path: Path) -
     assert ModelConfig.load_json(tmp_path / "config.json").trained_on == record
     for bad, field in (({"cameras": ("a", "a")}, "cameras"), ({"cameras": ("",)}, "cameras"),
                        ({"plan_poses": "measured"}, "plan_poses"),
-                       ({"plan_gripper": "cmd"}, "plan_gripper")):
+                       ({"plan_gripper": "cmd"}, "plan_gripper"),
+                       ({"frame_period_s": -0.1}, "frame_period_s"),
+                       ({"frame_period_s": float("nan")}, "frame_period_s"),
+                       ({"frame_period_s": True}, "frame_period_s"),
+                       ({"frame_period_s": "0.1"}, "frame_period_s")):
         with pytest.raises(ModelConfigError, match=f"TrainedOnConfig.{field}"):
             TrainedOnConfig(**bad)  # type: ignore[arg-type]
     with pytest.raises(ModelConfigError, match="unknown key"):
@@ -73,4 +80,19 @@ def test_the_shipped_model_records_what_it_was_trained_on() -> None:
 
     shipped = Path(dreamx_phi_ros.__file__).resolve().parent / "default_model"
     assert read_trained_on(shipped) == TrainedOnConfig(cameras=("angle",), plan_poses="state",
-                                                       plan_gripper="state")
+                                                       plan_gripper="state", frame_period_s=0.1)
+
+
+def test_inputs_of_another_frame_period_are_warned_about(capsys: pytest.CaptureFixture[str]) -> None:
+    five = TrainedOnConfig(frame_period_s=0.2)
+    assert frame_period_for(five) == 0.2
+    assert frame_period_for(TrainedOnConfig()) == 0.1  # every model without the record is 10 fps
+    assert frame_period_matches(five, 0.2 * 1.005)
+    assert not frame_period_matches(five, 0.1)
+    assert not warn_frame_period(five, 0.2, what="set s", model="m")
+    assert capsys.readouterr().err == ""
+    assert warn_frame_period(five, 0.1, what="set s", model="m")
+    assert "set s has frames 0.1 s apart; m was trained on frames 0.2 s apart" in (
+        capsys.readouterr().err)
+    assert warn_frame_period(TrainedOnConfig(), 0.2, what="set s", model="m")
+    assert "records none" in capsys.readouterr().err

@@ -280,3 +280,31 @@ def test_a_model_error_drops_the_plan_and_the_node_keeps_serving() -> None:
         probe.send_plan(2_000, [0.0] * 3)
         wait_for(lambda: len(probe.completed()) == 1, what="the next rollout")
         assert node.counters.get("dropped_model_error") == 1
+
+
+def test_plan_period_zero_takes_the_model_frame_period() -> None:
+    """A model trained on frames 0.2 s apart is served 0.2 s plans without a plan_period; a
+    plan at the old default spacing is then refused, not predicted at the wrong times."""
+    from types import SimpleNamespace
+
+    from model.config import TrainedOnConfig
+
+    predictor = EncodingPredictor(max_frames=5)
+    predictor.config = SimpleNamespace(trained_on=TrainedOnConfig(frame_period_s=0.2))  # type: ignore[attr-defined]
+    with start(predictor, warn_period=60.0) as (node, probe):
+        assert node.config.plan_period == 0.0
+        assert node.plan_period == pytest.approx(0.2)
+        connect(probe)
+        send_image(probe, node, 1_000, value=3)
+        probe.left.publish(pose_array(5_000, [0.0] * 3))
+        probe.right.publish(pose_array(5_000, [0.0] * 3))
+        probe.gripper.publish(trajectory(5_000, 3))  # 0.1 s apart
+        wait_for(lambda: node.counters.get("dropped_invalid_bad_period") == 1,
+                 what=lambda: f"a bad_period drop, have {node.counters.snapshot()}")
+        probe.left.publish(pose_array(6_000, [0.0] * 3))
+        probe.right.publish(pose_array(6_000, [0.0] * 3))
+        probe.gripper.publish(trajectory(6_000, 3, period_s=0.2))
+        wait_for(lambda: len(probe.completed()) == 1, what="the 0.2 s plan")
+        done = probe.completed()[0]
+        assert done["period_ns"] == str(200_000_000)
+        assert done["last_stamp_ns"] == str(6_000 + 2 * 200_000_000)

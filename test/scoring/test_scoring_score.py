@@ -241,6 +241,14 @@ def test_score_reads_the_camera_the_model_was_trained_on(tmp_path: Path,
     assert "--camera angle:" in err
     assert "trained on ['front_close']" in err
     assert "lacks /observation/angle/image" in err
+    # Plans 0.1 s apart for a model trained on frames 0.2 s apart are scored, and named.
+    parts.config = dataclasses.replace(parts.config, trained_on=TrainedOnConfig(
+        cameras=("front_close",), frame_period_s=0.2))
+    save_checkpoint(tmp_path / "tiny5", parts)
+    assert main(["score", str(bag), "--checkpoint", str(tmp_path / "tiny5"), "--out",
+                 str(tmp_path / "r3"), "--limit", "1"]) == 0
+    assert f"a plan in {bag} has frames 0.1 s apart; tiny was trained on frames 0.2 s" in (
+        capsys.readouterr().err)
 
 
 def test_simulator_candidate_sets_are_scored_against_their_own_rollout(tmp_path: Path) -> None:

@@ -65,9 +65,11 @@ def test_teacher_trains_on_a_converted_dataset(tmp_path: Path) -> None:
     def record(folder: Path) -> TrainedOnConfig:
         return ModelConfig.load_json(folder / "config.json").trained_on
 
+    period = 1.0 / clips.reader.fps  # stride 1: the dataset's own frame period
     assert record(out / "model") == TrainedOnConfig(cameras=("angle",), plan_poses="state",
-                                                    plan_gripper="action")
-    wanted = TrainedOnConfig(cameras=("top",), plan_poses="action", plan_gripper="state")
+                                                    plan_gripper="action", frame_period_s=period)
+    wanted = TrainedOnConfig(cameras=("top",), plan_poses="action", plan_gripper="state",
+                             frame_period_s=period)
     assert record(other / "model") == wanted
     assert record(export_training_checkpoint(other, tmp_path / "exported")) == wanted
     assert main(["train", "distill", "--dataset", "synthetic:2", "--config", "tiny",
