@@ -777,8 +777,7 @@ def bars(results: dict[str, Any]) -> dict[str, Any]:
     return out
 
 
-def _frame_periods(student: Any, student_path: Path, dataset: Path | None,
-                   candidates: list[Path]) -> dict[str, Any]:
+def _frame_periods(student: Any, student_path: Path, dataset: Path | None) -> dict[str, Any]:
     """The model's frame period and the held-out dataset's (1 / fps), warning where they differ;
     the candidate sets' are added as they are read."""
     periods: dict[str, Any] = {"model": frame_period_for(student.config.trained_on),
@@ -823,7 +822,7 @@ def evaluate(student_path: Path, out: Path, config: EvalConfig, *, teacher_path:
     if tmp.exists():
         shutil.rmtree(tmp)
     tmp.mkdir(parents=True)
-    periods = _frame_periods(student, student_path, dataset, candidates)
+    periods = _frame_periods(student, student_path, dataset)
     results["frame_period_s"] = periods
     if dataset is not None:
         clips = held_out_clips(dataset, config, window)

@@ -433,13 +433,13 @@ def test_inputs_at_another_frame_period_are_named(tmp_path: Path,
     (tmp_path / "ds" / "meta").mkdir(parents=True)
     (tmp_path / "ds" / "meta" / "info.json").write_text(json.dumps({"fps": 10}))
     five = SimpleNamespace(config=SimpleNamespace(trained_on=TrainedOnConfig(frame_period_s=0.2)))
-    periods = _frame_periods(five, Path("m"), tmp_path / "ds", [])
+    periods = _frame_periods(five, Path("m"), tmp_path / "ds")
     assert periods == {"model": 0.2, "dataset": 0.1, "candidates": {}}
     assert f"dataset {tmp_path / 'ds'} has frames 0.1 s apart; m was trained on frames 0.2 s" in (
         capsys.readouterr().err)
     (tmp_path / "ds" / "meta" / "info.json").write_text(json.dumps({"fps": 0}))
     with pytest.raises(EvalError, match="fps = 0.0: expected a positive number"):
-        _frame_periods(five, Path("m"), tmp_path / "ds", [])
+        _frame_periods(five, Path("m"), tmp_path / "ds")
 
 
 def test_autoencoded_ends_are_the_last_frame_of_the_window_ending_at_the_horizon() -> None:
