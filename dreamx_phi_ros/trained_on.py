@@ -21,7 +21,7 @@ from model.errors import ModelConfigError
 
 __all__ = ["FALLBACK_CAMERA", "FALLBACK_FRAME_PERIOD_S", "FALLBACK_PLAN_POSES", "TrainedOnError",
            "camera_for", "camera_of", "frame_period_for", "frame_period_matches", "plan_poses_for",
-           "plan_poses_of", "read_trained_on", "warn_frame_period"]
+           "plan_poses_of", "read_trained_on", "trained_on_of", "warn_frame_period"]
 
 FALLBACK_CAMERA = "angle"
 """The camera of a model that records none: the view every such model here was trained on."""
@@ -47,6 +47,13 @@ def read_trained_on(checkpoint: Path) -> TrainedOnConfig:
         return ModelConfig.load_json(file).trained_on
     except ModelConfigError as exc:
         raise TrainedOnError(str(exc)) from exc
+
+
+def trained_on_of(predictor: object) -> TrainedOnConfig:
+    """The record of a loaded predictor (``predictor.config.trained_on``); empty for one that
+    has none (a test double), which the tools then take as every such model here was trained."""
+    record = getattr(getattr(predictor, "config", None), "trained_on", None)
+    return record if isinstance(record, TrainedOnConfig) else TrainedOnConfig()
 
 
 def _warn(message: str) -> None:

@@ -70,8 +70,7 @@ from dreamx_phi_ros.predictor.core import (
     RateLimiter,
 )
 from dreamx_phi_ros.scoring import metrics
-from dreamx_phi_ros.trained_on import frame_period_for, frame_period_matches
-from model.config import TrainedOnConfig
+from dreamx_phi_ros.trained_on import frame_period_for, frame_period_matches, trained_on_of
 
 DIAGNOSTIC_NAME = "dreamx_phi/predictor"
 
@@ -154,9 +153,7 @@ class PredictorNode(Node):
         self.max_horizon = cfg.max_horizon or int(predictor.max_frames)
         # Which view and frame period the weights learnt (a checkpoint's record; test doubles
         # have none): the image topic is the user's remapping, so say it rather than guess.
-        trained_on = getattr(getattr(predictor, "config", None), "trained_on", None)
-        if not isinstance(trained_on, TrainedOnConfig):
-            trained_on = TrainedOnConfig()
+        trained_on = trained_on_of(predictor)
         self.plan_period = cfg.plan_period or frame_period_for(trained_on)
         """Seconds between planned poses: the parameter, or the model's frame period."""
         if cfg.plan_period and not frame_period_matches(trained_on, cfg.plan_period):

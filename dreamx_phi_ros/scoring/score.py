@@ -183,12 +183,9 @@ def score_bag(config: ScoreConfig, predictor: PredictorLike) -> dict[str, Any]:
 def _warn_periods(predictor: PredictorLike, periods_ns: set[int], bag: Path) -> None:
     """Warn for each plan period that is not the model's frame period (a model that records
     none, or a test double without a config, is taken as 10 fps)."""
-    from dreamx_phi_ros.trained_on import warn_frame_period
-    from model.config import TrainedOnConfig
+    from dreamx_phi_ros.trained_on import trained_on_of, warn_frame_period
 
-    trained_on = getattr(getattr(predictor, "config", None), "trained_on", None)
-    if not isinstance(trained_on, TrainedOnConfig):
-        trained_on = TrainedOnConfig()
+    trained_on = trained_on_of(predictor)
     for period_ns in sorted(periods_ns):
         warn_frame_period(trained_on, period_ns / 1e9, what=f"a plan in {bag}",
                           model=predictor.name)
