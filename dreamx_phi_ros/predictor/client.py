@@ -17,11 +17,13 @@ The client owns a private rclpy context and a spinning thread; use it as a conte
 
 from __future__ import annotations
 
+import json
 import threading
 import time
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from types import TracebackType
+from typing import Any
 
 import numpy as np
 import numpy.typing as npt
@@ -69,8 +71,9 @@ class PlanRequest:
     """arm name -> (T, 4, 4); pose 0 is the current state."""
     grippers: Mapping[str, npt.NDArray[np.float64]]
     """arm name -> (T,) openings in [0, 1]; same arms as ``poses``."""
-    period_s: float = 0.1
-    """Seconds between planned poses (the node's ``plan_period``)."""
+    period_s: float | None = None
+    """Seconds between planned poses; None = the node's (``plan_period_s`` on its
+    ``prediction/info``, read by :meth:`PredictorClient.wait_for_predictor`)."""
     stamp_ns: int | None = None
     """Time of pose 0 (the observation's time); None = the client's clock now."""
     frame_id: str = "world"
@@ -92,8 +95,9 @@ class PlanRequest:
                     f"{np.shape(self.grippers[arm])}; expected ({horizon}, 4, 4) and ({horizon},) "
                     "like the other arms"
                 )
-        if not self.period_s > 0:
-            raise PredictorError(f"PlanRequest.period_s={self.period_s}: expected > 0")
+        if self.period_s is not None and not self.period_s > 0:
+            raise PredictorError(f"PlanRequest.period_s={self.period_s}: expected > 0, or None "
+                                 "for the predictor's own period")
 
     @property
     def horizon(self) -> int:
@@ -139,7 +143,9 @@ class PredictorClient:
         self._node.create_subscription(Image, "prediction/filmstrip", self._on_strip, out_qos)
         self._node.create_subscription(DiagnosticStatus, "prediction/rollout", self._on_status,
                                        out_qos)
+        self._node.create_subscription(String, "prediction/info", self._on_info, instruction_qos())
         self._lock = threading.Lock()
+        self._info: dict[str, Any] | None = None
         self._waiters: dict[int, _Waiter] = {}
         self._last_stamp = -1
         self._executor = SingleThreadedExecutor(context=self._context)
@@ -167,15 +173,24 @@ class PredictorClient:
             self._node.destroy_node()
         rclpy.try_shutdown(context=self._context)
 
+    @property
+    def info(self) -> dict[str, Any] | None:
+        """The predictor's ``prediction/info`` (model, image size, horizon, ``plan_period_s``,
+        arms), or None before it arrived."""
+        with self._lock:
+            return None if self._info is None else dict(self._info)
+
     def wait_for_predictor(self, timeout_s: float | None = None, arms: Sequence[str] = ("left",)
                            ) -> None:
-        """Block until a predictor subscribes to our plans and publishes rollouts."""
+        """Block until a predictor subscribes to our plans, publishes rollouts and its
+        ``prediction/info`` has arrived."""
         deadline = time.monotonic() + (self.timeout_s if timeout_s is None else timeout_s)
         while time.monotonic() < deadline:
             if (all(self._arm_pubs[a].get_subscription_count() > 0 for a in arms)
                     and self._gripper_pub.get_subscription_count() > 0
                     and self._node.count_publishers(self._resolve("prediction/rollout")) > 0
-                    and self._node.count_publishers(self._resolve("prediction/filmstrip")) > 0):
+                    and self._node.count_publishers(self._resolve("prediction/filmstrip")) > 0
+                    and self.info is not None):
                 return
             time.sleep(0.01)
         raise PredictorTimeoutError(f"no predictor node found on {self._resolve('plan/gripper')} "
@@ -194,13 +209,14 @@ class PredictorClient:
         """Send all plans at once (the node batches them) and wait for every rollout."""
         if not plans:
             return []
+        periods = [self._period(plan) for plan in plans]  # raises before anything is sent
         stamps = self._stamps(plans)
         waiters = {stamp: _Waiter() for stamp in stamps}
         with self._lock:
             self._waiters.update(waiters)
         try:
-            for stamp, plan in zip(stamps, plans, strict=True):
-                self._publish(stamp, plan)
+            for stamp, plan, period in zip(stamps, plans, periods, strict=True):
+                self._publish(stamp, plan, period)
             deadline = time.monotonic() + (self.timeout_s if timeout_s is None else timeout_s)
             for stamp in stamps:
                 if not waiters[stamp].done.wait(max(0.0, deadline - time.monotonic())):
@@ -230,16 +246,36 @@ class PredictorClient:
                 stamps.append(stamp)
         return stamps
 
-    def _publish(self, stamp: int, plan: PlanRequest) -> None:
+    def _publish(self, stamp: int, plan: PlanRequest, period_s: float) -> None:
         arms = [a for a in ARM_NAMES if a in plan.poses]
         for arm in arms:
             self._arm_pubs[arm].publish(matrices_to_posearray(
                 np.asarray(plan.poses[arm], dtype=np.float64),
                 header=make_header(stamp, plan.frame_id, "rclpy"), flavour="rclpy"))
         positions = np.stack([np.asarray(plan.grippers[a], dtype=np.float64) for a in arms], 1)
-        times = np.arange(plan.horizon) * plan.period_s
+        times = np.arange(plan.horizon) * period_s
         self._gripper_pub.publish(arrays_to_jointtrajectory(
             arms, positions, times, stamp_ns=stamp, frame_id=plan.frame_id, flavour="rclpy"))
+
+    def _period(self, plan: PlanRequest) -> float:
+        if plan.period_s is not None:
+            return plan.period_s
+        info = self.info
+        if info is None:
+            raise PredictorError("PlanRequest.period_s is None (the predictor's period) but no "
+                                 f"{self._resolve('prediction/info')} has arrived: call "
+                                 "wait_for_predictor() first, or give period_s")
+        return float(info["plan_period_s"])
+
+    def _on_info(self, msg: String) -> None:
+        try:
+            info = json.loads(msg.data)
+            float(info["plan_period_s"])
+        except (ValueError, TypeError, KeyError) as error:
+            self._node.get_logger().warning(f"ignoring a malformed prediction/info ({error})")
+            return
+        with self._lock:
+            self._info = info
 
     def _on_strip(self, msg: Image) -> None:
         stamp = output.stamp_ns_of(msg)

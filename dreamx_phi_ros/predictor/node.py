@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import argparse
 import functools
+import json
 import sys
 import threading
 import time
@@ -185,6 +186,9 @@ class PredictorNode(Node):
         self._rollout_pub = self.create_publisher(DiagnosticStatus, "prediction/rollout",
                                                   qos_profile("reliable", cfg.output_qos_depth))
         self._diag_pub = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
+        # What a client needs before its first plan, once, transient local (docs/node.md).
+        self._info_pub = self.create_publisher(String, "prediction/info", instruction_qos())
+        self._info_pub.publish(String(data=json.dumps(self.info())))
 
         image_qos = qos_profile(cfg.image_qos, cfg.image_qos_depth)
         if cfg.image_transport == "compressed":
@@ -444,6 +448,17 @@ class PredictorNode(Node):
             stamp, ok=False, message=f"dropped: {reason}", model=self.model_name,
             values={"reason": reason, "detail": message},
         ))
+
+    def info(self) -> dict[str, object]:
+        """The node's fixed facts, published once on ``prediction/info`` as JSON."""
+        return {
+            "model": self.model_name,
+            "image_size": [int(v) for v in self.predictor.image_size],
+            "max_frames": int(self.predictor.max_frames), "max_horizon": self.max_horizon,
+            "plan_period_s": self.plan_period, "arms": list(self.config.arms),
+            "plan_frame": self.config.plan_frame,
+            "trained_on_cameras": list(trained_on_of(self.predictor).cameras),
+        }
 
     def diagnostics_values(self) -> dict[str, object]:
         counts = self.counters.snapshot()

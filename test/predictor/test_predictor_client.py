@@ -22,16 +22,23 @@ from dreamx_phi_ros.predictor.client import (
 from dreamx_phi_ros.predictor.node import PredictorNode, qos_profile
 
 
-def plan(x: float, horizon: int = 4, stamp_ns: int | None = 1_000) -> PlanRequest:
+def plan(x: float, horizon: int = 4, stamp_ns: int | None = 1_000,
+         period_s: float | None = None) -> PlanRequest:
     poses = np.tile(np.eye(4), (horizon, 1, 1))
     poses[:, 0, 3] = x
     return PlanRequest(poses={"left": poses, "right": np.tile(np.eye(4), (horizon, 1, 1))},
                        grippers={"left": np.full(horizon, 0.5), "right": np.zeros(horizon)},
-                       stamp_ns=stamp_ns)
+                       stamp_ns=stamp_ns, period_s=period_s)
 
 
 def test_client_predicts_one_and_many_plans_and_reports_drops() -> None:
+    from types import SimpleNamespace
+
+    from model.config import TrainedOnConfig
+
+    # A model of frames 0.2 s apart: plans without a period_s take the node's, not 0.1 s.
     predictor = EncodingPredictor(max_frames=6, delay_s=0.3)
+    predictor.config = SimpleNamespace(trained_on=TrainedOnConfig(frame_period_s=0.2))  # type: ignore[attr-defined]
 
     def node_factory(context: Context) -> PredictorNode:
         # A long part timeout: on a loaded CPU a plan's last part can arrive more than the
@@ -48,6 +55,11 @@ def test_client_predicts_one_and_many_plans_and_reports_drops() -> None:
     ) as client:
         publisher = camera.create_publisher(Image, "observation/image", qos_profile("reliable", 5))
         client.wait_for_predictor(arms=("left", "right"))
+        info = client.info
+        assert info is not None
+        assert info["plan_period_s"] == pytest.approx(0.2)
+        assert (info["max_frames"], info["image_size"]) == (6, [12, 16])
+        assert info["arms"] == ["left", "right"]
         wait_for(lambda: publisher.get_subscription_count() > 0, what="camera discovery")
         publisher.publish(rgb_message(1_000, 40))
         wait_for(lambda: node.counters.get("images_received") == 1, what="the image")
@@ -58,7 +70,7 @@ def test_client_predicts_one_and_many_plans_and_reports_drops() -> None:
         assert rollout.frames[:, 0, 0, 0].tolist() == [0, 1, 2, 3]
         assert rollout.frames[0, 0, 0, 1] == 2
         assert rollout.frames[0, 0, 0, 2] == 40
-        assert rollout.stamps_ns == [1_000 + k * 100_000_000 for k in range(4)]
+        assert rollout.stamps_ns == [1_000 + k * 200_000_000 for k in range(4)]
         assert rollout.frame_id == "top_optical"
 
         # Candidates from one observation share a stamp: the client separates them by 1 ns.
@@ -77,14 +89,20 @@ def test_client_predicts_one_and_many_plans_and_reports_drops() -> None:
         with pytest.raises(PlanDroppedError, match="too_long") as caught:
             client.predict(plan(0.0, horizon=9))
         assert caught.value.reason == "invalid_too_long"
+        # An explicit period other than the node's is refused by the node, by name.
+        with pytest.raises(PlanDroppedError, match="bad_period"):
+            client.predict(plan(0.0, stamp_ns=5_000, period_s=0.1))
 
 
 def test_client_times_out_without_a_predictor() -> None:
     with PredictorClient(namespace="/nobody_here") as client:
         with pytest.raises(PredictorTimeoutError, match="no predictor node found"):
             client.wait_for_predictor(timeout_s=0.3)
-        with pytest.raises(PredictorTimeoutError, match="no rollout for plans"):
+        assert client.info is None
+        with pytest.raises(PredictorError, match="no /nobody_here/prediction/info has arrived"):
             client.predict(plan(0.0), timeout_s=0.3)
+        with pytest.raises(PredictorTimeoutError, match="no rollout for plans"):
+            client.predict(plan(0.0, period_s=0.1), timeout_s=0.3)
 
 
 def test_plan_request_is_validated() -> None:
@@ -94,3 +112,5 @@ def test_plan_request_is_validated() -> None:
         PlanRequest(poses={"left": np.tile(np.eye(4), (3, 1, 1)),
                            "right": np.tile(np.eye(4), (2, 1, 1))},
                     grippers={"left": np.zeros(3), "right": np.zeros(2)})
+    with pytest.raises(PredictorError, match="period_s=0.0: expected > 0, or None"):
+        plan(0.0, period_s=0.0)
