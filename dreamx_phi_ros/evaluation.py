@@ -75,7 +75,7 @@ from numpy.typing import NDArray
 
 from dreamx_phi_ros.errors import DreamXError
 from dreamx_phi_ros.predictor.chain import predict_chained
-from dreamx_phi_ros.trained_on import frame_period_for, warn_frame_period
+from dreamx_phi_ros.trained_on import frame_period_for, trained_on_of, warn_frame_period
 
 METHODS = ("student", "teacher", "copy", "blind", "vae")
 OBJECT_MARGIN = 2
@@ -780,7 +780,8 @@ def bars(results: dict[str, Any]) -> dict[str, Any]:
 def _frame_periods(student: Any, student_path: Path, dataset: Path | None) -> dict[str, Any]:
     """The model's frame period and the held-out dataset's (1 / fps), warning where they differ;
     the candidate sets' are added as they are read."""
-    periods: dict[str, Any] = {"model": frame_period_for(student.config.trained_on),
+    trained_on = trained_on_of(student)
+    periods: dict[str, Any] = {"model": frame_period_for(trained_on),
                                "dataset": None, "candidates": {}}
     if dataset is not None:
         info = dataset / "meta" / "info.json"
@@ -791,7 +792,7 @@ def _frame_periods(student: Any, student_path: Path, dataset: Path | None) -> di
         if not fps > 0:
             raise EvalError(f"{info}: fps = {fps}: expected a positive number")
         periods["dataset"] = 1.0 / fps
-        warn_frame_period(student.config.trained_on, 1.0 / fps, what=f"dataset {dataset}",
+        warn_frame_period(trained_on, 1.0 / fps, what=f"dataset {dataset}",
                           model=str(student_path))
     return periods
 
@@ -835,7 +836,7 @@ def evaluate(student_path: Path, out: Path, config: EvalConfig, *, teacher_path:
         sets = [read_candidate_set(b, config.camera) for b in candidates]
         for cs in sets:
             periods["candidates"][cs.name] = cs.period_s
-            warn_frame_period(student.config.trained_on, cs.period_s,
+            warn_frame_period(trained_on_of(student), cs.period_s,
                               what=f"candidate set {cs.name}", model=str(student_path))
         results["candidates"] = candidate_figures(student, sets, config, show_progress)
     results["bars"] = bars(results)
