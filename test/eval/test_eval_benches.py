@@ -127,3 +127,42 @@ def test_choice_margins_names_a_file_that_is_not_eval_results(
     with pytest.raises(SystemExit):
         main([str(broken)])
     assert "1 kinds, 2 scores" in capsys.readouterr().err
+
+
+def test_choice_rules_rank_the_goal_itself_first_under_every_rule() -> None:
+    from bench.choice_rules import RULES, rule_scores
+
+    rng = np.random.default_rng(0)
+    goal = rng.integers(0, 256, (8, 12, 3), dtype=np.uint8)
+    near = np.clip(goal.astype(int) + 20, 0, 255).astype(np.uint8)
+    far = 255 - goal
+    # three candidates, five frames each: their last frame is goal, near and far
+    ends = np.stack([goal, near, far])
+    pred = {s: np.repeat(ends[:, None], 5, axis=1) for s in (0, 7)}
+
+    def latents(frames: np.ndarray) -> np.ndarray:  # a stand-in encoder: the pixels themselves
+        return frames.reshape(len(frames), -1).astype(np.float64)
+
+    scores = rule_scores(pred, goal, 3, latents)
+    assert set(scores) == set(RULES)
+    for rule in RULES:
+        assert scores[rule][0] > scores[rule][1] > scores[rule][2], rule
+    assert scores["psnr_end"][0] == pytest.approx(100.0)  # psnr()'s cap for identical frames
+
+
+def test_choice_rules_bench_runs_on_the_sample_candidate_set(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    from bench import choice_rules
+    from model.checkpoint import build_model, save_checkpoint
+    from model.config import preset
+
+    save_checkpoint(tmp_path / "tiny", build_model(preset("tiny"), seed=0))
+    assert choice_rules.main(["--model", str(tmp_path / "tiny"), "--candidates", str(CANDIDATES),
+                              "--seeds", "0", "3"]) == 0
+    out = capsys.readouterr().out
+    assert "1 sets, seeds [0, 3]" in out
+    for rule in ("random", *choice_rules.RULES):
+        assert f"{rule:>15}: " in out
+    with pytest.raises(SystemExit):
+        choice_rules.main(["--model", str(tmp_path / "tiny"), "--candidates", str(CANDIDATES),
+                           "--seeds", "0", "0"])
