@@ -15,6 +15,9 @@ noise seed and applies, to the same frames, the rules below (higher ranks first)
 - `latent_end`: minus the mean squared difference of the model's own VAE latents of the
   predicted end frame and of the goal, each encoded as an image (the space the model is
   trained in, before the decoder);
+- `psnr_change`: the PSNR over the pixels where the goal differs from the observation (more
+  than 60 grey levels, RGB summed, grown by 2 pixels): where the task changes the scene, the
+  arms' and the object's start and goal places, without the static background's errors;
 - `psnr_end_mean`: `psnr_end` averaged over the seeds (an expected score under the model's
   noise, as a planner sampling several futures would use);
 - `psnr_meanimage`: the PSNR of the seeds' mean end frame.
@@ -38,7 +41,10 @@ import numpy as np
 import torch
 from numpy.typing import NDArray
 
-RULES = ("psnr_end", "ssim_end", "psnr_tail", "latent_end", "psnr_end_mean", "psnr_meanimage")
+RULES = ("psnr_end", "ssim_end", "psnr_tail", "latent_end", "psnr_change", "psnr_end_mean",
+         "psnr_meanimage")
+CHANGE_THRESHOLD = 60.0
+"""Grey levels, RGB summed: a pixel of the goal this far from the observation has changed."""
 
 
 def image_latents(model: Any, frames: NDArray[np.uint8]) -> NDArray[np.float64]:
@@ -52,11 +58,32 @@ def image_latents(model: Any, frames: NDArray[np.uint8]) -> NDArray[np.float64]:
     return z.float().reshape(z.shape[0], -1).cpu().numpy().astype(np.float64)
 
 
-def rule_scores(pred: dict[int, NDArray[np.uint8]], goal: NDArray[np.uint8], tail: int,
+def change_region(observation: NDArray[np.uint8], goal: NDArray[np.uint8]) -> NDArray[np.bool_]:
+    """Pixels (H, W) where ``goal`` differs from ``observation`` by more than
+    :data:`CHANGE_THRESHOLD`, grown by 2 pixels; every pixel where none differs."""
+    import cv2
+
+    changed = np.abs(goal.astype(np.float64) - observation).sum(-1) > CHANGE_THRESHOLD
+    if not changed.any():
+        return np.ones(changed.shape, bool)
+    grown = cv2.dilate(changed.astype(np.uint8), np.ones((5, 5), np.uint8))
+    return np.asarray(grown, bool)
+
+
+def region_psnr(pred: NDArray[np.uint8], goal: NDArray[np.uint8],
+                region: NDArray[np.bool_]) -> float:
+    """PSNR (dB, peak 255, capped at 100) of two frames (H, W, 3) over ``region``'s pixels."""
+    err = (pred[region].astype(np.float64) - goal[region]) ** 2
+    return float(min(100.0, 10.0 * np.log10(255.0 ** 2 / max(float(err.mean()), 1e-10))))
+
+
+def rule_scores(pred: dict[int, NDArray[np.uint8]], goal: NDArray[np.uint8],
+                observation: NDArray[np.uint8], tail: int,
                 latents: Callable[[NDArray[np.uint8]], NDArray[np.float64]]
                 ) -> dict[str, list[float]]:
     """Per rule, one score per candidate (higher ranks first). ``pred``: seed -> (K, T, H, W, 3)
-    chained predictions whose last frame is at the goal's time; ``goal``: (H, W, 3)."""
+    chained predictions whose last frame is at the goal's time; ``goal``, ``observation``
+    (the frame the predictions start from): (H, W, 3)."""
     from dreamx_phi_ros.evaluation import psnr, ssim
 
     seeds = sorted(pred)
@@ -66,6 +93,7 @@ def rule_scores(pred: dict[int, NDArray[np.uint8]], goal: NDArray[np.uint8], tai
     ends = {s: pred[s][:, -1] for s in seeds}
     z_goal = latents(g1)[0]
     z_end = latents(ends[seeds[0]])
+    region = change_region(observation, goal)
     stacked = np.stack([ends[s].astype(np.float64) for s in seeds])
     mean_image: NDArray[np.uint8] = np.clip(np.round(stacked.mean(axis=0)), 0, 255).astype(np.uint8)
     return {
@@ -74,6 +102,7 @@ def rule_scores(pred: dict[int, NDArray[np.uint8]], goal: NDArray[np.uint8], tai
         "psnr_tail": [float(psnr(first[k, -tail:], np.repeat(g1, tail, axis=0)).mean())
                       for k in range(K)],
         "latent_end": [-float(np.mean((z_end[k] - z_goal) ** 2)) for k in range(K)],
+        "psnr_change": [region_psnr(ends[seeds[0]][k], goal, region) for k in range(K)],
         "psnr_end_mean": [float(np.mean([psnr(ends[s][k:k + 1], g1)[0] for s in seeds]))
                           for k in range(K)],
         "psnr_meanimage": [float(psnr(mean_image[k:k + 1], g1)[0]) for k in range(K)],
@@ -132,7 +161,7 @@ def main(argv: list[str] | None = None) -> int:
         goal = true_end[goal_idx]
         true_scores = [float(psnr(true_end[k:k + 1], goal[None])[0]) for k in range(len(cs.kinds))]
         alike = [k for k, v in enumerate(true_scores) if v >= config.lookalike_psnr]
-        scores = rule_scores(pred, goal, args.tail, lambda f: image_latents(model, f))
+        scores = rule_scores(pred, goal, frame, args.tail, lambda f: image_latents(model, f))
         success["random"].append(float(cs.success.mean()))
         alike_success["random"].append(float(cs.success[alike].mean()))
         firsts = []

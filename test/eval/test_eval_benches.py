@@ -143,7 +143,8 @@ def test_choice_rules_rank_the_goal_itself_first_under_every_rule() -> None:
     def latents(frames: np.ndarray) -> np.ndarray:  # a stand-in encoder: the pixels themselves
         return frames.reshape(len(frames), -1).astype(np.float64)
 
-    scores = rule_scores(pred, goal, 3, latents)
+    observation = np.zeros_like(goal)
+    scores = rule_scores(pred, goal, observation, 3, latents)
     assert set(scores) == set(RULES)
     for rule in RULES:
         assert scores[rule][0] > scores[rule][1] > scores[rule][2], rule
@@ -166,3 +167,19 @@ def test_choice_rules_bench_runs_on_the_sample_candidate_set(
     with pytest.raises(SystemExit):
         choice_rules.main(["--model", str(tmp_path / "tiny"), "--candidates", str(CANDIDATES),
                            "--seeds", "0", "0"])
+
+
+def test_change_region_is_where_the_goal_left_the_observation() -> None:
+    from bench.choice_rules import change_region, region_psnr
+
+    observation = np.zeros((10, 10, 3), np.uint8)
+    goal = observation.copy()
+    goal[5, 5] = (30, 30, 30)  # 90 summed: changed
+    goal[0, 0] = (10, 10, 10)  # 30 summed: not
+    region = change_region(observation, goal)
+    assert region.sum() == 25  # one pixel grown by 2
+    assert region[3:8, 3:8].all()
+    assert change_region(observation, observation).all()  # nothing changed: the whole frame
+    assert region_psnr(goal, goal, region) == pytest.approx(100.0)
+    assert region_psnr(observation, goal, region) == pytest.approx(
+        10 * np.log10(255.0 ** 2 / (30.0 ** 2 / 25)))
