@@ -185,16 +185,22 @@ class PredictorClient:
         """Block until a predictor subscribes to our plans, publishes rollouts and its
         ``prediction/info`` has arrived."""
         deadline = time.monotonic() + (self.timeout_s if timeout_s is None else timeout_s)
+        found = False
         while time.monotonic() < deadline:
-            if (all(self._arm_pubs[a].get_subscription_count() > 0 for a in arms)
-                    and self._gripper_pub.get_subscription_count() > 0
-                    and self._node.count_publishers(self._resolve("prediction/rollout")) > 0
-                    and self._node.count_publishers(self._resolve("prediction/filmstrip")) > 0
-                    and self.info is not None):
+            found = (all(self._arm_pubs[a].get_subscription_count() > 0 for a in arms)
+                     and self._gripper_pub.get_subscription_count() > 0
+                     and self._node.count_publishers(self._resolve("prediction/rollout")) > 0
+                     and self._node.count_publishers(self._resolve("prediction/filmstrip")) > 0)
+            if found and self.info is not None:
                 return
             time.sleep(0.01)
+        waited = timeout_s or self.timeout_s
+        if found:
+            raise PredictorTimeoutError(f"a predictor serves {self._resolve('plan/gripper')} but "
+                                        f"published no {self._resolve('prediction/info')} within "
+                                        f"{waited} s; is it an older version of the node?")
         raise PredictorTimeoutError(f"no predictor node found on {self._resolve('plan/gripper')} "
-                               f"within {timeout_s or self.timeout_s} s; is it running in this "
+                               f"within {waited} s; is it running in this "
                                "ROS_DOMAIN_ID and namespace?")
 
     def set_instruction(self, text: str) -> None:

@@ -105,6 +105,27 @@ def test_client_times_out_without_a_predictor() -> None:
             client.predict(plan(0.0, period_s=0.1), timeout_s=0.3)
 
 
+def test_client_names_a_predictor_without_its_info() -> None:
+    """A node with the predictor's topics but no prediction/info: the wait says so."""
+    from diagnostic_msgs.msg import DiagnosticStatus
+    from geometry_msgs.msg import PoseArray
+    from trajectory_msgs.msg import JointTrajectory
+
+    def mute_factory(context: Context) -> Node:
+        node = Node("mute_predictor", namespace="/mute", context=context)
+        qos = qos_profile("reliable", 8)
+        node.create_subscription(PoseArray, "plan/left", lambda _: None, qos)
+        node.create_subscription(JointTrajectory, "plan/gripper", lambda _: None, qos)
+        node.create_publisher(Image, "prediction/filmstrip", qos)
+        node.create_publisher(DiagnosticStatus, "prediction/rollout", qos)
+        return node
+
+    with ros_graph(mute_factory), PredictorClient(namespace="/mute") as client, pytest.raises(
+        PredictorTimeoutError, match="published no /mute/prediction/info"
+    ):
+        client.wait_for_predictor(timeout_s=3.0)
+
+
 def test_plan_request_is_validated() -> None:
     with pytest.raises(PredictorError, match="expected the same arms"):
         PlanRequest(poses={"left": np.tile(np.eye(4), (3, 1, 1))}, grippers={})
