@@ -49,7 +49,7 @@ CHANGE_THRESHOLD = 60.0
 
 def image_latents(model: Any, frames: NDArray[np.uint8]) -> NDArray[np.float64]:
     """(K, H, W, 3) uint8 -> (K, C * h * w) float64: each frame encoded alone by the model's VAE,
-    as the transformer sees it (the latents the model's sampler starts from)."""
+    normalised as the transformer's inputs are."""
     from model.vae import frames_to_video
 
     with torch.no_grad():
@@ -82,11 +82,12 @@ def rule_scores(pred: dict[int, NDArray[np.uint8]], goal: NDArray[np.uint8],
                 latents: Callable[[NDArray[np.uint8]], NDArray[np.float64]]
                 ) -> dict[str, list[float]]:
     """Per rule, one score per candidate (higher ranks first). ``pred``: seed -> (K, T, H, W, 3)
-    chained predictions whose last frame is at the goal's time; ``goal``, ``observation``
+    chained predictions whose last frame is at the goal's time, the first seed's for the
+    single-seed rules; ``goal``, ``observation``
     (the frame the predictions start from): (H, W, 3)."""
     from dreamx_phi_ros.evaluation import psnr, ssim
 
-    seeds = sorted(pred)
+    seeds = list(pred)  # the first given seed's predictions give the single-seed rules
     first = pred[seeds[0]]
     K = first.shape[0]
     g1 = goal[None]
