@@ -34,12 +34,13 @@ from __future__ import annotations
 import argparse
 import time
 from collections.abc import Callable
-from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
 from numpy.typing import NDArray
+
+from bench import add_model_arguments
 
 RULES = ("psnr_end", "ssim_end", "psnr_tail", "latent_end", "psnr_change", "psnr_end_mean",
          "psnr_meanimage")
@@ -123,11 +124,7 @@ def main(argv: list[str] | None = None) -> int:
     from dreamx_phi_ros.trained_on import camera_of
 
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--model", type=Path, required=True, help="model checkpoint folder")
-    parser.add_argument("--candidates", type=Path, nargs="+", required=True,
-                        help="candidate-set bags of `dreamx-phi sim candidates`")
-    parser.add_argument("--camera", default=None,
-                        help="default: the camera the model was trained on (angle if none)")
+    add_model_arguments(parser)
     parser.add_argument("--seeds", type=int, nargs="+", default=[0, 100, 200],
                         help="noise seeds (window w of a chain uses seed + w); the first one's "
                              "predictions give every single-seed rule")

@@ -20,11 +20,12 @@ rank a successful look-alike first only from such a difference.
 from __future__ import annotations
 
 import argparse
-from pathlib import Path
 
 import numpy as np
 import torch
 from numpy.typing import NDArray
+
+from bench import add_model_arguments
 
 
 def fate_region(a: NDArray[np.uint8], b: NDArray[np.uint8], threshold: float) -> NDArray[np.bool_]:
@@ -66,11 +67,7 @@ def main(argv: list[str] | None = None) -> int:
     from dreamx_phi_ros.predictor.chain import predict_chained
 
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--model", type=Path, required=True, help="model checkpoint folder")
-    parser.add_argument("--candidates", type=Path, nargs="+", required=True,
-                        help="candidate-set bags of `dreamx-phi sim candidates`")
-    parser.add_argument("--camera", default=None,
-                        help="default: the camera the model was trained on (angle if none)")
+    add_model_arguments(parser)
     parser.add_argument("--frames", type=int, nargs="*", default=[16, 32, 48],
                         help="frames to measure besides each set's last (default 16 32 48: the "
                              "ends of the chained windows)")

@@ -22,21 +22,18 @@ from the start frame as well as from the plan.
 from __future__ import annotations
 
 import argparse
-from pathlib import Path
 
 import numpy as np
 import torch
+
+from bench import add_model_arguments
 
 
 def main(argv: list[str] | None = None) -> int:
     from dreamx_phi_ros.evaluation import _fit, _load, psnr, read_candidate_set, vae_reconstruction
 
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--model", type=Path, required=True, help="model checkpoint folder")
-    parser.add_argument("--candidates", type=Path, nargs="+", required=True,
-                        help="candidate-set bags of `dreamx-phi sim candidates`")
-    parser.add_argument("--camera", default=None,
-                        help="default: the camera the model was trained on (angle if none)")
+    add_model_arguments(parser)
     parser.add_argument("--start", type=int, default=0,
                         help="the window's first frame in the candidates' rollouts (default 0)")
     parser.add_argument("--seed", type=int, default=0)

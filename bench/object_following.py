@@ -32,11 +32,12 @@ blur and the red threshold put under a prediction's displacement.
 from __future__ import annotations
 
 import argparse
-from pathlib import Path
 
 import numpy as np
 import numpy.typing as npt
 import torch
+
+from bench import add_model_arguments
 
 
 def red_centroid(frame: npt.NDArray[np.uint8], margin: int, min_px: int) -> npt.NDArray[np.float64] | None:
@@ -54,11 +55,7 @@ def main(argv: list[str] | None = None) -> int:
     from dreamx_phi_ros.predictor.chain import chain_windows, predict_chained
 
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--model", type=Path, required=True, help="model checkpoint folder")
-    parser.add_argument("--candidates", type=Path, nargs="+", required=True,
-                        help="candidate-set bags of `dreamx-phi sim candidates`")
-    parser.add_argument("--camera", default=None,
-                        help="default: the camera the model was trained on (angle if none)")
+    add_model_arguments(parser)
     parser.add_argument("--red-margin", type=int, default=40)
     parser.add_argument("--min-px", type=int, default=3)
     parser.add_argument("--still-px", type=float, default=3.0)
