@@ -73,9 +73,14 @@ def change_region(observation: NDArray[np.uint8], goal: NDArray[np.uint8]) -> ND
 
 def region_psnr(pred: NDArray[np.uint8], goal: NDArray[np.uint8],
                 region: NDArray[np.bool_]) -> float:
-    """PSNR (dB, peak 255, capped at 100) of two frames (H, W, 3) over ``region``'s pixels."""
-    err = (pred[region].astype(np.float64) - goal[region]) ** 2
-    return float(min(100.0, 10.0 * np.log10(255.0 ** 2 / max(float(err.mean()), 1e-10))))
+    """PSNR (dB, peak 255, capped at 100) of two frames (H, W, 3) over ``region``'s pixels
+    (the evaluation's object PSNR on an already grown region)."""
+    from dreamx_phi_ros.evaluation import object_psnr
+
+    value = object_psnr(pred[None], goal[None], region[None], margin=0)
+    if value is None:
+        raise ValueError("region_psnr: the region is empty")
+    return value
 
 
 def rule_scores(pred: dict[int, NDArray[np.uint8]], goal: NDArray[np.uint8],
@@ -114,10 +119,10 @@ def rule_scores(pred: dict[int, NDArray[np.uint8]], goal: NDArray[np.uint8],
 def main(argv: list[str] | None = None) -> int:
     from dreamx_phi_ros.evaluation import (
         EvalConfig,
+        _choice,
         _fit,
         _load,
         choose,
-        psnr,
         read_candidate_set,
     )
     from dreamx_phi_ros.predictor.chain import predict_chained
@@ -153,12 +158,11 @@ def main(argv: list[str] | None = None) -> int:
         pred = {s: predict_chained(model, frame, cs.instruction, cs.poses[:, :, :h],
                                    cs.grippers[:, :, :h], seed=s) for s in args.seeds}
         true_end = np.stack([_fit(v[h - 1:h], size)[0] for v in cs.frames])
-        nominal = cs.kinds.index("nominal") if "nominal" in cs.kinds else -1
-        goal_idx = (nominal if nominal >= 0 and cs.success[nominal]
-                    else int(np.flatnonzero(cs.success)[0]))
+        # the evaluation's goal and look-alikes (its choice itself is the psnr_end rule)
+        base = _choice(cs, pred[args.seeds[0]][:, -1], true_end, h, config)
+        goal_idx = cs.kinds.index(base["goal"])
         goal = true_end[goal_idx]
-        true_scores = [float(psnr(true_end[k:k + 1], goal[None])[0]) for k in range(len(cs.kinds))]
-        alike = [k for k, v in enumerate(true_scores) if v >= config.lookalike_psnr]
+        alike = [cs.kinds.index(k) for k in base["lookalikes"]]
         scores = rule_scores(pred, goal, frame, args.tail, lambda f: image_latents(model, f))
         success["random"].append(float(cs.success.mean()))
         alike_success["random"].append(float(cs.success[alike].mean()))
