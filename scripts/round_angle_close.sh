@@ -20,6 +20,8 @@
 #   VAE_STEPS, VAE_DECODER_STEPS, TEACHER_STEPS, TEACHER_DECAY, DISTILL_STEPS
 #                                                          default 500, 600, 15000, 2000, 40
 #   EVAL_CLIPS      held-out clips of the frame figures                            default 12
+#   GRIPPER_TOKENS  1: the teacher starts with gripper tokens (round 15) and trains
+#                   the command's pathways at 30x the rate                         default 0
 #   DX, PY          the dreamx-phi executable, the Python of the benches           default .venv's
 #
 # Prints the stage it runs and ends with the evaluation's results.md. Run end to end on a 2-core
@@ -29,7 +31,7 @@
 set -euo pipefail
 
 if [[ $# -ne 1 ]]; then
-    sed -n '2,28p' "$0" | sed 's/^# \{0,1\}//'
+    sed -n '2,/^set -e/{/^set -e/d;p}' "$0" | sed 's/^# \{0,1\}//'
     exit 2
 fi
 WORK=$1
@@ -48,6 +50,7 @@ TEACHER_STEPS=${TEACHER_STEPS:-15000}
 TEACHER_DECAY=${TEACHER_DECAY:-2000}
 DISTILL_STEPS=${DISTILL_STEPS:-40}
 EVAL_CLIPS=${EVAL_CLIPS:-12}
+GRIPPER_TOKENS=${GRIPPER_TOKENS:-0}
 export MUJOCO_GL=${MUJOCO_GL:-egl}
 
 if [[ ! -x $DX ]]; then
@@ -127,11 +130,16 @@ train vae_d vae --clip-every 8 --init runs/vae/model --vae-decoder-only --steps 
     --checkpoint-every 50 --warmup-steps 10 --lr 2e-4 --ema-decay 0.99
 [[ -f runs/init/config.json ]] || "$DX" model with-vae "$REPO/dreamx_phi_ros/default_model" runs/init \
     --vae runs/vae/model
-train teacher teacher --clip-every 16 --init runs/init --steps "$TEACHER_STEPS" \
+init=runs/init pathway=()
+if [[ $GRIPPER_TOKENS == 1 ]]; then  # zero-initialised: the copy predicts as runs/init does
+    init=runs/init_tok pathway=(--gripper-lr-scale 30)
+    [[ -f $init/config.json ]] || "$DX" model with-gripper-tokens runs/init "$init" --seed 0
+fi
+train teacher teacher --clip-every 16 --init "$init" --steps "$TEACHER_STEPS" \
     --decay-steps "$TEACHER_DECAY" --batch-size 8 --lr 2e-4 --warmup-steps 30 --ema-decay 0.995 \
-    --jepa-weight 0 --pairs 2 --pair-weight 3 "${plans[@]}" --checkpoint-every 50
+    --jepa-weight 0 --pairs 2 --pair-weight 3 "${plans[@]}" "${pathway[@]}" --checkpoint-every 50
 [[ -f runs/teacher_model/config.json ]] || "$DX" model export runs/teacher runs/teacher_model \
-    --init runs/init
+    --init "$init"
 if [[ ! -e runs/student/cache ]]; then  # the same clips: the teacher's latent cache serves
     mkdir -p runs/student
     ln -s ../teacher/cache runs/student/cache
