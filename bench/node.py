@@ -6,20 +6,25 @@ Run from the repository root: ``.venv/bin/python -m bench.node`` (``--help`` for
    camera, horizon ``--frames``. The node's own figure is its ``latency_ms - model_ms`` (last
    plan part taken -> completion published, minus the model call); end-to-end adds the planner
    side (publishing the parts -> the completion notice received through DDS), minus model time.
-2. Load: a 30 Hz camera (480x640 rgb8) and 10 Hz plans for ``--seconds``; prints p50/p99 of the
-   node's latency, rollouts served, plans dropped by reason, and the process RSS at start and end.
+2. Load: a 30 Hz camera (480x640 rgb8) and 10 Hz plans for ``--seconds``, published from a
+   process of their own (`bench.node_feeder`), as a camera driver and a planner are; prints
+   p50/p99 of the node's latency, rollouts served, plans dropped by reason, and this process's
+   RSS at start, before the load and every 10 s.
 
 The model is a fixed-latency stand-in (``--model-ms``, output at the model size ``--size``), so
 the figures are the node's, not the model's; ``--checkpoint`` serves a real model instead.
-Everything runs in this process (node, camera and planner on one ROS 2 graph, localhost, on the
-domain in ROS_DOMAIN_ID), so the RSS is the whole process.
+The node and the overhead run's planner share this process (one ROS 2 graph, localhost, on the
+domain in ROS_DOMAIN_ID); the load comes from the feeder process, so the RSS is the node's.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import random
+import subprocess
+import sys
 import threading
 import time
 
@@ -172,25 +177,25 @@ def main() -> None:
           f" ms; end-to-end minus model p50 {np.percentile(end_to_end, 50):.2f} ms, p99 "
           f"{np.percentile(end_to_end, 99):.2f} ms (budget 5 ms)")
 
-    # 2. Load: 30 Hz camera, 10 Hz plans.
+    # 2. Load: 30 Hz camera, 10 Hz plans, from the feeder process.
     before = node.counters.snapshot()
     first = len(done)
     rss_load = rss_mib()
-    started = time.perf_counter()
-    next_image, next_plan, sent_plans = started, started, 0
-    next_sample, rss_samples = started + 10.0, []
-    while (now := time.perf_counter()) - started < args.seconds:
-        if now >= next_sample:
+    feeder = subprocess.Popen(
+        [sys.executable, "-m", "bench.node_feeder", "--seconds", str(args.seconds),
+         "--horizon", str(horizon), "--first-stamp", str(2 * 10**9)],
+        stdout=subprocess.PIPE, text=True, env=os.environ.copy())
+    rss_samples = []
+    while True:
+        try:
+            out, _ = feeder.communicate(timeout=10.0)
+            break
+        except subprocess.TimeoutExpired:
             rss_samples.append(round(rss_mib()))
-            next_sample += 10.0
-        if now >= next_image:
-            send_image()
-            next_image += 1 / 30
-        if now >= next_plan:
-            send_plan()
-            sent_plans += 1
-            next_plan += 1 / 10
-        time.sleep(max(0.0, min(next_image, next_plan) - time.perf_counter()))
+    if feeder.returncode != 0:
+        raise SystemExit(f"the feeder failed (exit status {feeder.returncode})")
+    fed = json.loads(out.strip().splitlines()[-1])
+    sent_plans = int(fed["plans"])
     time.sleep(1.5)
     after = node.counters.snapshot()
     with lock:
@@ -199,7 +204,7 @@ def main() -> None:
     delta = {k: after.get(k, 0) - before.get(k, 0) for k in after}
     drops = {k: v for k, v in delta.items() if k.startswith("dropped_") and v}
     print(f"load ({args.seconds:.0f} s, 30 Hz 480x640 camera, 10 Hz plans, {model.name}): "
-          f"{delta.get('images_received', 0)} images, {sent_plans} plans sent, "
+          f"{delta.get('images_received', 0)} of {fed['images']} images, {sent_plans} plans sent, "
           f"{delta.get('rollouts_served', 0)} served, drops {drops or 'none'}, latency p50 "
           f"{np.percentile(latencies, 50):.1f} ms, p99 {np.percentile(latencies, 99):.1f} ms; "
           f"RSS {rss_start:.0f} MiB at start, {rss_load:.0f} MiB before the load run, "
