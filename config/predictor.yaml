@@ -3,7 +3,7 @@
 # once at start); docs/node.md describes each, `ros2 param describe` shows descriptors and ranges.
 /**:
   ros__parameters:
-    checkpoint: ""             # model folder (config.json + *.safetensors); required
+    checkpoint: ""             # model folder (config.json + *.safetensors); "" = the shipped model
     device: cpu                # torch device: cpu, cuda, cuda:1, ...
     dtype: float32             # float32 | bfloat16 | float16
     steps: 0                   # sampler steps; 0 = the model's default (the distilled student's 4)

@@ -18,11 +18,11 @@ import time
 from pathlib import Path
 from typing import Any
 
+from dreamx_phi_ros import shipped
 from dreamx_phi_ros.errors import DreamXError
 
 PACKAGE = Path(__file__).resolve().parent
 SAMPLE_BAG_NAME = "transfer_cube_clean_seed0002_candidates"
-DEFAULT_MODEL = PACKAGE / "default_model"
 
 
 def sample_bags_dir() -> Path:
@@ -42,14 +42,14 @@ SAMPLE_BAG = sample_bags_dir() / SAMPLE_BAG_NAME
 
 
 class DemoError(DreamXError):
-    """The demo cannot start (no checkpoint, no sample bag)."""
+    """The demo cannot start (no sample bag, an output folder that exists)."""
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--live", action="store_true",
                         help="simulator + predictor live on one ROS 2 graph instead of a bag")
     parser.add_argument("--checkpoint", type=Path, default=None,
-                        help=f"model folder (default: {DEFAULT_MODEL} when shipped)")
+                        help=f"model folder (default: {shipped.DEFAULT_MODEL}, the shipped model)")
     parser.add_argument("--bag", type=Path, default=SAMPLE_BAG, help="offline: bag to score")
     parser.add_argument("--out", type=Path, default=None,
                         help="output folder (default out/demo-<time>)")
@@ -63,9 +63,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def checkpoint_of(args: argparse.Namespace) -> Path:
     if args.checkpoint is not None:
         return Path(args.checkpoint)
-    if (DEFAULT_MODEL / "config.json").is_file():
-        return DEFAULT_MODEL
-    raise DemoError(f"no default model is shipped in {DEFAULT_MODEL}; pass --checkpoint FOLDER")
+    return shipped.default_model("pass --checkpoint FOLDER")
 
 
 def run(args: argparse.Namespace) -> int:

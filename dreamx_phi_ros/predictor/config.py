@@ -36,7 +36,8 @@ class ParameterSpec:
 
 
 PARAMETERS: tuple[ParameterSpec, ...] = (
-    ParameterSpec("checkpoint", "", "model checkpoint folder (config.json + *.safetensors)"),
+    ParameterSpec("checkpoint", "", "model checkpoint folder (config.json + *.safetensors); "
+                  "empty: the package's default model"),
     ParameterSpec("device", "cpu", "torch device of the model, e.g. cpu or cuda:0"),
     ParameterSpec("dtype", "float32", "model dtype", choices=DTYPES),
     ParameterSpec("steps", 0, "sampler steps per rollout; 0 = the model's default", 0, 1000),

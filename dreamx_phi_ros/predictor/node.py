@@ -45,11 +45,12 @@ from sensor_msgs.msg import CompressedImage, Image
 from std_msgs.msg import String
 from trajectory_msgs.msg import JointTrajectory
 
+from dreamx_phi_ros import shipped
 from dreamx_phi_ros.errors import DreamXError
 from dreamx_phi_ros.predictor import output
 from dreamx_phi_ros.predictor.api import ARM_NAMES, PredictorLike, load_predictor
 from dreamx_phi_ros.predictor.chain import chain_windows, predict_chained
-from dreamx_phi_ros.predictor.config import PARAMETERS, ConfigError, NodeConfig, ParameterSpec
+from dreamx_phi_ros.predictor.config import PARAMETERS, NodeConfig, ParameterSpec
 from dreamx_phi_ros.predictor.convert import (
     InputError,
     compressed_to_rgb,
@@ -140,10 +141,12 @@ class PredictorNode(Node):
         self.config = NodeConfig.from_values(values)
         cfg = self.config
         if predictor is None:
+            checkpoint = cfg.checkpoint or str(shipped.default_model(
+                "pass -p checkpoint:=FOLDER or --ros-args --params-file FILE"))
             if not cfg.checkpoint:
-                raise ConfigError("parameter checkpoint is empty: pass -p checkpoint:=FOLDER or "
-                                  "--ros-args --params-file config/predictor.yaml")
-            predictor = load_predictor(cfg.checkpoint, device=cfg.device, dtype=cfg.dtype)
+                self.get_logger().info(f"parameter checkpoint is empty: loading the package's "
+                                       f"default model, {checkpoint}")
+            predictor = load_predictor(checkpoint, device=cfg.device, dtype=cfg.dtype)
         self.predictor = predictor
         self.model_name = str(predictor.name)
         self.counters = Counters()

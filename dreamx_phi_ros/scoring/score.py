@@ -79,7 +79,8 @@ class ScoreConfig:
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("bag", type=Path, help="rosbag2 folder (MCAP or sqlite3)")
-    parser.add_argument("--checkpoint", type=Path, required=True, help="model checkpoint folder")
+    parser.add_argument("--checkpoint", type=Path, default=None,
+                        help="model checkpoint folder (default: the package's default model)")
     parser.add_argument("--out", type=Path, default=None,
                         help="report folder to create (default out/score-<bag name>)")
     parser.add_argument("--camera", default=None,
@@ -101,17 +102,20 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from dreamx_phi_ros import shipped
     from dreamx_phi_ros.predictor.api import load_predictor
     from dreamx_phi_ros.trained_on import camera_of
 
     out = args.out or Path("out") / f"score-{Path(args.bag).name}"
-    if not Path(args.checkpoint).is_dir():
-        raise ScoreError(f"--checkpoint {args.checkpoint}: no such folder")
+    checkpoint = (Path(args.checkpoint) if args.checkpoint is not None
+                  else shipped.default_model("pass --checkpoint FOLDER"))
+    if not checkpoint.is_dir():
+        raise ScoreError(f"--checkpoint {checkpoint}: no such folder")
     config = ScoreConfig(bag=Path(args.bag), out=Path(out),
-                         camera=camera_of(Path(args.checkpoint), args.camera),
+                         camera=camera_of(checkpoint, args.camera),
                          limit=args.limit, at_s=tuple(args.at), candidates_file=args.candidates,
                          goal=args.goal, seed=args.seed, horizon=args.horizon)
-    predictor = load_predictor(str(args.checkpoint), device=args.device, dtype=args.dtype)
+    predictor = load_predictor(str(checkpoint), device=args.device, dtype=args.dtype)
     results = score_bag(config, predictor)
     best = [o["candidates"][0]["name"] for o in results["observations"] if o["candidates"]]
     print(f"scored {results['scored']} candidates at {len(results['observations'])} observation "

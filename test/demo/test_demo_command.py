@@ -23,9 +23,9 @@ def checkpoint(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 def test_demo_without_a_model_says_what_to_pass(tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
                                                 capsys: pytest.CaptureFixture[str]) -> None:
-    import dreamx_phi_ros.demo as demo
+    from dreamx_phi_ros import shipped
 
-    monkeypatch.setattr(demo, "DEFAULT_MODEL", tmp_path / "no_default_model")
+    monkeypatch.setattr(shipped, "DEFAULT_MODEL", tmp_path / "no_default_model")
     assert main(["demo", "--out", str(tmp_path / "o")]) == 2
     assert "pass --checkpoint FOLDER" in capsys.readouterr().err
 

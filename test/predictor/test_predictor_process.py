@@ -1,4 +1,4 @@
-"""The predictor as a process: params file, missing checkpoint, clean SIGINT/SIGTERM shutdown."""
+"""The predictor as a process: params file, default and missing checkpoint, clean shutdown."""
 
 from __future__ import annotations
 
@@ -84,13 +84,55 @@ def _env() -> dict[str, str]:
     return env
 
 
-def test_missing_checkpoint_is_a_clear_error() -> None:
+def test_an_empty_checkpoint_serves_the_shipped_default_model() -> None:
+    pytest.importorskip("torch")
+    from rclpy.parameter import Parameter
+
+    from dreamx_phi_ros import shipped
+
+    context = Context()
+    rclpy.init(context=context)
+    try:
+        node = PredictorNode(context=context, parameter_overrides=[
+            Parameter("warmup", value=False)])
+        try:
+            info = node.info()
+            assert node.config.checkpoint == ""
+            assert node.model_name == "sim-small"
+            assert info["image_size"] == [96, 128]
+            assert info["max_frames"] == 17
+            assert info["trained_on_cameras"] == ["angle"]
+            assert shipped.default_model("-") == shipped.DEFAULT_MODEL
+        finally:
+            node.destroy_node()
+    finally:
+        rclpy.try_shutdown(context=context)
+
+
+def test_no_checkpoint_and_no_shipped_model_is_a_clear_error(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    from dreamx_phi_ros import shipped
+    from dreamx_phi_ros.shipped import NoDefaultModelError
+
+    monkeypatch.setattr(shipped, "DEFAULT_MODEL", tmp_path / "default_model")
+    context = Context()
+    rclpy.init(context=context)
+    try:
+        with pytest.raises(NoDefaultModelError, match=r"no default model is shipped in .*"
+                           r"default_model \(config.json missing\); pass -p checkpoint:=FOLDER"):
+            PredictorNode(context=context)
+    finally:
+        rclpy.try_shutdown(context=context)
+
+
+def test_a_missing_checkpoint_folder_is_a_clear_error() -> None:
     result = subprocess.run(
-        [sys.executable, "-m", "dreamx_phi_ros.predictor.node"], capture_output=True,
-        text=True, timeout=60, env=_env(), cwd=ROOT,
+        [sys.executable, "-m", "dreamx_phi_ros.predictor.node", "--ros-args", "-p",
+         "checkpoint:=/no/such/model"], capture_output=True, text=True, timeout=60, env=_env(),
+        cwd=ROOT,
     )
     assert result.returncode == 2
-    assert "parameter checkpoint is empty" in result.stderr
+    assert "predictor: error: cannot load the model from /no/such/model" in result.stderr
 
 
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])

@@ -180,6 +180,24 @@ def test_existing_report_and_missing_checkpoint_are_refused(tmp_path: Path,
     assert "--checkpoint" in capsys.readouterr().err
 
 
+def test_score_without_a_checkpoint_uses_the_shipped_model(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch) -> None:
+    pytest.importorskip("torch")
+    from dreamx_phi_ros import shipped
+
+    bag = tmp_path / "bag"
+    write_bag(bag)
+    assert main(["score", str(bag), "--out", str(tmp_path / "r"), "--limit", "1"]) == 0
+    results = json.loads((tmp_path / "r" / "results.json").read_text())
+    assert results["model"] == "sim-small"
+    assert results["image_size"] == [96, 128]
+    monkeypatch.setattr(shipped, "DEFAULT_MODEL", tmp_path / "none")
+    capsys.readouterr()
+    assert main(["score", str(bag), "--out", str(tmp_path / "r2")]) == 2
+    assert "no default model is shipped" in capsys.readouterr().err
+    assert not (tmp_path / "r2").exists()
+
+
 def test_metrics_behave() -> None:
     a = np.zeros((16, 16, 3), np.uint8)
     b = a.copy()

@@ -13,7 +13,8 @@ def test_round_script_parses_and_prints_its_usage() -> None:
     done = subprocess.run(["bash", str(SCRIPT)], capture_output=True, text=True)
     assert done.returncode == 2
     assert done.stdout.startswith("One whole round of the default model")
-    assert "TEACHER_STEPS" in done.stdout and "GRIPPER_TOKENS" in done.stdout
+    assert "TEACHER_STEPS" in done.stdout
+    assert "GRIPPER_TOKENS" in done.stdout
     assert "set -e" not in done.stdout  # the usage is the header, not the code
 
 
