@@ -61,15 +61,17 @@ class PredictorLike(Protocol):
         ...
 
 
-def load_predictor(checkpoint: str, *, device: str, dtype: str) -> PredictorLike:
-    """Load ``model.Predictor`` from a checkpoint folder (torch is imported only here)."""
+def load_predictor(checkpoint: str, *, device: str, dtype: str,
+                   threads: int | None = None) -> PredictorLike:
+    """Load ``model.Predictor`` from a checkpoint folder (torch is imported only here);
+    ``threads``: PyTorch's CPU threads (process-wide), None leaves them as they are."""
     from dreamx_phi_ros.errors import DreamXError
     from model.errors import ModelError
     from model.predictor import Predictor
 
     try:
         predictor: PredictorLike = Predictor.from_checkpoint(checkpoint, device=device,
-                                                             dtype=dtype)
+                                                             dtype=dtype, threads=threads)
     except ModelError as error:
         raise DreamXError(f"cannot load the model from {checkpoint}: {error}") from error
     return predictor

@@ -40,6 +40,9 @@ PARAMETERS: tuple[ParameterSpec, ...] = (
                   "empty: the package's default model"),
     ParameterSpec("device", "cpu", "torch device of the model, e.g. cpu or cuda:0"),
     ParameterSpec("dtype", "float32", "model dtype", choices=DTYPES),
+    ParameterSpec("threads", 1, "PyTorch CPU threads for the model; 0 = PyTorch's default (one "
+                  "per core), faster on an idle CPU, far slower on one that other processes "
+                  "share (docs/node.md)", 0, 256),
     ParameterSpec("steps", 0, "sampler steps per rollout; 0 = the model's default", 0, 1000),
     ParameterSpec("seed", 0, "noise seed of every rollout (same plan, same frames)", 0, 2**31 - 1),
     ParameterSpec("warmup", True, "run one rollout at start so the first plan is served at speed"),
@@ -85,6 +88,7 @@ class NodeConfig:
     checkpoint: str = ""
     device: str = "cpu"
     dtype: str = "float32"
+    threads: int = 1
     steps: int = 0
     seed: int = 0
     warmup: bool = True

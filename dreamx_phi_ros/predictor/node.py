@@ -146,7 +146,8 @@ class PredictorNode(Node):
             if not cfg.checkpoint:
                 self.get_logger().info(f"parameter checkpoint is empty: loading the package's "
                                        f"default model, {checkpoint}")
-            predictor = load_predictor(checkpoint, device=cfg.device, dtype=cfg.dtype)
+            predictor = load_predictor(checkpoint, device=cfg.device, dtype=cfg.dtype,
+                                       threads=cfg.threads or None)
         self.predictor = predictor
         self.model_name = str(predictor.name)
         self.counters = Counters()

@@ -85,17 +85,19 @@ def _env() -> dict[str, str]:
 
 
 def test_an_empty_checkpoint_serves_the_shipped_default_model() -> None:
-    pytest.importorskip("torch")
     from rclpy.parameter import Parameter
 
     from dreamx_phi_ros import shipped
 
+    torch = pytest.importorskip("torch")
+    torch.set_num_threads(2)
     context = Context()
     rclpy.init(context=context)
     try:
         node = PredictorNode(context=context, parameter_overrides=[
             Parameter("warmup", value=False)])
         try:
+            assert torch.get_num_threads() == 1  # the `threads` parameter's default
             info = node.info()
             assert node.config.checkpoint == ""
             assert node.model_name == "sim-small"
