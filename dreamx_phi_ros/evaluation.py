@@ -853,7 +853,8 @@ def evaluate(student_path: Path, out: Path, config: EvalConfig, *, teacher_path:
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--student", type=Path, required=True, help="student checkpoint folder")
+    parser.add_argument("--student", type=Path, default=None,
+                        help="student checkpoint folder (default: the package's default model)")
     parser.add_argument("--teacher", type=Path, default=None, help="teacher checkpoint folder")
     parser.add_argument("--dataset", type=Path, default=None,
                         help="held-out LeRobot dataset (frame-quality figures)")
@@ -896,18 +897,21 @@ def _horizon(text: str) -> int | None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from dreamx_phi_ros import shipped
     from dreamx_phi_ros.trained_on import camera_of, plan_poses_of
 
-    for p in [args.student, args.teacher, args.dataset, *args.candidates]:
+    student = (Path(args.student) if args.student is not None
+               else shipped.default_model("pass --student FOLDER"))
+    for p in [student, args.teacher, args.dataset, *args.candidates]:
         if p is not None and not Path(p).exists():
             raise EvalError(f"{p} does not exist")
     config = EvalConfig(clips=args.clips, clip_every=args.clip_every,
                         teacher_steps=args.teacher_steps, seed=args.seed,
-                        camera=camera_of(args.student, args.camera),
+                        camera=camera_of(student, args.camera),
                         min_true_diff=args.min_true_diff, lookalike_psnr=args.lookalike_psnr,
                         choice_horizon=args.choice_horizon, frames=args.frames,
-                        plan_poses=plan_poses_of(args.student, args.plan_poses))
-    results = evaluate(args.student, args.out, config, teacher_path=args.teacher,
+                        plan_poses=plan_poses_of(student, args.plan_poses))
+    results = evaluate(student, args.out, config, teacher_path=args.teacher,
                        dataset=args.dataset, candidates=list(args.candidates),
                        show_progress=not args.no_progress)
     print(markdown(results), end="")

@@ -458,3 +458,26 @@ def test_autoencoded_ends_are_the_last_frame_of_the_window_ending_at_the_horizon
     early = autoencoded_ends(predictor, frames, 5)
     np.testing.assert_array_equal(early[0], vae_reconstruction(predictor, frames[0, :5])[-1])
     assert not np.array_equal(early[0], late[0])  # a different frame of the rollout
+
+
+def test_eval_without_a_student_evaluates_the_shipped_model(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]) -> None:
+    import dreamx_phi_ros.evaluation as evaluation
+    from dreamx_phi_ros import shipped
+    from dreamx_phi_ros.cli import main
+
+    seen: list[tuple[Path, EvalConfig]] = []
+
+    def record(student: Path, out: Path, config: EvalConfig, **_: object) -> dict[str, object]:
+        seen.append((student, config))
+        raise EvalError("stop here")  # what is checked is what evaluate() was given
+
+    monkeypatch.setattr(evaluation, "evaluate", record)
+    assert main(["eval", "--candidates", str(CANDIDATES), "--out", str(tmp_path / "e")]) == 2
+    ((student, config),) = seen
+    assert student == shipped.DEFAULT_MODEL
+    assert config.camera == "angle"  # read from the shipped model's record
+    monkeypatch.setattr(shipped, "DEFAULT_MODEL", tmp_path / "none")
+    capsys.readouterr()
+    assert main(["eval", "--candidates", str(CANDIDATES), "--out", str(tmp_path / "e")]) == 2
+    assert "pass --student FOLDER" in capsys.readouterr().err
