@@ -1,5 +1,5 @@
 """The model shipped inside the package (``default_model/``, its MODEL_CARD.md): what the
-predictor node, the scorer and the demo load when they are given no checkpoint."""
+predictor node, the scorer, the demo and the evaluation load when they are given no checkpoint."""
 
 from __future__ import annotations
 

@@ -142,7 +142,7 @@ class PredictorNode(Node):
         cfg = self.config
         if predictor is None:
             checkpoint = cfg.checkpoint or str(shipped.default_model(
-                "pass -p checkpoint:=FOLDER or --ros-args --params-file FILE"))
+                "pass --ros-args -p checkpoint:=FOLDER (or a --params-file that sets it)"))
             if not cfg.checkpoint:
                 self.get_logger().info(f"parameter checkpoint is empty: loading the package's "
                                        f"default model, {checkpoint}")

@@ -121,7 +121,7 @@ def test_no_checkpoint_and_no_shipped_model_is_a_clear_error(
     rclpy.init(context=context)
     try:
         with pytest.raises(NoDefaultModelError, match=r"no default model is shipped in .*"
-                           r"default_model \(config.json missing\); pass -p checkpoint:=FOLDER"):
+                           r"default_model \(config.json missing\); pass --ros-args -p checkpoint:=FOLDER"):
             PredictorNode(context=context)
     finally:
         rclpy.try_shutdown(context=context)
