@@ -80,8 +80,8 @@ def run(args: argparse.Namespace) -> int:
         raise DemoError(f"sample bag {args.bag} not found; pass --bag BAG")
     namespace = argparse.Namespace(bag=args.bag, checkpoint=checkpoint, out=out,
                                    camera=args.camera, limit=4, at=(), candidates=None,
-                                   goal=None, device="cpu", dtype="float32", seed=0,
-                                   horizon=None)
+                                   goal=None, device="cpu", dtype="float32", threads=1,
+                                   seed=0, horizon=None)
     return score.run(namespace)
 
 

@@ -95,6 +95,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--goal", type=Path, default=None, help="goal image to rank against")
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--dtype", default="float32")
+    parser.add_argument("--threads", type=int, default=1,
+                        help="PyTorch CPU threads (default 1; 0 = one per core, faster only on a "
+                             "CPU nothing else uses)")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--horizon", type=int, default=None, metavar="FRAMES",
                         help="frames predicted per plan, pose 0 included (default: the model's "
@@ -107,6 +110,8 @@ def run(args: argparse.Namespace) -> int:
     from dreamx_phi_ros.trained_on import camera_of
 
     out = args.out or Path("out") / f"score-{Path(args.bag).name}"
+    if args.threads < 0:
+        raise ScoreError(f"--threads {args.threads}: expected 0 (PyTorch's default) or more")
     checkpoint = (Path(args.checkpoint) if args.checkpoint is not None
                   else shipped.default_model("pass --checkpoint FOLDER"))
     if not checkpoint.is_dir():
@@ -115,7 +120,8 @@ def run(args: argparse.Namespace) -> int:
                          camera=camera_of(checkpoint, args.camera),
                          limit=args.limit, at_s=tuple(args.at), candidates_file=args.candidates,
                          goal=args.goal, seed=args.seed, horizon=args.horizon)
-    predictor = load_predictor(str(checkpoint), device=args.device, dtype=args.dtype)
+    predictor = load_predictor(str(checkpoint), device=args.device, dtype=args.dtype,
+                               threads=args.threads or None)
     results = score_bag(config, predictor)
     best = [o["candidates"][0]["name"] for o in results["observations"] if o["candidates"]]
     print(f"scored {results['scored']} candidates at {len(results['observations'])} observation "

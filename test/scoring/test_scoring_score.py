@@ -182,12 +182,14 @@ def test_existing_report_and_missing_checkpoint_are_refused(tmp_path: Path,
 
 def test_score_without_a_checkpoint_uses_the_shipped_model(
         tmp_path: Path, capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch) -> None:
-    pytest.importorskip("torch")
+    torch = pytest.importorskip("torch")
     from dreamx_phi_ros import shipped
 
     bag = tmp_path / "bag"
     write_bag(bag)
+    torch.set_num_threads(2)
     assert main(["score", str(bag), "--out", str(tmp_path / "r"), "--limit", "1"]) == 0
+    assert torch.get_num_threads() == 1  # --threads' default
     results = json.loads((tmp_path / "r" / "results.json").read_text())
     assert results["model"] == "sim-small"
     assert results["image_size"] == [96, 128]
@@ -196,6 +198,8 @@ def test_score_without_a_checkpoint_uses_the_shipped_model(
     assert main(["score", str(bag), "--out", str(tmp_path / "r2")]) == 2
     assert "no default model is shipped" in capsys.readouterr().err
     assert not (tmp_path / "r2").exists()
+    assert main(["score", str(bag), "--out", str(tmp_path / "r3"), "--threads", "-1"]) == 2
+    assert "--threads -1: expected 0 (PyTorch's default) or more" in capsys.readouterr().err
 
 
 def test_metrics_behave() -> None:
