@@ -94,13 +94,12 @@ def main() -> None:
     from sensor_msgs.msg import Image
     from trajectory_msgs.msg import JointTrajectory
 
+    from bench.node_feeder import plan_messages
     from dreamx_phi_ros.predictor.api import PredictorLike, load_predictor
     from dreamx_phi_ros.predictor.node import PredictorNode, qos_profile
     from dreamx_phi_ros.predictor.output import status_values
     from msg_adapters.header import make_header
     from msg_adapters.image import array_to_image
-    from msg_adapters.joints import arrays_to_jointtrajectory
-    from msg_adapters.pose import matrices_to_posearray
 
     rss_start = rss_mib()
     model: PredictorLike = (
@@ -135,10 +134,6 @@ def main() -> None:
     while gripper.get_subscription_count() == 0 or camera.get_subscription_count() == 0:
         time.sleep(0.01)
     frame = np.random.default_rng(0).integers(0, 255, (480, 640, 3), dtype=np.uint8)
-    poses = np.tile(np.eye(4), (horizon, 1, 1))
-    poses[:, 0, 3] = np.linspace(0.0, 0.1, horizon)
-    openings = np.full((horizon, 2), 0.5)
-    times = np.arange(horizon) * 0.1
     stamp_counter = [10**9]
 
     def send_image() -> None:
@@ -148,11 +143,10 @@ def main() -> None:
     def send_plan() -> int:
         stamp_counter[0] += 1
         stamp = stamp_counter[0]
-        header = make_header(stamp, "world", "rclpy")
+        arm, grip = plan_messages(horizon, 0.1, stamp)
         for publisher in arms.values():
-            publisher.publish(matrices_to_posearray(poses, header=header, flavour="rclpy"))
-        gripper.publish(arrays_to_jointtrajectory(["left", "right"], openings, times,
-                                                  stamp_ns=stamp, frame_id="world"))
+            publisher.publish(arm)
+        gripper.publish(grip)
         return stamp
 
     send_image()

@@ -16,8 +16,26 @@ from __future__ import annotations
 import argparse
 import json
 import time
+from typing import Any
 
 import numpy as np
+
+
+def plan_messages(horizon: int, period_s: float, stamp_ns: int) -> tuple[Any, Any]:
+    """One plan's parts, stamped ``stamp_ns``: the PoseArray both arms publish (a 10 cm move
+    along x) and the gripper JointTrajectory (both half open)."""
+    from msg_adapters.header import make_header
+    from msg_adapters.joints import arrays_to_jointtrajectory
+    from msg_adapters.pose import matrices_to_posearray
+
+    poses = np.tile(np.eye(4), (horizon, 1, 1))
+    poses[:, 0, 3] = np.linspace(0.0, 0.1, horizon)
+    arm = matrices_to_posearray(poses, header=make_header(stamp_ns, "world", "rclpy"),
+                                flavour="rclpy")
+    gripper = arrays_to_jointtrajectory(["left", "right"], np.full((horizon, 2), 0.5),
+                                        np.arange(horizon) * period_s, stamp_ns=stamp_ns,
+                                        frame_id="world")
+    return arm, gripper
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -43,8 +61,6 @@ def main(argv: list[str] | None = None) -> int:
     from dreamx_phi_ros.predictor.node import qos_profile
     from msg_adapters.header import make_header
     from msg_adapters.image import array_to_image
-    from msg_adapters.joints import arrays_to_jointtrajectory
-    from msg_adapters.pose import matrices_to_posearray
 
     rclpy.init()
     node = Node("bench_feeder")
@@ -60,10 +76,6 @@ def main(argv: list[str] | None = None) -> int:
         time.sleep(0.01)
 
     frame = np.random.default_rng(0).integers(0, 255, (480, 640, 3), dtype=np.uint8)
-    poses = np.tile(np.eye(4), (args.horizon, 1, 1))
-    poses[:, 0, 3] = np.linspace(0.0, 0.1, args.horizon)
-    openings = np.full((args.horizon, 2), 0.5)
-    times = np.arange(args.horizon) / args.plan_hz
     stamp, images, plans = args.first_stamp, 0, 0
     started = time.perf_counter()
     next_image = next_plan = started
@@ -74,11 +86,10 @@ def main(argv: list[str] | None = None) -> int:
             images += 1
             next_image += 1 / args.camera_hz
         if now >= next_plan:
-            header = make_header(stamp, "world", "rclpy")
+            arm, grip = plan_messages(args.horizon, 1 / args.plan_hz, stamp)
             for publisher in arms:
-                publisher.publish(matrices_to_posearray(poses, header=header, flavour="rclpy"))
-            gripper.publish(arrays_to_jointtrajectory(["left", "right"], openings, times,
-                                                      stamp_ns=stamp, frame_id="world"))
+                publisher.publish(arm)
+            gripper.publish(grip)
             stamp, plans = stamp + 1, plans + 1
             next_plan += 1 / args.plan_hz
         time.sleep(max(0.0, min(next_image, next_plan) - time.perf_counter()))
