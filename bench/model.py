@@ -2,6 +2,7 @@
 
     python bench/model.py                      # tiny and sim-small, 2 repeats
     python bench/model.py --presets sim-small --repeats 3 --threads 2
+    python bench/model.py --presets sim-small --conv native   # PyTorch's own 3D convolutions
 
 For each preset (random weights: latency does not depend on the values) it prints
 - transformer forward time (one denoising call) for K = 1 and K = 8 candidate plans,
@@ -10,7 +11,9 @@ For each preset (random weights: latency does not depend on the values) it print
 - VAE decode alone for K = 1 and 8,
 - achieved GFLOP/s of the forward and the decode (FLOPs counted by torch's FlopCounterMode),
   against a plain float32 `torch.matmul` GFLOP/s measured in the same run.
-Times are the median of the repeats after one warm-up; the CPU may be shared, so run it twice.
+The 3D convolutions run through oneDNN, as the package's Predictor runs them (`--conv native`
+leaves PyTorch's choice, for comparison). Times are the median of the repeats after one warm-up;
+the CPU may be shared, so run it twice.
 """
 
 from __future__ import annotations
@@ -33,6 +36,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from model.actions import pose_matrices
 from model.checkpoint import ModelParts
 from model.config import ModelConfig, preset
+from model.onednn import use_native_conv3d, use_onednn_conv3d
 from model.predictor import Predictor
 from model.transformer import ti2v_timesteps
 
@@ -49,10 +53,20 @@ def timed(fn: Callable[[], object], repeats: int, warmup: int = 1) -> float:
     return statistics.median(times)
 
 
-def flops_of(fn: Callable[[], object]) -> int:
-    """FLOPs of one call (matmuls, convolutions, attention) as counted by PyTorch."""
-    with FlopCounterMode(display=False) as counter:
-        fn()
+def flops_of(fn: Callable[[], object], predictor: Predictor) -> int:
+    """FLOPs of one call (matmuls, convolutions, attention) as counted by PyTorch.
+
+    The counter knows ``aten.convolution`` but not ``aten.mkldnn_convolution``, so it counts
+    with PyTorch's own convolutions and switches oneDNN back on afterwards."""
+    modules = (predictor.transformer, predictor.vae)
+    native = sum(use_native_conv3d(m) for m in modules)
+    try:
+        with FlopCounterMode(display=False) as counter:
+            fn()
+    finally:
+        if native:
+            for m in modules:
+                use_onednn_conv3d(m)
     return int(counter.get_total_flops())
 
 
@@ -70,14 +84,16 @@ def plans(cfg: ModelConfig, k: int, seed: int = 0) -> tuple[np.ndarray, np.ndarr
     return pose_matrices(pos, quat), rng.uniform(0, 1, size=(k, 2, T))
 
 
-def bench_preset(name: str, repeats: int, bar: tqdm, teacher_steps: int = 50) -> list[str]:
+def bench_preset(name: str, repeats: int, bar: tqdm, teacher_steps: int = 50,
+                 onednn: bool = True) -> list[str]:
     cfg = preset(name)
-    student = Predictor.from_config(cfg)
+    student = Predictor.from_config(cfg, onednn=onednn)
     # the same weights behind the teacher sampler (50 Euler steps)
     teacher_cfg = dataclasses.replace(cfg, sampler=dataclasses.replace(cfg.sampler,
                                                                        kind="teacher"))
     teacher = Predictor(ModelParts(config=teacher_cfg, transformer=student.transformer,
-                                   vae=student.vae, text_encoder=student.text_encoder))
+                                   vae=student.vae, text_encoder=student.text_encoder),
+                        onednn=onednn)
     H, W = student.image_size
     frame = np.random.default_rng(0).integers(0, 256, (H, W, 3), dtype=np.uint8)
     instruction = "pick up the red cube and place it in the bowl"
@@ -87,7 +103,8 @@ def bench_preset(name: str, repeats: int, bar: tqdm, teacher_steps: int = 50) ->
     lines = [f"[{name}] {H}x{W}, T = {T} frames -> {f_lat} latent frames of {h}x{w}, "
              f"{f_lat * cfg.tokens_per_frame()} tokens; transformer "
              f"{sum(p.numel() for p in student.transformer.parameters()) / 1e6:.2f} M params, "
-             f"VAE {sum(p.numel() for p in student.vae.parameters()) / 1e6:.2f} M"]
+             f"VAE {sum(p.numel() for p in student.vae.parameters()) / 1e6:.2f} M; "
+             f"{student.onednn_convs} 3D convolutions on oneDNN"]
     text = student.encode_text(instruction)
     for k in (1, 8):
         poses, grips = plans(cfg, k)
@@ -106,10 +123,10 @@ def bench_preset(name: str, repeats: int, bar: tqdm, teacher_steps: int = 50) ->
                 return student.vae.decode(latents)
 
         t_fwd = timed(forward, repeats)
-        fl_fwd = flops_of(forward)
+        fl_fwd = flops_of(forward, student)
         bar.update()
         t_dec = timed(decode, repeats)
-        fl_dec = flops_of(decode)
+        fl_dec = flops_of(decode, student)
         bar.update()
         def rollout4(p: np.ndarray = poses, g: np.ndarray = grips) -> object:
             return student.predict_many(frame, instruction, p, g)
@@ -140,16 +157,20 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--threads", type=int, default=torch.get_num_threads())
     parser.add_argument("--teacher-steps", type=int, default=50,
                         help="steps of the teacher rollout (0 skips it)")
+    parser.add_argument("--conv", choices=("onednn", "native"), default="onednn",
+                        help="3D convolution kernels: oneDNN (the Predictor's default) or "
+                             "PyTorch's own choice")
     args = parser.parse_args(argv)
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
     bar = tqdm(total=1 + 8 * len(args.presets), desc="bench", leave=False)
     mm = matmul_gflops()
     bar.update()
-    lines = [f"torch {torch.__version__}, {args.threads} threads; plain float32 torch.matmul "
-             f"(1024^3): {mm:.1f} GFLOP/s"]
+    lines = [f"torch {torch.__version__}, {args.threads} threads, conv {args.conv}; plain "
+             f"float32 torch.matmul (1024^3): {mm:.1f} GFLOP/s"]
     for name in args.presets:
-        lines += bench_preset(name, args.repeats, bar, args.teacher_steps)
+        lines += bench_preset(name, args.repeats, bar, args.teacher_steps,
+                              onednn=args.conv == "onednn")
     bar.close()
     print("\n".join(lines))
     print(f"summary: {len(args.presets)} preset(s) measured, matmul {mm:.1f} GFLOP/s "

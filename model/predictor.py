@@ -34,6 +34,7 @@ from numpy.typing import NDArray
 from model.checkpoint import ModelParts, build_model, load_checkpoint, load_diffusers_wan
 from model.config import ModelConfig
 from model.errors import ModelInputError
+from model.onednn import use_onednn_conv3d
 from model.prope import ActionInputs
 from model.sampler import sample_student, sample_teacher
 from model.transformer import ti2v_timesteps
@@ -60,9 +61,11 @@ class Predictor:
 
     def __init__(self, parts: ModelParts, *, device: str | torch.device = "cpu",
                  dtype: str | torch.dtype = "float32", max_batch: int = 8,
-                 text_cache_size: int = 32, threads: int | None = None):
+                 text_cache_size: int = 32, threads: int | None = None, onednn: bool = True):
         """`threads`: if given, `torch.set_num_threads(threads)` (process-wide). On a shared
-        2-core CPU one thread was ~15x faster than two for sim-small (see docs/model.md)."""
+        2-core CPU one thread was ~15x faster than two for sim-small (see docs/model.md).
+        `onednn`: run the 3D convolutions through oneDNN on a float32 CPU model
+        (:mod:`model.onednn`; same output, a faster decode), False keeps PyTorch's choice."""
         if threads is not None:
             if not isinstance(threads, int) or threads < 1:
                 raise ModelInputError(f"threads = {threads!r}: expected a positive integer")
@@ -74,6 +77,11 @@ class Predictor:
         self.transformer.requires_grad_(False)
         self.vae = parts.vae.to(self.device, self.dtype).eval().requires_grad_(False)
         self.text_encoder = parts.text_encoder.to(self.device).eval()
+        self.onednn_convs = 0
+        """3D convolutions switched to oneDNN (0: PyTorch chooses)."""
+        if onednn and self.device.type == "cpu" and self.dtype == torch.float32:
+            self.onednn_convs = (use_onednn_conv3d(self.vae)
+                                 + use_onednn_conv3d(self.transformer))
         self.max_batch = max_batch
         self._text_cache: OrderedDict[str, torch.Tensor] = OrderedDict()
         self._text_cache_size = text_cache_size

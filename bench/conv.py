@@ -1,0 +1,76 @@
+"""PyTorch's own 3D convolutions against oneDNN's (model/onednn.py), in one process, alternating.
+
+    python -m bench.conv                          # sim-small, K = 1 and 8, one thread
+    python -m bench.conv --repeats 10 --threads 2
+
+Each repeat runs the same 4-step rollout (decode included) once with each kernel, so both see the
+same state of a shared CPU; it prints the median and every time, and the largest difference
+between the two kernels' predicted frames.
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from bench.model import plans
+from model.config import preset
+from model.onednn import onednn_available, use_native_conv3d, use_onednn_conv3d
+from model.predictor import Predictor
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--preset", default="sim-small")
+    parser.add_argument("--repeats", type=int, default=8, help="pairs of runs for K = 1")
+    parser.add_argument("--repeats-many", type=int, default=3, help="pairs of runs for K = 8")
+    parser.add_argument("--threads", type=int, default=1)
+    args = parser.parse_args(argv)
+    if not onednn_available():
+        print("this PyTorch build has no oneDNN: nothing to compare")
+        return 1
+    torch.set_num_threads(args.threads)
+    cfg = preset(args.preset)
+    pr = Predictor.from_config(cfg, onednn=False)
+    frame = np.random.default_rng(0).integers(0, 256, (*pr.image_size, 3), dtype=np.uint8)
+    instruction = "pick up the red cube and place it in the bowl"
+
+    def switch(onednn: bool) -> None:
+        for m in (pr.vae, pr.transformer):
+            (use_onednn_conv3d if onednn else use_native_conv3d)(m)
+
+    print(f"torch {torch.__version__}, {args.threads} threads, preset {args.preset}, 4-step "
+          f"rollout of {cfg.max_frames} frames, decode included")
+    for k, repeats in ((1, args.repeats), (8, args.repeats_many)):
+        poses, grips = plans(cfg, k)
+        times: dict[bool, list[float]] = {False: [], True: []}
+        outputs: dict[bool, np.ndarray] = {}
+        for onednn in (False, True):  # warm-up both
+            switch(onednn)
+            outputs[onednn] = pr.predict_many(frame, instruction, poses, grips)
+        for _ in range(repeats):
+            for onednn in (False, True):
+                switch(onednn)
+                t0 = time.perf_counter()
+                pr.predict_many(frame, instruction, poses, grips)
+                times[onednn].append(time.perf_counter() - t0)
+        diff = int(np.abs(outputs[True].astype(np.int16) - outputs[False].astype(np.int16)).max())
+        for onednn, name in ((False, "native"), (True, "oneDNN")):
+            t = times[onednn]
+            print(f"K={k} {name:6s}: median {statistics.median(t) * 1e3:7.1f} ms  "
+                  f"[{' '.join(f'{x * 1e3:.0f}' for x in t)}]")
+        ratio = statistics.median(times[True]) / statistics.median(times[False])
+        print(f"K={k}: oneDNN / native = {ratio:.2f}; largest pixel difference {diff} (uint8)")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
