@@ -883,6 +883,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="the held-out clips' plan poses: measured (state) or commanded "
                              "(action); default: as the student was trained (state where it "
                              "records nothing)")
+    parser.add_argument("--threads", type=int, default=0,
+                        help="PyTorch CPU threads (default 0: PyTorch's own choice, "
+                             "OMP_NUM_THREADS or one per core; 1 is faster on a shared CPU)")
     parser.add_argument("--no-progress", action="store_true")
 
 
@@ -905,6 +908,12 @@ def run(args: argparse.Namespace) -> int:
     for p in [student, args.teacher, args.dataset, *args.candidates]:
         if p is not None and not Path(p).exists():
             raise EvalError(f"{p} does not exist")
+    if args.threads < 0:
+        raise EvalError(f"--threads {args.threads}: expected 0 (PyTorch's default) or more")
+    if args.threads:
+        import torch
+
+        torch.set_num_threads(args.threads)
     config = EvalConfig(clips=args.clips, clip_every=args.clip_every,
                         teacher_steps=args.teacher_steps, seed=args.seed,
                         camera=camera_of(student, args.camera),

@@ -481,3 +481,35 @@ def test_eval_without_a_student_evaluates_the_shipped_model(
     capsys.readouterr()
     assert main(["eval", "--candidates", str(CANDIDATES), "--out", str(tmp_path / "e")]) == 2
     assert "pass --student FOLDER" in capsys.readouterr().err
+
+
+def test_eval_threads_sets_pytorchs_threads_and_rejects_a_negative_count(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]) -> None:
+    import torch
+
+    import dreamx_phi_ros.evaluation as evaluation
+    from dreamx_phi_ros.cli import main
+
+    threads: list[int] = []
+
+    def record(*_: object, **__: object) -> dict[str, object]:
+        threads.append(torch.get_num_threads())
+        raise EvalError("stop here")
+
+    monkeypatch.setattr(evaluation, "evaluate", record)
+    before = torch.get_num_threads()
+    try:
+        torch.set_num_threads(2)
+        args = ["eval", "--candidates", str(CANDIDATES), "--out", str(tmp_path / "e")]
+        assert main([*args, "--threads", "1"]) == 2
+        assert main(args) == 2  # 0, the default, leaves PyTorch's count as it is
+        assert threads == [1, 1]
+        torch.set_num_threads(2)
+        assert main(args) == 2
+        assert threads[-1] == 2
+        capsys.readouterr()
+        assert main([*args, "--threads", "-1"]) == 2
+        assert "--threads -1: expected 0" in capsys.readouterr().err
+        assert len(threads) == 3
+    finally:
+        torch.set_num_threads(before)
