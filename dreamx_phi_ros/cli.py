@@ -28,6 +28,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "dataset": ("dreamx_phi_ros.sim.dataset_cli", "record training episodes (scripted and perturbed plans)"),
     "train-subset": ("dreamx_phi_ros.train_subset", "train on every N-th clip start of a dataset"),
     "eval": ("dreamx_phi_ros.evaluation", "PSNR/SSIM, action faithfulness and plan choice on held-out seeds"),
+    "tiny-decoder": ("dreamx_phi_ros.tiny_decoder_cli", "fit a fast tiny decoder to a checkpoint's VAE"),
     "model": ("dreamx_phi_ros.model_cli", "create, convert (diffusers Wan2.2) and inspect checkpoints"),
 }
 

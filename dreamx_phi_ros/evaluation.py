@@ -261,12 +261,12 @@ def autoencoded_ends(predictor: Any, frames: NDArray[np.uint8], horizon: int) ->
     return np.stack([vae_reconstruction(predictor, v[first:horizon])[-1] for v in frames])
 
 
-def _load(path: Path) -> Any:
+def _load(path: Path, decoder: str = "full") -> Any:
     from model.errors import ModelError
     from model.predictor import Predictor
 
     try:
-        return Predictor.from_checkpoint(path, device="cpu", dtype="float32")
+        return Predictor.from_checkpoint(path, device="cpu", dtype="float32", decoder=decoder)
     except ModelError as exc:
         raise EvalError(f"{path}: {exc}") from exc
 
@@ -693,6 +693,9 @@ def _write_png(path: Path, bgr: NDArray[np.uint8]) -> None:
 def markdown(results: dict[str, Any]) -> str:
     q = results.get("frame_quality", {})
     lines: list[str] = []
+    if results.get("student_decoder", "full") != "full":
+        lines += [f"The student decodes with its {results['student_decoder']} decoder; the "
+                  "teacher and the autoencoder rows with the VAE's.", ""]
     if q:
         lines += ["| method | mean PSNR frames 1..T (dB) | mean SSIM frames 1..T | "
                   "object PSNR frames 1..T (dB) | s per clip |", "|---|---|---|---|---|"]
@@ -798,16 +801,18 @@ def _frame_periods(student: Any, student_path: Path, dataset: Path | None) -> di
 
 
 def evaluate(student_path: Path, out: Path, config: EvalConfig, *, teacher_path: Path | None,
-             dataset: Path | None, candidates: list[Path], show_progress: bool = True
-             ) -> dict[str, Any]:
-    """Run every evaluation that has inputs and write the outputs into ``out`` atomically."""
+             dataset: Path | None, candidates: list[Path], show_progress: bool = True,
+             decoder: str = "full") -> dict[str, Any]:
+    """Run every evaluation that has inputs and write the outputs into ``out`` atomically.
+    ``decoder``: the student's ("full" or "tiny"); the teacher and the autoencoder bound use
+    the VAE's decoder."""
     import torch
 
     if dataset is None and not candidates:
         raise EvalError("nothing to evaluate: give --dataset (held-out clips) and/or --candidates")
     torch.manual_seed(config.seed)
     started = time.perf_counter()
-    student = _load(student_path)
+    student = _load(student_path, decoder)
     teacher = _load(teacher_path) if teacher_path is not None else None
     window = config.frames or student.max_frames
     for name, model in (("student", student), ("teacher", teacher)):
@@ -818,6 +823,7 @@ def evaluate(student_path: Path, out: Path, config: EvalConfig, *, teacher_path:
                                "teacher": str(teacher_path) if teacher_path else None,
                                "dataset": str(dataset) if dataset else None,
                                "candidates_bags": [str(c) for c in candidates],
+                               "student_decoder": decoder,
                                "torch_threads": torch.get_num_threads()}
     tmp = out.with_name(f".{out.name}.partial-{os.getpid()}")
     if tmp.exists():
@@ -883,6 +889,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="the held-out clips' plan poses: measured (state) or commanded "
                              "(action); default: as the student was trained (state where it "
                              "records nothing)")
+    parser.add_argument("--decoder", choices=("full", "tiny"), default="full",
+                        help="decoder of the student's predictions: the VAE's (default) or the "
+                             "checkpoint's tiny_decoder/; the autoencoder bound stays the VAE's")
     parser.add_argument("--threads", type=int, default=0,
                         help="PyTorch CPU threads (default 0: PyTorch's own choice, "
                              "OMP_NUM_THREADS or one per core; 1 is faster on a shared CPU)")
@@ -922,7 +931,7 @@ def run(args: argparse.Namespace) -> int:
                         plan_poses=plan_poses_of(student, args.plan_poses))
     results = evaluate(student, args.out, config, teacher_path=args.teacher,
                        dataset=args.dataset, candidates=list(args.candidates),
-                       show_progress=not args.no_progress)
+                       show_progress=not args.no_progress, decoder=args.decoder)
     print(markdown(results), end="")
     q = results.get("frame_quality", {})
     c = results.get("candidates", {})

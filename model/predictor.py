@@ -37,6 +37,7 @@ from model.errors import ModelInputError
 from model.onednn import use_onednn_conv3d
 from model.prope import ActionInputs
 from model.sampler import sample_student, sample_teacher
+from model.tiny_decoder import TinyDecoder, load_tiny_decoder
 from model.transformer import ti2v_timesteps
 from model.vae import frames_to_video, video_to_frames
 
@@ -61,11 +62,14 @@ class Predictor:
 
     def __init__(self, parts: ModelParts, *, device: str | torch.device = "cpu",
                  dtype: str | torch.dtype = "float32", max_batch: int = 8,
-                 text_cache_size: int = 32, threads: int | None = None, onednn: bool = True):
+                 text_cache_size: int = 32, threads: int | None = None, onednn: bool = True,
+                 tiny_decoder: TinyDecoder | None = None):
         """`threads`: if given, `torch.set_num_threads(threads)` (process-wide). On a shared
         2-core CPU one thread was ~15x faster than two for sim-small (see docs/model.md).
         `onednn`: run the 3D convolutions through oneDNN on a float32 CPU model
-        (:mod:`model.onednn`; same output, a faster decode), False keeps PyTorch's choice."""
+        (:mod:`model.onednn`; same output, a faster decode), False keeps PyTorch's choice.
+        `tiny_decoder`: decode predictions with it instead of the VAE's decoder
+        (:mod:`model.tiny_decoder`; `from_checkpoint(..., decoder="tiny")` loads a folder's)."""
         if threads is not None:
             if not isinstance(threads, int) or threads < 1:
                 raise ModelInputError(f"threads = {threads!r}: expected a positive integer")
@@ -77,6 +81,9 @@ class Predictor:
         self.transformer.requires_grad_(False)
         self.vae = parts.vae.to(self.device, self.dtype).eval().requires_grad_(False)
         self.text_encoder = parts.text_encoder.to(self.device).eval()
+        self.tiny_decoder = (None if tiny_decoder is None else
+                             tiny_decoder.to(self.device, self.dtype).eval().requires_grad_(False))
+        """Decodes the predictions when set; the VAE's decoder otherwise."""
         self.onednn_convs = 0
         """3D convolutions switched to oneDNN (0: PyTorch chooses)."""
         if onednn and self.device.type == "cpu" and self.dtype == torch.float32:
@@ -91,10 +98,16 @@ class Predictor:
     # -- construction ---------------------------------------------------------------------------
     @classmethod
     def from_checkpoint(cls, path: str | Path, *, device: str | torch.device = "cpu",
-                        dtype: str | torch.dtype = "float32", **kwargs: Any) -> Predictor:
-        """Load a checkpoint folder (config.json + *.safetensors)."""
+                        dtype: str | torch.dtype = "float32", decoder: str = "full",
+                        **kwargs: Any) -> Predictor:
+        """Load a checkpoint folder (config.json + *.safetensors). ``decoder``: "full" (the
+        VAE's) or "tiny" (the folder's ``tiny_decoder/``, an error where it has none)."""
+        if decoder not in ("full", "tiny"):
+            raise ModelInputError(f"decoder = {decoder!r}: expected 'full' or 'tiny'")
         dt = resolve_dtype(dtype)
-        return cls(load_checkpoint(path, device="cpu", dtype=dt), device=device, dtype=dt, **kwargs)
+        tiny = load_tiny_decoder(path) if decoder == "tiny" else None
+        return cls(load_checkpoint(path, device="cpu", dtype=dt), device=device, dtype=dt,
+                   tiny_decoder=tiny, **kwargs)
 
     @classmethod
     def from_diffusers(cls, folder: str | Path, *, base: ModelConfig,
@@ -250,7 +263,8 @@ class Predictor:
     @torch.no_grad()
     def decode(self, latents: torch.Tensor, num_frames: int) -> NDArray[np.uint8]:
         """Latents (K, z, F, h, w) -> uint8 (K, T, H, W, 3), cropped to num_frames."""
-        video = self.vae.decode(latents)[:, :, :num_frames]
+        decode = self.vae.decode if self.tiny_decoder is None else self.tiny_decoder
+        video = decode(latents)[:, :, :num_frames]
         return video_to_frames(video)
 
     @torch.no_grad()

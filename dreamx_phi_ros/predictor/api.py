@@ -62,16 +62,18 @@ class PredictorLike(Protocol):
 
 
 def load_predictor(checkpoint: str, *, device: str, dtype: str,
-                   threads: int | None = None) -> PredictorLike:
+                   threads: int | None = None, decoder: str = "full") -> PredictorLike:
     """Load ``model.Predictor`` from a checkpoint folder (torch is imported only here);
-    ``threads``: PyTorch's CPU threads (process-wide), None leaves them as they are."""
+    ``threads``: PyTorch's CPU threads (process-wide), None leaves them as they are;
+    ``decoder``: "full" (the VAE's) or "tiny" (the folder's tiny_decoder/)."""
     from dreamx_phi_ros.errors import DreamXError
     from model.errors import ModelError
     from model.predictor import Predictor
 
     try:
         predictor: PredictorLike = Predictor.from_checkpoint(checkpoint, device=device,
-                                                             dtype=dtype, threads=threads)
+                                                             dtype=dtype, threads=threads,
+                                                             decoder=decoder)
     except ModelError as error:
         raise DreamXError(f"cannot load the model from {checkpoint}: {error}") from error
     return predictor

@@ -43,6 +43,9 @@ PARAMETERS: tuple[ParameterSpec, ...] = (
     ParameterSpec("threads", 1, "PyTorch CPU threads for the model; 0 = PyTorch's default (one "
                   "per core), faster on an idle CPU, far slower on one that other processes "
                   "share (docs/node.md)", 0, 256),
+    ParameterSpec("decoder", "full", "decoder of the predicted frames: full (the VAE's) or tiny "
+                  "(the checkpoint's tiny_decoder/, faster, a little less exact; docs/node.md)",
+                  choices=("full", "tiny")),
     ParameterSpec("steps", 0, "sampler steps per rollout; 0 = the model's default", 0, 1000),
     ParameterSpec("seed", 0, "noise seed of every rollout (same plan, same frames)", 0, 2**31 - 1),
     ParameterSpec("warmup", True, "run one rollout at start so the first plan is served at speed"),
@@ -89,6 +92,7 @@ class NodeConfig:
     device: str = "cpu"
     dtype: str = "float32"
     threads: int = 1
+    decoder: str = "full"
     steps: int = 0
     seed: int = 0
     warmup: bool = True

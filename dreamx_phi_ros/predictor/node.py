@@ -147,7 +147,7 @@ class PredictorNode(Node):
                 self.get_logger().info(f"parameter checkpoint is empty: loading the package's "
                                        f"default model, {checkpoint}")
             predictor = load_predictor(checkpoint, device=cfg.device, dtype=cfg.dtype,
-                                       threads=cfg.threads or None)
+                                       threads=cfg.threads or None, decoder=cfg.decoder)
         self.predictor = predictor
         self.model_name = str(predictor.name)
         self.counters = Counters()

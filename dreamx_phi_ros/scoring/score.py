@@ -98,6 +98,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--threads", type=int, default=1,
                         help="PyTorch CPU threads (default 1; 0 = one per core, faster only on a "
                              "CPU nothing else uses)")
+    parser.add_argument("--decoder", choices=("full", "tiny"), default="full",
+                        help="decoder of the predictions: the VAE's (default) or the "
+                             "checkpoint's tiny_decoder/ (faster)")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--horizon", type=int, default=None, metavar="FRAMES",
                         help="frames predicted per plan, pose 0 included (default: the model's "
@@ -121,7 +124,7 @@ def run(args: argparse.Namespace) -> int:
                          limit=args.limit, at_s=tuple(args.at), candidates_file=args.candidates,
                          goal=args.goal, seed=args.seed, horizon=args.horizon)
     predictor = load_predictor(str(checkpoint), device=args.device, dtype=args.dtype,
-                               threads=args.threads or None)
+                               threads=args.threads or None, decoder=args.decoder)
     results = score_bag(config, predictor)
     best = [o["candidates"][0]["name"] for o in results["observations"] if o["candidates"]]
     print(f"scored {results['scored']} candidates at {len(results['observations'])} observation "

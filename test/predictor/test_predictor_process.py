@@ -127,6 +127,27 @@ def test_no_checkpoint_and_no_shipped_model_is_a_clear_error(
         rclpy.try_shutdown(context=context)
 
 
+def test_decoder_tiny_needs_a_checkpoint_with_a_tiny_decoder(tmp_path: Path) -> None:
+    from rclpy.parameter import Parameter
+
+    from dreamx_phi_ros.errors import DreamXError
+
+    pytest.importorskip("torch")
+    from model.checkpoint import build_model, save_checkpoint
+    from model.config import preset
+
+    folder = save_checkpoint(tmp_path / "tiny", build_model(preset("tiny"), seed=0))
+    context = Context()
+    rclpy.init(context=context)
+    try:
+        with pytest.raises(DreamXError, match=r"cannot load the model from .*tiny: .*"
+                                              r"tiny_decoder: no tiny decoder here"):
+            PredictorNode(context=context, parameter_overrides=[
+                Parameter("checkpoint", value=str(folder)), Parameter("decoder", value="tiny")])
+    finally:
+        rclpy.try_shutdown(context=context)
+
+
 def test_a_missing_checkpoint_folder_is_a_clear_error() -> None:
     result = subprocess.run(
         [sys.executable, "-m", "dreamx_phi_ros.predictor.node", "--ros-args", "-p",

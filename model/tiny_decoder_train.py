@@ -1,0 +1,253 @@
+"""Fit a `TinyDecoder` to a checkpoint's VAE decoder: distillation on the same latents.
+
+The data are clips of a dataset (`model.data.ClipSource`). Each clip's 4n + 1 frames are encoded
+by the checkpoint's VAE (the posterior mode, as training encodes them), and the full decoder's
+output for those latents is the target; both go into a cache in the run folder (`targets.safetensors`,
+keyed by the VAE's SHA-256 and the clips), built once. The tiny decoder then minimises the mean
+squared error to the full decoder's video (in [-1, 1], so the figure is a PSNR against the full
+decoder: PSNR = 10 log10(4 / MSE)). Training checkpoints every `checkpoint_every` steps into
+`RUN/checkpoints/step-N` (weights, optimizer, step) and resumes from the latest; the batches
+depend only on the seed and the step, so a resumed run draws what an unbroken one would.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from safetensors.torch import load_file, save_file
+
+from model.checkpoint import load_checkpoint
+from model.data import ClipSource
+from model.errors import CheckpointError, ModelConfigError
+from model.tiny_decoder import TinyDecoder, TinyDecoderConfig, vae_fingerprint
+from model.trainer import (
+    _load_optimizer,
+    _optimizer_tensors,
+    _write_text_atomic,
+    atomic_dir,
+    latest_checkpoint,
+)
+from model.vae import VideoVAE, frames_to_video, video_to_frames
+
+__all__ = ["TinyDecoderTrainConfig", "build_targets", "fit_tiny_decoder", "psnr_from_mse"]
+
+
+@dataclass(frozen=True)
+class TinyDecoderTrainConfig:
+    """Optimisation of the tiny decoder (AdamW; linear warm-up, linear decay to 0 at the end)."""
+
+    steps: int = 3000
+    batch_size: int = 4
+    lr: float = 1e-3
+    weight_decay: float = 0.0
+    warmup_steps: int = 50
+    decay_steps: int = 1000
+    grad_clip: float = 1.0
+    checkpoint_every: int = 100
+    log_every: int = 25
+    seed: int = 0
+    channels: tuple[int, int, int] = (32, 24, 16)
+
+    def __post_init__(self) -> None:
+        for name in ("steps", "batch_size", "checkpoint_every", "log_every"):
+            value = getattr(self, name)
+            if not isinstance(value, int) or value < 1:
+                raise ModelConfigError(f"TinyDecoderTrainConfig.{name} = {value!r}: expected an "
+                                       "int >= 1")
+        for name in ("warmup_steps", "decay_steps"):
+            value = getattr(self, name)
+            if not isinstance(value, int) or not 0 <= value <= self.steps:
+                raise ModelConfigError(f"TinyDecoderTrainConfig.{name} = {value!r}: expected an "
+                                       f"int from 0 to steps = {self.steps}")
+        if not (self.lr > 0 and math.isfinite(self.lr)):
+            raise ModelConfigError(f"TinyDecoderTrainConfig.lr = {self.lr!r}: expected > 0")
+        if not self.grad_clip > 0:
+            raise ModelConfigError(f"TinyDecoderTrainConfig.grad_clip = {self.grad_clip!r}: "
+                                   "expected > 0")
+
+
+def psnr_from_mse(mse: float) -> float:
+    """PSNR in dB of videos in [-1, 1] (peak-to-peak 2)."""
+    return 10.0 * math.log10(4.0 / max(mse, 1e-12))
+
+
+def lr_factor(step: int, config: TinyDecoderTrainConfig) -> float:
+    """Learning-rate multiplier at 0-based ``step``."""
+    if config.warmup_steps and step < config.warmup_steps:
+        return (step + 1) / config.warmup_steps
+    left = config.steps - step
+    if config.decay_steps and left <= config.decay_steps:
+        return max(left, 0) / config.decay_steps
+    return 1.0
+
+
+def build_targets(vae: VideoVAE, source: ClipSource, clips: Sequence[int],
+                  progress: Callable[[int], None] | None = None
+                  ) -> tuple[torch.Tensor, torch.Tensor]:
+    """Latents (N, z, F, h, w) float16 and the full decoder's frames (N, T, H, W, 3) uint8."""
+    latents, frames = [], []
+    with torch.no_grad():
+        for i in clips:
+            clip = source[i]
+            n = clip.num_frames
+            usable = 1 + (n - 1) // vae.temporal_factor * vae.temporal_factor
+            video = frames_to_video(clip.frames[:usable])[None]
+            z = vae.encode(video)
+            latents.append(z[0].to(torch.float16))
+            frames.append(torch.from_numpy(video_to_frames(vae.decode(z))[0]))
+            if progress is not None:
+                progress(1)
+    shapes = {tuple(z.shape) for z in latents}
+    if len(shapes) != 1:
+        raise ModelConfigError(f"the clips encode to latents of different shapes {sorted(shapes)}"
+                               "; give clips of one length and frame size")
+    return torch.stack(latents), torch.stack(frames)
+
+
+def _fingerprint(checkpoint: Path, source: ClipSource, clips: Sequence[int]) -> dict[str, Any]:
+    return {"vae_sha256": vae_fingerprint(checkpoint), "clips": len(clips),
+            "source": getattr(source, "cache_key", type(source).__name__),
+            "first_last": [int(clips[0]), int(clips[-1])] if clips else []}
+
+
+def _load_or_build(run: Path, checkpoint: Path, vae: VideoVAE, source: ClipSource,
+                   clips: Sequence[int], progress: Callable[[int], None] | None
+                   ) -> tuple[torch.Tensor, torch.Tensor]:
+    file = run / "targets.safetensors"
+    want = _fingerprint(checkpoint, source, clips)
+    if file.exists():
+        data = load_file(str(file))
+        meta = json.loads((run / "targets.json").read_text(encoding="utf-8"))
+        if meta == want:
+            return data["latents"], data["frames"]
+    latents, frames = build_targets(vae, source, clips, progress)
+    tmp = file.with_name(f".{file.name}.tmp")
+    save_file({"latents": latents.contiguous(), "frames": frames.contiguous()}, str(tmp))
+    _write_text_atomic(run / "targets.json", json.dumps(want))
+    tmp.replace(file)
+    return latents, frames
+
+
+def _batch(n: int, size: int, step: int, seed: int) -> torch.Tensor:
+    g = torch.Generator().manual_seed(seed * 1_000_003 + step)
+    return torch.randint(0, n, (size,), generator=g)
+
+
+def fit_tiny_decoder(checkpoint: str | Path, source: ClipSource, run: str | Path,
+                     config: TinyDecoderTrainConfig, *, clips: Sequence[int] | None = None,
+                     held_out: int = 0, resume: bool = False,
+                     log: Callable[[str], None] = print,
+                     progress: Callable[[int], None] | None = None) -> tuple[TinyDecoder,
+                                                                             dict[str, Any]]:
+    """Fit a tiny decoder to ``checkpoint``'s VAE; returns it and its figures.
+
+    ``held_out``: the last N clips are not trained on; the figures give the PSNR against the full
+    decoder on them (and on the training clips), for the tiny decoder as trained."""
+    checkpoint, run = Path(checkpoint), Path(run)
+    if run.exists() and any(run.iterdir()) and not resume:
+        raise CheckpointError(f"{run} is not empty: pass resume=True (--resume) to continue it")
+    run.mkdir(parents=True, exist_ok=True)
+    vae = load_checkpoint(checkpoint, device="cpu", dtype=torch.float32).vae.eval()
+    rows = list(range(len(source))) if clips is None else list(clips)
+    if len(rows) <= held_out:
+        raise ModelConfigError(f"{len(rows)} clips and held_out = {held_out}: nothing to train on")
+    latents, frames = _load_or_build(run, checkpoint, vae, source, rows, progress)
+    n_train = len(rows) - held_out
+    z_dim = int(latents.shape[1])
+    dconfig = TinyDecoderConfig(z_dim=z_dim, channels=config.channels,
+                                temporal_factor=vae.temporal_factor,
+                                spatial_factor=vae.config.scale_factor_spatial,
+                                vae_sha256=vae_fingerprint(checkpoint))
+    torch.manual_seed(config.seed)
+    decoder = TinyDecoder(dconfig)
+    opt = torch.optim.AdamW(decoder.parameters(), lr=config.lr, weight_decay=config.weight_decay)
+    start = 0
+    last = latest_checkpoint(run) if resume else None
+    if last is not None:
+        state = json.loads((last / "state.json").read_text(encoding="utf-8"))
+        if state["config"] != _config_dict(config):
+            raise CheckpointError(f"{last} was trained with {state['config']}, not "
+                                  f"{_config_dict(config)}: resume with the same options")
+        decoder.load_state_dict(load_file(str(last / "model.safetensors")))
+        _load_optimizer(opt, load_file(str(last / "optimizer.safetensors")), state["optimizer"])
+        start = int(state["step"])
+        log(f"resumed {run} at step {start}")
+    history: list[dict[str, float]] = []
+    decoder.train()
+    t0, losses = time.perf_counter(), []
+    for step in range(start, config.steps):
+        for group in opt.param_groups:
+            group["lr"] = config.lr * lr_factor(step, config)
+        idx = _batch(n_train, config.batch_size, step, config.seed)
+        pred = decoder(latents[idx].float())
+        target = frames[idx].float().div(127.5).sub(1.0).permute(0, 4, 1, 2, 3)
+        loss = F.mse_loss(pred, target)
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(decoder.parameters(), config.grad_clip)
+        opt.step()
+        losses.append(float(loss.detach()))
+        done = step + 1
+        if done % config.log_every == 0 or done == config.steps:
+            mse = float(np.mean(losses))
+            entry = {"step": done, "mse": mse, "psnr_vs_full": psnr_from_mse(mse),
+                     "step_s": (time.perf_counter() - t0) / len(losses)}
+            history.append(entry)
+            with (run / "log.jsonl").open("a", encoding="utf-8") as f:
+                f.write(json.dumps(entry) + "\n")
+            log(f"step {done}: mse {mse:.5f} ({entry['psnr_vs_full']:.2f} dB against the full "
+                f"decoder), {entry['step_s']:.2f} s/step")
+            t0, losses = time.perf_counter(), []
+        if done % config.checkpoint_every == 0 or done == config.steps:
+            _save(run, decoder, opt, done, config)
+    decoder.eval().requires_grad_(False)
+    figures = {"train": _psnr(decoder, latents[:n_train], frames[:n_train]),
+               "held_out": _psnr(decoder, latents[n_train:], frames[n_train:]) if held_out
+               else None,
+               "clips": {"train": n_train, "held_out": held_out}, "steps": config.steps}
+    return decoder, figures
+
+
+def _config_dict(config: TinyDecoderTrainConfig) -> dict[str, Any]:
+    d = asdict(config)
+    d["channels"] = list(config.channels)
+    return d
+
+
+def _save(run: Path, decoder: TinyDecoder, opt: torch.optim.Optimizer, step: int,
+          config: TinyDecoderTrainConfig) -> None:
+    name = f"step-{step:07d}"
+    with atomic_dir(run / "checkpoints" / name) as tmp:
+        save_file({k: v.detach().contiguous() for k, v in decoder.state_dict().items()},
+                  str(tmp / "model.safetensors"))
+        tensors, meta = _optimizer_tensors(opt)
+        save_file(tensors, str(tmp / "optimizer.safetensors"))
+        (tmp / "state.json").write_text(json.dumps({"step": step, "optimizer": meta,
+                                                    "config": _config_dict(config)}),
+                                        encoding="utf-8")
+    _write_text_atomic(run / "checkpoints" / "latest", name)
+    for old in sorted((run / "checkpoints").glob("step-*"))[:-2]:  # keep the last two
+        for f in old.iterdir():
+            f.unlink()
+        old.rmdir()
+
+
+@torch.no_grad()
+def _psnr(decoder: TinyDecoder, latents: torch.Tensor, frames: torch.Tensor) -> float:
+    """Mean PSNR (dB, uint8 frames) of the tiny decoder's frames against the full decoder's."""
+    values = []
+    for i in range(len(latents)):
+        got = video_to_frames(decoder(latents[i:i + 1].float()))[0].astype(np.float64)
+        mse = float(np.mean((got - frames[i].numpy().astype(np.float64)) ** 2))
+        values.append(10.0 * math.log10(255.0**2 / max(mse, 1e-12)))
+    return float(np.mean(values))
+
