@@ -3,17 +3,19 @@
     python bench/model.py                      # tiny and sim-small, 2 repeats
     python bench/model.py --presets sim-small --repeats 3 --threads 2
     python bench/model.py --presets sim-small --conv native   # PyTorch's own 3D convolutions
+    python bench/model.py --presets sim-small --decoder tiny  # decode with a tiny decoder
 
 For each preset (random weights: latency does not depend on the values) it prints
 - transformer forward time (one denoising call) for K = 1 and K = 8 candidate plans,
 - 4-step student rollout latency (observation + text encoding, 4 calls, VAE decode) for K = 1, 8,
 - 50-step teacher rollout latency for K = 1 and 8 (one repeat: it is long),
-- VAE decode alone for K = 1 and 8,
+- the decode alone (the VAE's, or the tiny decoder's) for K = 1 and 8,
 - achieved GFLOP/s of the forward and the decode (FLOPs counted by torch's FlopCounterMode),
   against a plain float32 `torch.matmul` GFLOP/s measured in the same run.
 The 3D convolutions run through oneDNN, as the package's Predictor runs them (`--conv native`
-leaves PyTorch's choice, for comparison). Times are the median of the repeats after one warm-up;
-the CPU may be shared, so run it twice.
+leaves PyTorch's choice, for comparison); `--decoder tiny` decodes with a (random) tiny decoder
+of the default size (model/tiny_decoder.py) instead of the VAE's. Times are the median of the
+repeats after one warm-up; the CPU may be shared, so run it twice.
 """
 
 from __future__ import annotations
@@ -38,6 +40,7 @@ from model.checkpoint import ModelParts
 from model.config import ModelConfig, preset
 from model.onednn import use_native_conv3d, use_onednn_conv3d
 from model.predictor import Predictor
+from model.tiny_decoder import TinyDecoder, TinyDecoderConfig
 from model.transformer import ti2v_timesteps
 
 
@@ -85,15 +88,16 @@ def plans(cfg: ModelConfig, k: int, seed: int = 0) -> tuple[np.ndarray, np.ndarr
 
 
 def bench_preset(name: str, repeats: int, bar: tqdm, teacher_steps: int = 50,
-                 onednn: bool = True) -> list[str]:
+                 onednn: bool = True, decoder: str = "full") -> list[str]:
     cfg = preset(name)
-    student = Predictor.from_config(cfg, onednn=onednn)
+    tiny = TinyDecoder(TinyDecoderConfig(z_dim=cfg.vae.z_dim)) if decoder == "tiny" else None
+    student = Predictor.from_config(cfg, onednn=onednn, tiny_decoder=tiny)
     # the same weights behind the teacher sampler (50 Euler steps)
     teacher_cfg = dataclasses.replace(cfg, sampler=dataclasses.replace(cfg.sampler,
                                                                        kind="teacher"))
     teacher = Predictor(ModelParts(config=teacher_cfg, transformer=student.transformer,
                                    vae=student.vae, text_encoder=student.text_encoder),
-                        onednn=onednn)
+                        onednn=onednn, tiny_decoder=tiny)
     H, W = student.image_size
     frame = np.random.default_rng(0).integers(0, 256, (H, W, 3), dtype=np.uint8)
     instruction = "pick up the red cube and place it in the bowl"
@@ -104,7 +108,7 @@ def bench_preset(name: str, repeats: int, bar: tqdm, teacher_steps: int = 50,
              f"{f_lat * cfg.tokens_per_frame()} tokens; transformer "
              f"{sum(p.numel() for p in student.transformer.parameters()) / 1e6:.2f} M params, "
              f"VAE {sum(p.numel() for p in student.vae.parameters()) / 1e6:.2f} M; "
-             f"{student.onednn_convs} 3D convolutions on oneDNN"]
+             f"{student.onednn_convs} 3D convolutions on oneDNN; decoder {decoder}"]
     text = student.encode_text(instruction)
     for k in (1, 8):
         poses, grips = plans(cfg, k)
@@ -120,7 +124,8 @@ def bench_preset(name: str, repeats: int, bar: tqdm, teacher_steps: int = 50,
 
         def decode(latents: torch.Tensor = latents) -> object:
             with torch.no_grad():
-                return student.vae.decode(latents)
+                return (student.vae.decode(latents) if student.tiny_decoder is None
+                        else student.tiny_decoder(latents))
 
         t_fwd = timed(forward, repeats)
         fl_fwd = flops_of(forward, student)
@@ -141,7 +146,7 @@ def bench_preset(name: str, repeats: int, bar: tqdm, teacher_steps: int = 50,
         lines += [
             f"[{name}] K={k}: transformer forward {t_fwd * 1e3:8.1f} ms "
             f"({fl_fwd / 1e9:7.2f} GFLOP, {fl_fwd / t_fwd / 1e9:6.1f} GFLOP/s)",
-            f"[{name}] K={k}: VAE decode alone    {t_dec * 1e3:8.1f} ms "
+            f"[{name}] K={k}: decode alone        {t_dec * 1e3:8.1f} ms "
             f"({fl_dec / 1e9:7.2f} GFLOP, {fl_dec / t_dec / 1e9:6.1f} GFLOP/s)",
             f"[{name}] K={k}: 4-step rollout      {t_4 * 1e3:8.1f} ms (decode included)",
             f"[{name}] K={k}: {teacher_steps}-step rollout     {t_50 * 1e3:8.1f} ms "
@@ -160,6 +165,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--conv", choices=("onednn", "native"), default="onednn",
                         help="3D convolution kernels: oneDNN (the Predictor's default) or "
                              "PyTorch's own choice")
+    parser.add_argument("--decoder", choices=("full", "tiny"), default="full",
+                        help="decode with the VAE's decoder or a tiny decoder")
     args = parser.parse_args(argv)
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
@@ -170,7 +177,7 @@ def main(argv: list[str] | None = None) -> int:
              f"float32 torch.matmul (1024^3): {mm:.1f} GFLOP/s"]
     for name in args.presets:
         lines += bench_preset(name, args.repeats, bar, args.teacher_steps,
-                              onednn=args.conv == "onednn")
+                              onednn=args.conv == "onednn", decoder=args.decoder)
     bar.close()
     print("\n".join(lines))
     print(f"summary: {len(args.presets)} preset(s) measured, matmul {mm:.1f} GFLOP/s "

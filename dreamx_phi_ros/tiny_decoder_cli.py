@@ -46,6 +46,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         metavar=("C8", "C4", "C2"),
                         help="feature channels at 1/8, 1/4, 1/2 of the frame size")
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--threads", type=int, default=1,
+                        help="PyTorch CPU threads (default 1; 0 = PyTorch's default, one per "
+                             "core, faster only on a CPU nothing else uses)")
     parser.add_argument("--resume", action="store_true")
     parser.add_argument("--overwrite", action="store_true", help="replace OUT if it exists")
     parser.add_argument("--no-progress", action="store_true")
@@ -66,6 +69,10 @@ def copy_checkpoint(checkpoint: Path, out: Path, *, overwrite: bool) -> Path:
     return tmp
 
 
+def _say(message: str) -> None:
+    print(message, flush=True)
+
+
 def run(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
@@ -83,8 +90,13 @@ def run(args: argparse.Namespace) -> int:
                                       "LeRobot dataset)")
     if args.out.exists() and not args.overwrite:  # before the fit, not after it
         raise TinyDecoderCommandError(f"{args.out} exists: pass --overwrite to replace it")
-    if args.clip_every < 1 or args.held_out_clips < 0:
-        raise TinyDecoderCommandError("--clip-every must be >= 1 and --held-out-clips >= 0")
+    if args.clip_every < 1 or args.held_out_clips < 0 or args.threads < 0:
+        raise TinyDecoderCommandError("--clip-every must be >= 1, --held-out-clips and "
+                                      "--threads >= 0")
+    if args.threads:
+        import torch
+
+        torch.set_num_threads(args.threads)
     c8, c4, c2 = args.channels
     try:
         mc = ModelConfig.load_json(args.checkpoint / "config.json")
@@ -101,13 +113,20 @@ def run(args: argparse.Namespace) -> int:
             warmup_steps=args.warmup_steps, decay_steps=args.decay_steps,
             checkpoint_every=args.checkpoint_every, seed=args.seed,
             channels=(c8, c4, c2))
-        bar = None if args.no_progress else tqdm(total=len(source), desc="targets", unit="clip")
+        bar = tqdm(total=len(source), desc="targets", unit="clip", disable=args.no_progress)
+        done = [0]
+
+        def progress(n: int) -> None:
+            bar.update(n)
+            done[0] += n
+            if args.no_progress and (done[0] % 100 == 0 or done[0] == len(source)):
+                print(f"targets: {done[0]}/{len(source)} clips encoded and decoded", flush=True)
+
         decoder, figures = fit_tiny_decoder(
             args.checkpoint, source, args.run, config, held_out=args.held_out_clips,
-            resume=args.resume, log=(print if args.no_progress else tqdm.write),
-            progress=None if bar is None else bar.update)
-        if bar is not None:
-            bar.close()
+            resume=args.resume, log=(_say if args.no_progress else tqdm.write),
+            progress=progress)
+        bar.close()
         tmp = copy_checkpoint(args.checkpoint, args.out, overwrite=args.overwrite)
         save_tiny_decoder(tmp, decoder)
         (tmp / "tiny_decoder" / "fit.json").write_text(json.dumps(

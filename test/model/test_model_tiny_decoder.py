@@ -168,6 +168,8 @@ def test_command_writes_the_checkpoint_with_a_fitted_tiny_decoder(
     assert f"wrote {checkpoint} with a tiny decoder to {out}: PSNR against the full decoder" in (
         printed)
     assert "held-out clips" in printed
+    assert "targets: 5/5 clips encoded and decoded" in printed  # --no-progress still tells
+    assert "step 4: mse " in printed
     # the copy keeps the checkpoint's files byte for byte, so its tiny decoder loads there
     for f in checkpoint.iterdir():
         assert (out / f.name).read_bytes() == f.read_bytes()
