@@ -174,9 +174,16 @@ def fit_tiny_decoder(checkpoint: str | Path, source: ClipSource, run: str | Path
     last = latest_checkpoint(run) if resume else None
     if last is not None:
         state = json.loads((last / "state.json").read_text(encoding="utf-8"))
-        if state["config"] != _config_dict(config):
-            raise CheckpointError(f"{last} was trained with {state['config']}, not "
-                                  f"{_config_dict(config)}: resume with the same options")
+        was, now = _fixed(state["config"]), _fixed(_config_dict(config))
+        if was != now:
+            changed = sorted(k for k in now if was.get(k) != now[k])
+            trained = ", ".join(f"{k} = {was.get(k)}" for k in changed)
+            raise CheckpointError(f"{last} was trained with {trained}; resume with the same "
+                                  f"options (only the schedule's may change: "
+                                  f"{', '.join(_SCHEDULE)})")
+        if int(state["step"]) > config.steps:
+            raise CheckpointError(f"{last} is at step {state['step']}, past steps = "
+                                  f"{config.steps}")
         decoder.load_state_dict(load_file(str(last / "model.safetensors")))
         _load_optimizer(opt, load_file(str(last / "optimizer.safetensors")), state["optimizer"])
         start = int(state["step"])
@@ -215,6 +222,14 @@ def fit_tiny_decoder(checkpoint: str | Path, source: ClipSource, run: str | Path
                else None,
                "clips": {"train": n_train, "held_out": held_out}, "steps": config.steps}
     return decoder, figures
+
+
+_SCHEDULE = ("steps", "warmup_steps", "decay_steps", "checkpoint_every", "log_every")
+"""Options a resumed run may change (a longer run, as the trainer's --resume with more --steps)."""
+
+
+def _fixed(config: dict[str, Any]) -> dict[str, Any]:
+    return {k: v for k, v in config.items() if k not in _SCHEDULE}
 
 
 def _config_dict(config: TinyDecoderTrainConfig) -> dict[str, Any]:

@@ -101,8 +101,18 @@ def test_fit_figures_and_a_resumed_run_equals_an_unbroken_one(
     with pytest.raises(CheckpointError, match="not empty"):
         fit_tiny_decoder(checkpoint, clips, tmp_path / "b", SMALL, held_out=1)
     other = TinyDecoderTrainConfig(**{**SMALL.__dict__, "lr": 1e-2})
-    with pytest.raises(CheckpointError, match="resume with the same options"):
+    with pytest.raises(CheckpointError, match=r"trained with lr = 0.003; resume with the same"):
         fit_tiny_decoder(checkpoint, clips, tmp_path / "b", other, held_out=1, resume=True)
+    # a longer schedule continues the run from its last checkpoint
+    longer = TinyDecoderTrainConfig(**{**SMALL.__dict__, "steps": 9})
+    messages.clear()
+    fit_tiny_decoder(checkpoint, clips, tmp_path / "b", longer, held_out=1, resume=True,
+                     log=messages.append)
+    assert any("step 6" in m for m in messages)
+    assert (ckpts / "latest").read_text() == "step-0000009"
+    shorter = TinyDecoderTrainConfig(**{**SMALL.__dict__, "steps": 4, "decay_steps": 1})
+    with pytest.raises(CheckpointError, match="at step 9, past steps = 4"):
+        fit_tiny_decoder(checkpoint, clips, tmp_path / "b", shorter, held_out=1, resume=True)
 
 
 def test_a_checkpoint_keeps_its_tiny_decoder_for_its_own_vae_only(
