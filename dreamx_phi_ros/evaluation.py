@@ -694,8 +694,8 @@ def markdown(results: dict[str, Any]) -> str:
     q = results.get("frame_quality", {})
     lines: list[str] = []
     if results.get("student_decoder", "full") != "full":
-        lines += [f"The student decodes with its {results['student_decoder']} decoder; the "
-                  "teacher and the autoencoder rows with the VAE's.", ""]
+        lines += [f"The student and the autoencoder rows decode with the "
+                  f"{results['student_decoder']} decoder; the teacher with the VAE's.", ""]
     if q:
         lines += ["| method | mean PSNR frames 1..T (dB) | mean SSIM frames 1..T | "
                   "object PSNR frames 1..T (dB) | s per clip |", "|---|---|---|---|---|"]
@@ -804,8 +804,8 @@ def evaluate(student_path: Path, out: Path, config: EvalConfig, *, teacher_path:
              dataset: Path | None, candidates: list[Path], show_progress: bool = True,
              decoder: str = "full") -> dict[str, Any]:
     """Run every evaluation that has inputs and write the outputs into ``out`` atomically.
-    ``decoder``: the student's ("full" or "tiny"); the teacher and the autoencoder bound use
-    the VAE's decoder."""
+    ``decoder``: the student's ("full" or "tiny"), which the autoencoder bound and ceiling also
+    decode with (they tell what the student's own pipeline can draw); the teacher's is the VAE's."""
     import torch
 
     if dataset is None and not candidates:
@@ -890,8 +890,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "(action); default: as the student was trained (state where it "
                              "records nothing)")
     parser.add_argument("--decoder", choices=("full", "tiny"), default="full",
-                        help="decoder of the student's predictions: the VAE's (default) or the "
-                             "checkpoint's tiny_decoder/; the autoencoder bound stays the VAE's")
+                        help="the student's decoder: the VAE's (default) or the checkpoint's "
+                             "tiny_decoder/ (the autoencoder rows then decode with it too)")
     parser.add_argument("--threads", type=int, default=0,
                         help="PyTorch CPU threads (default 0: PyTorch's own choice, "
                              "OMP_NUM_THREADS or one per core; 1 is faster on a shared CPU)")

@@ -7,7 +7,8 @@ OUT is a copy of CHECKPOINT (its files unchanged) with `tiny_decoder/` added. Th
 (`decoder: tiny`), `dreamx-phi score --decoder tiny` and `dreamx-phi eval --decoder tiny` then
 decode with it. The run folder holds the target cache and the checkpoints; `--resume` continues
 it. The last `--held-out-clips` clips (the dataset's last episodes) are not trained on, and the
-command prints the PSNR against the full decoder on them and on the training clips.
+command prints the PSNR against the targets (the full decoder's frames, or with `--target frames`
+the true ones) on them and on the training clips.
 """
 
 from __future__ import annotations
@@ -45,6 +46,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--channels", type=int, nargs=3, default=(32, 24, 16),
                         metavar=("C8", "C4", "C2"),
                         help="feature channels at 1/8, 1/4, 1/2 of the frame size")
+    parser.add_argument("--target", choices=("full", "frames"), default="full",
+                        help="what it learns to draw from the latents: the VAE decoder's output "
+                             "(default) or the clips' true frames")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--threads", type=int, default=1,
                         help="PyTorch CPU threads (default 1; 0 = PyTorch's default, one per "
@@ -112,7 +116,7 @@ def run(args: argparse.Namespace) -> int:
             steps=args.steps, batch_size=args.batch_size, lr=args.lr,
             warmup_steps=args.warmup_steps, decay_steps=args.decay_steps,
             checkpoint_every=args.checkpoint_every, seed=args.seed,
-            channels=(c8, c4, c2))
+            channels=(c8, c4, c2), target=args.target)
         bar = tqdm(total=len(source), desc="targets", unit="clip", disable=args.no_progress)
         done = [0]
 
@@ -138,8 +142,8 @@ def run(args: argparse.Namespace) -> int:
         shutil.rmtree(args.out)
     tmp.rename(args.out)
     held = figures["held_out"]
-    print(f"wrote {args.checkpoint} with a tiny decoder to {args.out}: PSNR against the full "
-          f"decoder {figures['train']:.2f} dB on {figures['clips']['train']} training clips"
+    print(f"wrote {args.checkpoint} with a tiny decoder to {args.out}: PSNR against "
+          f"{figures['against']} {figures['train']:.2f} dB on {figures['clips']['train']} training clips"
           + (f", {held:.2f} dB on {figures['clips']['held_out']} held-out clips"
              if held is not None else ""))
     return 0

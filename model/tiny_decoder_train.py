@@ -1,11 +1,12 @@
 """Fit a `TinyDecoder` to a checkpoint's VAE decoder: distillation on the same latents.
 
 The data are clips of a dataset (`model.data.ClipSource`). Each clip's 4n + 1 frames are encoded
-by the checkpoint's VAE (the posterior mode, as training encodes them), and the full decoder's
-output for those latents is the target; both go into a cache in the run folder (`targets.safetensors`,
-keyed by the VAE's SHA-256 and the clips), built once. The tiny decoder then minimises the mean
-squared error to the full decoder's video (in [-1, 1], so the figure is a PSNR against the full
-decoder: PSNR = 10 log10(4 / MSE)). Training checkpoints every `checkpoint_every` steps into
+by the checkpoint's VAE (the posterior mode, as training encodes them); the target is the full
+decoder's output for those latents (`target="full"`, TAEHV's distillation) or the clip's own
+frames (`"frames"`). Both go into a cache in the run folder (`targets.safetensors`, keyed by the
+VAE's fingerprint, the clips and the target), built once. The tiny decoder then minimises the
+mean squared error to the target video (in [-1, 1], so the logged figure is a PSNR against the
+target: PSNR = 10 log10(4 / MSE)). Training checkpoints every `checkpoint_every` steps into
 `RUN/checkpoints/step-N` (weights, optimizer, step) and resumes from the latest; the batches
 depend only on the seed and the step, so a resumed run draws what an unbroken one would.
 """
@@ -56,6 +57,9 @@ class TinyDecoderTrainConfig:
     log_every: int = 25
     seed: int = 0
     channels: tuple[int, int, int] = (32, 24, 16)
+    target: str = "full"
+    """What the tiny decoder learns to draw from the encoder's latents: "full", the VAE
+    decoder's output (distillation, TAEHV's recipe), or "frames", the clips' true frames."""
 
     def __post_init__(self) -> None:
         for name in ("steps", "batch_size", "checkpoint_every", "log_every"):
@@ -70,6 +74,9 @@ class TinyDecoderTrainConfig:
                                        f"int from 0 to steps = {self.steps}")
         if not (self.lr > 0 and math.isfinite(self.lr)):
             raise ModelConfigError(f"TinyDecoderTrainConfig.lr = {self.lr!r}: expected > 0")
+        if self.target not in ("full", "frames"):
+            raise ModelConfigError(f"TinyDecoderTrainConfig.target = {self.target!r}: expected "
+                                   "'full' or 'frames'")
         if not self.grad_clip > 0:
             raise ModelConfigError(f"TinyDecoderTrainConfig.grad_clip = {self.grad_clip!r}: "
                                    "expected > 0")
@@ -91,9 +98,11 @@ def lr_factor(step: int, config: TinyDecoderTrainConfig) -> float:
 
 
 def build_targets(vae: VideoVAE, source: ClipSource, clips: Sequence[int],
-                  progress: Callable[[int], None] | None = None
+                  progress: Callable[[int], None] | None = None, target: str = "full"
                   ) -> tuple[torch.Tensor, torch.Tensor]:
-    """Latents (N, z, F, h, w) float16 and the full decoder's frames (N, T, H, W, 3) uint8."""
+    """Latents (N, z, F, h, w) float16 and the target frames (N, T, H, W, 3) uint8: the full
+    decoder's output for those latents (``target="full"``) or the clips' own frames
+    (``"frames"``)."""
     latents, frames = [], []
     with torch.no_grad():
         for i in clips:
@@ -103,7 +112,9 @@ def build_targets(vae: VideoVAE, source: ClipSource, clips: Sequence[int],
             video = frames_to_video(clip.frames[:usable])[None]
             z = vae.encode(video)
             latents.append(z[0].to(torch.float16))
-            frames.append(torch.from_numpy(video_to_frames(vae.decode(z))[0]))
+            drawn = (video_to_frames(vae.decode(z))[0] if target == "full"
+                     else clip.frames[:usable].copy())
+            frames.append(torch.from_numpy(drawn))
             if progress is not None:
                 progress(1)
     shapes = {tuple(z.shape) for z in latents}
@@ -113,23 +124,24 @@ def build_targets(vae: VideoVAE, source: ClipSource, clips: Sequence[int],
     return torch.stack(latents), torch.stack(frames)
 
 
-def _fingerprint(checkpoint: Path, source: ClipSource, clips: Sequence[int]) -> dict[str, Any]:
-    return {"vae_sha256": vae_fingerprint(checkpoint), "clips": len(clips),
+def _fingerprint(checkpoint: Path, source: ClipSource, clips: Sequence[int], target: str
+                 ) -> dict[str, Any]:
+    return {"vae_sha256": vae_fingerprint(checkpoint), "clips": len(clips), "target": target,
             "source": getattr(source, "cache_key", type(source).__name__),
             "first_last": [int(clips[0]), int(clips[-1])] if clips else []}
 
 
 def _load_or_build(run: Path, checkpoint: Path, vae: VideoVAE, source: ClipSource,
-                   clips: Sequence[int], progress: Callable[[int], None] | None
+                   clips: Sequence[int], progress: Callable[[int], None] | None, target: str
                    ) -> tuple[torch.Tensor, torch.Tensor]:
     file = run / "targets.safetensors"
-    want = _fingerprint(checkpoint, source, clips)
+    want = _fingerprint(checkpoint, source, clips, target)
     if file.exists():
         data = load_file(str(file))
         meta = json.loads((run / "targets.json").read_text(encoding="utf-8"))
         if meta == want:
             return data["latents"], data["frames"]
-    latents, frames = build_targets(vae, source, clips, progress)
+    latents, frames = build_targets(vae, source, clips, progress, target)
     tmp = file.with_name(f".{file.name}.tmp")
     save_file({"latents": latents.contiguous(), "frames": frames.contiguous()}, str(tmp))
     _write_text_atomic(run / "targets.json", json.dumps(want))
@@ -160,7 +172,7 @@ def fit_tiny_decoder(checkpoint: str | Path, source: ClipSource, run: str | Path
     rows = list(range(len(source))) if clips is None else list(clips)
     if len(rows) <= held_out:
         raise ModelConfigError(f"{len(rows)} clips and held_out = {held_out}: nothing to train on")
-    latents, frames = _load_or_build(run, checkpoint, vae, source, rows, progress)
+    latents, frames = _load_or_build(run, checkpoint, vae, source, rows, progress, config.target)
     n_train = len(rows) - held_out
     z_dim = int(latents.shape[1])
     dconfig = TinyDecoderConfig(z_dim=z_dim, channels=config.channels,
@@ -206,13 +218,13 @@ def fit_tiny_decoder(checkpoint: str | Path, source: ClipSource, run: str | Path
         done = step + 1
         if done % config.log_every == 0 or done == config.steps:
             mse = float(np.mean(losses))
-            entry = {"step": done, "mse": mse, "psnr_vs_full": psnr_from_mse(mse),
+            entry = {"step": done, "mse": mse, "psnr_vs_target": psnr_from_mse(mse),
                      "step_s": (time.perf_counter() - t0) / len(losses)}
             history.append(entry)
             with (run / "log.jsonl").open("a", encoding="utf-8") as f:
                 f.write(json.dumps(entry) + "\n")
-            log(f"step {done}: mse {mse:.5f} ({entry['psnr_vs_full']:.2f} dB against the full "
-                f"decoder), {entry['step_s']:.2f} s/step")
+            log(f"step {done}: mse {mse:.5f} ({entry['psnr_vs_target']:.2f} dB against "
+                f"{_TARGETS[config.target]}), {entry['step_s']:.2f} s/step")
             t0, losses = time.perf_counter(), []
         if done % config.checkpoint_every == 0 or done == config.steps:
             _save(run, decoder, opt, done, config)
@@ -220,9 +232,12 @@ def fit_tiny_decoder(checkpoint: str | Path, source: ClipSource, run: str | Path
     figures = {"train": _psnr(decoder, latents[:n_train], frames[:n_train]),
                "held_out": _psnr(decoder, latents[n_train:], frames[n_train:]) if held_out
                else None,
-               "clips": {"train": n_train, "held_out": held_out}, "steps": config.steps}
+               "clips": {"train": n_train, "held_out": held_out}, "steps": config.steps,
+               "target": config.target, "against": _TARGETS[config.target]}
     return decoder, figures
 
+
+_TARGETS = {"full": "the full decoder", "frames": "the true frames"}
 
 _SCHEDULE = ("steps", "warmup_steps", "decay_steps", "checkpoint_every", "log_every")
 """Options a resumed run may change (a longer run, as the trainer's --resume with more --steps)."""
@@ -258,7 +273,7 @@ def _save(run: Path, decoder: TinyDecoder, opt: torch.optim.Optimizer, step: int
 
 @torch.no_grad()
 def _psnr(decoder: TinyDecoder, latents: torch.Tensor, frames: torch.Tensor) -> float:
-    """Mean PSNR (dB, uint8 frames) of the tiny decoder's frames against the full decoder's."""
+    """Mean PSNR (dB, uint8 frames) of the tiny decoder's frames against the target frames."""
     values = []
     for i in range(len(latents)):
         got = video_to_frames(decoder(latents[i:i + 1].float()))[0].astype(np.float64)

@@ -73,7 +73,7 @@ def test_fit_lowers_the_error_against_the_full_decoder(tmp_path: Path, checkpoin
                      log=lambda _: None)
     log = [json.loads(line) for line in (tmp_path / "run" / "log.jsonl").read_text().splitlines()]
     assert log[-1]["mse"] < 0.8 * log[0]["mse"]
-    assert log[-1]["psnr_vs_full"] > log[0]["psnr_vs_full"]
+    assert log[-1]["psnr_vs_target"] > log[0]["psnr_vs_target"]
 
 
 def test_fit_figures_and_a_resumed_run_equals_an_unbroken_one(
@@ -193,3 +193,21 @@ def test_command_writes_the_checkpoint_with_a_fitted_tiny_decoder(
     assert main(["tiny-decoder", str(checkpoint), str(out), "--dataset", str(tmp_path / "none"),
                  "--run", str(tmp_path / "r2")]) == 2
     assert "no meta/info.json there" in capsys.readouterr().err
+
+
+def test_targets_are_the_full_decoders_drawing_or_the_true_frames(checkpoint: Path) -> None:
+    from model.checkpoint import load_checkpoint
+    from model.tiny_decoder_train import build_targets
+    from model.vae import frames_to_video, video_to_frames
+
+    vae = load_checkpoint(checkpoint).vae.eval()
+    clips = SyntheticClips(2, frames=10)  # 10 frames: the first 9 (4n + 1) are used
+    latents, true = build_targets(vae, clips, [0, 1], target="frames")
+    _, drawn = build_targets(vae, clips, [0, 1], target="full")
+    assert latents.shape[:3] == (2, 4, 3)
+    np.testing.assert_array_equal(true[1].numpy(), clips[1].frames[:9])
+    with torch.no_grad():
+        want = video_to_frames(vae.decode(vae.encode(frames_to_video(clips[1].frames[:9])[None])))
+    np.testing.assert_array_equal(drawn[1].numpy(), want[0])
+    with pytest.raises(ModelConfigError, match="target = 'vae'"):
+        TinyDecoderTrainConfig(target="vae")
