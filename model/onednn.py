@@ -16,6 +16,7 @@ from __future__ import annotations
 from collections.abc import Callable
 
 import torch
+import torch.nn.functional as F
 from torch import nn
 
 _MARK = "_dreamx_onednn"
@@ -26,14 +27,21 @@ def onednn_available() -> bool:
     return bool(torch.backends.mkldnn.is_available() and torch.backends.mkldnn.enabled)
 
 
-def _onednn_forward(conv: nn.Conv3d, native: Callable[..., torch.Tensor]
+def _onednn_forward(conv: nn.Conv3d
                     ) -> Callable[[torch.Tensor, torch.Tensor, torch.Tensor | None], torch.Tensor]:
+    """A ``_conv_forward`` for ``conv`` (zero padding) that holds its geometry, not the module,
+    so a deep copy of the module (the evaluation's action-blind model) computes with its own
+    weights, which ``forward`` passes in."""
+    stride = tuple(conv.stride)
+    padding = tuple(int(p) for p in conv.padding)  # never a str: those are not switched
+    dilation, groups = tuple(conv.dilation), conv.groups
+
     def forward(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None) -> torch.Tensor:
         if (torch.is_grad_enabled() or x.device.type != "cpu" or x.dtype != torch.float32
                 or weight.dtype != torch.float32):
-            return native(x, weight, bias)
-        return torch.ops.aten.mkldnn_convolution(x.contiguous(), weight, bias, conv.padding,
-                                                 conv.stride, conv.dilation, conv.groups)
+            return F.conv3d(x, weight, bias, stride, padding, dilation, groups)
+        return torch.ops.aten.mkldnn_convolution(x.contiguous(), weight, bias, padding, stride,
+                                                 dilation, groups)
     return forward
 
 
@@ -49,7 +57,7 @@ def use_onednn_conv3d(module: nn.Module) -> int:
         if (not isinstance(m, nn.Conv3d) or m.padding_mode != "zeros"
                 or isinstance(m.padding, str) or getattr(m, _MARK, False)):
             continue
-        m._conv_forward = _onednn_forward(m, m._conv_forward)  # type: ignore[method-assign,assignment]
+        m._conv_forward = _onednn_forward(m)  # type: ignore[method-assign,assignment]
         setattr(m, _MARK, True)
         switched += 1
     return switched

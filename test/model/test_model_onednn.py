@@ -81,3 +81,21 @@ def test_bench_conv_prints_both_kernels_and_their_ratio(capsys: pytest.CaptureFi
         assert f"K={k} native" in out
         assert f"K={k} oneDNN" in out
         assert f"K={k}: oneDNN / native = " in out
+
+
+def test_a_deep_copy_computes_with_its_own_weights(tiny: ModelConfig) -> None:
+    import copy
+
+    vae = build_model(tiny, seed=0).vae.eval()
+    use_onednn_conv3d(vae)
+    twin = copy.deepcopy(vae)  # as the evaluation copies a model to zero its action branch
+    z = torch.randn(1, tiny.vae.z_dim, 2, *tiny.latent_size, generator=torch.Generator()
+                    .manual_seed(2))
+    with torch.no_grad():
+        before = vae.decode(z)
+        for m in twin.modules():
+            if isinstance(m, torch.nn.Conv3d):
+                m.weight.mul_(0.5)
+        halved = twin.decode(z)
+        torch.testing.assert_close(vae.decode(z), before)  # the original is untouched
+    assert not torch.allclose(halved, before, atol=1e-3)
