@@ -134,18 +134,18 @@ def _fingerprint(checkpoint: Path, source: ClipSource, clips: Sequence[int], tar
 def _load_or_build(run: Path, checkpoint: Path, vae: VideoVAE, source: ClipSource,
                    clips: Sequence[int], progress: Callable[[int], None] | None, target: str
                    ) -> tuple[torch.Tensor, torch.Tensor]:
-    file = run / "targets.safetensors"
+    file, meta_file = run / "targets.safetensors", run / "targets.json"
     want = _fingerprint(checkpoint, source, clips, target)
-    if file.exists():
+    described = meta_file.exists() and json.loads(meta_file.read_text(encoding="utf-8"))
+    if file.exists() and described == want:
         data = load_file(str(file))
-        meta = json.loads((run / "targets.json").read_text(encoding="utf-8"))
-        if meta == want:
-            return data["latents"], data["frames"]
+        return data["latents"], data["frames"]
+    meta_file.unlink(missing_ok=True)  # no description, no reuse, until the new cache is whole
     latents, frames = build_targets(vae, source, clips, progress, target)
     tmp = file.with_name(f".{file.name}.tmp")
     save_file({"latents": latents.contiguous(), "frames": frames.contiguous()}, str(tmp))
-    _write_text_atomic(run / "targets.json", json.dumps(want))
     tmp.replace(file)
+    _write_text_atomic(meta_file, json.dumps(want))
     return latents, frames
 
 

@@ -211,3 +211,22 @@ def test_targets_are_the_full_decoders_drawing_or_the_true_frames(checkpoint: Pa
     np.testing.assert_array_equal(drawn[1].numpy(), want[0])
     with pytest.raises(ModelConfigError, match="target = 'vae'"):
         TinyDecoderTrainConfig(target="vae")
+
+
+def test_the_target_cache_is_reused_only_where_it_is_described(tmp_path: Path,
+                                                               checkpoint: Path) -> None:
+    clips = SyntheticClips(3, frames=9)
+    built: list[int] = []
+    config = TinyDecoderTrainConfig(**{**SMALL.__dict__, "steps": 2, "decay_steps": 1})
+    fit_tiny_decoder(checkpoint, clips, tmp_path / "run", config, log=lambda _: None,
+                     progress=built.append)
+    assert len(built) == 3
+    longer = TinyDecoderTrainConfig(**{**config.__dict__, "steps": 3})
+    fit_tiny_decoder(checkpoint, clips, tmp_path / "run", longer, resume=True,
+                     log=lambda _: None, progress=built.append)
+    assert len(built) == 3  # the cache served
+    (tmp_path / "run" / "targets.json").unlink()  # as if a build had stopped before its end
+    longest = TinyDecoderTrainConfig(**{**config.__dict__, "steps": 4})
+    fit_tiny_decoder(checkpoint, clips, tmp_path / "run", longest, resume=True,
+                     log=lambda _: None, progress=built.append)
+    assert len(built) == 6  # built again
