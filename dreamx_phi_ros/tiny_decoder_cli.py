@@ -62,7 +62,7 @@ def copy_checkpoint(checkpoint: Path, out: Path, *, overwrite: bool) -> Path:
     """Copy a checkpoint folder's files (not a tiny decoder it has) to ``out``, atomically."""
     if out.exists() and not overwrite:
         raise TinyDecoderCommandError(f"{out} exists: pass --overwrite to replace it")
-    if out.resolve() == checkpoint.resolve():
+    if out.resolve() == checkpoint.resolve():  # never replace the checkpoint by its own copy
         raise TinyDecoderCommandError(f"OUT {out} is CHECKPOINT: write the copy elsewhere")
     from model.tiny_decoder import TINY_DECODER_DIR
 
@@ -94,6 +94,8 @@ def run(args: argparse.Namespace) -> int:
                                       "LeRobot dataset)")
     if args.out.exists() and not args.overwrite:  # before the fit, not after it
         raise TinyDecoderCommandError(f"{args.out} exists: pass --overwrite to replace it")
+    if args.out.resolve() == args.checkpoint.resolve():
+        raise TinyDecoderCommandError(f"OUT {args.out} is CHECKPOINT: write the copy elsewhere")
     if args.clip_every < 1 or args.held_out_clips < 0 or args.threads < 0:
         raise TinyDecoderCommandError("--clip-every must be >= 1, --held-out-clips and "
                                       "--threads >= 0")
@@ -124,7 +126,7 @@ def run(args: argparse.Namespace) -> int:
             bar.update(n)
             done[0] += n
             if args.no_progress and (done[0] % 100 == 0 or done[0] == len(source)):
-                print(f"targets: {done[0]}/{len(source)} clips encoded and decoded", flush=True)
+                print(f"targets: {done[0]}/{len(source)} clips", flush=True)
 
         decoder, figures = fit_tiny_decoder(
             args.checkpoint, source, args.run, config, held_out=args.held_out_clips,

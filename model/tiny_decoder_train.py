@@ -162,8 +162,8 @@ def fit_tiny_decoder(checkpoint: str | Path, source: ClipSource, run: str | Path
                                                                              dict[str, Any]]:
     """Fit a tiny decoder to ``checkpoint``'s VAE; returns it and its figures.
 
-    ``held_out``: the last N clips are not trained on; the figures give the PSNR against the full
-    decoder on them (and on the training clips), for the tiny decoder as trained."""
+    ``held_out``: the last N clips are not trained on; the figures give the PSNR against the
+    targets on them (and on the training clips), for the tiny decoder as trained."""
     checkpoint, run = Path(checkpoint), Path(run)
     if run.exists() and any(run.iterdir()) and not resume:
         raise CheckpointError(f"{run} is not empty: pass resume=True (--resume) to continue it")
@@ -200,7 +200,6 @@ def fit_tiny_decoder(checkpoint: str | Path, source: ClipSource, run: str | Path
         _load_optimizer(opt, load_file(str(last / "optimizer.safetensors")), state["optimizer"])
         start = int(state["step"])
         log(f"resumed {run} at step {start}")
-    history: list[dict[str, float]] = []
     decoder.train()
     t0, losses = time.perf_counter(), []
     for step in range(start, config.steps):
@@ -220,7 +219,6 @@ def fit_tiny_decoder(checkpoint: str | Path, source: ClipSource, run: str | Path
             mse = float(np.mean(losses))
             entry = {"step": done, "mse": mse, "psnr_vs_target": psnr_from_mse(mse),
                      "step_s": (time.perf_counter() - t0) / len(losses)}
-            history.append(entry)
             with (run / "log.jsonl").open("a", encoding="utf-8") as f:
                 f.write(json.dumps(entry) + "\n")
             log(f"step {done}: mse {mse:.5f} ({entry['psnr_vs_target']:.2f} dB against "

@@ -178,7 +178,7 @@ def test_command_writes_the_checkpoint_with_a_fitted_tiny_decoder(
     assert f"wrote {checkpoint} with a tiny decoder to {out}: PSNR against the full decoder" in (
         printed)
     assert "held-out clips" in printed
-    assert "targets: 5/5 clips encoded and decoded" in printed  # --no-progress still tells
+    assert "targets: 5/5 clips" in printed  # --no-progress still tells
     assert "step 4: mse " in printed
     # the copy keeps the checkpoint's files byte for byte, so its tiny decoder loads there
     for f in checkpoint.iterdir():
@@ -193,6 +193,11 @@ def test_command_writes_the_checkpoint_with_a_fitted_tiny_decoder(
     assert main(["tiny-decoder", str(checkpoint), str(out), "--dataset", str(tmp_path / "none"),
                  "--run", str(tmp_path / "r2")]) == 2
     assert "no meta/info.json there" in capsys.readouterr().err
+    assert main(["tiny-decoder", str(checkpoint), str(checkpoint), "--dataset",
+                 str(tmp_path / "ds"), "--run", str(tmp_path / "r3"), "--overwrite"]) == 2
+    assert "is CHECKPOINT" in capsys.readouterr().err
+    assert (checkpoint / "config.json").is_file()
+    assert not (tmp_path / "r3").exists()  # refused before any work
 
 
 def test_targets_are_the_full_decoders_drawing_or_the_true_frames(checkpoint: Path) -> None:
