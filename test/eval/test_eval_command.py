@@ -513,3 +513,30 @@ def test_eval_threads_sets_pytorchs_threads_and_rejects_a_negative_count(
         assert len(threads) == 3
     finally:
         torch.set_num_threads(before)
+
+
+def test_eval_decoder_reaches_the_student_and_the_report_says_so(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    import dreamx_phi_ros.evaluation as evaluation
+    from dreamx_phi_ros.cli import main
+    from dreamx_phi_ros.evaluation import markdown
+
+    seen: list[str] = []
+
+    def record(*_: object, decoder: str = "full", **__: object) -> dict[str, object]:
+        seen.append(decoder)
+        raise EvalError("stop here")
+
+    monkeypatch.setattr(evaluation, "evaluate", record)
+    args = ["eval", "--candidates", str(CANDIDATES), "--out", str(tmp_path / "e")]
+    assert main([*args, "--decoder", "tiny"]) == 2
+    assert main(args) == 2
+    assert seen == ["tiny", "full"]
+    assert "decode with the tiny decoder" in markdown({"student_decoder": "tiny"})
+    assert "decoder" not in markdown({"student_decoder": "full"})
+    from model.checkpoint import build_model, save_checkpoint
+    from model.config import preset
+
+    folder = save_checkpoint(tmp_path / "tiny", build_model(preset("tiny"), seed=0))
+    with pytest.raises(EvalError, match="no tiny decoder here"):
+        evaluation._load(folder, "tiny")
