@@ -31,7 +31,7 @@ import torch.nn.functional as F
 from safetensors.torch import load_file, save_file
 from torch import nn
 
-from model.errors import CheckpointError, ModelConfigError
+from model.errors import CheckpointError, ModelConfigError, ModelInputError
 
 __all__ = ["TINY_DECODER_DIR", "TinyDecoder", "TinyDecoderConfig", "load_tiny_decoder",
            "save_tiny_decoder", "vae_fingerprint"]
@@ -136,7 +136,7 @@ class TinyDecoder(nn.Module):
 
     def forward(self, latents: torch.Tensor) -> torch.Tensor:
         if latents.ndim != 5 or latents.shape[1] != self.config.z_dim:
-            raise ValueError(f"latents of shape {tuple(latents.shape)}: expected (B, "
+            raise ModelInputError(f"latents of shape {tuple(latents.shape)}: expected (B, "
                              f"{self.config.z_dim}, F, h, w)")
         x = latents.transpose(1, 2)  # (B, F, z, h, w): frames first
         x = F.relu(_frames_first(self.conv_in, x))
