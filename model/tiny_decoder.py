@@ -137,7 +137,7 @@ class TinyDecoder(nn.Module):
     def forward(self, latents: torch.Tensor) -> torch.Tensor:
         if latents.ndim != 5 or latents.shape[1] != self.config.z_dim:
             raise ModelInputError(f"latents of shape {tuple(latents.shape)}: expected (B, "
-                             f"{self.config.z_dim}, F, h, w)")
+                                  f"{self.config.z_dim}, F, h, w)")
         x = latents.transpose(1, 2)  # (B, F, z, h, w): frames first
         x = F.relu(_frames_first(self.conv_in, x))
         x = self.grow0(self.mem0(x))
