@@ -124,18 +124,18 @@ def build_targets(vae: VideoVAE, source: ClipSource, clips: Sequence[int],
     return torch.stack(latents), torch.stack(frames)
 
 
-def _fingerprint(checkpoint: Path, source: ClipSource, clips: Sequence[int], target: str
+def _fingerprint(vae_sha256: str, source: ClipSource, clips: Sequence[int], target: str
                  ) -> dict[str, Any]:
-    return {"vae_sha256": vae_fingerprint(checkpoint), "clips": len(clips), "target": target,
+    return {"vae_sha256": vae_sha256, "clips": len(clips), "target": target,
             "source": getattr(source, "cache_key", type(source).__name__),
             "first_last": [int(clips[0]), int(clips[-1])] if clips else []}
 
 
-def _load_or_build(run: Path, checkpoint: Path, vae: VideoVAE, source: ClipSource,
+def _load_or_build(run: Path, vae_sha256: str, vae: VideoVAE, source: ClipSource,
                    clips: Sequence[int], progress: Callable[[int], None] | None, target: str
                    ) -> tuple[torch.Tensor, torch.Tensor]:
     file, meta_file = run / "targets.safetensors", run / "targets.json"
-    want = _fingerprint(checkpoint, source, clips, target)
+    want = _fingerprint(vae_sha256, source, clips, target)
     described = meta_file.exists() and json.loads(meta_file.read_text(encoding="utf-8"))
     if file.exists() and described == want:
         data = load_file(str(file))
@@ -172,13 +172,14 @@ def fit_tiny_decoder(checkpoint: str | Path, source: ClipSource, run: str | Path
     rows = list(range(len(source))) if clips is None else list(clips)
     if len(rows) <= held_out:
         raise ModelConfigError(f"{len(rows)} clips and held_out = {held_out}: nothing to train on")
-    latents, frames = _load_or_build(run, checkpoint, vae, source, rows, progress, config.target)
+    vae_sha256 = vae_fingerprint(checkpoint)  # hashes every VAE weight: once per fit
+    latents, frames = _load_or_build(run, vae_sha256, vae, source, rows, progress, config.target)
     n_train = len(rows) - held_out
     z_dim = int(latents.shape[1])
     dconfig = TinyDecoderConfig(z_dim=z_dim, channels=config.channels,
                                 temporal_factor=vae.temporal_factor,
                                 spatial_factor=vae.config.scale_factor_spatial,
-                                vae_sha256=vae_fingerprint(checkpoint))
+                                vae_sha256=vae_sha256)
     torch.manual_seed(config.seed)
     decoder = TinyDecoder(dconfig)
     opt = torch.optim.AdamW(decoder.parameters(), lr=config.lr, weight_decay=config.weight_decay)
