@@ -78,11 +78,12 @@ def run(args: argparse.Namespace) -> int:
 
     if not Path(args.bag).is_dir():
         raise DemoError(f"sample bag {args.bag} not found; pass --bag BAG")
-    namespace = argparse.Namespace(bag=args.bag, checkpoint=checkpoint, out=out,
-                                   camera=args.camera, limit=4, at=(), candidates=None,
-                                   goal=None, device="cpu", dtype="float32", threads=1,
-                                   seed=0, horizon=None)
-    return score.run(namespace)
+    # The scorer's own parser gives every option the demo does not set its default.
+    parser = argparse.ArgumentParser(prog="dreamx-phi demo")
+    score.add_arguments(parser)
+    chosen = [str(args.bag), "--checkpoint", str(checkpoint), "--out", str(out), "--limit", "4",
+              "--threads", "1"] + ([] if args.camera is None else ["--camera", args.camera])
+    return score.run(parser.parse_args(chosen))
 
 
 def run_live(checkpoint: Path, out: Path, *, seconds: float, camera: str, task: str) -> int:

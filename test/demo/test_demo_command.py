@@ -30,7 +30,6 @@ def test_demo_without_a_model_says_what_to_pass(tmp_path: Path, monkeypatch: pyt
     assert "pass --checkpoint FOLDER" in capsys.readouterr().err
 
 
-@pytest.mark.slow
 def test_demo_scores_the_sample_bag(checkpoint: Path, tmp_path: Path,
                                     capsys: pytest.CaptureFixture[str]) -> None:
     assert main(["demo", "--checkpoint", str(checkpoint), "--out", str(tmp_path / "o")]) == 0
