@@ -98,6 +98,7 @@ def main() -> None:
     from dreamx_phi_ros.predictor.api import PredictorLike, load_predictor
     from dreamx_phi_ros.predictor.node import PredictorNode, qos_profile
     from dreamx_phi_ros.predictor.output import status_values
+    from dreamx_phi_ros.predictor.stopping import stop_executor
     from msg_adapters.header import make_header
     from msg_adapters.image import array_to_image
 
@@ -203,8 +204,8 @@ def main() -> None:
           f"{np.percentile(latencies, 50):.1f} ms, p99 {np.percentile(latencies, 99):.1f} ms; "
           f"RSS {rss_start:.0f} MiB at start, {rss_load:.0f} MiB before the load run, "
           f"{rss_mib():.0f} MiB at the end (every 10 s: {rss_samples})")
-    executor.shutdown(timeout_sec=5)
-    spinner.join(timeout=5)
+    node.close()
+    stop_executor(executor, spinner=spinner, timeout_s=10.0)
     node.destroy_node()
     bench.destroy_node()
     rclpy.try_shutdown(context=context)

@@ -98,6 +98,7 @@ def run_live(checkpoint: Path, out: Path, *, seconds: float, camera: str, task: 
     from dreamx_phi_ros.predictor import output
     from dreamx_phi_ros.predictor.api import load_predictor
     from dreamx_phi_ros.predictor.node import PredictorNode, qos_profile
+    from dreamx_phi_ros.predictor.stopping import stop_executor
     from dreamx_phi_ros.scoring import report
     from dreamx_phi_ros.sim.node import make_node
 
@@ -146,9 +147,8 @@ def run_live(checkpoint: Path, out: Path, *, seconds: float, camera: str, task: 
         while time.monotonic() < deadline and rclpy.ok():
             sim_executor.spin_once(timeout_sec=0.05)
         sim_executor.shutdown(timeout_sec=5)
-        executor.shutdown(timeout_sec=5)
         node.close()
-        spinner.join(timeout=10)
+        stop_executor(executor, spinner=spinner, timeout_s=10.0)
         values = node.diagnostics_values()
         with lock:
             strip, statuses = last.get("strip"), list(last.get("statuses", []))

@@ -71,6 +71,7 @@ from dreamx_phi_ros.predictor.core import (
     PlanQueue,
     RateLimiter,
 )
+from dreamx_phi_ros.predictor.stopping import stop_executor
 from dreamx_phi_ros.scoring import metrics
 from dreamx_phi_ros.trained_on import frame_period_for, frame_period_matches, trained_on_of
 
@@ -515,7 +516,7 @@ def spin(node: Node, threads: int = 3) -> None:
         if node.context.ok():
             raise
     finally:
-        executor.shutdown()
+        stop_executor(executor)
         if isinstance(node, PredictorNode):
             node.close()
         node.destroy_node()

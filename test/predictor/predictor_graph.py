@@ -23,6 +23,7 @@ from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 from dreamx_phi_ros.predictor import output
 from dreamx_phi_ros.predictor.node import instruction_qos, qos_profile
 from dreamx_phi_ros.predictor.output import make_time
+from dreamx_phi_ros.predictor.stopping import stop_executor
 
 PERIOD_S = 0.1
 
@@ -105,7 +106,7 @@ def ros_graph(*nodes_factories: Callable[[Context], Node]) -> Iterator[list[Any]
         if thread.is_alive():
             rclpy.try_shutdown(context=context)
             raise RuntimeError("the test graph's executor was still spinning 10 s after the stop")
-        executor.shutdown(timeout_sec=10.0)
+        stop_executor(executor, timeout_s=10.0)
         for node in nodes:
             node.destroy_node()
         rclpy.try_shutdown(context=context)
