@@ -197,7 +197,7 @@ def load_tiny_decoder(checkpoint: str | Path) -> TinyDecoder:
     folder = Path(checkpoint) / TINY_DECODER_DIR
     if not (folder / "config.json").is_file() or not (folder / "model.safetensors").is_file():
         raise CheckpointError(f"{folder}: no tiny decoder here (config.json + model.safetensors); "
-                              "fit one with `dreamx-phi model tiny-decoder`")
+                              "fit one with `dreamx-phi tiny-decoder`")
     try:
         data = json.loads((folder / "config.json").read_text(encoding="utf-8"))
     except json.JSONDecodeError as exc:

@@ -11,6 +11,7 @@ import pytest
 import torch
 from model_helpers import random_poses
 
+from dreamx_phi_ros import cli
 from model.checkpoint import build_model, save_checkpoint
 from model.config import ModelConfig
 from model.data import SyntheticClips
@@ -120,8 +121,13 @@ def test_a_checkpoint_keeps_its_tiny_decoder_for_its_own_vae_only(
     decoder = TinyDecoder(TinyDecoderConfig(z_dim=4, channels=(8, 6, 4)))
     with pytest.raises(CheckpointError, match="names no VAE"):
         save_tiny_decoder(checkpoint, decoder)
-    with pytest.raises(CheckpointError, match="no tiny decoder here"):
+    with pytest.raises(CheckpointError, match="no tiny decoder here") as missing:
         load_tiny_decoder(checkpoint)
+    # the command the message names is the real one
+    assert "fit one with `dreamx-phi tiny-decoder`" in str(missing.value)
+    with pytest.raises(SystemExit) as usage:
+        cli.main(["tiny-decoder", "--help"])
+    assert usage.value.code == 0
     decoder.config = TinyDecoderConfig(z_dim=4, channels=(8, 6, 4),
                                        vae_sha256=vae_fingerprint(checkpoint))
     save_tiny_decoder(checkpoint, decoder)
