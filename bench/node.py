@@ -98,7 +98,7 @@ def main() -> None:
     from dreamx_phi_ros.predictor.api import PredictorLike, load_predictor
     from dreamx_phi_ros.predictor.node import PredictorNode, qos_profile
     from dreamx_phi_ros.predictor.output import status_values
-    from dreamx_phi_ros.predictor.stopping import stop_executor
+    from dreamx_phi_ros.predictor.spinning import SpinThread
     from msg_adapters.header import make_header
     from msg_adapters.image import array_to_image
 
@@ -130,8 +130,7 @@ def main() -> None:
     executor = MultiThreadedExecutor(num_threads=4, context=context)
     executor.add_node(node)
     executor.add_node(bench)
-    spinner = threading.Thread(target=executor.spin, daemon=True)
-    spinner.start()
+    spinner = SpinThread(executor).start()
     while gripper.get_subscription_count() == 0 or camera.get_subscription_count() == 0:
         time.sleep(0.01)
     frame = np.random.default_rng(0).integers(0, 255, (480, 640, 3), dtype=np.uint8)
@@ -205,7 +204,7 @@ def main() -> None:
           f"RSS {rss_start:.0f} MiB at start, {rss_load:.0f} MiB before the load run, "
           f"{rss_mib():.0f} MiB at the end (every 10 s: {rss_samples})")
     node.close()
-    stop_executor(executor, spinner=spinner, timeout_s=10.0)
+    spinner.stop(timeout_s=10.0)
     node.destroy_node()
     bench.destroy_node()
     rclpy.try_shutdown(context=context)

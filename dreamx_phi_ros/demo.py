@@ -98,7 +98,7 @@ def run_live(checkpoint: Path, out: Path, *, seconds: float, camera: str, task: 
     from dreamx_phi_ros.predictor import output
     from dreamx_phi_ros.predictor.api import load_predictor
     from dreamx_phi_ros.predictor.node import PredictorNode, qos_profile
-    from dreamx_phi_ros.predictor.stopping import stop_executor
+    from dreamx_phi_ros.predictor.spinning import SpinThread
     from dreamx_phi_ros.scoring import report
     from dreamx_phi_ros.sim.node import make_node
 
@@ -137,8 +137,7 @@ def run_live(checkpoint: Path, out: Path, *, seconds: float, camera: str, task: 
         executor = MultiThreadedExecutor(num_threads=3)
         for each in (node, monitor):
             executor.add_node(each)
-        spinner = threading.Thread(target=executor.spin, daemon=True)
-        spinner.start()
+        spinner = SpinThread(executor).start()
         # The simulator renders with an OpenGL context bound to the thread that made it: spin
         # it here, on its own executor.
         sim_executor = SingleThreadedExecutor()
@@ -148,7 +147,7 @@ def run_live(checkpoint: Path, out: Path, *, seconds: float, camera: str, task: 
             sim_executor.spin_once(timeout_sec=0.05)
         sim_executor.shutdown(timeout_sec=5)
         node.close()
-        stop_executor(executor, spinner=spinner, timeout_s=10.0)
+        spinner.stop(timeout_s=10.0)
         values = node.diagnostics_values()
         with lock:
             strip, statuses = last.get("strip"), list(last.get("statuses", []))

@@ -71,7 +71,7 @@ from dreamx_phi_ros.predictor.core import (
     PlanQueue,
     RateLimiter,
 )
-from dreamx_phi_ros.predictor.stopping import stop_executor
+from dreamx_phi_ros.predictor.spinning import stop_executor
 from dreamx_phi_ros.scoring import metrics
 from dreamx_phi_ros.trained_on import frame_period_for, frame_period_matches, trained_on_of
 

@@ -23,7 +23,7 @@ from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 from dreamx_phi_ros.predictor import output
 from dreamx_phi_ros.predictor.node import instruction_qos, qos_profile
 from dreamx_phi_ros.predictor.output import make_time
-from dreamx_phi_ros.predictor.stopping import stop_executor
+from dreamx_phi_ros.predictor.spinning import SpinThread
 
 PERIOD_S = 0.1
 
@@ -76,37 +76,25 @@ def ros_graph(*nodes_factories: Callable[[Context], Node]) -> Iterator[list[Any]
     rclpy.init(context=context)
     nodes: list[Any] = []
     executor = MultiThreadedExecutor(num_threads=4, context=context)
-    stop = threading.Event()
-
-    def spin() -> None:
-        # Not executor.spin(): the executor's shutdown destroys the guard condition that a
-        # spinning thread may be about to wait on (an AttributeError in that thread), so this
-        # thread is stopped and joined before the executor is shut down.
-        while not stop.is_set() and context.ok():
-            executor.spin_once(timeout_sec=0.05)
-
-    thread = threading.Thread(target=spin, daemon=True)
+    spinner = SpinThread(executor, name="test-graph")
     try:
         for factory in nodes_factories:
             node = factory(context)
             nodes.append(node)
             executor.add_node(node)
-        thread.start()
+        spinner.start()
         yield nodes
     finally:
-        # Stop the predictor taking plans and let a rollout in progress end first: the executor's
-        # shutdown does not wait for a running callback, and destroying a node whose handles a
-        # callback still holds can block.
+        # Stop the predictor taking plans and let a rollout in progress end first, then every
+        # other callback (dreamx_phi_ros.predictor.spinning): destroying a node whose handles a
+        # callback still holds can fail or block.
         for node in nodes:
             if hasattr(node, "close"):
                 node.close()
-        stop.set()
-        if thread.is_alive():
-            thread.join(timeout=10.0)
-        if thread.is_alive():
+        if not spinner.stop(timeout_s=10.0):
             rclpy.try_shutdown(context=context)
-            raise RuntimeError("the test graph's executor was still spinning 10 s after the stop")
-        stop_executor(executor, timeout_s=10.0)
+            raise RuntimeError("the test graph's executor or a callback was still running 10 s "
+                               "after the stop")
         for node in nodes:
             node.destroy_node()
         rclpy.try_shutdown(context=context)
