@@ -54,12 +54,18 @@ def failed_handlers(executor: MultiThreadedExecutor) -> list[BaseException]:
     return [e for t in executor._futures if t.done() and (e := t.exception()) is not None]
 
 
-def test_stop_returns_after_the_running_callback(context: Context) -> None:
+def spin_until_started(context: Context) -> tuple[Blocker, MultiThreadedExecutor, SpinThread]:
+    """A Blocker spun by a SpinThread, returned once its callback runs."""
     node = Blocker(context)
     executor = MultiThreadedExecutor(num_threads=2, context=context)
     executor.add_node(node)
     spinner = SpinThread(executor).start()
     node.publish_until_started()
+    return node, executor, spinner
+
+
+def test_stop_returns_after_the_running_callback(context: Context) -> None:
+    node, executor, spinner = spin_until_started(context)
     threading.Timer(0.3, node.release.set).start()
     assert spinner.stop(timeout_s=10.0)
     assert node.done == ["x"]
@@ -69,11 +75,7 @@ def test_stop_returns_after_the_running_callback(context: Context) -> None:
 
 
 def test_stop_reports_a_callback_past_the_deadline(context: Context) -> None:
-    node = Blocker(context)
-    executor = MultiThreadedExecutor(num_threads=2, context=context)
-    executor.add_node(node)
-    spinner = SpinThread(executor).start()
-    node.publish_until_started()
+    node, _, spinner = spin_until_started(context)
     try:
         assert not spinner.stop(timeout_s=0.2)
         assert node.done == []
