@@ -30,13 +30,8 @@ from model.checkpoint import load_checkpoint
 from model.data import ClipSource
 from model.errors import CheckpointError, ModelConfigError
 from model.tiny_decoder import TinyDecoder, TinyDecoderConfig, vae_fingerprint
-from model.trainer import (
-    _load_optimizer,
-    _optimizer_tensors,
-    _write_text_atomic,
-    atomic_dir,
-    latest_checkpoint,
-)
+from model.train_state import atomic_dir, load_optimizer, optimizer_tensors, write_text_atomic
+from model.trainer import latest_checkpoint
 from model.vae import VideoVAE, frames_to_video, video_to_frames
 
 __all__ = ["TinyDecoderTrainConfig", "build_targets", "fit_tiny_decoder", "psnr_from_mse"]
@@ -145,7 +140,7 @@ def _load_or_build(run: Path, vae_sha256: str, vae: VideoVAE, source: ClipSource
     tmp = file.with_name(f".{file.name}.tmp")
     save_file({"latents": latents.contiguous(), "frames": frames.contiguous()}, str(tmp))
     tmp.replace(file)
-    _write_text_atomic(meta_file, json.dumps(want))
+    write_text_atomic(meta_file, json.dumps(want))
     return latents, frames
 
 
@@ -198,7 +193,7 @@ def fit_tiny_decoder(checkpoint: str | Path, source: ClipSource, run: str | Path
             raise CheckpointError(f"{last} is at step {state['step']}, past steps = "
                                   f"{config.steps}")
         decoder.load_state_dict(load_file(str(last / "model.safetensors")))
-        _load_optimizer(opt, load_file(str(last / "optimizer.safetensors")), state["optimizer"])
+        load_optimizer(opt, load_file(str(last / "optimizer.safetensors")), state["optimizer"])
         start = int(state["step"])
         log(f"resumed {run} at step {start}")
     decoder.train()
@@ -258,12 +253,12 @@ def _save(run: Path, decoder: TinyDecoder, opt: torch.optim.Optimizer, step: int
     with atomic_dir(run / "checkpoints" / name) as tmp:
         save_file({k: v.detach().contiguous() for k, v in decoder.state_dict().items()},
                   str(tmp / "model.safetensors"))
-        tensors, meta = _optimizer_tensors(opt)
+        tensors, meta = optimizer_tensors(opt)
         save_file(tensors, str(tmp / "optimizer.safetensors"))
         (tmp / "state.json").write_text(json.dumps({"step": step, "optimizer": meta,
                                                     "config": _config_dict(config)}),
                                         encoding="utf-8")
-    _write_text_atomic(run / "checkpoints" / "latest", name)
+    write_text_atomic(run / "checkpoints" / "latest", name)
     for old in sorted((run / "checkpoints").glob("step-*"))[:-2]:  # keep the last two
         for f in old.iterdir():
             f.unlink()

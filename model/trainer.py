@@ -1,8 +1,10 @@
 """The trainer: `vae`, `teacher` and `distill` stages on one process or many (torchrun).
 
-Reads top to bottom: configs and recipes; the velocity adapter around our transformer; the
-latent cache (the VAE encode is the slowest part on a CPU, so each clip is encoded once); the
-stage objectives; the loop with EMA, clipping, evaluation and checkpoints; resume.
+Reads top to bottom: the velocity adapter around our transformer; the stage objectives; the
+evaluation; the loop with EMA, clipping, evaluation and checkpoints; resume. Around it:
+``model.train_config`` (the run's config and the recipes), ``model.latent_cache`` (each clip
+encoded once, since the VAE encode is the slowest part on a CPU), ``model.train_state`` (EMA,
+optimizer state, atomic writes) and ``model.distributed`` (torchrun, DDP and FSDP2 helpers).
 
 Determinism: the clip order of epoch e is a permutation seeded by (seed, e), and the noise of
 step s on rank r comes from a generator seeded by (seed, s, r). A resumed run therefore draws
@@ -30,18 +32,15 @@ safetensors of the trainable weights, EMA, optimizer moments and the torch RNG s
 from __future__ import annotations
 
 import dataclasses
-import hashlib
 import json
 import math
-import os
 import shutil
 import time
-import uuid
-from collections.abc import Callable, Iterator, Sequence
-from contextlib import AbstractContextManager, contextmanager, nullcontext
+from collections.abc import Callable, Sequence
+from contextlib import AbstractContextManager, nullcontext
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any
 
 import numpy as np
 import torch
@@ -51,17 +50,29 @@ from safetensors.torch import load_file, save_file
 from torch import nn
 
 from model.config import TrainedOnConfig
-from model.data import Clip, ClipSource, split_by_episode
-from model.distill import DMD2, DistillConfig, capture_output, euler_sample
+from model.data import ClipSource, split_by_episode
+from model.distill import DMD2, capture_output, euler_sample
+from model.distributed import (
+    DistInfo,
+    all_reduce_grads,
+    barrier,
+    full_value,
+    gather_module,
+    gather_optimizer,
+    init_distributed,
+    load_module_full,
+    load_optimizer_full,
+    local_shard,
+    shard_teacher,
+)
 from model.jepa import (
     JepaAlignment,
-    JepaConfig,
     TinyVideoTeacher,
     VideoTeacher,
     load_vjepa2_teacher,
 )
+from model.latent_cache import LatentCache, load_or_build_cache
 from model.losses import (
-    FlowMatchingConfig,
     add_noise,
     depth_latent_loss,
     flow_matching_loss,
@@ -70,14 +81,26 @@ from model.losses import (
     object_token_weights,
     paired_difference_loss,
     per_token_error,
-    project_mask_to_tokens,
     sample_sigmas,
 )
 from model.prope import ActionInputs
+from model.train_config import OptimConfig, Stage, TrainConfig, recipe
 from model.train_errors import CheckpointError, DatasetError, TrainingConfigError
+from model.train_state import (
+    EMA,
+    atomic_dir,
+    load_optimizer,
+    optimizer_state,
+    optimizer_tensors,
+    write_text_atomic,
+)
 from model.transformer import DreamXTransformer, ti2v_timesteps
+from model.vae import frames_to_video
 
+# The run's config and recipes live in model.train_config; they are re-exported here, the
+# trainer's public face, beside `train` itself.
 __all__ = [
+    "OptimConfig",
     "TrainConfig",
     "TrainResult",
     "VelocityNet",
@@ -86,415 +109,8 @@ __all__ = [
     "train",
 ]
 
-Stage = Literal["vae", "teacher", "distill"]
 
-
-# 1. Configs ---------------------------------------------------------------------------------------
-
-
-@dataclass(frozen=True, kw_only=True, slots=True)
-class OptimConfig:
-    """AdamW; learning rate: linear warm-up, constant, then an optional linear decay to zero
-    (warm-up / stable / decay, so a run can be continued at the stable rate and cooled down last)."""
-
-    lr: float = 1e-4
-    """Learning rate of the trained network (the student, in distillation)."""
-    lr_fake: float = 4e-4
-    """Learning rate of the fake score and GAN head (distillation)."""
-    betas: tuple[float, float] = (0.9, 0.999)
-    """AdamW betas (DMD2 uses (0, 0.99) for both players)."""
-    weight_decay: float = 0.0
-    warmup_steps: int = 0
-    """Linear learning-rate warm-up."""
-    decay_steps: int = 0
-    """Linear decay of ``lr`` to zero over the run's last N steps (0 = constant; ``lr_fake`` stays
-    constant). It depends on the step and ``TrainConfig.steps`` only, so a resumed run may add it."""
-    grad_clip: float = 1.0
-    """Clip the global gradient norm to this (0 = no clipping)."""
-    ema_decay: float = 0.999
-    """EMA of the trained weights (0 = EMA equals the weights)."""
-    gripper_lr_scale: float = 1.0
-    """Factor on ``lr`` for the gripper adapters of eq. 4 (``*.action_branch.gripper.*``, and
-    the optional gates ``*.action_branch.gripper_gate.*`` and the gripper tokens' zero-initialised
-    output projections ``*.gripper_tokens.to_out.*``), in a parameter group of their own
-    (1 = one group, as before). The adapter is a zero-initialised
-    width-1 input whose effect on the loss is small beside the rest of the network's, so at the
-    common rate it stays near silent (see ``bench.gripper_effect``)."""
-
-    def __post_init__(self) -> None:
-        checks = (
-            ("lr", self.lr > 0, "> 0"), ("lr_fake", self.lr_fake > 0, "> 0"),
-            ("gripper_lr_scale", self.gripper_lr_scale > 0, "> 0"),
-            ("betas", all(0 <= b < 1 for b in self.betas) and len(self.betas) == 2,
-             "two values in [0, 1)"),
-            ("weight_decay", self.weight_decay >= 0, ">= 0"),
-            ("warmup_steps", self.warmup_steps >= 0, ">= 0"),
-            ("decay_steps", self.decay_steps >= 0, ">= 0"),
-            ("grad_clip", self.grad_clip >= 0, ">= 0"),
-            ("ema_decay", 0 <= self.ema_decay < 1, "in [0, 1)"),
-        )
-        for name, ok, expected in checks:
-            if not ok:
-                raise TrainingConfigError(
-                    f"OptimConfig.{name} = {getattr(self, name)!r}; expected {expected}"
-                )
-
-
-@dataclass(frozen=True, kw_only=True, slots=True)
-class TrainConfig:
-    """One training run; every hyper-parameter is saved with its checkpoints (``run.json``)."""
-
-    stage: Stage
-    """vae: the video autoencoder; teacher: flow matching; distill: DMD2 into the student."""
-    model: str = "tiny"
-    """Model preset (``model.config.preset``) when training from scratch."""
-    steps: int = 100
-    """Optimizer steps of the trained network (generator steps in distillation)."""
-    batch_size: int = 2
-    """Global batch (split evenly over ranks)."""
-    seed: int = 0
-    log_every: int = 10
-    eval_every: int = 0
-    """Evaluate (PSNR on held-out episodes) at step 0, every N steps and at the end (0 = only at
-    the end)."""
-    eval_clips: int = 2
-    """Held-out clips evaluated."""
-    eval_teacher_steps: int = 20
-    """Euler steps of the teacher's rollouts in evaluation."""
-    held_out_episodes: int = 1
-    """The last N episodes are held out for evaluation (0: evaluate on the first training clips)."""
-    checkpoint_every: int = 0
-    """Write a resumable checkpoint every N steps and at the end (0 = only at the end)."""
-    keep_checkpoints: int = 2
-    """Resumable checkpoints kept (the oldest are removed)."""
-    precision: Literal["fp32", "bf16"] = "fp32"
-    """bf16 autocast where the device supports it; the master weights stay float32."""
-    motion_threshold: float = 0.0
-    """Drop clips whose mean frame-to-frame change (0-255) is at most this (0 = keep all)."""
-    action_agnostic: bool = False
-    """Train without actions (identity poses, g = 0): the action-agnostic pretraining pool."""
-    depth_max_m: float = 2.0
-    """Depth maps are scaled from [0, depth_max_m] metres to [-1, 1] before the VAE."""
-    jepa_teacher: str = "tiny"
-    """'tiny' (a seeded frozen encoder) or the path of a local V-JEPA 2 folder."""
-    vae_kl_weight: float = 1e-6
-    """KL weight of the autoencoder stage."""
-    vae_frames: int = 0
-    """Autoencoder stage: train on a random window of this many frames (4n + 1) of each clip
-    instead of the whole clip (0). Cheaper, but only the window's latent steps are trained (the
-    causal cache of later ones drifts): start on windows, finish on whole clips."""
-    vae_object_weight: float = 0.0
-    """Autoencoder stage: weight of an object term, the L1 + MSE reconstruction error over the
-    manipulated object's pixels (the clip's mask, grown by ``vae_object_margin`` pixels), added
-    to the whole-frame error. The object covers well under 1 % of a frame, so an unweighted loss
-    can drop it altogether; at weight 1 its pixels count as much as the rest of the frame
-    together (the autoencoder's counterpart of the mask weighting of eq. 7). 0 turns it off;
-    clips without a mask add nothing."""
-    vae_object_margin: int = 2
-    """Pixels by which the object mask is grown for the object term (its blurred edges)."""
-    max_frames: int = 0
-    """The model's horizon T (frames per window, 4n + 1) after this run: 0 keeps the init's (or
-    the preset's). Another value sets the model config's ``max_frames``, to train a longer or
-    shorter window from a checkpoint of another horizon (the transformer's weights do not depend
-    on it). Clips longer than the model's window are refused."""
-    vae_decoder_only: bool = False
-    """Autoencoder stage: train only the decoder (``post_quant_conv`` and ``decoder``). The encoder,
-    and so the latent space a transformer was trained in, stays fixed, and the exported model keeps
-    the init's latent statistics: the result can replace a trained model's decoder
-    (`dreamx-phi model with-vae`) without retraining the transformer."""
-    pairs: int = 0
-    """Teacher stage: pairs of clips per global batch (2 rows each; the rest of the batch is drawn
-    as usual) that open on the same start under different plans, noised alike for
-    ``fm.pair_weight``'s paired term. Needs ``train``'s ``pair_keys``; 0: no pairs."""
-    fm: FlowMatchingConfig = field(default_factory=FlowMatchingConfig)
-    jepa: JepaConfig = field(default_factory=JepaConfig)
-    distill: DistillConfig = field(default_factory=DistillConfig)
-    optim: OptimConfig = field(default_factory=OptimConfig)
-    parallel: Literal["ddp", "fsdp"] = "ddp"
-    """Under torchrun: 'ddp' replicates the weights on every rank; 'fsdp' shards weights,
-    gradients, optimizer moments and EMA over the ranks (FSDP2, one unit per transformer block),
-    for models that do not fit one device. 'fsdp' is for the teacher stage only: distillation
-    runs four networks with several forwards per backward and freezes the fake score during the
-    generator step, which the all-reduce path handles and per-block sharding does not (yet). No
-    effect in a single process."""
-
-    def __post_init__(self) -> None:
-        if self.stage not in ("vae", "teacher", "distill"):
-            raise TrainingConfigError(
-                f"TrainConfig.stage = {self.stage!r}; expected 'vae', 'teacher' or 'distill'"
-            )
-        for name in ("steps", "batch_size", "log_every", "keep_checkpoints", "eval_teacher_steps"):
-            if getattr(self, name) < 1:
-                raise TrainingConfigError(
-                    f"TrainConfig.{name} = {getattr(self, name)}; expected >= 1"
-                )
-        if self.vae_frames < 0 or (self.vae_frames and self.vae_frames % 4 != 1):
-            raise TrainingConfigError(
-                f"TrainConfig.vae_frames = {self.vae_frames}; expected 0 (whole clips) or 4n + 1"
-            )
-        for name in ("eval_every", "checkpoint_every", "eval_clips", "held_out_episodes"):
-            if getattr(self, name) < 0:
-                raise TrainingConfigError(
-                    f"TrainConfig.{name} = {getattr(self, name)}; expected >= 0"
-                )
-        if self.precision not in ("fp32", "bf16"):
-            raise TrainingConfigError(
-                f"TrainConfig.precision = {self.precision!r}; expected 'fp32' or 'bf16'"
-            )
-        if not self.depth_max_m > 0:
-            raise TrainingConfigError(f"TrainConfig.depth_max_m = {self.depth_max_m}; expected > 0")
-        if self.optim.decay_steps > self.steps:
-            raise TrainingConfigError(
-                f"OptimConfig.decay_steps = {self.optim.decay_steps} exceeds TrainConfig.steps = "
-                f"{self.steps}; expected at most the run's steps"
-            )
-        if self.vae_object_weight < 0 or self.vae_object_margin < 0:
-            raise TrainingConfigError(
-                f"TrainConfig.vae_object_weight = {self.vae_object_weight}, vae_object_margin = "
-                f"{self.vae_object_margin}; expected both >= 0")
-        if self.max_frames < 0 or (self.max_frames and (self.max_frames < 5
-                                                         or self.max_frames % 4 != 1)):
-            raise TrainingConfigError(
-                f"TrainConfig.max_frames = {self.max_frames}; expected 0 (the model's) or "
-                "4n + 1 >= 5"
-            )
-        if self.vae_decoder_only and self.stage != "vae":
-            raise TrainingConfigError(
-                f"TrainConfig.vae_decoder_only = True with stage {self.stage!r}; it applies to "
-                "the 'vae' stage only")
-        if self.pairs < 0 or 2 * self.pairs > self.batch_size:
-            raise TrainingConfigError(
-                f"TrainConfig.pairs = {self.pairs}; expected 0 .. batch_size / 2 "
-                f"({self.batch_size // 2}): each pair takes two rows of the batch")
-        if self.pairs and self.stage != "teacher":
-            raise TrainingConfigError(
-                f"TrainConfig.pairs = {self.pairs} with stage {self.stage!r}; pairs apply to the "
-                "'teacher' stage only")
-        if self.parallel not in ("ddp", "fsdp"):
-            raise TrainingConfigError(
-                f"TrainConfig.parallel = {self.parallel!r}; expected 'ddp' or 'fsdp'"
-            )
-        if self.parallel == "fsdp" and self.stage != "teacher":
-            raise TrainingConfigError(
-                f"TrainConfig.parallel = 'fsdp' with stage {self.stage!r}; expected 'ddp' "
-                "(FSDP sharding is implemented for the teacher stage only)"
-            )
-
-    def to_dict(self) -> dict[str, Any]:
-        return dataclasses.asdict(self)
-
-    @classmethod
-    def from_dict(cls, data: dict[str, Any]) -> TrainConfig:
-        nested = {"fm": FlowMatchingConfig, "jepa": JepaConfig, "distill": DistillConfig,
-                  "optim": OptimConfig}
-        known = {f.name for f in dataclasses.fields(cls)}
-        unknown = sorted(set(data) - known)
-        if unknown:
-            raise TrainingConfigError(f"run config has unknown keys {unknown}")
-        kwargs: dict[str, Any] = {}
-        for key, value in data.items():
-            if key in nested:
-                sub = nested[key]
-                sub_known = {f.name for f in dataclasses.fields(sub)}
-                bad = sorted(set(value) - sub_known)
-                if bad:
-                    raise TrainingConfigError(f"run config {key!r} has unknown keys {bad}")
-                value = sub(**{k: tuple(v) if isinstance(v, list) else v
-                               for k, v in value.items()})
-            kwargs[key] = value
-        return cls(**kwargs)
-
-
-def recipe(stage: Stage, model: str = "tiny", **overrides: Any) -> TrainConfig:
-    """The default run for a stage and model preset; keyword overrides replace fields.
-
-    ``tiny``: seconds-long debug runs (tests). ``sim-small``: the shipped model trained on our
-    simulator's datasets. ``wan2.2-ti2v-5b``: the sim-small schedule; its teacher stage shards
-    with FSDP under torchrun (``parallel="fsdp"``), since 5B float32 weights, gradients, AdamW
-    moments and EMA (about 100 GB) do not fit one device. The V-JEPA teacher of the default runs
-    is the seeded tiny encoder, because no V-JEPA 2 weights ship with the package and nothing is
-    downloaded; pass ``jepa_teacher=<folder>`` to align with a local V-JEPA 2 instead.
-    """
-    if model == "tiny":
-        base: dict[str, Any] = dict(
-            steps=60, batch_size=2, log_every=5, eval_teacher_steps=8,
-            jepa=JepaConfig(max_tokens=32, min_tokens=4, warmup_steps=10, open_steps=10,
-                            projector_hidden=32),
-            optim=OptimConfig(lr=2e-3, lr_fake=2e-3, ema_decay=0.9),
-            distill=DistillConfig(fake_updates_per_generator=2),
-        )
-    else:
-        base = dict(
-            steps=20000, batch_size=8, log_every=50, eval_every=1000, checkpoint_every=1000,
-            eval_teacher_steps=25,
-            jepa=JepaConfig(),
-            optim=OptimConfig(lr=2e-4, lr_fake=4e-4, warmup_steps=500, ema_decay=0.999),
-            distill=DistillConfig(fake_updates_per_generator=5),
-        )
-    if stage == "distill":
-        base["optim"] = dataclasses.replace(base["optim"], betas=(0.0, 0.99),
-                                            lr=base["optim"].lr / 4)
-    if stage == "vae":
-        base["optim"] = dataclasses.replace(base["optim"], lr=base["optim"].lr * 2)
-    if stage == "teacher" and model == "wan2.2-ti2v-5b":
-        base["parallel"] = "fsdp"
-    base.update(overrides)
-    return TrainConfig(stage=stage, model=model, **base)
-
-
-# 2. Distributed helpers ---------------------------------------------------------------------------
-
-
-@dataclass(frozen=True, slots=True)
-class DistInfo:
-    rank: int
-    world: int
-    device: torch.device
-
-    @property
-    def main(self) -> bool:
-        return self.rank == 0
-
-
-def init_distributed(device: str | None = None) -> DistInfo:
-    """Join the torchrun process group when ``WORLD_SIZE > 1`` (gloo on CPU, nccl on CUDA)."""
-    world = int(os.environ.get("WORLD_SIZE", "1"))
-    want_cuda = (device is None and torch.cuda.is_available()) or (device or "").startswith("cuda")
-    if world > 1:
-        local = int(os.environ.get("LOCAL_RANK", "0"))
-        if not dist.is_initialized():
-            dist.init_process_group("nccl" if want_cuda else "gloo")
-        dev = torch.device(f"cuda:{local}") if want_cuda else torch.device("cpu")
-        if want_cuda:
-            torch.cuda.set_device(dev)
-        return DistInfo(dist.get_rank(), dist.get_world_size(), dev)
-    return DistInfo(0, 1, torch.device(device or ("cuda" if want_cuda else "cpu")))
-
-
-def _all_reduce_grads(params: Sequence[nn.Parameter], world: int) -> None:
-    if world == 1:
-        return
-    for p in params:
-        if p.grad is None:
-            p.grad = torch.zeros_like(p)
-        dist.all_reduce(p.grad)
-        p.grad /= world
-
-
-def _barrier(info: DistInfo) -> None:
-    if info.world > 1:
-        dist.barrier()
-
-
-# 2.1 FSDP2 (teacher stage, ``parallel = "fsdp"``) ---------------------------------------------------
-#
-# Sharded parameters are DTensors (dim 0 split over the ranks). Everything that touches weights
-# outside forward/backward goes through `_local` (this rank's shard) or gathers full tensors, so
-# the same code serves plain tensors (one process, DDP) unchanged.
-
-def _full_options(*, gather: bool) -> Any:
-    """Full (unsharded) state dicts; ``gather``: onto rank 0's CPU, the other ranks get {}."""
-    from torch.distributed.checkpoint.state_dict import StateDictOptions
-
-    return StateDictOptions(full_state_dict=True, cpu_offload=gather)
-
-
-def _local(t: torch.Tensor) -> torch.Tensor:
-    """This rank's shard of a sharded parameter; the tensor itself otherwise."""
-    from torch.distributed.tensor import DTensor
-
-    return t.to_local() if isinstance(t, DTensor) else t
-
-
-def _full_value(t: torch.Tensor) -> torch.Tensor:
-    """A scalar such as the clipped gradient norm, reduced over the ranks when it is a DTensor."""
-    from torch.distributed.tensor import DTensor
-
-    return t.full_tensor() if isinstance(t, DTensor) else t
-
-
-def shard_teacher(net: VelocityNet, jepa: nn.Module | None, info: DistInfo) -> None:
-    """FSDP2 units: each transformer block (with its PRoPE branch), each depth block, then the
-    velocity net (patch/condition embedders, output heads) and the V-JEPA projector as roots.
-
-    Rank 0's weights are broadcast first, as DDP does when it wraps a module.
-    """
-    from torch.distributed.device_mesh import init_device_mesh
-    from torch.distributed.fsdp import fully_shard, register_fsdp_forward_method
-
-    roots: list[nn.Module] = [net] if jepa is None else [net, jepa]
-    with torch.no_grad():
-        for root in roots:
-            for t in [*root.parameters(), *root.buffers()]:
-                dist.broadcast(t, 0)
-    mesh = init_device_mesh(info.device.type, (info.world,))
-    transformer = net.transformer
-    units = list(transformer.blocks)
-    if transformer.depth is not None:
-        units += list(transformer.depth.blocks)
-    for unit in units:
-        fully_shard(unit, mesh=mesh)
-    for root in roots:
-        fully_shard(root, mesh=mesh)
-    # The objective calls `net.full` (velocity + depth), not `net.forward`: give it FSDP's hooks.
-    register_fsdp_forward_method(net, "full")
-
-
-def _gather_module(module: nn.Module) -> dict[str, torch.Tensor]:
-    """Full CPU state dict on rank 0 ({} on the others); a collective under FSDP."""
-    from torch.distributed.checkpoint.state_dict import get_model_state_dict
-
-    state: dict[str, Any] = get_model_state_dict(module, options=_full_options(gather=True))
-    return state
-
-
-def _load_module_full(module: nn.Module, state: dict[str, torch.Tensor], where: Path) -> None:
-    """Load a full state dict (read on every rank) into a sharded module, strictly."""
-    from torch.distributed.checkpoint.state_dict import set_model_state_dict
-
-    own = set(module.state_dict())
-    missing, unexpected = sorted(own - set(state)), sorted(set(state) - own)
-    if missing or unexpected:
-        raise CheckpointError(f"{where}: missing tensors {missing[:8]}, unexpected {unexpected[:8]}")
-    full: dict[str, Any] = dict(state)
-    set_model_state_dict(module, full, options=_full_options(gather=False))
-
-
-def _param_names(root: nn.Module, opt: torch.optim.Optimizer) -> list[str]:
-    """The names (relative to ``root``) of the optimizer's parameters, in its numbering order."""
-    names = {id(p): n for n, p in root.named_parameters()}
-    return [names[id(p)] for g in opt.param_groups for p in g["params"]]
-
-
-def _gather_optimizer(root: nn.Module, opt: torch.optim.Optimizer) -> dict[str, Any]:
-    """The optimizer's full state dict, numbered like ``opt.state_dict()`` (so DDP and FSDP
-    checkpoints hold the same files); {} on ranks other than 0. A collective."""
-    from torch.distributed.checkpoint.state_dict import get_optimizer_state_dict
-
-    sd: dict[str, Any] = get_optimizer_state_dict(root, opt, options=_full_options(gather=True))
-    if not sd:
-        return {}
-    index = {n: i for i, n in enumerate(_param_names(root, opt))}
-    return {"state": {index[n]: st for n, st in sd["state"].items()},
-            "param_groups": [dict(g, params=[index[n] for n in g["params"]])
-                             for g in sd["param_groups"]]}
-
-
-def _load_optimizer_full(root: nn.Module, opt: torch.optim.Optimizer,
-                         sd: dict[str, Any]) -> None:
-    """Inverse of `_gather_optimizer`: each rank keeps its shard of the moments."""
-    from torch.distributed.checkpoint.state_dict import set_optimizer_state_dict
-
-    names = _param_names(root, opt)
-    by_name: dict[str, Any] = {
-        "state": {names[i]: st for i, st in sd["state"].items()},
-        "param_groups": [dict(g, params=[names[i] for i in g["params"]])
-                         for g in sd["param_groups"]],
-    }
-    set_optimizer_state_dict(root, opt, by_name, options=_full_options(gather=False))
-
-
-# 3. The velocity adapter --------------------------------------------------------------------------
+# 1. The velocity adapter --------------------------------------------------------------------------
 
 
 class VelocityNet(nn.Module):
@@ -531,339 +147,7 @@ class VelocityNet(nn.Module):
         return self.full(latents, sigma, cond).sample
 
 
-# 4. Latent cache ----------------------------------------------------------------------------------
-
-
-def _frames_to_video(frames: np.ndarray, device: torch.device) -> torch.Tensor:
-    """uint8 (T, H, W, 3) -> (1, 3, T, H, W) in [-1, 1]."""
-    x = torch.from_numpy(np.ascontiguousarray(frames)).to(device).float() / 127.5 - 1.0
-    return x.permute(3, 0, 1, 2).unsqueeze(0)
-
-
-def _identity_actions(arms: int, t: int) -> tuple[np.ndarray, np.ndarray]:
-    return np.tile(np.eye(4), (arms, t, 1, 1)), np.zeros((arms, t))
-
-
-@dataclass
-class LatentCache:
-    """Per-clip tensors the objectives need, stacked along dim 0 (index = position in `clips`)."""
-
-    clips: list[int]
-    latents: torch.Tensor
-    depth: torch.Tensor
-    has_depth: torch.Tensor
-    text: torch.Tensor
-    A: torch.Tensor
-    A_inv: torch.Tensor
-    g: torch.Tensor
-    mask_tokens: torch.Tensor
-    has_mask: torch.Tensor
-    jepa_tokens: torch.Tensor | None = None
-    jepa_inside: torch.Tensor | None = None
-
-    def tensors(self) -> dict[str, torch.Tensor]:
-        out = {k: v for k, v in dataclasses.asdict(self).items()
-               if isinstance(v, torch.Tensor)}
-        out["clips"] = torch.tensor(self.clips, dtype=torch.int64)
-        return out
-
-    @classmethod
-    def from_tensors(cls, t: dict[str, torch.Tensor]) -> LatentCache:
-        kw: dict[str, Any] = dict(t)
-        kw["clips"] = [int(i) for i in t["clips"].tolist()]
-        kw.setdefault("jepa_tokens", None)
-        kw.setdefault("jepa_inside", None)
-        return cls(**kw)
-
-    def batch(self, rows: Sequence[int], device: torch.device) -> dict[str, torch.Tensor]:
-        idx = torch.as_tensor(list(rows), dtype=torch.long)
-        out = {k: v[idx].to(device) for k, v in self.tensors().items() if k != "clips"}
-        return out
-
-
-def _fingerprint(parts: Any, source: ClipSource, config: TrainConfig, clips: Sequence[int],
-                 jepa: bool) -> str:
-    # A source may name what else decides its clips (cameras, plan convention) as `cache_key`.
-    extra = [str(source.cache_key)] if hasattr(source, "cache_key") else []
-    model = parts.config.to_dict()
-    # The gate and the depth are the transformer's, not the latents': a gated or deepened copy of
-    # a model (`dreamx-phi model with-gripper-gate`, `... deepen`) reuses its cache. Caches from
-    # before the gate option keep their key; those from before the depth was left out do not.
-    model["action"].pop("gripper_gate", None)
-    model["action"].pop("gripper_tokens", None)
-    if not model["action"].get("gripper_offset_m"):  # the paper's poses: older caches' key
-        model["action"].pop("gripper_offset_m", None)
-    model["transformer"].pop("num_layers", None)
-    model.pop("trained_on", None)  # a record for tools; the source's cache_key names the clips
-    h = hashlib.sha256()
-    h.update(json.dumps([model, len(source), list(clips), config.action_agnostic,
-                         config.depth_max_m, config.fm.mask_threshold, config.jepa_teacher,
-                         jepa, *extra]).encode())
-    for v in parts.vae.vae.state_dict().values():
-        h.update(v.detach().float().cpu().numpy().tobytes()[:4096])
-    return h.hexdigest()[:16]
-
-
-#: Clips per saved part of a cache being built (an interrupted build resumes from its parts).
-CACHE_PART_CLIPS = 200
-
-
-@torch.no_grad()
-def build_cache(parts: Any, source: ClipSource, clips: Sequence[int], config: TrainConfig,
-                device: torch.device, *, jepa: JepaAlignment | None = None,
-                show: bool = True, parts_dir: Path | None = None,
-                part_clips: int = CACHE_PART_CLIPS) -> LatentCache:
-    """Encode every clip once: VAE latents of frames and depth, text, actions, mask tokens.
-
-    With ``parts_dir``, every ``part_clips`` clips are saved there (atomically) as they are done,
-    and parts already there are loaded instead of encoded: a build that was stopped resumes. The
-    folder must belong to this exact cache (``load_or_build_cache`` names it by fingerprint).
-    """
-    from tqdm import tqdm
-
-    rows: dict[str, list[torch.Tensor]] = {}
-    with tqdm(total=len(clips), desc="latent cache", unit="clip", disable=not show,
-              leave=False) as bar:
-        for first in range(0, len(clips), part_clips):
-            ids = list(clips[first:first + part_clips])
-            file = (parts_dir / f"part-{first:07d}-{len(ids)}.safetensors"
-                    if parts_dir is not None else None)
-            if file is not None and file.exists():
-                part = load_file(str(file))
-            else:
-                part = _encode_clips(parts, source, ids, config, device, jepa=jepa, bar=bar)
-                if file is not None:
-                    _save_atomic(part, file)
-            if bar.n < first + len(ids):  # loaded, not encoded
-                bar.update(first + len(ids) - bar.n)
-            for k, v in part.items():
-                rows.setdefault(k, []).append(v)
-    return LatentCache(clips=list(clips), **{k: torch.cat(v) for k, v in rows.items()})
-
-
-def _save_atomic(tensors: dict[str, torch.Tensor], file: Path) -> None:
-    file.parent.mkdir(parents=True, exist_ok=True)
-    tmp = file.parent / f".{file.name}.tmp-{uuid.uuid4().hex[:8]}"
-    save_file({k: v.contiguous() for k, v in tensors.items()}, str(tmp))
-    os.replace(tmp, file)
-
-
-def _encode_clips(parts: Any, source: ClipSource, clips: Sequence[int], config: TrainConfig,
-                  device: torch.device, *, jepa: JepaAlignment | None,
-                  bar: Any) -> dict[str, torch.Tensor]:
-    """The cache's tensors for ``clips``, stacked along dim 0 (see :func:`build_cache`)."""
-    from model.actions import latent_actions, missing_arms
-
-    mc = parts.config
-    vae, text_encoder = parts.vae.to(device), parts.text_encoder.to(device)
-    arms = mc.action.num_arms
-    p_t, p_h, p_w = mc.transformer.patch_size
-    rows: dict[str, list[torch.Tensor]] = {k: [] for k in (
-        "latents", "depth", "has_depth", "text", "A", "A_inv", "g", "mask_tokens", "has_mask",
-        "jepa_tokens", "jepa_inside")}
-    texts: dict[str, torch.Tensor] = {}
-    for i in clips:
-        bar.update(1)
-        clip: Clip = source[i]
-        t = clip.num_frames
-        if (t - 1) % vae.temporal_factor:
-            raise DatasetError(
-                f"clip {i} has {t} frames; expected 1 + k * {vae.temporal_factor} (clips of T + 1 "
-                "frames with T a multiple of the VAE's temporal factor)"
-            )
-        if t > mc.max_frames:
-            raise DatasetError(
-                f"clip {i} has {t} frames; model {mc.name!r} predicts at most max_frames = "
-                f"{mc.max_frames} (train a longer window with TrainConfig.max_frames, --frames)"
-            )
-        h, w = clip.frames.shape[1:3]
-        if (h, w) != (mc.height, mc.width):
-            raise DatasetError(
-                f"clip {i} frames are {h}x{w}; model {mc.name!r} expects {mc.height}x{mc.width}"
-            )
-        z = vae.encode(_frames_to_video(clip.frames, device))[0]  # (C, F, h, w)
-        rows["latents"].append(z.cpu())
-        if clip.depth is not None:
-            d = torch.from_numpy(clip.depth).to(device).float().clamp(0, config.depth_max_m)
-            d = (d / config.depth_max_m * 2.0 - 1.0)[None, None]  # (1, 1, T, H, W)
-            rows["depth"].append(vae.encode_depth(d)[0].cpu())
-            rows["has_depth"].append(torch.tensor(True))
-        else:
-            rows["depth"].append(torch.zeros_like(z).cpu())
-            rows["has_depth"].append(torch.tensor(False))
-        if clip.instruction not in texts:
-            texts[clip.instruction] = text_encoder.encode([clip.instruction])[0].float().cpu()
-        rows["text"].append(texts[clip.instruction])
-        if clip.poses is None or clip.grippers is None or config.action_agnostic:
-            poses, grippers = _identity_actions(arms, t)
-        else:
-            poses, grippers = clip.poses, clip.grippers
-        if poses.shape[0] != arms:
-            raise DatasetError(f"clip {i} has {poses.shape[0]} arms; the model has {arms}")
-        # The same rule as inference (ActionInputs.from_plans): identity poses with g = 0 mark
-        # a missing arm, which takes no part in the reference frame or in gamma (eq. 1-2).
-        seq = latent_actions(poses, grippers, present=missing_arms(poses, grippers),
-                             epsilon=mc.action.epsilon, temporal_factor=vae.temporal_factor,
-                             gripper_offset_m=mc.action.gripper_offset_m)
-        a64 = torch.from_numpy(seq.A)
-        rows["A"].append(a64.float())
-        rows["A_inv"].append(torch.linalg.inv(a64).float())
-        rows["g"].append(torch.from_numpy(seq.g).float())
-        f, lh, lw = z.shape[1:]
-        grid = (f // p_t, lh // p_h, lw // p_w)
-        if clip.mask is not None:
-            m = torch.from_numpy(clip.mask).float()[None]
-            rows["mask_tokens"].append(project_mask_to_tokens(
-                m, grid, temporal_stride=vae.temporal_factor,
-                threshold=config.fm.mask_threshold)[0])
-            rows["has_mask"].append(torch.tensor(True))
-        else:
-            rows["mask_tokens"].append(torch.zeros(grid))
-            rows["has_mask"].append(torch.tensor(False))
-        if jepa is not None:
-            video = torch.from_numpy(clip.frames).to(device).float().permute(0, 3, 1, 2)[None] / 255
-            mask = torch.from_numpy(clip.mask if clip.mask is not None
-                                    else np.zeros(clip.frames.shape[:3], bool)).to(device)[None]
-            tokens, inside = jepa.teacher_targets(video, mask)
-            rows["jepa_tokens"].append(tokens[0].float().cpu())
-            rows["jepa_inside"].append(inside[0].cpu())
-    return {k: torch.stack(v) for k, v in rows.items() if v}
-
-
-def load_or_build_cache(path: Path, parts: Any, source: ClipSource, clips: Sequence[int],
-                        config: TrainConfig, info: DistInfo, *, jepa: JepaAlignment | None,
-                        show: bool) -> tuple[LatentCache, bool]:
-    """The cache at ``path`` if its fingerprint matches, else encode (rank 0), save atomically.
-
-    While it is built, its parts are kept in ``latents-<key>.parts/`` (removed once the whole
-    cache is saved), so a run stopped during the encoding resumes it where it stopped.
-    """
-    key = _fingerprint(parts, source, config, clips, jepa is not None)
-    file = path / f"latents-{key}.safetensors"
-    if not file.exists():
-        if info.main:
-            parts_dir = path / f"latents-{key}.parts"
-            cache = build_cache(parts, source, clips, config, info.device, jepa=jepa, show=show,
-                                parts_dir=parts_dir)
-            _save_atomic(cache.tensors(), file)
-            shutil.rmtree(parts_dir, ignore_errors=True)
-        _barrier(info)
-        if info.main:
-            return cache, False
-    return LatentCache.from_tensors(load_file(str(file))), True
-
-
-# 5. EMA, optimizer and checkpoint state -----------------------------------------------------------
-
-
-class EMA:
-    """Exponential moving average of a module's floating-point parameters.
-
-    Under FSDP the shadow holds this rank's shard of each parameter (the same split as the
-    parameter's DTensor), so the average costs no memory beyond the shard; `full` gathers it.
-    """
-
-    def __init__(self, module: nn.Module, decay: float) -> None:
-        self.decay = decay
-        self.shadow = {k: _local(p).detach().clone() for k, p in module.named_parameters()}
-
-    @torch.no_grad()
-    def update(self, module: nn.Module) -> None:
-        names = [k for k, _ in module.named_parameters()]
-        shadow = [self.shadow[k] for k in names]
-        live = [_local(p).detach() for _, p in module.named_parameters()]
-        torch._foreach_lerp_(shadow, live, 1.0 - self.decay)
-
-    @torch.no_grad()
-    def copy_to(self, module: nn.Module) -> None:
-        for k, p in module.named_parameters():
-            _local(p).copy_(self.shadow[k])
-
-    @torch.no_grad()
-    def full(self, module: nn.Module) -> dict[str, torch.Tensor]:
-        """Full EMA tensors on CPU (a collective for sharded parameters)."""
-        from torch.distributed.tensor import DTensor
-
-        out: dict[str, torch.Tensor] = {}
-        for k, p in module.named_parameters():
-            s = self.shadow[k]
-            if isinstance(p, DTensor):
-                s = DTensor.from_local(s, p.device_mesh, p.placements, shape=p.shape,
-                                       stride=p.stride()).full_tensor()
-            out[k] = s.cpu()
-        return out
-
-    @torch.no_grad()
-    def load_full(self, module: nn.Module, tensors: dict[str, torch.Tensor]) -> None:
-        """Set the shadow from full tensors (every rank keeps its own shard)."""
-        from torch.distributed.tensor import DTensor, distribute_tensor
-
-        shadow: dict[str, torch.Tensor] = {}
-        for k, p in module.named_parameters():
-            t = tensors[k].to(_local(p).device)
-            if isinstance(p, DTensor):
-                t = distribute_tensor(t, p.device_mesh, p.placements, src_data_rank=None).to_local()
-            shadow[k] = t.clone()
-        self.shadow = shadow
-
-
-def _optimizer_tensors(opt: torch.optim.Optimizer | dict[str, Any]
-                       ) -> tuple[dict[str, torch.Tensor], dict[str, Any]]:
-    sd = opt.state_dict() if isinstance(opt, torch.optim.Optimizer) else opt
-    tensors: dict[str, torch.Tensor] = {}
-    scalars: dict[str, dict[str, Any]] = {}
-    for pid, st in sd["state"].items():
-        for k, v in st.items():
-            if torch.is_tensor(v):
-                tensors[f"{pid}.{k}"] = v.detach().cpu().contiguous()
-            else:
-                scalars.setdefault(str(pid), {})[k] = v
-    return tensors, {"param_groups": sd["param_groups"], "scalars": scalars}
-
-
-def _optimizer_state(tensors: dict[str, torch.Tensor], meta: dict[str, Any]) -> dict[str, Any]:
-    state: dict[int, dict[str, Any]] = {}
-    for key, v in tensors.items():
-        pid, name = key.split(".", 1)
-        state.setdefault(int(pid), {})[name] = v
-    for pid, st in meta["scalars"].items():
-        state.setdefault(int(pid), {}).update(st)
-    groups = meta["param_groups"]
-    for g in groups:
-        if "betas" in g:
-            g["betas"] = tuple(g["betas"])
-    return {"state": state, "param_groups": groups}
-
-
-def _load_optimizer(opt: torch.optim.Optimizer, tensors: dict[str, torch.Tensor],
-                    meta: dict[str, Any]) -> None:
-    opt.load_state_dict(_optimizer_state(tensors, meta))
-
-
-def _atomic_dir(target: Path) -> Iterator[Path]:
-    target.parent.mkdir(parents=True, exist_ok=True)
-    tmp = target.parent / f".{target.name}.tmp-{uuid.uuid4().hex[:8]}"
-    tmp.mkdir()
-    try:
-        yield tmp
-        if target.exists():
-            shutil.rmtree(target)
-        tmp.rename(target)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
-
-
-atomic_dir = contextmanager(_atomic_dir)
-
-
-def _write_text_atomic(path: Path, text: str) -> None:
-    tmp = path.parent / f".{path.name}.tmp-{uuid.uuid4().hex[:8]}"
-    tmp.write_text(text, encoding="utf-8")
-    os.replace(tmp, path)
-
-
-# 6. Stage objectives ------------------------------------------------------------------------------
+# 2. Stage objectives ------------------------------------------------------------------------------
 
 
 def _step_generator(seed: int, step: int, rank: int, salt: int = 0) -> torch.Generator:
@@ -985,7 +269,7 @@ class TeacherObjective(nn.Module):
         return loss, stats
 
 
-# 7. Evaluation ------------------------------------------------------------------------------------
+# 3. Evaluation ------------------------------------------------------------------------------------
 
 
 def psnr(pred: torch.Tensor, ref: torch.Tensor) -> float:
@@ -1017,7 +301,7 @@ def evaluate(parts: Any, cache: LatentCache, rows: Sequence[int], *, teacher: nn
     return out
 
 
-# 8. The loop --------------------------------------------------------------------------------------
+# 4. The loop --------------------------------------------------------------------------------------
 
 
 @dataclass
@@ -1126,7 +410,7 @@ def train(config: TrainConfig, source: ClipSource, out: str | Path, *,
             f"pairs = {config.pairs} needs a pair key per clip ({len(source)}); got "
             f"{'none' if pair_keys is None else len(pair_keys)}")
     torch.manual_seed(config.seed)
-    # 8.1 Model parts: from a checkpoint (the teacher for distillation) or freshly built.
+    # 4.1 Model parts: from a checkpoint (the teacher for distillation) or freshly built.
     if init is not None:
         parts = load_checkpoint(init, device="cpu")
     elif config.stage == "distill":
@@ -1146,7 +430,7 @@ def train(config: TrainConfig, source: ClipSource, out: str | Path, *,
     parts.vae.to(dev).eval().requires_grad_(False)
     parts.text_encoder.to(dev).eval().requires_grad_(False)
 
-    # 8.2 Clips, held-out split by episode, latent cache.
+    # 4.2 Clips, held-out split by episode, latent cache.
     ids = list(episodes) if episodes is not None else [source[i].episode
                                                        for i in range(len(source))]
     train_rows_all, eval_rows_all = split_by_episode(source, ids, config.held_out_episodes)
@@ -1187,7 +471,7 @@ def train(config: TrainConfig, source: ClipSource, out: str | Path, *,
         cache, cache_hit = load_or_build_cache(out / "cache", parts, source, clip_ids, config,
                                                info, jepa=jepa, show=show_progress and info.main)
 
-    # 8.3 What is trained, its optimizers, EMA.
+    # 4.3 What is trained, its optimizers, EMA.
     net: nn.Module
     dmd: DMD2 | None = None
     objective: nn.Module | None = None
@@ -1239,7 +523,7 @@ def train(config: TrainConfig, source: ClipSource, out: str | Path, *,
         ddp_objective = DistributedDataParallel(objective, device_ids=None if dev.type == "cpu"
                                                 else [dev.index])
 
-    # 8.4 Resume.
+    # 4.4 Resume.
     start = 0
     folder = latest_checkpoint(out) if resume else None
     if resume and folder is None and info.main:
@@ -1263,24 +547,24 @@ def train(config: TrainConfig, source: ClipSource, out: str | Path, *,
         for name, module in resumable.items():
             sub = {k[len(name) + 1:]: v for k, v in weights.items() if k.startswith(name + ".")}
             if sharded:
-                _load_module_full(module, sub, folder / "weights.safetensors")
+                load_module_full(module, sub, folder / "weights.safetensors")
                 continue
             missing = module.load_state_dict(sub, strict=True)
             del missing
         if sharded and objective is not None:
             ema.load_full(trained, load_file(str(folder / "ema.safetensors")))
-            _load_optimizer_full(objective, opt, _optimizer_state(
+            load_optimizer_full(objective, opt, optimizer_state(
                 load_file(str(folder / "optim.safetensors")), state["optim"]))
         else:
             ema.shadow = {k: v.to(dev) for k, v in
                           load_file(str(folder / "ema.safetensors")).items()}
-            _load_optimizer(opt, load_file(str(folder / "optim.safetensors")), state["optim"])
+            load_optimizer(opt, load_file(str(folder / "optim.safetensors")), state["optim"])
         # The loaded groups carry the saved factor; this run's applies, as its lr does.
         for group, fresh in zip(opt.param_groups, param_groups(params, named,
                                                                oc.gripper_lr_scale), strict=True):
             group["lr_mult"] = fresh["lr_mult"]
         if opt_fake is not None:
-            _load_optimizer(opt_fake, load_file(str(folder / "optim_fake.safetensors")),
+            load_optimizer(opt_fake, load_file(str(folder / "optim_fake.safetensors")),
                             state["optim_fake"])
         rng = load_file(str(folder / "rng.safetensors"))
         torch.set_rng_state(rng["torch"])
@@ -1290,11 +574,11 @@ def train(config: TrainConfig, source: ClipSource, out: str | Path, *,
 
     if info.main:
         out.mkdir(parents=True, exist_ok=True)
-        _write_text_atomic(out / "run.json", json.dumps(
+        write_text_atomic(out / "run.json", json.dumps(
             {"train": config.to_dict(), "model": mc.to_dict(), "world_size": info.world,
              "init": init_path}, indent=2))
 
-    # 8.5 Steps.
+    # 4.5 Steps.
     losses: list[float] = []
     all_stats: list[dict[str, float]] = []
     evals: list[dict[str, float]] = []
@@ -1342,9 +626,9 @@ def train(config: TrainConfig, source: ClipSource, out: str | Path, *,
         opt.zero_grad(set_to_none=True)
         loss.backward()
         if config.stage != "teacher":
-            _all_reduce_grads(params, info.world)
+            all_reduce_grads(params, info.world)
         if oc.grad_clip > 0:
-            stats["grad_norm"] = float(_full_value(
+            stats["grad_norm"] = float(full_value(
                 torch.nn.utils.clip_grad_norm_(params, oc.grad_clip)))
         opt.step()
         ema.update(trained)
@@ -1373,14 +657,14 @@ def train(config: TrainConfig, source: ClipSource, out: str | Path, *,
                     evals.append({"step": float(done), **scores})
                     log(f"eval at step {done}: " + ", ".join(
                         f"{k} {v:.2f}" for k, v in evals[-1].items() if k != "step"))
-            _barrier(info)
+            barrier(info)
         if (config.checkpoint_every and done % config.checkpoint_every == 0) or done == end:
             _save_train_state(out, done, config, trained, objective, dmd, ema, opt, opt_fake,
                               info, sharded=sharded, init=init_path,
                               trained_on=mc.trained_on)
     bar.close()
 
-    # 8.6 Export the EMA model for the Predictor (after the last step only).
+    # 4.6 Export the EMA model for the Predictor (after the last step only).
     model_dir: Path | None = None
     if end == config.steps and sharded:
         model_dir = _export_sharded(out / "model", parts, trained, ema, info)
@@ -1399,7 +683,7 @@ def train(config: TrainConfig, source: ClipSource, out: str | Path, *,
         with torch.no_grad():
             for k, p in trained.named_parameters():
                 p.copy_(live[k])
-    _barrier(info)
+    barrier(info)
     seconds = time.perf_counter() - t_start
     if info.main:
         tail = f", final loss {losses[-1]:.4g}" if losses else ""
@@ -1415,7 +699,7 @@ def _run_eval(parts: Any, cache: LatentCache, rows: Sequence[int], net: nn.Modul
               dmd: DMD2 | None, config: TrainConfig, dev: torch.device, ema: EMA
               ) -> dict[str, float]:
     # Evaluate the EMA weights, then put the live weights back.
-    live = {k: _local(p).detach().clone() for k, p in net.named_parameters()}
+    live = {k: local_shard(p).detach().clone() for k, p in net.named_parameters()}
     ema.copy_to(net)
     was_training = net.training
     net.eval()
@@ -1430,7 +714,7 @@ def _run_eval(parts: Any, cache: LatentCache, rows: Sequence[int], net: nn.Modul
     finally:
         with torch.no_grad():
             for k, p in net.named_parameters():
-                _local(p).copy_(live[k])
+                local_shard(p).copy_(live[k])
         net.train(was_training)
 
 
@@ -1445,7 +729,7 @@ def _distill_fake_updates(dmd: DMD2, opt_fake: torch.optim.Optimizer,
         loss, stats = dmd.fake_score_loss(batch["latents"], _cond(batch), generator=gen)
         opt_fake.zero_grad(set_to_none=True)
         loss.backward()
-        _all_reduce_grads(fake_params, info.world)
+        all_reduce_grads(fake_params, info.world)
         if config.optim.grad_clip > 0:
             torch.nn.utils.clip_grad_norm_(fake_params, config.optim.grad_clip)
         opt_fake.step()
@@ -1465,7 +749,9 @@ def _with_latent_stats(parts: Any, source: ClipSource, clips: Sequence[int],
     vae = parts.vae
     vae.eval()
     raw = VideoVAE(dataclasses.replace(vae.config, latents_mean=None, latents_std=None), vae.vae)
-    z = torch.cat([raw.to(dev).encode(_frames_to_video(source[i].frames, dev)) for i in clips])
+    raw = raw.to(dev)
+    z = torch.cat([raw.encode(frames_to_video(source[i].frames, device=dev)[None])
+                   for i in clips])
     mean = z.mean(dim=(0, 2, 3, 4)).double()
     std = z.std(dim=(0, 2, 3, 4)).double().clamp_min(1e-4)
     vae_cfg = dataclasses.replace(vae.config, latents_mean=tuple(float(v) for v in mean),
@@ -1492,7 +778,7 @@ def _vae_loss(vae: nn.Module, source: ClipSource, clips: Sequence[int], config: 
                         for f, s in zip(clips_frames, starts, strict=True)]
         clips_masks = [None if m is None else m[s: s + config.vae_frames]
                        for m, s in zip(clips_masks, starts, strict=True)]
-    video = torch.cat([_frames_to_video(f, dev) for f in clips_frames])
+    video = torch.cat([frames_to_video(f, device=dev)[None] for f in clips_frames])
     posterior = vae.encode(video).latent_dist  # type: ignore[operator]
     eps = torch.randn(posterior.mean.shape, generator=gen).to(dev)
     z = posterior.mean + posterior.std * eps
@@ -1558,9 +844,9 @@ def _save_train_state(out: Path, step: int, config: TrainConfig, trained: nn.Mod
     shadow = ema.shadow
     opt_state: torch.optim.Optimizer | dict[str, Any] = opt
     if sharded and objective is not None:
-        gathered = {prefix: _gather_module(module) for prefix, module in modules.items()}
+        gathered = {prefix: gather_module(module) for prefix, module in modules.items()}
         shadow = ema.full(trained)
-        opt_state = _gather_optimizer(objective, opt)
+        opt_state = gather_optimizer(objective, opt)
     if info.main:
         root = out / "checkpoints"
         name = f"step-{step:07d}"
@@ -1573,24 +859,24 @@ def _save_train_state(out: Path, step: int, config: TrainConfig, trained: nn.Mod
             save_file(weights, str(tmp / "weights.safetensors"))
             save_file({k: v.cpu().contiguous() for k, v in shadow.items()},
                       str(tmp / "ema.safetensors"))
-            tensors, meta = _optimizer_tensors(opt_state)
+            tensors, meta = optimizer_tensors(opt_state)
             save_file(tensors, str(tmp / "optim.safetensors"))
             state: dict[str, Any] = {"step": step, "config": config.to_dict(), "optim": meta,
                                      "init": init}
             if trained_on is not None and trained_on != TrainedOnConfig():
                 state["trained_on"] = dataclasses.asdict(trained_on)
             if opt_fake is not None:
-                tensors, meta = _optimizer_tensors(opt_fake)
+                tensors, meta = optimizer_tensors(opt_fake)
                 save_file(tensors, str(tmp / "optim_fake.safetensors"))
                 state["optim_fake"] = meta
             rng = {"torch": torch.get_rng_state()}
             save_file(rng, str(tmp / "rng.safetensors"))
             (tmp / "state.json").write_text(json.dumps(state, indent=1), encoding="utf-8")
-        _write_text_atomic(root / "latest", name)
+        write_text_atomic(root / "latest", name)
         kept = sorted(p for p in root.glob("step-*") if p.is_dir())
         for old in kept[: max(0, len(kept) - config.keep_checkpoints)]:
             shutil.rmtree(old, ignore_errors=True)
-    _barrier(info)
+    barrier(info)
 
 
 def _export_sharded(model_dir: Path, parts: Any, trained: nn.Module, ema: EMA,
@@ -1600,12 +886,12 @@ def _export_sharded(model_dir: Path, parts: Any, trained: nn.Module, ema: EMA,
     back. Returns the folder on rank 0, None elsewhere."""
     from model.checkpoint import fresh_transformer, save_checkpoint
 
-    live = {k: _local(p).detach().clone() for k, p in trained.named_parameters()}
+    live = {k: local_shard(p).detach().clone() for k, p in trained.named_parameters()}
     ema.copy_to(trained)
-    state = _gather_module(trained)
+    state = gather_module(trained)
     with torch.no_grad():
         for k, p in trained.named_parameters():
-            _local(p).copy_(live[k])
+            local_shard(p).copy_(live[k])
     if not info.main:
         return None
     prefix = "transformer."

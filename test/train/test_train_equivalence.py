@@ -45,8 +45,9 @@ def test_cached_actions_match_the_predictor_rule_for_a_missing_arm(tmp_path: obj
     import numpy as np
 
     from model.data import Clip
+    from model.latent_cache import build_cache
     from model.prope import ActionInputs
-    from model.trainer import build_cache, recipe
+    from model.trainer import recipe
 
     parts = build_model(preset("tiny"), seed=0)
     rng = np.random.default_rng(0)

@@ -145,7 +145,7 @@ class _Refusing:
 def test_a_stopped_cache_build_resumes_from_its_saved_parts(tmp_path: Path) -> None:
     from model.checkpoint import build_model
     from model.config import preset
-    from model.trainer import build_cache
+    from model.latent_cache import build_cache
 
     parts, clips, cpu = build_model(preset("tiny"), seed=0), _clips(3), torch.device("cpu")
     cfg = recipe("teacher", "tiny", steps=1)
@@ -210,11 +210,11 @@ def test_vae_stage_lowers_reconstruction_error(tmp_path: Path) -> None:
     assert (tmp_path / "model" / "vae.safetensors").exists()
     # The exported config normalises the latents with their statistics (about unit variance).
     from model.checkpoint import load_checkpoint
-    from model.trainer import _frames_to_video
+    from model.vae import frames_to_video
 
     parts = load_checkpoint(tmp_path / "model")
     assert parts.config.vae.latents_std is not None
-    z = torch.cat([parts.vae.encode(_frames_to_video(_clips(2)[i].frames, torch.device("cpu")))
+    z = torch.cat([parts.vae.encode(frames_to_video(_clips(2)[i].frames)[None])
                    for i in range(2)])
     assert float(z.std()) == pytest.approx(1.0, abs=0.35)
     assert abs(float(z.mean())) < 0.35
@@ -223,7 +223,7 @@ def test_vae_stage_lowers_reconstruction_error(tmp_path: Path) -> None:
 def test_vae_decoder_only_keeps_the_encoder_and_the_latent_statistics(tmp_path: Path) -> None:
     from model.checkpoint import build_model, load_checkpoint, save_checkpoint
     from model.config import preset
-    from model.trainer import _frames_to_video
+    from model.vae import frames_to_video
 
     init = save_checkpoint(tmp_path / "init", build_model(preset("tiny"), seed=0))
     with pytest.raises(TrainingConfigError, match="needs --init"):
@@ -242,7 +242,7 @@ def test_vae_decoder_only_keeps_the_encoder_and_the_latent_statistics(tmp_path: 
     for k in old:
         frozen = k.startswith(("encoder.", "quant_conv."))
         assert torch.equal(old[k], new[k]) == frozen, k
-    video = _frames_to_video(_clips(2)[0].frames, torch.device("cpu"))
+    video = frames_to_video(_clips(2)[0].frames)[None]
     assert torch.equal(before.vae.encode(video), after.vae.encode(video))
 
 
@@ -262,10 +262,10 @@ def test_vae_windows_train_on_short_random_windows(tmp_path: Path) -> None:
     assert np.mean(recon[-3:]) < 0.8 * np.mean(recon[:3])
     # The exported VAE still encodes whole 9-frame clips (5 frames -> 2 latent frames, 9 -> 3).
     from model.checkpoint import load_checkpoint
-    from model.trainer import _frames_to_video
+    from model.vae import frames_to_video
 
     parts = load_checkpoint(tmp_path / "model")
-    z = parts.vae.encode(_frames_to_video(clips[0].frames, torch.device("cpu")))
+    z = parts.vae.encode(frames_to_video(clips[0].frames)[None])
     assert z.shape[2] == 3
     assert set(seen) == {9}
     with pytest.raises(DatasetError, match="vae_frames = 13 but a clip has 9 frames"):
@@ -578,8 +578,8 @@ def test_the_cache_and_the_predictor_move_the_poses_by_the_gripper_offset() -> N
     from model.actions import latent_actions, missing_arms
     from model.checkpoint import build_model
     from model.config import preset
+    from model.latent_cache import build_cache
     from model.predictor import Predictor
-    from model.trainer import build_cache
 
     tiny = preset("tiny")
     offset = dataclasses.replace(tiny, action=dataclasses.replace(tiny.action,
