@@ -7,7 +7,7 @@ For each candidate set it applies `dreamx-phi eval`'s plan-choice rule (the cand
 at the horizon is closest, PSNR, to the goal image: the true frame there of a successful
 candidate) to two kinds of frames: each candidate's *true* frame (a perfect predictor) and the
 same frame as the model's VAE draws it (the window of the model's length that ends there,
-encoded and decoded; `dreamx_phi_ros.evaluation.autoencoded_ends`). A predicted frame comes out
+encoded and decoded; `dreamx_phi_ros.evaluation.models.autoencoded_ends`). A predicted frame comes out
 of the same decoder, so where the VAE-drawn truth cannot rank a successful plan first, a
 prediction is unlikely to: the figure is a practical ceiling on plan choice for a given
 autoencoder, and needs no transformer training to measure (a VAE stage's folder will do). The
@@ -26,14 +26,10 @@ import torch
 
 
 def main(argv: list[str] | None = None) -> int:
-    from dreamx_phi_ros.evaluation import (
-        EvalConfig,
-        _choice,
-        _fit,
-        _load,
-        autoencoded_ends,
-        read_candidate_set,
-    )
+    from dreamx_phi_ros.evaluation.candidates import _choice, read_candidate_set
+    from dreamx_phi_ros.evaluation.config import EvalConfig
+    from dreamx_phi_ros.evaluation.metrics import fit_frames
+    from dreamx_phi_ros.evaluation.models import autoencoded_ends, load_model
 
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--model", type=Path, required=True,
@@ -53,7 +49,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.horizon is not None and args.horizon < 2:
         parser.error(f"--horizon {args.horizon}: expected an int >= 2")
     torch.set_num_threads(args.threads)
-    model = _load(args.model)
+    model = load_model(args.model)
     config = EvalConfig()
     totals: dict[str, list[float]] = {k: [] for k in (
         "random", "true", "vae", "lookalike random", "lookalike true", "lookalike vae")}
@@ -63,7 +59,7 @@ def main(argv: list[str] | None = None) -> int:
             print(f"{cs.name}: no successful candidate, skipped")
             continue
         h = min(args.horizon or cs.frames.shape[1], cs.frames.shape[1])
-        true = np.stack([_fit(v[:h], model.image_size) for v in cs.frames])
+        true = np.stack([fit_frames(v[:h], model.image_size) for v in cs.frames])
         drawn = autoencoded_ends(model, true, h)
         exact = _choice(cs, true[:, h - 1], true[:, h - 1], h, config)
         auto = _choice(cs, drawn, true[:, h - 1], h, config)

@@ -21,7 +21,7 @@ from typing import Any
 
 import numpy as np
 
-from dreamx_phi_ros.evaluation import choose
+from dreamx_phi_ros.evaluation.candidates import choose
 
 
 class ResultsError(ValueError):

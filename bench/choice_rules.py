@@ -75,7 +75,7 @@ def region_psnr(pred: NDArray[np.uint8], goal: NDArray[np.uint8],
                 region: NDArray[np.bool_]) -> float:
     """PSNR (dB, peak 255, capped at 100) of two frames (H, W, 3) over ``region``'s pixels
     (the evaluation's object PSNR on an already grown region)."""
-    from dreamx_phi_ros.evaluation import object_psnr
+    from dreamx_phi_ros.evaluation.metrics import object_psnr
 
     value = object_psnr(pred[None], goal[None], region[None], margin=0)
     if value is None:
@@ -91,7 +91,7 @@ def rule_scores(pred: dict[int, NDArray[np.uint8]], goal: NDArray[np.uint8],
     chained predictions whose last frame is at the goal's time, the first seed's for the
     single-seed rules; ``goal``, ``observation``
     (the frame the predictions start from): (H, W, 3)."""
-    from dreamx_phi_ros.evaluation import psnr, ssim
+    from dreamx_phi_ros.evaluation.metrics import psnr, ssim
 
     seeds = list(pred)  # the first given seed's predictions give the single-seed rules
     first = pred[seeds[0]]
@@ -117,14 +117,10 @@ def rule_scores(pred: dict[int, NDArray[np.uint8]], goal: NDArray[np.uint8],
 
 
 def main(argv: list[str] | None = None) -> int:
-    from dreamx_phi_ros.evaluation import (
-        EvalConfig,
-        _choice,
-        _fit,
-        _load,
-        choose,
-        read_candidate_set,
-    )
+    from dreamx_phi_ros.evaluation.candidates import _choice, choose, read_candidate_set
+    from dreamx_phi_ros.evaluation.config import EvalConfig
+    from dreamx_phi_ros.evaluation.metrics import fit_frames
+    from dreamx_phi_ros.evaluation.models import load_model
     from dreamx_phi_ros.predictor.chain import predict_chained
     from dreamx_phi_ros.trained_on import camera_of
 
@@ -142,7 +138,7 @@ def main(argv: list[str] | None = None) -> int:
         parser.error(f"--seeds {args.seeds}: expected distinct ints >= 0")
     args.camera = camera_of(args.model, args.camera)
     torch.set_num_threads(args.threads)
-    model = _load(args.model)
+    model = load_model(args.model)
     config = EvalConfig()
     size = model.image_size
     success: dict[str, list[float]] = {r: [] for r in ("random", *RULES)}
@@ -154,10 +150,10 @@ def main(argv: list[str] | None = None) -> int:
             print(f"{cs.name}: no successful candidate, skipped")
             continue
         h = min(cs.poses.shape[2], cs.frames.shape[1])
-        frame = _fit(cs.frame[None], size)[0]
+        frame = fit_frames(cs.frame[None], size)[0]
         pred = {s: predict_chained(model, frame, cs.instruction, cs.poses[:, :, :h],
                                    cs.grippers[:, :, :h], seed=s) for s in args.seeds}
-        true_end = np.stack([_fit(v[h - 1:h], size)[0] for v in cs.frames])
+        true_end = np.stack([fit_frames(v[h - 1:h], size)[0] for v in cs.frames])
         # the evaluation's goal and look-alikes (its choice itself is the psnr_end rule)
         base = _choice(cs, pred[args.seeds[0]][:, -1], true_end, h, config)
         goal_idx = cs.kinds.index(base["goal"])

@@ -56,14 +56,10 @@ def add_region_arguments(parser: argparse.ArgumentParser, counted: str) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from dreamx_phi_ros.evaluation import (
-        EvalConfig,
-        _choice,
-        _fit,
-        _load,
-        read_candidate_set,
-        vae_reconstruction,
-    )
+    from dreamx_phi_ros.evaluation.candidates import _choice, read_candidate_set
+    from dreamx_phi_ros.evaluation.config import EvalConfig
+    from dreamx_phi_ros.evaluation.metrics import fit_frames
+    from dreamx_phi_ros.evaluation.models import load_model, vae_reconstruction
     from dreamx_phi_ros.predictor.chain import predict_chained
 
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -81,7 +77,7 @@ def main(argv: list[str] | None = None) -> int:
     if any(f < 1 for f in args.frames):
         parser.error(f"--frames {args.frames}: expected frame indices >= 1")
     torch.set_num_threads(args.threads)
-    model = _load(args.model)
+    model = load_model(args.model)
     config = EvalConfig()
     rows: list[tuple[str, str, str, int, float, float, float, float, float]] = []
     for bag in args.candidates:
@@ -90,13 +86,13 @@ def main(argv: list[str] | None = None) -> int:
             print(f"{cs.name}: no successful candidate, skipped")
             continue
         h = cs.frames.shape[1]
-        true = np.stack([_fit(v, model.image_size) for v in cs.frames])
+        true = np.stack([fit_frames(v, model.image_size) for v in cs.frames])
         choice = _choice(cs, true[:, -1], true[:, -1], h, config)
         g = cs.kinds.index(choice["goal"])
         alike = [cs.kinds.index(k) for k in choice["lookalikes"] if cs.kinds.index(k) != g]
         if not alike:
             continue
-        pred = predict_chained(model, _fit(cs.frame[None], model.image_size)[0], cs.instruction,
+        pred = predict_chained(model, fit_frames(cs.frame[None], model.image_size)[0], cs.instruction,
                                cs.poses[:, :, :h], cs.grippers[:, :, :h], seed=args.seed,
                                steps=args.steps)
         drawn = {k: vae_reconstruction(model, true[k]) for k in [g, *alike]}

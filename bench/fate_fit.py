@@ -54,7 +54,7 @@ def paired_starts(sources: Sequence[tuple[str, float, int] | None], every: int,
 
 def main(argv: list[str] | None = None) -> int:
     from bench.fate_difference import add_region_arguments, fate_region, region_difference
-    from dreamx_phi_ros.evaluation import _load, vae_reconstruction
+    from dreamx_phi_ros.evaluation.models import load_model, vae_reconstruction
     from dreamx_phi_ros.train import LeRobotClips, TrainCommandError
     from model.data import Clip
 
@@ -88,7 +88,7 @@ def main(argv: list[str] | None = None) -> int:
     if last is not None and not 0 <= first <= last:
         parser.error(f"--start-range {first} {last}: expected 0 <= FIRST <= LAST")
     torch.set_num_threads(args.threads)
-    model = _load(args.model)
+    model = load_model(args.model)
     try:
         clips = LeRobotClips(args.dataset, frames=model.max_frames - 1, stride=1,
                              cameras=[args.camera], size=model.image_size,

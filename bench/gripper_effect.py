@@ -30,7 +30,9 @@ from bench import add_model_arguments
 
 
 def main(argv: list[str] | None = None) -> int:
-    from dreamx_phi_ros.evaluation import _fit, _load, psnr, read_candidate_set, vae_reconstruction
+    from dreamx_phi_ros.evaluation.candidates import read_candidate_set
+    from dreamx_phi_ros.evaluation.metrics import fit_frames, psnr
+    from dreamx_phi_ros.evaluation.models import load_model, vae_reconstruction
 
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     add_model_arguments(parser)
@@ -48,7 +50,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.start < 0:
         parser.error(f"--start {args.start}: expected a frame index >= 0")
     torch.set_num_threads(args.threads)
-    model = _load(args.model)
+    model = load_model(args.model)
     size = model.image_size
     s = args.start
     rows: dict[str, list[float]] = {}
@@ -66,7 +68,7 @@ def main(argv: list[str] | None = None) -> int:
         n = min(model.max_frames, length - s)
         k0 = cs.kinds.index("nominal")
         poses, grips = cs.poses[:, :, s:s + n], cs.grippers[:, :, s:s + n]
-        truth = _fit(cs.frames[:, s:s + n].reshape(-1, *cs.frames.shape[2:]), size)
+        truth = fit_frames(cs.frames[:, s:s + n].reshape(-1, *cs.frames.shape[2:]), size)
         truth = truth.reshape(len(cs.kinds), n, *truth.shape[1:])
         others = [k for k in range(len(cs.kinds)) if k != k0]
         names = ["grippers held open", "grippers held closed"]
@@ -78,7 +80,7 @@ def main(argv: list[str] | None = None) -> int:
             names.append(f"{cs.kinds[k]} ({tag})")
             plans.append((k, grips[k]))
         # The start frame is the candidate's own true frame s (the set's observation for s = 0).
-        first = _fit(cs.frame[None], size)[0] if s == 0 else None
+        first = fit_frames(cs.frame[None], size)[0] if s == 0 else None
         pred = [model.predict(first if first is not None else truth[k, 0], cs.instruction,
                               poses[k], g, seed=args.seed, steps=args.steps) for k, g in plans]
         scores = [float(psnr(p[1:], pred[0][1:]).mean()) for p in pred[1:]]

@@ -51,7 +51,9 @@ def red_centroid(frame: npt.NDArray[np.uint8], margin: int, min_px: int) -> npt.
 
 
 def main(argv: list[str] | None = None) -> int:
-    from dreamx_phi_ros.evaluation import _fit, _load, read_candidate_set, vae_reconstruction
+    from dreamx_phi_ros.evaluation.candidates import read_candidate_set
+    from dreamx_phi_ros.evaluation.metrics import fit_frames
+    from dreamx_phi_ros.evaluation.models import load_model, vae_reconstruction
     from dreamx_phi_ros.predictor.chain import chain_windows, predict_chained
 
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -72,7 +74,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     args.camera = camera_of(args.model, args.camera)
     torch.set_num_threads(args.threads)
-    model = _load(args.model)
+    model = load_model(args.model)
     T, size = model.max_frames, model.image_size
 
     def find(frame: npt.NDArray[np.uint8]) -> npt.NDArray[np.float64] | None:
@@ -84,10 +86,10 @@ def main(argv: list[str] | None = None) -> int:
     for bag in args.candidates:
         cs = read_candidate_set(bag, args.camera)
         n = min(cs.poses.shape[2], cs.frames.shape[1])
-        true = np.stack([_fit(v[:n], size) for v in cs.frames])
+        true = np.stack([fit_frames(v[:n], size) for v in cs.frames])
         chained = None
         if args.chained:
-            chained = predict_chained(model, _fit(cs.frame[None], size)[0], cs.instruction,
+            chained = predict_chained(model, fit_frames(cs.frame[None], size)[0], cs.instruction,
                                       cs.poses[:, :, :n], cs.grippers[:, :, :n], seed=args.seed,
                                       steps=args.steps)
         for start, stop in chain_windows(n, T):

@@ -50,7 +50,7 @@ def along(estimate: torch.Tensor, truth: torch.Tensor) -> float:
 def main(argv: list[str] | None = None) -> int:
     from bench.fate_difference import fate_region
     from bench.fate_fit import paired_starts
-    from dreamx_phi_ros.evaluation import _load
+    from dreamx_phi_ros.evaluation.models import load_model
     from dreamx_phi_ros.train import LeRobotClips, TrainCommandError
     from model.sampler import add_noise, clean_from_velocity, teacher_sigmas
     from model.transformer import ti2v_timesteps
@@ -93,7 +93,7 @@ def main(argv: list[str] | None = None) -> int:
     if last is not None and not 0 <= first <= last:
         parser.error(f"--start-range {first} {last}: expected 0 <= FIRST <= LAST")
     torch.set_num_threads(args.threads)
-    model = _load(args.model)
+    model = load_model(args.model)
     try:
         clips = LeRobotClips(args.dataset, frames=model.max_frames - 1, stride=1,
                              cameras=[args.camera], size=model.image_size,

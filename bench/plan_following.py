@@ -22,7 +22,9 @@ import torch
 
 
 def main(argv: list[str] | None = None) -> int:
-    from dreamx_phi_ros.evaluation import _fit, _load, read_candidate_set
+    from dreamx_phi_ros.evaluation.candidates import read_candidate_set
+    from dreamx_phi_ros.evaluation.metrics import fit_frames
+    from dreamx_phi_ros.evaluation.models import load_model
 
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--model", type=Path, required=True, help="model checkpoint folder")
@@ -38,7 +40,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     args.camera = camera_of(args.model, args.camera)
     torch.set_num_threads(args.threads)
-    model = _load(args.model)
+    model = load_model(args.model)
     T, size = model.max_frames, model.image_size
     rows = []
     print(f"{'set':44s} {'|d_true|':>8s} {'|d_pred|':>8s} {'corr':>6s} {'gain':>6s}")
@@ -49,8 +51,8 @@ def main(argv: list[str] | None = None) -> int:
             continue
         pick = [cs.kinds.index(args.kind), cs.kinds.index(args.against)]
         n = min(T, cs.poses.shape[2], cs.frames.shape[1])
-        true = np.stack([_fit(cs.frames[k][:n], size) for k in pick]).astype(np.float64)
-        pred = model.predict_many(_fit(cs.frame[None], size)[0], cs.instruction,
+        true = np.stack([fit_frames(cs.frames[k][:n], size) for k in pick]).astype(np.float64)
+        pred = model.predict_many(fit_frames(cs.frame[None], size)[0], cs.instruction,
                                   cs.poses[pick][:, :, :n], cs.grippers[pick][:, :, :n]
                                   ).astype(np.float64)
         d_true = (true[0] - true[1])[1:].ravel()

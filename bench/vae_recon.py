@@ -46,7 +46,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     args.camera = camera_of(args.model, args.camera)
 
-    from dreamx_phi_ros.evaluation import object_psnr
+    from dreamx_phi_ros.evaluation.metrics import object_psnr
     from dreamx_phi_ros.train import LeRobotClips
     from model.checkpoint import load_checkpoint
     from model.vae import frames_to_video, video_to_frames

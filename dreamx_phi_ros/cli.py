@@ -27,7 +27,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "validate": ("dreamx_phi_ros.lerobot.validate", "check a LeRobot dataset against its format"),
     "dataset": ("dreamx_phi_ros.sim.dataset_cli", "record training episodes (scripted and perturbed plans)"),
     "train-subset": ("dreamx_phi_ros.train_subset", "train on every N-th clip start of a dataset"),
-    "eval": ("dreamx_phi_ros.evaluation", "PSNR/SSIM, action faithfulness and plan choice on held-out seeds"),
+    "eval": ("dreamx_phi_ros.evaluation.command",
+             "PSNR/SSIM, action faithfulness and plan choice on held-out seeds"),
     "tiny-decoder": ("dreamx_phi_ros.tiny_decoder_cli", "fit a fast tiny decoder to a checkpoint's VAE"),
     "model": ("dreamx_phi_ros.model_cli", "create, convert (diffusers Wan2.2) and inspect checkpoints"),
 }

@@ -9,18 +9,11 @@ import numpy as np
 import pytest
 import torch
 
-from dreamx_phi_ros.evaluation import (
-    CandidateSet,
-    EvalConfig,
-    EvalError,
-    action_blind,
-    bars,
-    candidate_figures,
-    object_psnr,
-    psnr,
-    read_candidate_set,
-    ssim,
-)
+from dreamx_phi_ros.evaluation.candidates import CandidateSet, candidate_figures, read_candidate_set
+from dreamx_phi_ros.evaluation.config import EvalConfig, EvalError
+from dreamx_phi_ros.evaluation.metrics import object_psnr, psnr, ssim
+from dreamx_phi_ros.evaluation.models import action_blind
+from dreamx_phi_ros.evaluation.report import bars
 
 BAGS = Path(__file__).resolve().parents[2] / "bags"
 CANDIDATES = BAGS / "transfer_cube_clean_seed0002_candidates"
@@ -231,14 +224,14 @@ def test_the_model_among_look_alikes_ignores_an_unlike_success() -> None:
     assert entry["lookalike_chosen"] == ["late_close"]
     assert out["lookalike_model_choice_success"] == 0.0
     assert out["lookalike_choice_success"] == 0.5
-    from dreamx_phi_ros.evaluation import markdown
+    from dreamx_phi_ros.evaluation.report import markdown
 
     assert "model's first among those look-alikes (telling a held grasp from a missed one) | 0.0 %" \
         in markdown({"candidates": out})
 
 
 def test_plan_choice_shares_a_tie_and_the_true_futures_give_the_perfect_predictor() -> None:
-    from dreamx_phi_ros.evaluation import choose
+    from dreamx_phi_ros.evaluation.candidates import choose
 
     assert choose([20.0, 25.0, 25.0], np.array([True, True, False])) == ([1, 2], 0.5)
     assert choose([30.0, 25.0, 25.0], np.array([True, False, False])) == ([0], 1.0)
@@ -319,7 +312,7 @@ def test_plan_choice_at_the_episode_end_chains_windows_past_a_look_alike() -> No
 
 
 def test_markdown_has_no_empty_frame_table_when_only_candidates_were_evaluated() -> None:
-    from dreamx_phi_ros.evaluation import markdown
+    from dreamx_phi_ros.evaluation.report import markdown
 
     text = markdown({"candidates": {"faithfulness": 0.5, "faithful_pairs": 1, "pairs": 2,
                                     "plan_choice_success": None}})
@@ -344,7 +337,7 @@ def test_bars_are_checked_not_adjusted() -> None:
 def test_held_out_clips_without_masks_or_without_the_camera(
         tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     from dreamx_phi_ros.cli import main
-    from dreamx_phi_ros.evaluation import held_out_clips
+    from dreamx_phi_ros.evaluation.frames import held_out_clips
 
     topics = tmp_path / "topics.yaml"
     topics.write_text("fps: 10\ncameras:\n  angle:\n    image: {topics: "
@@ -427,23 +420,23 @@ def test_inputs_at_another_frame_period_are_named(tmp_path: Path,
                                                    capsys: pytest.CaptureFixture[str]) -> None:
     from types import SimpleNamespace
 
-    from dreamx_phi_ros.evaluation import _frame_periods
+    from dreamx_phi_ros.evaluation.command import frame_periods
     from model.config import TrainedOnConfig
 
     (tmp_path / "ds" / "meta").mkdir(parents=True)
     (tmp_path / "ds" / "meta" / "info.json").write_text(json.dumps({"fps": 10}))
     five = SimpleNamespace(config=SimpleNamespace(trained_on=TrainedOnConfig(frame_period_s=0.2)))
-    periods = _frame_periods(five, Path("m"), tmp_path / "ds")
+    periods = frame_periods(five, Path("m"), tmp_path / "ds")
     assert periods == {"model": 0.2, "dataset": 0.1, "candidates": {}}
     assert f"dataset {tmp_path / 'ds'} has frames 0.1 s apart; m was trained on frames 0.2 s" in (
         capsys.readouterr().err)
     (tmp_path / "ds" / "meta" / "info.json").write_text(json.dumps({"fps": 0}))
     with pytest.raises(EvalError, match="fps = 0.0: expected a positive number"):
-        _frame_periods(five, Path("m"), tmp_path / "ds")
+        frame_periods(five, Path("m"), tmp_path / "ds")
 
 
 def test_autoencoded_ends_are_the_last_frame_of_the_window_ending_at_the_horizon() -> None:
-    from dreamx_phi_ros.evaluation import autoencoded_ends, vae_reconstruction
+    from dreamx_phi_ros.evaluation.models import autoencoded_ends, vae_reconstruction
     from model.config import preset
     from model.predictor import Predictor
 
@@ -462,7 +455,7 @@ def test_autoencoded_ends_are_the_last_frame_of_the_window_ending_at_the_horizon
 
 def test_eval_without_a_student_evaluates_the_shipped_model(
         tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]) -> None:
-    import dreamx_phi_ros.evaluation as evaluation
+    import dreamx_phi_ros.evaluation.command as evaluation
     from dreamx_phi_ros import shipped
     from dreamx_phi_ros.cli import main
 
@@ -487,7 +480,7 @@ def test_eval_threads_sets_pytorchs_threads_and_rejects_a_negative_count(
         tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]) -> None:
     import torch
 
-    import dreamx_phi_ros.evaluation as evaluation
+    import dreamx_phi_ros.evaluation.command as evaluation
     from dreamx_phi_ros.cli import main
 
     threads: list[int] = []
@@ -517,9 +510,9 @@ def test_eval_threads_sets_pytorchs_threads_and_rejects_a_negative_count(
 
 def test_eval_decoder_reaches_the_student_and_the_report_says_so(
         tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
-    import dreamx_phi_ros.evaluation as evaluation
+    import dreamx_phi_ros.evaluation.command as evaluation
     from dreamx_phi_ros.cli import main
-    from dreamx_phi_ros.evaluation import markdown
+    from dreamx_phi_ros.evaluation.report import markdown
 
     seen: list[str] = []
 
@@ -539,4 +532,4 @@ def test_eval_decoder_reaches_the_student_and_the_report_says_so(
 
     folder = save_checkpoint(tmp_path / "tiny", build_model(preset("tiny"), seed=0))
     with pytest.raises(EvalError, match="no tiny decoder here"):
-        evaluation._load(folder, "tiny")
+        evaluation.load_model(folder, "tiny")

@@ -6,7 +6,7 @@ from types import SimpleNamespace
 
 import torch
 
-from dreamx_phi_ros.evaluation import action_blind
+from dreamx_phi_ros.evaluation.models import action_blind
 from model.checkpoint import build_model
 from model.config import preset
 from model.distill import DMD2, DistillConfig

@@ -1,0 +1,89 @@
+"""Per-frame image metrics of the evaluation: PSNR, SSIM, the object-region PSNR, and the
+resizing of frames and masks to the model's image size."""
+
+from __future__ import annotations
+
+import numpy as np
+from numpy.typing import NDArray
+
+from dreamx_phi_ros.evaluation.config import EvalError
+
+OBJECT_MARGIN = 2
+"""Pixels by which the object mask is grown for the object-region PSNR."""
+
+
+def psnr(pred: NDArray[np.uint8], true: NDArray[np.uint8]) -> NDArray[np.float64]:
+    """PSNR in dB per frame of (T, H, W, 3) uint8 videos (peak 255; identical frames give 100)."""
+    if pred.shape != true.shape:
+        raise EvalError(f"psnr: shapes differ, {pred.shape} vs {true.shape}")
+    err = (pred.astype(np.float64) - true.astype(np.float64)) ** 2
+    mse = err.reshape(err.shape[0], -1).mean(axis=1)
+    with np.errstate(divide="ignore"):
+        out = 10.0 * np.log10(255.0 ** 2 / np.maximum(mse, 1e-10))
+    return np.minimum(out, 100.0)
+
+
+def ssim(pred: NDArray[np.uint8], true: NDArray[np.uint8]) -> NDArray[np.float64]:
+    """SSIM per frame (Wang et al. 2004: 11x11 Gaussian window, sigma 1.5, K = 0.01, 0.03),
+    computed per channel and averaged."""
+    import cv2
+
+    if pred.shape != true.shape:
+        raise EvalError(f"ssim: shapes differ, {pred.shape} vs {true.shape}")
+    c1, c2 = (0.01 * 255) ** 2, (0.03 * 255) ** 2
+    out = np.empty(pred.shape[0])
+
+    def blur(a: NDArray[np.float64]) -> NDArray[np.float64]:
+        return np.asarray(cv2.GaussianBlur(a, (11, 11), 1.5, borderType=cv2.BORDER_REFLECT))
+
+    for k in range(pred.shape[0]):
+        x = pred[k].astype(np.float64)
+        y = true[k].astype(np.float64)
+        mx, my = blur(x), blur(y)
+        vx, vy, cxy = blur(x * x) - mx * mx, blur(y * y) - my * my, blur(x * y) - mx * my
+        s = ((2 * mx * my + c1) * (2 * cxy + c2)) / ((mx * mx + my * my + c1) * (vx + vy + c2))
+        out[k] = float(s.mean())
+    return out
+
+
+def object_psnr(pred: NDArray[np.uint8], true: NDArray[np.uint8], mask: NDArray[np.bool_],
+                margin: int = OBJECT_MARGIN) -> float | None:
+    """dB over the object's pixels of (N, H, W, 3) frames: those of the (N, H, W) mask grown by
+    ``margin`` pixels (its blurred edges); None when the mask is empty. The object is well under
+    1 % of a frame, so the whole-frame PSNR hardly sees whether a prediction keeps it (identical
+    pixels give 100, as :func:`psnr`)."""
+    import cv2
+
+    if pred.shape != true.shape or mask.shape != true.shape[:3]:
+        raise EvalError(f"object_psnr: shapes differ, {pred.shape} vs {true.shape} with a mask "
+                        f"of {mask.shape}")
+    kernel = np.ones((2 * margin + 1, 2 * margin + 1), np.uint8)
+    grown = np.stack([cv2.dilate(m.astype(np.uint8), kernel) > 0 for m in mask])
+    if not grown.any():
+        return None
+    err = (pred.astype(np.float64) - true.astype(np.float64)) ** 2
+    return min(float(10 * np.log10(255.0**2 / max(float(err[grown].mean()), 1e-10))), 100.0)
+
+
+def fit_mask(mask: NDArray[np.bool_], size: tuple[int, int]) -> NDArray[np.bool_]:
+    """The mask at ``size``: every pixel the object covers in part (a small object survives)."""
+    import cv2
+
+    h, w = size
+    if mask.shape[1:3] == (h, w):
+        return mask
+    return np.stack([cv2.resize(m.astype(np.float32), (w, h), interpolation=cv2.INTER_AREA) > 0
+                     for m in mask])
+
+
+def fit_frames(frames: NDArray[np.uint8], size: tuple[int, int]) -> NDArray[np.uint8]:
+    import cv2
+
+    h, w = size
+    if frames.shape[1:3] == (h, w):
+        return frames
+    return np.stack([cv2.resize(f, (w, h), interpolation=cv2.INTER_AREA) for f in frames])
+
+
+def mean_or_none(values: list[float]) -> float | None:
+    return float(np.mean(values)) if values else None
