@@ -77,6 +77,7 @@ def fit_mask(mask: NDArray[np.bool_], size: tuple[int, int]) -> NDArray[np.bool_
 
 
 def fit_frames(frames: NDArray[np.uint8], size: tuple[int, int]) -> NDArray[np.uint8]:
+    """(N, H, W, 3) frames at ``size`` = (height, width), area-averaged; as they are if they fit."""
     import cv2
 
     h, w = size
