@@ -26,7 +26,7 @@ import torch
 
 
 def main(argv: list[str] | None = None) -> int:
-    from dreamx_phi_ros.evaluation.candidates import _choice, read_candidate_set
+    from dreamx_phi_ros.evaluation.candidates import read_candidate_set, set_choice
     from dreamx_phi_ros.evaluation.config import EvalConfig
     from dreamx_phi_ros.evaluation.metrics import fit_frames
     from dreamx_phi_ros.evaluation.models import autoencoded_ends, load_model
@@ -61,8 +61,8 @@ def main(argv: list[str] | None = None) -> int:
         h = min(args.horizon or cs.frames.shape[1], cs.frames.shape[1])
         true = np.stack([fit_frames(v[:h], model.image_size) for v in cs.frames])
         drawn = autoencoded_ends(model, true, h)
-        exact = _choice(cs, true[:, h - 1], true[:, h - 1], h, config)
-        auto = _choice(cs, drawn, true[:, h - 1], h, config)
+        exact = set_choice(cs, true[:, h - 1], true[:, h - 1], h, config)
+        auto = set_choice(cs, drawn, true[:, h - 1], h, config)
         totals["random"].append(float(cs.success.mean()))
         totals["true"].append(exact["chosen_success"])
         totals["vae"].append(auto["chosen_success"])

@@ -117,7 +117,7 @@ def rule_scores(pred: dict[int, NDArray[np.uint8]], goal: NDArray[np.uint8],
 
 
 def main(argv: list[str] | None = None) -> int:
-    from dreamx_phi_ros.evaluation.candidates import _choice, choose, read_candidate_set
+    from dreamx_phi_ros.evaluation.candidates import choose, read_candidate_set, set_choice
     from dreamx_phi_ros.evaluation.config import EvalConfig
     from dreamx_phi_ros.evaluation.metrics import fit_frames
     from dreamx_phi_ros.evaluation.models import load_model
@@ -155,7 +155,7 @@ def main(argv: list[str] | None = None) -> int:
                                    cs.grippers[:, :, :h], seed=s) for s in args.seeds}
         true_end = np.stack([fit_frames(v[h - 1:h], size)[0] for v in cs.frames])
         # the evaluation's goal and look-alikes (its choice itself is the psnr_end rule)
-        base = _choice(cs, pred[args.seeds[0]][:, -1], true_end, h, config)
+        base = set_choice(cs, pred[args.seeds[0]][:, -1], true_end, h, config)
         goal_idx = cs.kinds.index(base["goal"])
         goal = true_end[goal_idx]
         alike = [cs.kinds.index(k) for k in base["lookalikes"]]

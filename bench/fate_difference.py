@@ -56,7 +56,7 @@ def add_region_arguments(parser: argparse.ArgumentParser, counted: str) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from dreamx_phi_ros.evaluation.candidates import _choice, read_candidate_set
+    from dreamx_phi_ros.evaluation.candidates import read_candidate_set, set_choice
     from dreamx_phi_ros.evaluation.config import EvalConfig
     from dreamx_phi_ros.evaluation.metrics import fit_frames
     from dreamx_phi_ros.evaluation.models import load_model, vae_reconstruction
@@ -87,7 +87,7 @@ def main(argv: list[str] | None = None) -> int:
             continue
         h = cs.frames.shape[1]
         true = np.stack([fit_frames(v, model.image_size) for v in cs.frames])
-        choice = _choice(cs, true[:, -1], true[:, -1], h, config)
+        choice = set_choice(cs, true[:, -1], true[:, -1], h, config)
         g = cs.kinds.index(choice["goal"])
         alike = [cs.kinds.index(k) for k in choice["lookalikes"] if cs.kinds.index(k) != g]
         if not alike:

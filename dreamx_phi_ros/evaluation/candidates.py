@@ -146,7 +146,7 @@ def candidate_figures(student: Any, sets: list[CandidateSet], config: EvalConfig
             h = cs.frames.shape[1] if config.choice_horizon is None else config.choice_horizon
             h = min(h, cs.poses.shape[2], cs.frames.shape[1])
             w = min(h, n)
-            window = _choice(cs, pred[:, w - 1], true[:, w - 1], w, config)
+            window = set_choice(cs, pred[:, w - 1], true[:, w - 1], w, config)
             entry.update(window)
             if h > n:  # past one window: chain windows (dreamx_phi_ros.predictor.chain)
                 chained = predict_chained(student, fit_frames(cs.frame[None], size)[0], cs.instruction,
@@ -154,13 +154,13 @@ def candidate_figures(student: Any, sets: list[CandidateSet], config: EvalConfig
                                           seed=config.seed,
                                           first=pred if n == student.max_frames else None)
                 true_h = np.stack([fit_frames(v[:h], size) for v in cs.frames])
-                entry.update(_choice(cs, chained[:, h - 1], true_h[:, h - 1], h, config))
+                entry.update(set_choice(cs, chained[:, h - 1], true_h[:, h - 1], h, config))
                 entry["chained_psnr_by_frame"] = [
                     float(psnr(chained[:, k], true_h[:, k]).mean()) for k in range(h)]
             else:
                 true_h = true
             if config.autoencoded:
-                auto = _choice(cs, autoencoded_ends(student, true_h, h), true_h[:, h - 1], h,
+                auto = set_choice(cs, autoencoded_ends(student, true_h, h), true_h[:, h - 1], h,
                                config)
                 entry["autoencoded"] = {k: auto[k] for k in (
                     "scores", "chosen", "chosen_success", "lookalike_chosen",
@@ -208,7 +208,7 @@ def _mean_curve(curves: list[list[float]]) -> list[float] | None:
     return [float(np.mean([c[k] for c in curves])) for k in range(n)]
 
 
-def _choice(cs: CandidateSet, pred_last: NDArray[np.uint8], true_last: NDArray[np.uint8],
+def set_choice(cs: CandidateSet, pred_last: NDArray[np.uint8], true_last: NDArray[np.uint8],
             horizon: int, config: EvalConfig) -> dict[str, Any]:
     """One set's plan choice at frame ``horizon - 1`` from the predicted and the true frames
     there (K, H, W, 3): the goal, the model's choice, a perfect predictor's, the look-alikes."""
