@@ -287,7 +287,9 @@ def _describe(record: Any) -> str:
             and not record.frame_period_s):
         return "trained on: not recorded"
     period = f"{record.frame_period_s:g} s" if record.frame_period_s else "?"
-    return (f"trained on: cameras {list(record.cameras)}, plan poses {record.plan_poses or '?'}, "
+    mixed = f" (mixed with {list(record.mixed_cameras)})" if record.mixed_cameras else ""
+    return (f"trained on: cameras {list(record.cameras)}{mixed}, "
+            f"plan poses {record.plan_poses or '?'}, "
             f"plan gripper {record.plan_gripper or '?'}, frames {period} apart")
 
 

@@ -25,6 +25,7 @@ does not; the trainer refuses a run whose clips form no pair.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import hashlib
 import json
 from pathlib import Path
@@ -84,6 +85,64 @@ class EveryNthClip:
                 for i, start in zip(self.rows, self.start_frames, strict=True)]
 
 
+class MixedClips:
+    """Several clip sources as one: source k's clips follow those of sources 0..k-1.
+
+    Every source is one dataset read through one view (``--dataset`` and ``--cameras``, then each
+    ``--mix DATASET CAMERA``), so a batch mixes views of the scenes. Episode ids are made distinct
+    across sources (source k adds ``k * EPISODE_STRIDE``), and pair keys stay within a source: a
+    pair is two plans from one start seen from one camera.
+    """
+
+    EPISODE_STRIDE = 1 << 32
+
+    def __init__(self, sources: list[EveryNthClip]) -> None:
+        if not sources:
+            raise TrainCommandError("no clip source to mix")
+        from model.config import TrainedOnConfig
+
+        records: list[TrainedOnConfig] = []
+        for k, s in enumerate(sources):
+            if not isinstance(s.trained_on, TrainedOnConfig):
+                raise TrainCommandError(f"clip source {k} does not say how its clips were read")
+            records.append(s.trained_on)
+        first = records[0]
+        for k, record in enumerate(records[1:], start=1):
+            for name in ("plan_poses", "plan_gripper", "frame_period_s"):
+                if getattr(record, name) != getattr(first, name):
+                    raise TrainCommandError(
+                        f"--mix source {k}: its clips have {name} = {getattr(record, name)!r}, "
+                        f"the --dataset's {getattr(first, name)!r}; mixed clips must be read alike")
+        main = tuple(first.cameras)
+        mixed = tuple(dict.fromkeys(c for r in records[1:] for c in r.cameras if c not in main))
+        self.trained_on = dataclasses.replace(first, mixed_cameras=mixed)
+        self.sources = sources
+        self.offsets = np.cumsum([0] + [len(s) for s in sources]).tolist()
+        self.cache_key = json.dumps([s.cache_key for s in sources])
+
+    def __len__(self) -> int:
+        return int(self.offsets[-1])
+
+    def _locate(self, index: int) -> tuple[int, int]:
+        if not 0 <= index < len(self):
+            raise IndexError(f"clip {index} of {len(self)}")
+        k = int(np.searchsorted(self.offsets, index, side="right")) - 1
+        return k, index - int(self.offsets[k])
+
+    def __getitem__(self, index: int) -> Any:
+        k, i = self._locate(index)
+        clip = self.sources[k][i]
+        return dataclasses.replace(clip, episode=clip.episode + k * self.EPISODE_STRIDE)
+
+    def episodes(self) -> list[int]:
+        return [e + k * self.EPISODE_STRIDE for k, s in enumerate(self.sources)
+                for e in s.episodes()]
+
+    def pair_keys(self) -> list[str | None]:
+        return [None if key is None else (key if k == 0 else f"{k}|{key}")
+                for k, s in enumerate(self.sources) for key in s.pair_keys()]
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     _train_arguments(parser)
     parser.add_argument("--clip-every", type=int, default=16,
@@ -97,6 +156,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         metavar=("FIRST", "LAST"),
                         help="keep only clips whose first frame is from FIRST to LAST of its "
                              "episode (default: all)")
+    parser.add_argument("--mix", nargs=2, action="append", default=[],
+                        metavar=("DATASET", "CAMERA"),
+                        help="also train on DATASET's clips from camera CAMERA, cut as the "
+                             "--dataset's are (the same --clip-every, --max-clips, --start-range "
+                             "and plan options); its clips join the pool every batch is drawn from. "
+                             "Repeatable")
     parser.add_argument("--pair-start-range", type=int, nargs=2, default=None,
                         metavar=("FIRST", "LAST"),
                         help="teacher stage: draw --pairs only from clips whose first frame is "
@@ -129,25 +194,35 @@ def run(args: argparse.Namespace) -> int:
     if pair_start_range is not None and not args.pairs:
         raise TrainCommandError("--pair-start-range without --pairs N: it only chooses where "
                                 "the teacher's pairs are drawn from")
-    root = Path(args.dataset)
-    if not (root / "meta" / "info.json").exists():
-        raise TrainCommandError(f"--dataset {root}: no meta/info.json; expected a LeRobot dataset")
+    datasets = [(Path(args.dataset), list(args.cameras), "--dataset")]
+    datasets += [(Path(d), [c], "--mix") for d, c in args.mix]
+    for root, _, flag in datasets:
+        if not (root / "meta" / "info.json").exists():
+            raise TrainCommandError(f"{flag} {root}: no meta/info.json; expected a LeRobot "
+                                    "dataset")
     try:
         mc = preset(args.config)
         config = config_from_args(args)
         frames = clip_frames(args, mc.max_frames)
-        full = LeRobotClips(root, frames=frames - 1, stride=args.stride,
-                            cameras=list(args.cameras), size=(mc.height, mc.width),
-                            plan_gripper=args.plan_gripper, plan_poses=args.plan_poses)
-        source = EveryNthClip(full, args.clip_every, args.max_clips, stagger=args.stagger,
-                              start_range=start_range, pair_start_range=pair_start_range)
-        if not len(source):
-            within = ("" if start_range is None
-                      else f" starting at frames {start_range[0]}-{start_range[1]}")
-            raise TrainCommandError(f"--dataset {root}: no clip of {frames} frames{within}")
+        subsets: list[EveryNthClip] = []
+        total = 0
+        for root, cameras, flag in datasets:
+            full = LeRobotClips(root, frames=frames - 1, stride=args.stride, cameras=cameras,
+                                size=(mc.height, mc.width), plan_gripper=args.plan_gripper,
+                                plan_poses=args.plan_poses)
+            subset = EveryNthClip(full, args.clip_every, args.max_clips, stagger=args.stagger,
+                                  start_range=start_range, pair_start_range=pair_start_range)
+            if not len(subset):
+                within = ("" if start_range is None
+                          else f" starting at frames {start_range[0]}-{start_range[1]}")
+                raise TrainCommandError(f"{flag} {root}: no clip of {frames} frames{within}")
+            subsets.append(subset)
+            total += len(full)
+        source: EveryNthClip | MixedClips = subsets[0] if len(subsets) == 1 else MixedClips(subsets)
         phase = "staggered phases" if args.stagger else "phase 0"
         within = "" if start_range is None else f", frames {start_range[0]}-{start_range[1]}"
-        print(f"train-subset: {len(source)} of {len(full)} clips "
+        views = "" if len(subsets) == 1 else f" from {len(subsets)} dataset views"
+        print(f"train-subset: {len(source)} of {total} clips{views} "
               f"(every {args.clip_every}th start, {phase}{within})")
         train(config, source, args.out, init=args.init, resume=args.resume, device=args.device,
               show_progress=not args.no_progress, episodes=source.episodes(),

@@ -62,7 +62,8 @@ def _warn(message: str) -> None:
 
 def camera_for(trained_on: TrainedOnConfig, requested: str | None, *, model: str) -> str:
     """The camera a one-camera tool reads: ``requested``, else the model's only camera, else
-    `FALLBACK_CAMERA`. A requested camera the model was not trained on is warned about."""
+    `FALLBACK_CAMERA`. A requested camera the model was not trained on (neither one of its
+    ``cameras`` nor of its ``mixed_cameras``) is warned about."""
     recorded = trained_on.cameras
     if requested is None:
         if len(recorded) > 1:
@@ -70,8 +71,9 @@ def camera_for(trained_on: TrainedOnConfig, requested: str | None, *, model: str
                 f"{model} was trained on the views {list(recorded)} side by side; this tool reads "
                 "one camera: pass --camera")
         return recorded[0] if recorded else FALLBACK_CAMERA
-    if recorded and requested not in recorded:
-        _warn(f"--camera {requested}: {model} was trained on {list(recorded)}; its predictions "
+    trained = (*recorded, *trained_on.mixed_cameras)
+    if recorded and requested not in trained:
+        _warn(f"--camera {requested}: {model} was trained on {list(trained)}; its predictions "
               "from another view are outside what it learnt")
     return requested
 

@@ -338,6 +338,9 @@ class TrainedOnConfig:
 
     cameras: tuple[str, ...] = ()
     """Dataset cameras (``observation.images.<name>``), side by side in this order."""
+    mixed_cameras: tuple[str, ...] = ()
+    """Single views whose clips were mixed into the training batches beside ``cameras``
+    (`dreamx-phi train-subset --mix`): each one also is a view the model was trained on."""
     plan_poses: Literal["", "state", "action"] = ""
     """The plans' TCP poses: measured (``state``) or commanded (``action``); "" not recorded."""
     plan_gripper: Literal["", "state", "action"] = ""
@@ -355,6 +358,12 @@ class TrainedOnConfig:
         _require(isinstance(self.cameras, tuple) and len(set(self.cameras)) == len(self.cameras)
                  and all(isinstance(v, str) and v != "" for v in self.cameras), c, "cameras",
                  self.cameras, "a tuple of distinct non-empty camera names")
+        _require(isinstance(self.mixed_cameras, tuple)
+                 and len(set(self.mixed_cameras)) == len(self.mixed_cameras)
+                 and all(isinstance(v, str) and v != "" for v in self.mixed_cameras)
+                 and not set(self.mixed_cameras) & set(self.cameras), c, "mixed_cameras",
+                 self.mixed_cameras, "a tuple of distinct non-empty camera names, none of them "
+                 "in cameras")
         for name in ("plan_poses", "plan_gripper"):
             _require(getattr(self, name) in ("", "state", "action"), c, name,
                      getattr(self, name), "'state', 'action' or '' (not recorded)")

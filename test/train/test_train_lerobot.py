@@ -76,3 +76,34 @@ def test_teacher_trains_on_a_converted_dataset(tmp_path: Path) -> None:
                  "--init", str(other / "model"), "--out", str(tmp_path / "student"),
                  "--steps", "1", "--no-progress"]) == 0
     assert record(tmp_path / "student" / "model") == wanted
+
+
+def test_train_subset_mixes_views_of_two_datasets(tmp_path: Path,
+                                                  capsys: pytest.CaptureFixture[str]) -> None:
+    torch.set_num_threads(1)
+    bag = synthetic.write_bag(tmp_path / "bag", synthetic.SyntheticBag(
+        cameras=("top", "angle"), frames=14, depth=True, mask=True, textured=True))
+    data = tmp_path / "data"
+    assert main(["convert", str(bag), "--out", str(data)]) == 0
+    from dreamx_phi_ros.train import LeRobotClips
+    from dreamx_phi_ros.train_subset import EveryNthClip
+    from model.config import ModelConfig
+
+    per_view = len(EveryNthClip(LeRobotClips(data, frames=8, stride=1, cameras=["top"],
+                                             size=(32, 32)), 2))
+    out = tmp_path / "run"
+    capsys.readouterr()
+    assert main(["train-subset", "teacher", "--dataset", str(data), "--cameras", "top",
+                 "--mix", str(data), "angle", "--clip-every", "2", "--config", "tiny",
+                 "--out", str(out), "--steps", "1", "--no-progress"]) == 0
+    assert f"{2 * per_view} of " in capsys.readouterr().out  # both views' clips
+    record = ModelConfig.load_json(out / "model" / "config.json").trained_on
+    assert record.cameras == ("top",)
+    assert record.mixed_cameras == ("angle",)
+    # A tool reading either view reads one the model was trained on: no warning.
+    from dreamx_phi_ros.trained_on import camera_for
+
+    assert camera_for(record, "angle", model="m") == "angle"
+    assert "warning" not in capsys.readouterr().err
+    camera_for(record, "front", model="m")
+    assert "trained on ['top', 'angle']" in capsys.readouterr().err

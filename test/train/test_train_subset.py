@@ -122,3 +122,53 @@ def test_a_reversed_start_range_is_refused_by_name(tmp_path: Path,
     assert main(["train-subset", "teacher", "--dataset", str(tmp_path), "--config", "tiny",
                  "--out", str(tmp_path / "o"), "--start-range", "40", "8"]) == 2
     assert "--start-range 40 8: expected 0 <= FIRST <= LAST" in capsys.readouterr().err
+
+
+def _view(episodes: int, starts: int, camera: str, period: float = 0.1) -> EveryNthClip:
+    from model.config import TrainedOnConfig
+
+    source = _Source(episodes, starts)
+    source.pair_keys = lambda: [f"s{e}@{s}" for e, s in source._pairs]  # type: ignore[attr-defined]
+    source.trained_on = TrainedOnConfig(  # type: ignore[attr-defined]
+        cameras=(camera,), plan_poses="state", plan_gripper="action", frame_period_s=period)
+    return _subset(source, 16)
+
+
+def test_mixed_clips_join_the_sources_with_distinct_episodes_and_pairs() -> None:
+    from dreamx_phi_ros.train_subset import MixedClips
+
+    a, b = _view(2, 33, "angle"), _view(3, 17, "angle_close")
+    mixed = MixedClips([a, b])
+    assert len(mixed) == len(a) + len(b) == 6 + 6
+    assert mixed.trained_on.cameras == ("angle",)
+    assert mixed.trained_on.mixed_cameras == ("angle_close",)
+    episodes = mixed.episodes()
+    assert episodes[:6] == a.episodes()
+    assert len(set(episodes[:6]) & set(episodes[6:])) == 0  # episode 0 of each is not one episode
+    keys = mixed.pair_keys()
+    assert keys[:6] == a.pair_keys()
+    assert keys[6] != keys[0]  # no pair across views
+    assert str(keys[6]).endswith(str(b.pair_keys()[0]))
+    assert mixed.cache_key != MixedClips([b, a]).cache_key
+    with pytest.raises(IndexError):
+        _ = mixed[len(mixed)]
+
+
+def test_mixed_clips_refuse_sources_read_otherwise() -> None:
+    from dreamx_phi_ros.train import TrainCommandError
+    from dreamx_phi_ros.train_subset import MixedClips
+
+    with pytest.raises(TrainCommandError, match="frame_period_s = 0.2"):
+        MixedClips([_view(1, 17, "angle"), _view(1, 17, "angle_close", period=0.2)])
+
+
+def test_a_mix_dataset_that_is_not_one_is_refused_by_name(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    from dreamx_phi_ros.cli import main
+
+    (tmp_path / "main" / "meta").mkdir(parents=True)
+    (tmp_path / "main" / "meta" / "info.json").write_text("{}")
+    assert main(["train-subset", "teacher", "--dataset", str(tmp_path / "main"), "--config",
+                 "tiny", "--out", str(tmp_path / "o"), "--mix", str(tmp_path / "nope"),
+                 "angle"]) == 2
+    assert f"--mix {tmp_path / 'nope'}: no meta/info.json" in capsys.readouterr().err
