@@ -22,6 +22,12 @@
 #   EVAL_CLIPS      held-out clips of the frame figures                            default 12
 #   GRIPPER_TOKENS  1: the teacher starts with gripper tokens (round 15) and trains
 #                   the command's pathways at 30x the rate                         default 0
+#   MIX_CAMERA      a second camera (round 26: angle): the training episodes are
+#                   recorded again through it, and the teacher and the student
+#                   train on batches of both views (`train-subset --mix`); their
+#                   runs and evaluation get the suffix _mix, and the model is also
+#                   evaluated on the held-out episodes and sets of MIX_HELDOUT,
+#                   MIX_SETS (a dataset and a folder of sets of that camera)       default none
 #   DX, PY          the dreamx-phi executable, the Python of the benches           default .venv's
 #
 # Prints the stage it runs and ends with the evaluation's results.md. Run end to end on a 2-core
@@ -51,6 +57,9 @@ TEACHER_DECAY=${TEACHER_DECAY:-2000}
 DISTILL_STEPS=${DISTILL_STEPS:-40}
 EVAL_CLIPS=${EVAL_CLIPS:-12}
 GRIPPER_TOKENS=${GRIPPER_TOKENS:-0}
+MIX_CAMERA=${MIX_CAMERA:-}
+MIX_HELDOUT=${MIX_HELDOUT:-}
+MIX_SETS=${MIX_SETS:-}
 export MUJOCO_GL=${MUJOCO_GL:-egl}
 
 if [[ ! -x $DX ]]; then
@@ -66,15 +75,24 @@ W7="grasp_offset=6 high_meet=2 wrong_arm=1 early_close=1 late_close=1 stop_short
 WP="scripted=1 early_close=1 late_close=1 no_receive=1 grasp_offset=1 high_meet=1"
 stage "recording episodes and held-out candidate sets ($JOBS at once)"
 D="\"$DX\" dataset --cameras angle_close --no-progress"  # resumes: recorded seeds are kept
-commands=(
-    "$D --out bags/heldout --held-out --episodes $HELDOUT"
-    "$D --out bags/sw8 --first-seed 10400 --episodes $EPISODES --switch-time 1.0 2.5 --weights $W7"
-    "$D --out bags/sw8b --first-seed 10420 --episodes $EPISODES --switch-time 1.0 2.5 --weights $W7"
-    "$D --out bags/gen_a --first-seed 10030 --episodes $EPISODES"
-    "$D --out bags/gen_b --first-seed 10050 --episodes $EPISODES"
-    "$D --out bags/pairs_a --first-seed 10800 --episodes $PAIR_EPISODES --every-kind --weights $WP"
-    "$D --out bags/pairs_b --first-seed 10803 --episodes $PAIR_EPISODES --every-kind --weights $WP"
+train_episodes=(  # the training episodes' commands, after D and before the camera's folder
+    "--out bags/sw8 --first-seed 10400 --episodes $EPISODES --switch-time 1.0 2.5 --weights $W7"
+    "--out bags/sw8b --first-seed 10420 --episodes $EPISODES --switch-time 1.0 2.5 --weights $W7"
+    "--out bags/gen_a --first-seed 10030 --episodes $EPISODES"
+    "--out bags/gen_b --first-seed 10050 --episodes $EPISODES"
+    "--out bags/pairs_a --first-seed 10800 --episodes $PAIR_EPISODES --every-kind --weights $WP"
+    "--out bags/pairs_b --first-seed 10803 --episodes $PAIR_EPISODES --every-kind --weights $WP"
 )
+commands=("$D --out bags/heldout --held-out --episodes $HELDOUT")
+for t in "${train_episodes[@]}"; do
+    commands+=("$D $t")
+done
+if [[ -n $MIX_CAMERA ]]; then  # the same training episodes through the second camera
+    M="\"$DX\" dataset --cameras $MIX_CAMERA --no-progress"
+    for t in "${train_episodes[@]}"; do
+        commands+=("$M ${t/--out bags\//--out bags_$MIX_CAMERA/}")
+    done
+fi
 for variant_seed in clean:90100 clean:90103 randomised:90100; do  # the six held-out commands
     variant=${variant_seed%:*} seed=${variant_seed#*:}
     for task_start in transfer_cube:1.4 insertion:2.0; do
@@ -106,7 +124,19 @@ if [[ ! -f ds_train/meta/info.json ]]; then
         bags/pairs_b/*/ --out ds_train --config topics.yaml --workers "$JOBS"
 fi
 
+if [[ -n $MIX_CAMERA && ! -f ds_train_$MIX_CAMERA/meta/info.json ]]; then
+    stage "converting the training episodes of $MIX_CAMERA"
+    sed "s/angle_close/$MIX_CAMERA/g" topics.yaml > "topics_$MIX_CAMERA.yaml"
+    B=bags_$MIX_CAMERA
+    "$DX" convert $B/sw8/*/ $B/sw8b/*/ $B/gen_a/*/ $B/gen_b/*/ $B/pairs_a/*/ $B/pairs_b/*/ \
+        --out "ds_train_$MIX_CAMERA" --config "topics_$MIX_CAMERA.yaml" --workers "$JOBS"
+fi
+
 # 3. Training stages: skipped when their model folder exists, resumed when they were stopped.
+mix=() sfx=""
+if [[ -n $MIX_CAMERA ]]; then
+    mix=(--mix "ds_train_$MIX_CAMERA" "$MIX_CAMERA") sfx=_mix
+fi
 train() {  # train NAME ARGS...: dreamx-phi train-subset into runs/NAME
     local name=$1
     shift
@@ -135,30 +165,38 @@ if [[ $GRIPPER_TOKENS == 1 ]]; then  # zero-initialised: the copy predicts as ru
     init=runs/init_tok pathway=(--gripper-lr-scale 30)
     [[ -f $init/config.json ]] || "$DX" model with-gripper-tokens runs/init "$init" --seed 0
 fi
-train teacher teacher --clip-every 16 --init "$init" --steps "$TEACHER_STEPS" \
+train "teacher$sfx" teacher --clip-every 16 --init "$init" --steps "$TEACHER_STEPS" \
     --decay-steps "$TEACHER_DECAY" --batch-size 8 --lr 2e-4 --warmup-steps 30 --ema-decay 0.995 \
-    --jepa-weight 0 --pairs 2 --pair-weight 3 "${plans[@]}" "${pathway[@]}" --checkpoint-every 50
-[[ -f runs/teacher_model/config.json ]] || "$DX" model export runs/teacher runs/teacher_model \
-    --init "$init"
-if [[ ! -e runs/student/cache ]]; then  # the same clips: the teacher's latent cache serves
-    mkdir -p runs/student
-    ln -s ../teacher/cache runs/student/cache
+    --jepa-weight 0 --pairs 2 --pair-weight 3 "${plans[@]}" "${pathway[@]}" --checkpoint-every 50 \
+    "${mix[@]}"
+[[ -f runs/teacher${sfx}_model/config.json ]] || "$DX" model export "runs/teacher$sfx" \
+    "runs/teacher${sfx}_model" --init "$init"
+if [[ ! -e runs/student$sfx/cache ]]; then  # the same clips: the teacher's latent cache serves
+    mkdir -p "runs/student$sfx"
+    ln -s "../teacher$sfx/cache" "runs/student$sfx/cache"
 fi
-train student distill --clip-every 16 --init runs/teacher_model --steps "$DISTILL_STEPS" \
-    --batch-size 8 --warmup-steps 5 --ema-decay 0.9 --jepa-weight 0 "${plans[@]}" \
-    --checkpoint-every 5
-[[ -f runs/student_d/config.json ]] || "$DX" model with-vae runs/student/model runs/student_d \
-    --vae runs/vae_d/model
+train "student$sfx" distill --clip-every 16 --init "runs/teacher${sfx}_model" \
+    --steps "$DISTILL_STEPS" --batch-size 8 --warmup-steps 5 --ema-decay 0.9 --jepa-weight 0 \
+    "${plans[@]}" --checkpoint-every 5 "${mix[@]}"
+[[ -f runs/student${sfx}_d/config.json ]] || "$DX" model with-vae "runs/student$sfx/model" \
+    "runs/student${sfx}_d" --vae runs/vae_d/model
 
 # 4. Evaluation (the camera and plan poses are read from the model's record) and the benches.
-if [[ ! -f eval/results.json ]]; then
-    stage "evaluating runs/student_d"
-    "$DX" eval --student runs/student_d --dataset ds_heldout --clips "$EVAL_CLIPS" --clip-every 32 \
-        --candidates cands_heldout/*/*/ --out eval
+if [[ ! -f eval$sfx/results.json ]]; then
+    stage "evaluating runs/student${sfx}_d"
+    "$DX" eval --student "runs/student${sfx}_d" --dataset ds_heldout --clips "$EVAL_CLIPS" \
+        --clip-every 32 --candidates cands_heldout/*/*/ --out "eval$sfx"
+fi
+if [[ -n $MIX_CAMERA && -n $MIX_HELDOUT && -n $MIX_SETS && ! -f eval${sfx}_$MIX_CAMERA/results.json ]]
+then
+    stage "evaluating runs/student${sfx}_d on $MIX_CAMERA"
+    "$DX" eval --student "runs/student${sfx}_d" --dataset "$MIX_HELDOUT" --clips "$EVAL_CLIPS" \
+        --clip-every 32 --candidates "$MIX_SETS"/*/ --camera "$MIX_CAMERA" \
+        --out "eval${sfx}_$MIX_CAMERA"
 fi
 stage "plan-choice benches"
-(cd "$REPO" && PYTHONPATH=$REPO "$PY" -m bench.choice_margins "$WORK/eval/results.json")
+(cd "$REPO" && PYTHONPATH=$REPO "$PY" -m bench.choice_margins "$WORK/eval$sfx/results.json")
 (cd "$REPO" && PYTHONPATH=$REPO "$PY" -m bench.choice_ceiling --model "$WORK/runs/vae_d/model" \
     --candidates "$WORK"/cands_heldout/*/*/)
-stage "done: $WORK/eval/results.md"
-cat eval/results.md
+stage "done: $WORK/eval$sfx/results.md"
+cat "eval$sfx/results.md"

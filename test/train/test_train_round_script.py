@@ -15,6 +15,7 @@ def test_round_script_parses_and_prints_its_usage() -> None:
     assert done.stdout.startswith("One whole round of the default model")
     assert "TEACHER_STEPS" in done.stdout
     assert "GRIPPER_TOKENS" in done.stdout
+    assert "MIX_CAMERA" in done.stdout
     assert "set -e" not in done.stdout  # the usage is the header, not the code
 
 
