@@ -4,7 +4,8 @@ Reads top to bottom: the velocity adapter around our transformer; the stage obje
 evaluation; the loop with EMA, clipping, evaluation and checkpoints; resume. Around it:
 ``model.train_config`` (the run's config and the recipes), ``model.latent_cache`` (each clip
 encoded once, since the VAE encode is the slowest part on a CPU), ``model.train_state`` (EMA,
-optimizer state, atomic writes) and ``model.distributed`` (torchrun, DDP and FSDP2 helpers).
+optimizer state, atomic writes), ``model.train_checkpoint`` (saving and resuming) and
+``model.distributed`` (torchrun, DDP and FSDP2 helpers).
 
 Determinism: the clip order of epoch e is a permutation seeded by (seed, e), and the noise of
 step s on rank r comes from a generator seeded by (seed, s, r). A resumed run therefore draws
@@ -22,10 +23,8 @@ averaged by the reduce-scatter (the same mean as DDP), the optimizer and the EMA
 shard, and checkpoints gather full tensors on rank 0, so the files are the same as a DDP run's and
 either kind resumes the other. Distillation stays on the all-reduce path (see ``TrainConfig.parallel``).
 
-Checkpoints (no pickle): ``OUT/checkpoints/step-NNNNNNN/`` holds ``state.json`` (step, config,
-optimizer hyper-parameters, the absolute path of the ``init`` model folder or null) and
-safetensors of the trainable weights, EMA, optimizer moments and the torch RNG state;
-``OUT/checkpoints/latest`` names the newest. ``OUT/model/`` is a model checkpoint
+Checkpoints (``model.train_checkpoint``): ``OUT/checkpoints/step-NNNNNNN/``, the newest named by
+``OUT/checkpoints/latest``, resume a run exactly. ``OUT/model/`` is a model checkpoint
 (``model.checkpoint`` format, EMA weights) the Predictor loads.
 """
 
@@ -34,7 +33,6 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
-import shutil
 import time
 from collections.abc import Callable, Sequence
 from contextlib import AbstractContextManager, nullcontext
@@ -46,7 +44,6 @@ import numpy as np
 import torch
 import torch.distributed as dist
 import torch.nn.functional as F
-from safetensors.torch import load_file, save_file
 from torch import nn
 
 from model.config import TrainedOnConfig
@@ -57,11 +54,7 @@ from model.distributed import (
     all_reduce_grads,
     barrier,
     full_value,
-    gather_module,
-    gather_optimizer,
     init_distributed,
-    load_module_full,
-    load_optimizer_full,
     local_shard,
     shard_teacher,
 )
@@ -84,14 +77,17 @@ from model.losses import (
     sample_sigmas,
 )
 from model.prope import ActionInputs
-from model.train_config import OptimConfig, Stage, TrainConfig, recipe
+from model.train_checkpoint import (
+    export_sharded,
+    latest_checkpoint,
+    load_train_state,
+    resumable_modules,
+    save_train_state,
+)
+from model.train_config import OptimConfig, TrainConfig, recipe
 from model.train_errors import CheckpointError, DatasetError, TrainingConfigError
 from model.train_state import (
     EMA,
-    atomic_dir,
-    load_optimizer,
-    optimizer_state,
-    optimizer_tensors,
     write_text_atomic,
 )
 from model.transformer import DreamXTransformer, ti2v_timesteps
@@ -361,17 +357,6 @@ def param_groups(params: list[nn.Parameter], named: Sequence[tuple[str, nn.Param
             {"params": [p for p in params if id(p) in grip], "lr_mult": gripper_lr_scale}]
 
 
-def latest_checkpoint(out: Path) -> Path | None:
-    """`RUN/checkpoints/<latest>`, or None when the run has no checkpoint yet."""
-    pointer = out / "checkpoints" / "latest"
-    if not pointer.exists():
-        return None
-    folder = out / "checkpoints" / pointer.read_text(encoding="utf-8").strip()
-    if not (folder / "state.json").exists():
-        raise CheckpointError(f"{pointer} names {folder}, which has no state.json")
-    return folder
-
-
 def train(config: TrainConfig, source: ClipSource, out: str | Path, *,
           init: str | Path | None = None, resume: bool = False, device: str | None = None,
           stop_after: int | None = None, show_progress: bool = True,
@@ -531,44 +516,9 @@ def train(config: TrainConfig, source: ClipSource, out: str | Path, *,
         # step 0; the cache, or the parts of it that were saved, are reused.
         log(f"resume: no checkpoint in {out / 'checkpoints'} yet; starting at step 0")
     if folder is not None:
-        state = json.loads((folder / "state.json").read_text(encoding="utf-8"))
-        saved = TrainConfig.from_dict(state["config"])
-        if saved.stage != config.stage:
-            raise CheckpointError(
-                f"{folder}: a {saved.stage!r} checkpoint; this run is {config.stage!r}"
-            )
-        if (saved.optim.gripper_lr_scale == 1.0) != (oc.gripper_lr_scale == 1.0):
-            raise CheckpointError(
-                f"{folder}: saved with gripper_lr_scale = {saved.optim.gripper_lr_scale}, this run "
-                f"has {oc.gripper_lr_scale}: the optimizer's parameter groups differ (a scale of 1 "
-                "is one group, any other two; resume with a scale on the same side of 1)")
-        resumable = _resumable_modules(config.stage, trained, objective, dmd)
-        weights = load_file(str(folder / "weights.safetensors"))
-        for name, module in resumable.items():
-            sub = {k[len(name) + 1:]: v for k, v in weights.items() if k.startswith(name + ".")}
-            if sharded:
-                load_module_full(module, sub, folder / "weights.safetensors")
-                continue
-            missing = module.load_state_dict(sub, strict=True)
-            del missing
-        if sharded and objective is not None:
-            ema.load_full(trained, load_file(str(folder / "ema.safetensors")))
-            load_optimizer_full(objective, opt, optimizer_state(
-                load_file(str(folder / "optim.safetensors")), state["optim"]))
-        else:
-            ema.shadow = {k: v.to(dev) for k, v in
-                          load_file(str(folder / "ema.safetensors")).items()}
-            load_optimizer(opt, load_file(str(folder / "optim.safetensors")), state["optim"])
-        # The loaded groups carry the saved factor; this run's applies, as its lr does.
-        for group, fresh in zip(opt.param_groups, param_groups(params, named,
-                                                               oc.gripper_lr_scale), strict=True):
-            group["lr_mult"] = fresh["lr_mult"]
-        if opt_fake is not None:
-            load_optimizer(opt_fake, load_file(str(folder / "optim_fake.safetensors")),
-                            state["optim_fake"])
-        rng = load_file(str(folder / "rng.safetensors"))
-        torch.set_rng_state(rng["torch"])
-        start = int(state["step"])
+        mults = [g["lr_mult"] for g in param_groups(params, named, oc.gripper_lr_scale)]
+        start = load_train_state(folder, config, trained, objective, dmd, ema, opt, opt_fake,
+                                 mults, sharded=sharded, dev=dev)
         if info.main:
             log(f"resumed from {folder} at step {start}")
 
@@ -659,7 +609,7 @@ def train(config: TrainConfig, source: ClipSource, out: str | Path, *,
                         f"{k} {v:.2f}" for k, v in evals[-1].items() if k != "step"))
             barrier(info)
         if (config.checkpoint_every and done % config.checkpoint_every == 0) or done == end:
-            _save_train_state(out, done, config, trained, objective, dmd, ema, opt, opt_fake,
+            save_train_state(out, done, config, trained, objective, dmd, ema, opt, opt_fake,
                               info, sharded=sharded, init=init_path,
                               trained_on=mc.trained_on)
     bar.close()
@@ -667,7 +617,7 @@ def train(config: TrainConfig, source: ClipSource, out: str | Path, *,
     # 4.6 Export the EMA model for the Predictor (after the last step only).
     model_dir: Path | None = None
     if end == config.steps and sharded:
-        model_dir = _export_sharded(out / "model", parts, trained, ema, info)
+        model_dir = export_sharded(out / "model", parts, trained, ema, info)
     elif end == config.steps and info.main:
         model_dir = out / "model"
         live = {k: p.detach().clone() for k, p in trained.named_parameters()}
@@ -692,7 +642,7 @@ def train(config: TrainConfig, source: ClipSource, out: str | Path, *,
     return TrainResult(steps_done=end, start_step=start, losses=losses, evals=evals,
                        model_dir=model_dir, seconds=seconds, cache_hit=cache_hit,
                        stats=all_stats,
-                       modules=_resumable_modules(config.stage, trained, objective, dmd))
+                       modules=resumable_modules(config.stage, trained, objective, dmd))
 
 
 def _run_eval(parts: Any, cache: LatentCache, rows: Sequence[int], net: nn.Module,
@@ -817,87 +767,3 @@ def object_weights(masks: Sequence[np.ndarray | None], shape: tuple[int, ...], m
             grown = F.max_pool2d(grown, 2 * margin + 1, stride=1, padding=margin)
         out[k, 0] = grown[0]
     return out if bool(out.any()) else None
-
-
-def _resumable_modules(stage: Stage, trained: nn.Module, objective: nn.Module | None,
-                       dmd: DMD2 | None) -> dict[str, nn.Module]:
-    if stage == "distill" and dmd is not None:
-        return {"student": dmd.student, "fake_score": dmd.fake_score, "gan_head": dmd.gan_head}
-    if stage == "teacher" and objective is not None:
-        modules: dict[str, nn.Module] = {"net": trained}
-        jepa = getattr(objective, "jepa", None)
-        if isinstance(jepa, nn.Module):
-            modules["jepa"] = jepa
-        return modules
-    return {"vae": trained}
-
-
-def _save_train_state(out: Path, step: int, config: TrainConfig, trained: nn.Module,
-                      objective: nn.Module | None, dmd: DMD2 | None, ema: EMA,
-                      opt: torch.optim.Optimizer, opt_fake: torch.optim.Optimizer | None,
-                      info: DistInfo, *, sharded: bool = False,
-                      init: str | None = None,
-                      trained_on: TrainedOnConfig | None = None) -> None:
-    modules = _resumable_modules(config.stage, trained, objective, dmd)
-    # Sharded: every rank joins the gathers; rank 0 receives the full tensors and writes them.
-    gathered: dict[str, dict[str, torch.Tensor]] = {}
-    shadow = ema.shadow
-    opt_state: torch.optim.Optimizer | dict[str, Any] = opt
-    if sharded and objective is not None:
-        gathered = {prefix: gather_module(module) for prefix, module in modules.items()}
-        shadow = ema.full(trained)
-        opt_state = gather_optimizer(objective, opt)
-    if info.main:
-        root = out / "checkpoints"
-        name = f"step-{step:07d}"
-        with atomic_dir(root / name) as tmp:
-            weights: dict[str, torch.Tensor] = {}
-            for prefix, module in modules.items():
-                tensors_of = gathered[prefix] if sharded else module.state_dict()
-                for k, v in tensors_of.items():
-                    weights[f"{prefix}.{k}"] = v.detach().cpu().contiguous()
-            save_file(weights, str(tmp / "weights.safetensors"))
-            save_file({k: v.cpu().contiguous() for k, v in shadow.items()},
-                      str(tmp / "ema.safetensors"))
-            tensors, meta = optimizer_tensors(opt_state)
-            save_file(tensors, str(tmp / "optim.safetensors"))
-            state: dict[str, Any] = {"step": step, "config": config.to_dict(), "optim": meta,
-                                     "init": init}
-            if trained_on is not None and trained_on != TrainedOnConfig():
-                state["trained_on"] = dataclasses.asdict(trained_on)
-            if opt_fake is not None:
-                tensors, meta = optimizer_tensors(opt_fake)
-                save_file(tensors, str(tmp / "optim_fake.safetensors"))
-                state["optim_fake"] = meta
-            rng = {"torch": torch.get_rng_state()}
-            save_file(rng, str(tmp / "rng.safetensors"))
-            (tmp / "state.json").write_text(json.dumps(state, indent=1), encoding="utf-8")
-        write_text_atomic(root / "latest", name)
-        kept = sorted(p for p in root.glob("step-*") if p.is_dir())
-        for old in kept[: max(0, len(kept) - config.keep_checkpoints)]:
-            shutil.rmtree(old, ignore_errors=True)
-    barrier(info)
-
-
-def _export_sharded(model_dir: Path, parts: Any, trained: nn.Module, ema: EMA,
-                    info: DistInfo) -> Path | None:
-    """The EMA weights of a sharded teacher as a model checkpoint: every rank swaps its EMA
-    shard in, the full transformer is gathered on rank 0 (which writes it), the live shards go
-    back. Returns the folder on rank 0, None elsewhere."""
-    from model.checkpoint import fresh_transformer, save_checkpoint
-
-    live = {k: local_shard(p).detach().clone() for k, p in trained.named_parameters()}
-    ema.copy_to(trained)
-    state = gather_module(trained)
-    with torch.no_grad():
-        for k, p in trained.named_parameters():
-            local_shard(p).copy_(live[k])
-    if not info.main:
-        return None
-    prefix = "transformer."
-    transformer = fresh_transformer(parts.config, torch.float32)
-    transformer.load_state_dict({k[len(prefix):]: v for k, v in state.items()
-                                 if k.startswith(prefix)}, strict=True)
-    save_checkpoint(model_dir, dataclasses.replace(parts, transformer=transformer),
-                    overwrite=True)
-    return model_dir
