@@ -357,6 +357,65 @@ def param_groups(params: list[nn.Parameter], named: Sequence[tuple[str, nn.Param
             {"params": [p for p in params if id(p) in grip], "lr_mult": gripper_lr_scale}]
 
 
+@dataclass
+class _Players:
+    """What a stage trains: the network its evaluation calls, the module whose weights the EMA
+    follows and the export writes, its parameters, and the stage's other players."""
+
+    net: nn.Module
+    trained: nn.Module
+    params: list[nn.Parameter]
+    named: list[tuple[str, nn.Parameter]]
+    objective: nn.Module | None = None
+    """The teacher stage's loss module (the velocity net inside, the V-JEPA projector)."""
+    dmd: DMD2 | None = None
+    """The distillation stage's student, fake score, GAN head and frozen real score."""
+    opt_fake: torch.optim.Optimizer | None = None
+    """The fake score's and GAN head's optimizer (distillation)."""
+
+
+def _players(config: TrainConfig, parts: Any, jepa: JepaAlignment | None,
+             init: str | Path | None, info: DistInfo, sharded: bool) -> _Players:
+    """Put the stage's modules in training mode on the device: the VAE (its decoder alone with
+    ``vae_decoder_only``), the teacher's velocity net and objective (sharded under FSDP), or
+    DMD2's players with the fake score's own optimizer."""
+    dev, mc, oc = info.device, parts.config, config.optim
+    if config.stage == "vae":
+        vae = parts.vae.vae.to(dev).train().requires_grad_(True)
+        if config.vae_decoder_only:
+            if init is None:
+                raise TrainingConfigError("vae_decoder_only needs --init: the model whose "
+                                          "encoder and latent statistics are kept")
+            for frozen in (vae.encoder, vae.quant_conv):
+                frozen.requires_grad_(False)
+        return _Players(net=vae, trained=vae,
+                        params=[p for p in vae.parameters() if p.requires_grad],
+                        named=[(n, p) for n, p in vae.named_parameters() if p.requires_grad])
+    if config.stage == "teacher":
+        parts.transformer.to(dev).train().requires_grad_(True)
+        velocity = VelocityNet(parts.transformer)
+        objective = TeacherObjective(velocity, config, jepa,
+                                     parts.transformer.depth is not None).to(dev)
+        if sharded:
+            shard_teacher(velocity, jepa, info)
+        return _Players(net=velocity, trained=velocity, objective=objective,
+                        params=[p for p in objective.parameters() if p.requires_grad],
+                        named=[(n, p) for n, p in objective.named_parameters()
+                               if p.requires_grad])
+    parts.transformer.to(dev).eval()
+    teacher_net = VelocityNet(parts.transformer)
+    torch.manual_seed(config.seed + 2)
+    dmd = DMD2(teacher_net, config.distill, feature_dim=mc.transformer.inner_dim).to(dev)
+    dmd.real_score.to(dev)
+    dmd.student.train().requires_grad_(True)
+    dmd.fake_score.train().requires_grad_(True)
+    fake_params = [*dmd.fake_score.parameters(), *dmd.gan_head.parameters()]
+    opt_fake = torch.optim.AdamW(fake_params, lr=oc.lr_fake, betas=oc.betas,
+                                 weight_decay=oc.weight_decay, foreach=True)
+    return _Players(net=dmd.student, trained=dmd.student, params=list(dmd.student.parameters()),
+                    named=list(dmd.student.named_parameters()), dmd=dmd, opt_fake=opt_fake)
+
+
 def train(config: TrainConfig, source: ClipSource, out: str | Path, *,
           init: str | Path | None = None, resume: bool = False, device: str | None = None,
           stop_after: int | None = None, show_progress: bool = True,
@@ -457,47 +516,11 @@ def train(config: TrainConfig, source: ClipSource, out: str | Path, *,
                                                info, jepa=jepa, show=show_progress and info.main)
 
     # 4.3 What is trained, its optimizers, EMA.
-    net: nn.Module
-    dmd: DMD2 | None = None
-    objective: nn.Module | None = None
-    opt_fake: torch.optim.Optimizer | None = None
     oc = config.optim
     sharded = config.parallel == "fsdp" and info.world > 1
-    if config.stage == "vae":
-        net = parts.vae.vae.to(dev).train().requires_grad_(True)
-        if config.vae_decoder_only:
-            if init is None:
-                raise TrainingConfigError("vae_decoder_only needs --init: the model whose "
-                                          "encoder and latent statistics are kept")
-            for frozen in (net.encoder, net.quant_conv):
-                frozen.requires_grad_(False)
-        trained: nn.Module = net
-        params = [p for p in net.parameters() if p.requires_grad]
-        named = [(n, p) for n, p in net.named_parameters() if p.requires_grad]
-    elif config.stage == "teacher":
-        parts.transformer.to(dev).train().requires_grad_(True)
-        net = VelocityNet(parts.transformer)
-        objective = TeacherObjective(net, config, jepa, parts.transformer.depth is not None).to(dev)
-        if sharded and isinstance(net, VelocityNet):
-            shard_teacher(net, jepa, info)
-        trained = net
-        params = [p for p in objective.parameters() if p.requires_grad]
-        named = [(n, p) for n, p in objective.named_parameters() if p.requires_grad]
-    else:
-        parts.transformer.to(dev).eval()
-        teacher_net = VelocityNet(parts.transformer)
-        torch.manual_seed(config.seed + 2)
-        dmd = DMD2(teacher_net, config.distill, feature_dim=mc.transformer.inner_dim).to(dev)
-        dmd.real_score.to(dev)
-        dmd.student.train().requires_grad_(True)
-        dmd.fake_score.train().requires_grad_(True)
-        net = dmd.student
-        trained = dmd.student
-        params = list(dmd.student.parameters())
-        named = list(dmd.student.named_parameters())
-        fake_params = [*dmd.fake_score.parameters(), *dmd.gan_head.parameters()]
-        opt_fake = torch.optim.AdamW(fake_params, lr=oc.lr_fake, betas=oc.betas,
-                                     weight_decay=oc.weight_decay, foreach=True)
+    players = _players(config, parts, jepa, init, info, sharded)
+    net, trained, objective, dmd = players.net, players.trained, players.objective, players.dmd
+    params, named, opt_fake = players.params, players.named, players.opt_fake
     opt = torch.optim.AdamW(param_groups(params, named, oc.gripper_lr_scale), lr=oc.lr,
                             betas=oc.betas, weight_decay=oc.weight_decay, foreach=True)
     ema = EMA(trained, oc.ema_decay)
