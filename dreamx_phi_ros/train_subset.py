@@ -18,6 +18,8 @@ shut, and the clips never show a close deciding whether the cube rises.
 about the same number of clips. The teacher's `--pairs` needs clips of a seed's episodes that
 open on the same frame, which phase 0 keeps and `--stagger` (or a `--max-clips` spread) mostly
 does not; the trainer refuses a run whose clips form no pair.
+`--mix DATASET CAMERA` adds the clips of another dataset (or of another camera of the same one),
+cut the same way, to the pool the batches are drawn from: one model trained on several views.
 
     dreamx-phi train-subset teacher --clip-every 16 --dataset DATA --config sim-small --out RUN
 """
@@ -194,6 +196,9 @@ def run(args: argparse.Namespace) -> int:
     if pair_start_range is not None and not args.pairs:
         raise TrainCommandError("--pair-start-range without --pairs N: it only chooses where "
                                 "the teacher's pairs are drawn from")
+    if args.mix and len(args.cameras) != 1:
+        raise TrainCommandError(f"--mix with --cameras {' '.join(args.cameras)}: mixed clips are "
+                                "single views, so the --dataset's must be one view too")
     datasets = [(Path(args.dataset), list(args.cameras), "--dataset")]
     datasets += [(Path(d), [c], "--mix") for d, c in args.mix]
     for root, _, flag in datasets:

@@ -172,3 +172,13 @@ def test_a_mix_dataset_that_is_not_one_is_refused_by_name(
                  "tiny", "--out", str(tmp_path / "o"), "--mix", str(tmp_path / "nope"),
                  "angle"]) == 2
     assert f"--mix {tmp_path / 'nope'}: no meta/info.json" in capsys.readouterr().err
+
+
+def test_mix_refuses_a_side_by_side_dataset(tmp_path: Path,
+                                            capsys: pytest.CaptureFixture[str]) -> None:
+    from dreamx_phi_ros.cli import main
+
+    assert main(["train-subset", "teacher", "--dataset", str(tmp_path), "--cameras", "top",
+                 "angle", "--config", "tiny", "--out", str(tmp_path / "o"), "--mix",
+                 str(tmp_path), "front"]) == 2
+    assert "--mix with --cameras top angle: mixed clips are single views" in capsys.readouterr().err
