@@ -32,8 +32,9 @@
 #
 # Prints the stage it runs and ends with the evaluation's results.md. Run end to end on a 2-core
 # CPU at toy sizes (EPISODES=1 PAIR_EPISODES=1 HELDOUT=1 SETS=1, 4 steps per stage: 7 min, and
-# 29 s to run again with everything in place); at the recipe's sizes the teacher alone is some
-# 4.5 h there (1.1 s per step).
+# 29 s to run again with everything in place), also with MIX_CAMERA=angle (its evaluations
+# then run on the given held-out data of that camera); at the recipe's sizes the teacher alone is
+# some 4.5 h there (1.1 s per step), and the latent cache of a mixed run (4520 clips) 20 min.
 set -euo pipefail
 
 if [[ $# -ne 1 ]]; then
