@@ -27,8 +27,10 @@ from safetensors.torch import load_file, save_file
 
 from model.data import Clip, ClipSource
 from model.distributed import DistInfo, barrier
+from model.fast_norm import use_fast_rms_norm
 from model.jepa import JepaAlignment
 from model.losses import project_mask_to_tokens
+from model.onednn import use_onednn_conv3d
 from model.train_config import TrainConfig
 from model.train_errors import DatasetError
 from model.vae import frames_to_video
@@ -152,6 +154,10 @@ def _encode_clips(parts: Any, source: ClipSource, clips: Sequence[int], config: 
 
     mc = parts.config
     vae, text_encoder = parts.vae.to(device), parts.text_encoder.to(device)
+    # The same latents, 2-3x faster on a float32 CPU (the switched kernels fall back elsewhere
+    # and wherever autograd is on, so the VAE trains as before).
+    use_onednn_conv3d(vae)
+    use_fast_rms_norm(vae)
     arms = mc.action.num_arms
     p_t, p_h, p_w = mc.transformer.patch_size
     rows: dict[str, list[torch.Tensor]] = {k: [] for k in (

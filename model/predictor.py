@@ -34,6 +34,7 @@ from numpy.typing import NDArray
 from model.checkpoint import ModelParts, build_model, load_checkpoint, load_diffusers_wan
 from model.config import ModelConfig
 from model.errors import ModelInputError
+from model.fast_norm import use_fast_rms_norm
 from model.onednn import use_onednn_conv3d
 from model.prope import ActionInputs
 from model.sampler import sample_student, sample_teacher
@@ -63,11 +64,14 @@ class Predictor:
     def __init__(self, parts: ModelParts, *, device: str | torch.device = "cpu",
                  dtype: str | torch.dtype = "float32", max_batch: int = 8,
                  text_cache_size: int = 32, threads: int | None = None, onednn: bool = True,
-                 tiny_decoder: TinyDecoder | None = None):
+                 fast_norm: bool = True, tiny_decoder: TinyDecoder | None = None):
         """`threads`: if given, `torch.set_num_threads(threads)` (process-wide). On a shared
         2-core CPU one thread was ~15x faster than two for sim-small (see docs/model.md).
         `onednn`: run the 3D convolutions through oneDNN on a float32 CPU model
         (:mod:`model.onednn`; same output, a faster decode), False keeps PyTorch's choice.
+        `fast_norm`: compute the VAE's RMS norms with the channel sum of squares written out on
+        a float32 CPU model (:mod:`model.fast_norm`; same output, a faster encode and decode),
+        False keeps diffusers' `F.normalize`.
         `tiny_decoder`: decode predictions with it instead of the VAE's decoder
         (:mod:`model.tiny_decoder`; `from_checkpoint(..., decoder="tiny")` loads a folder's)."""
         if threads is not None:
@@ -89,6 +93,10 @@ class Predictor:
         if onednn and self.device.type == "cpu" and self.dtype == torch.float32:
             self.onednn_convs = (use_onednn_conv3d(self.vae)
                                  + use_onednn_conv3d(self.transformer))
+        self.fast_norms = 0
+        """RMS norms of the VAE switched to :class:`model.fast_norm.FastWanRMSNorm`."""
+        if fast_norm and self.device.type == "cpu" and self.dtype == torch.float32:
+            self.fast_norms = use_fast_rms_norm(self.vae)
         self.max_batch = max_batch
         self._text_cache: OrderedDict[str, torch.Tensor] = OrderedDict()
         self._text_cache_size = text_cache_size
