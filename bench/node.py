@@ -152,7 +152,7 @@ def main() -> None:
     send_image()
     time.sleep(0.5)
     # 1. Overhead, one plan at a time.
-    node_overhead, end_to_end = [], []
+    node_overhead, end_to_end, queued, after_model = [], [], [], []
     for _ in range(args.plans):
         sent = time.perf_counter()
         stamp = send_plan()
@@ -164,12 +164,17 @@ def main() -> None:
         received, values = done[stamp]
         model_ms = float(values["model_ms"])
         node_overhead.append(float(values["latency_ms"]) - model_ms)
+        queued.append(float(values["queue_ms"]))
+        after_model.append(node_overhead[-1] - queued[-1])
         end_to_end.append((received - sent) * 1e3 - model_ms)
     print(f"overhead ({args.plans} plans, T={horizon}, {model.name}, "
           f"{model.image_size[0]}x{model.image_size[1]} output): node p50 "
           f"{np.percentile(node_overhead, 50):.2f} ms, p99 {np.percentile(node_overhead, 99):.2f}"
           f" ms; end-to-end minus model p50 {np.percentile(end_to_end, 50):.2f} ms, p99 "
           f"{np.percentile(end_to_end, 99):.2f} ms (budget 5 ms)")
+    print(f"  of the node's: plan taken -> model called p50 {np.percentile(queued, 50):.2f} ms, "
+          f"p99 {np.percentile(queued, 99):.2f} ms; model returned -> completion published p50 "
+          f"{np.percentile(after_model, 50):.2f} ms, p99 {np.percentile(after_model, 99):.2f} ms")
 
     # 2. Load: 30 Hz camera, 10 Hz plans, from the feeder process.
     before = node.counters.snapshot()
