@@ -119,18 +119,27 @@ if [[ ! -f ds_heldout/meta/info.json ]]; then
     stage "converting the held-out episodes"
     "$DX" convert bags/heldout/*/ --out ds_heldout --config topics.yaml --workers "$JOBS"
 fi
+# The training episodes' bag folders under $1 (bags, or bags_$MIX_CAMERA), read off
+# train_episodes so that a command added there is converted too.
+train_bags() {
+    local t out
+    for t in "${train_episodes[@]}"; do
+        out=${t#--out bags/}
+        printf '%s ' "$1/${out%% *}/*/"
+    done
+}
 if [[ ! -f ds_train/meta/info.json ]]; then
     stage "converting the training episodes"
-    "$DX" convert bags/sw8/*/ bags/sw8b/*/ bags/gen_a/*/ bags/gen_b/*/ bags/pairs_a/*/ \
-        bags/pairs_b/*/ --out ds_train --config topics.yaml --workers "$JOBS"
+    # shellcheck disable=SC2046  # the globs are meant to expand
+    "$DX" convert $(train_bags bags) --out ds_train --config topics.yaml --workers "$JOBS"
 fi
 
 if [[ -n $MIX_CAMERA && ! -f ds_train_$MIX_CAMERA/meta/info.json ]]; then
     stage "converting the training episodes of $MIX_CAMERA"
     sed "s/angle_close/$MIX_CAMERA/g" topics.yaml > "topics_$MIX_CAMERA.yaml"
-    B=bags_$MIX_CAMERA
-    "$DX" convert $B/sw8/*/ $B/sw8b/*/ $B/gen_a/*/ $B/gen_b/*/ $B/pairs_a/*/ $B/pairs_b/*/ \
-        --out "ds_train_$MIX_CAMERA" --config "topics_$MIX_CAMERA.yaml" --workers "$JOBS"
+    # shellcheck disable=SC2046
+    "$DX" convert $(train_bags "bags_$MIX_CAMERA") --out "ds_train_$MIX_CAMERA" \
+        --config "topics_$MIX_CAMERA.yaml" --workers "$JOBS"
 fi
 
 # 3. Training stages: skipped when their model folder exists, resumed when they were stopped.
