@@ -29,6 +29,8 @@ from safetensors.torch import load_file, save_file
 from model.checkpoint import load_checkpoint
 from model.data import ClipSource
 from model.errors import CheckpointError, ModelConfigError
+from model.fast_norm import use_fast_rms_norm
+from model.onednn import use_onednn_conv3d
 from model.tiny_decoder import TinyDecoder, TinyDecoderConfig, vae_fingerprint
 from model.train_state import atomic_dir, load_optimizer, optimizer_tensors, write_text_atomic
 from model.trainer import latest_checkpoint
@@ -99,6 +101,8 @@ def build_targets(vae: VideoVAE, source: ClipSource, clips: Sequence[int],
     decoder's output for those latents (``target="full"``) or the clips' own frames
     (``"frames"``)."""
     latents, frames = [], []
+    use_onednn_conv3d(vae)  # the same outputs, faster on a float32 CPU (as the Predictor's)
+    use_fast_rms_norm(vae)
     with torch.no_grad():
         for i in clips:
             clip = source[i]
