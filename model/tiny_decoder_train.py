@@ -186,7 +186,8 @@ def fit_tiny_decoder(checkpoint: str | Path, source: ClipSource, run: str | Path
     last = latest_checkpoint(run) if resume else None
     if last is not None:
         state = json.loads((last / "state.json").read_text(encoding="utf-8"))
-        was, now = _fixed(state["config"]), _fixed(_config_dict(config))
+        was = {**_ADDED_SINCE, **_fixed(state["config"])}
+        now = _fixed(_config_dict(config))
         if was != now:
             changed = sorted(k for k in now if was.get(k) != now[k])
             trained = ", ".join(f"{k} = {was.get(k)}" for k in changed)
@@ -239,6 +240,11 @@ _TARGETS = {"full": "the full decoder", "frames": "the true frames"}
 
 _SCHEDULE = ("steps", "warmup_steps", "decay_steps", "checkpoint_every", "log_every")
 """Options a resumed run may change (a longer run, as the trainer's --resume with more --steps)."""
+
+
+_ADDED_SINCE = {"target": "full"}
+"""Options added after the first fits, with what a checkpoint written before them was fitted
+with (before ``target`` existed, every fit drew the full decoder's output)."""
 
 
 def _fixed(config: dict[str, Any]) -> dict[str, Any]:

@@ -116,6 +116,25 @@ def test_fit_figures_and_a_resumed_run_equals_an_unbroken_one(
         fit_tiny_decoder(checkpoint, clips, tmp_path / "b", shorter, held_out=1, resume=True)
 
 
+def test_a_checkpoint_from_before_the_target_option_resumes_as_a_full_decoder_fit(
+        tmp_path: Path, checkpoint: Path) -> None:
+    clips = SyntheticClips(6, frames=9)
+    fit_tiny_decoder(checkpoint, clips, tmp_path / "run", SMALL, held_out=1, log=lambda _: None)
+    state_file = tmp_path / "run" / "checkpoints" / "step-0000006" / "state.json"
+    state = json.loads(state_file.read_text())
+    del state["config"]["target"]  # as the first fits wrote it
+    state_file.write_text(json.dumps(state))
+    longer = TinyDecoderTrainConfig(**{**SMALL.__dict__, "steps": 9})
+    messages: list[str] = []
+    fit_tiny_decoder(checkpoint, clips, tmp_path / "run", longer, held_out=1, resume=True,
+                     log=messages.append)
+    assert any("resumed" in m and "step 6" in m for m in messages)
+    frames = TinyDecoderTrainConfig(**{**SMALL.__dict__, "steps": 12, "target": "frames"})
+    (tmp_path / "run" / "checkpoints" / "latest").write_text("step-0000006")
+    with pytest.raises(CheckpointError, match="trained with target = full"):
+        fit_tiny_decoder(checkpoint, clips, tmp_path / "run", frames, held_out=1, resume=True)
+
+
 def test_a_checkpoint_keeps_its_tiny_decoder_for_its_own_vae_only(
         tmp_path: Path, checkpoint: Path, tiny: ModelConfig) -> None:
     decoder = TinyDecoder(TinyDecoderConfig(z_dim=4, channels=(8, 6, 4)))
