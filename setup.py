@@ -32,7 +32,7 @@ setup(
     # setuptools installs a data folder inside the package.
     packages=[*find_packages(include=[PACKAGE, f"{PACKAGE}.*", "msg_adapters", "msg_adapters.*",
                                       "model", "model.*"]), f"{PACKAGE}.default_model"],
-    package_data={f"{PACKAGE}.default_model": ["*"]},
+    package_data={f"{PACKAGE}.default_model": ["*", "tiny_decoder/*"]},
     include_package_data=True,
     data_files=[
         ("share/ament_index/resource_index/packages", [f"resource/{PACKAGE}"]),

@@ -79,3 +79,18 @@ def test_rollout_is_deterministic_and_follows_the_plan(predictor: object) -> Non
     # change does to the scene (MODEL_CARD.md: action faithfulness).
     assert diff.max() >= 1
     assert diff.mean() > 1.0
+
+
+def test_the_shipped_tiny_decoder_fits_the_shipped_vae(predictor: object) -> None:
+    """The opt-in `tiny_decoder/` (MODEL_CARD.md) loads for this VAE and draws close to it."""
+    from model.predictor import Predictor
+
+    tiny = Predictor.from_checkpoint(DEFAULT, decoder="tiny")  # refuses another VAE's
+    frame, instruction, poses, grippers = _first_observation()
+    T = tiny.max_frames
+    full = predictor.predict(frame, instruction, poses[:, :T], grippers[:, :T], seed=3)  # type: ignore[attr-defined]
+    fast = tiny.predict(frame, instruction, poses[:, :T], grippers[:, :T], seed=3)
+    assert fast.shape == full.shape
+    mse = np.mean((fast[1:].astype(float) - full[1:].astype(float)) ** 2)
+    # fitted to 32.8 dB against the full decoder on held-out clips; a random one is near 10 dB
+    assert 10 * np.log10(255.0**2 / mse) > 26.0
