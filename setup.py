@@ -28,11 +28,13 @@ def _relative(paths: list[str]) -> list[str]:
 setup(
     name=PACKAGE,
     version="0.1.0",
-    # default_model/ holds data only (the shipped checkpoint); naming it as a package is how
-    # setuptools installs a data folder inside the package.
+    # default_model/ holds data only (the shipped checkpoint and its optional tiny decoder);
+    # naming the folders as packages is how setuptools installs data folders inside the package.
     packages=[*find_packages(include=[PACKAGE, f"{PACKAGE}.*", "msg_adapters", "msg_adapters.*",
-                                      "model", "model.*"]), f"{PACKAGE}.default_model"],
-    package_data={f"{PACKAGE}.default_model": ["*", "tiny_decoder/*"]},
+                                      "model", "model.*"]),
+              f"{PACKAGE}.default_model", f"{PACKAGE}.default_model.tiny_decoder"],
+    package_data={f"{PACKAGE}.default_model": ["*"],
+                  f"{PACKAGE}.default_model.tiny_decoder": ["*"]},
     include_package_data=True,
     data_files=[
         ("share/ament_index/resource_index/packages", [f"resource/{PACKAGE}"]),
