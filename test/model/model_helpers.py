@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import numpy as np
 import torch
 
@@ -32,3 +34,22 @@ def tiny_inputs(cfg: ModelConfig, batch: int = 2, frames: int = 9, seed: int = 0
     seqs = [latent_actions(poses[b], grips[b]) for b in range(batch)]
     actions = ActionInputs.from_arrays(np.stack([s.A for s in seqs]), np.stack([s.g for s in seqs]))
     return latents, timestep, text, actions, poses
+
+
+def assert_decode_gradients_unchanged(cfg: ModelConfig, switch: Callable[[torch.nn.Module], int]
+                                      ) -> None:
+    """A VAE decode's parameter gradients are the same after ``switch`` (an inference kernel)."""
+    from model.checkpoint import build_model
+
+    vae = build_model(cfg, seed=0).vae
+    z = torch.randn(1, cfg.vae.z_dim, 2, *cfg.latent_size, generator=torch.Generator()
+                    .manual_seed(1))
+    vae.decode(z).square().mean().backward()
+    want = [p.grad.clone() for p in vae.parameters() if p.grad is not None]
+    vae.zero_grad(set_to_none=True)
+    switch(vae)
+    vae.decode(z).square().mean().backward()
+    got = [p.grad for p in vae.parameters() if p.grad is not None]
+    assert len(got) == len(want) > 0
+    for g, w in zip(got, want, strict=True):
+        torch.testing.assert_close(g, w)

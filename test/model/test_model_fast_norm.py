@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import torch
 from diffusers.models.autoencoders.autoencoder_kl_wan import WanRMS_norm
-from model_helpers import random_poses
+from model_helpers import assert_decode_gradients_unchanged, random_poses
 
 from model.checkpoint import build_model
 from model.config import ModelConfig
@@ -59,18 +59,7 @@ def test_the_vae_encodes_and_decodes_as_before_and_switches_each_norm_once(tiny:
 
 
 def test_training_keeps_diffusers_norm_and_its_gradients(tiny: ModelConfig) -> None:
-    vae = build_model(tiny, seed=0).vae
-    z = torch.randn(1, tiny.vae.z_dim, 2, *tiny.latent_size, generator=torch.Generator()
-                    .manual_seed(1))
-    vae.decode(z).square().mean().backward()
-    want = [p.grad.clone() for p in vae.parameters() if p.grad is not None]
-    vae.zero_grad(set_to_none=True)
-    use_fast_rms_norm(vae)
-    vae.decode(z).square().mean().backward()
-    got = [p.grad for p in vae.parameters() if p.grad is not None]
-    assert len(got) == len(want) > 0
-    for a, b in zip(got, want, strict=True):
-        torch.testing.assert_close(a, b)
+    assert_decode_gradients_unchanged(tiny, use_fast_rms_norm)
 
 
 def test_a_deep_copy_keeps_the_class_and_its_own_weights(tiny: ModelConfig) -> None:

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
-from model_helpers import random_poses
+from model_helpers import assert_decode_gradients_unchanged, random_poses
 
 from model.checkpoint import build_model
 from model.config import ModelConfig
@@ -42,18 +42,7 @@ def test_decode_matches_native_and_switches_each_conv_once(tiny: ModelConfig) ->
 
 
 def test_training_keeps_pytorch_convolution_and_its_gradients(tiny: ModelConfig) -> None:
-    vae = build_model(tiny, seed=0).vae
-    z = torch.randn(1, tiny.vae.z_dim, 2, *tiny.latent_size, generator=torch.Generator()
-                    .manual_seed(1))
-    vae.decode(z).square().mean().backward()
-    want = [p.grad.clone() for p in vae.parameters() if p.grad is not None]
-    vae.zero_grad(set_to_none=True)
-    use_onednn_conv3d(vae)
-    vae.decode(z).square().mean().backward()
-    got = [p.grad for p in vae.parameters() if p.grad is not None]
-    assert len(got) == len(want) > 0
-    for g, w in zip(got, want, strict=True):
-        torch.testing.assert_close(g, w)
+    assert_decode_gradients_unchanged(tiny, use_onednn_conv3d)
 
 
 def test_predictor_uses_onednn_by_default_with_the_same_predictions(tiny: ModelConfig) -> None:
