@@ -8,7 +8,10 @@ OUT is a copy of CHECKPOINT (its files unchanged) with `tiny_decoder/` added. Th
 decode with it. The run folder holds the target cache and the checkpoints; `--resume` continues
 it. The last `--held-out-clips` clips (the dataset's last episodes) are not trained on, and the
 command prints the PSNR against the targets (the full decoder's frames, or with `--target frames`
-the true ones) on them and on the training clips.
+the true ones) on them and on the training clips. `--object-weight W` adds W times the error over
+the manipulated object's pixels (the dataset's object masks); `--init CHECKPOINT` starts from the
+tiny decoder that checkpoint carries (fitted to the same VAE), for example to fine-tune the default
+model's with that term.
 """
 
 from __future__ import annotations
@@ -49,6 +52,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--target", choices=("full", "frames"), default="full",
                         help="what it learns to draw from the latents: the VAE decoder's output "
                              "(default) or the clips' true frames")
+    parser.add_argument("--object-weight", type=float, default=0.0, metavar="W",
+                        help="add W times the mean squared error over the object's pixels (its "
+                             "mask grown by --object-margin); default 0: none")
+    parser.add_argument("--object-margin", type=int, default=2, metavar="PX",
+                        help="pixels by which the object masks are grown (default 2)")
+    parser.add_argument("--init", type=Path, default=None, metavar="CHECKPOINT",
+                        help="start from the tiny decoder of this checkpoint folder (its "
+                             "tiny_decoder/, fitted to the same VAE); ignored when --resume "
+                             "finds a checkpoint in --run")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--threads", type=int, default=1,
                         help="PyTorch CPU threads (default 1; 0 = PyTorch's default, one per "
@@ -84,7 +96,7 @@ def run(args: argparse.Namespace) -> int:
     from dreamx_phi_ros.train_subset import EveryNthClip
     from model.config import ModelConfig
     from model.errors import ModelError
-    from model.tiny_decoder import save_tiny_decoder
+    from model.tiny_decoder import load_tiny_decoder, save_tiny_decoder
     from model.tiny_decoder_train import TinyDecoderTrainConfig, fit_tiny_decoder
 
     if not (args.checkpoint / "config.json").is_file():
@@ -118,7 +130,9 @@ def run(args: argparse.Namespace) -> int:
             steps=args.steps, batch_size=args.batch_size, lr=args.lr,
             warmup_steps=args.warmup_steps, decay_steps=args.decay_steps,
             checkpoint_every=args.checkpoint_every, seed=args.seed,
-            channels=(c8, c4, c2), target=args.target)
+            channels=(c8, c4, c2), target=args.target, object_weight=args.object_weight,
+            object_margin=args.object_margin)
+        init = load_tiny_decoder(args.init) if args.init is not None else None
         bar = tqdm(total=len(source), desc="targets", unit="clip", disable=args.no_progress)
         done = [0]
 
@@ -130,14 +144,15 @@ def run(args: argparse.Namespace) -> int:
 
         decoder, figures = fit_tiny_decoder(
             args.checkpoint, source, args.run, config, held_out=args.held_out_clips,
-            resume=args.resume, log=(_say if args.no_progress else tqdm.write),
+            resume=args.resume, init=init, log=(_say if args.no_progress else tqdm.write),
             progress=progress)
         bar.close()
         tmp = copy_checkpoint(args.checkpoint, args.out, overwrite=args.overwrite)
         save_tiny_decoder(tmp, decoder)
         (tmp / "tiny_decoder" / "fit.json").write_text(json.dumps(
             {"dataset": str(args.dataset), "cameras": cameras, "clip_every": args.clip_every,
-             **figures}, indent=2) + "\n", encoding="utf-8")
+             "init": None if args.init is None else str(args.init), **figures},
+            indent=2) + "\n", encoding="utf-8")
     except ModelError as error:
         raise TinyDecoderCommandError(str(error)) from error
     if args.out.exists():

@@ -6,7 +6,11 @@ decoder's output for those latents (`target="full"`, TAEHV's distillation) or th
 frames (`"frames"`). Both go into a cache in the run folder (`targets.safetensors`, keyed by the
 VAE's fingerprint, the clips and the target), built once. The tiny decoder then minimises the
 mean squared error to the target video (in [-1, 1], so the logged figure is a PSNR against the
-target: PSNR = 10 log10(4 / MSE)). Training checkpoints every `checkpoint_every` steps into
+target: PSNR = 10 log10(4 / MSE)), plus, with ``object_weight`` W > 0, W times the same error
+averaged over the manipulated object's pixels alone (the clips' masks, grown by ``object_margin``
+pixels, cached with the targets): the few pixels that tell a held cube from a dropped one, as
+the autoencoder stage's ``vae_object_weight`` does for the VAE. A fit can start from another
+tiny decoder's weights (``init``). Training checkpoints every `checkpoint_every` steps into
 `RUN/checkpoints/step-N` (weights, optimizer, step) and resumes from the latest; the batches
 depend only on the seed and the step, so a resumed run draws what an unbroken one would.
 """
@@ -57,6 +61,11 @@ class TinyDecoderTrainConfig:
     target: str = "full"
     """What the tiny decoder learns to draw from the encoder's latents: "full", the VAE
     decoder's output (distillation, TAEHV's recipe), or "frames", the clips' true frames."""
+    object_weight: float = 0.0
+    """Weight of the error over the object's pixels (their mean squared error), added to the
+    frame's; 0: none."""
+    object_margin: int = 2
+    """Pixels by which the object masks are grown for that term (the evaluation's margin)."""
 
     def __post_init__(self) -> None:
         for name in ("steps", "batch_size", "checkpoint_every", "log_every"):
@@ -74,6 +83,12 @@ class TinyDecoderTrainConfig:
         if self.target not in ("full", "frames"):
             raise ModelConfigError(f"TinyDecoderTrainConfig.target = {self.target!r}: expected "
                                    "'full' or 'frames'")
+        if not (self.object_weight >= 0 and math.isfinite(self.object_weight)):
+            raise ModelConfigError(f"TinyDecoderTrainConfig.object_weight = "
+                                   f"{self.object_weight!r}: expected a finite number >= 0")
+        if not isinstance(self.object_margin, int) or self.object_margin < 0:
+            raise ModelConfigError(f"TinyDecoderTrainConfig.object_margin = "
+                                   f"{self.object_margin!r}: expected an int >= 0")
         if not self.grad_clip > 0:
             raise ModelConfigError(f"TinyDecoderTrainConfig.grad_clip = {self.grad_clip!r}: "
                                    "expected > 0")
@@ -95,11 +110,12 @@ def lr_factor(step: int, config: TinyDecoderTrainConfig) -> float:
 
 
 def build_targets(vae: VideoVAE, source: ClipSource, clips: Sequence[int],
-                  progress: Callable[[int], None] | None = None, target: str = "full"
-                  ) -> tuple[torch.Tensor, torch.Tensor]:
+                  progress: Callable[[int], None] | None = None, target: str = "full",
+                  masks: list[torch.Tensor] | None = None) -> tuple[torch.Tensor, torch.Tensor]:
     """Latents (N, z, F, h, w) float16 and the target frames (N, T, H, W, 3) uint8: the full
     decoder's output for those latents (``target="full"``) or the clips' own frames
-    (``"frames"``)."""
+    (``"frames"``). With a list ``masks``, each clip's object mask (T, H, W) uint8 is appended to
+    it (zeros for a clip without one)."""
     latents, frames = [], []
     use_onednn_conv3d(vae)  # the same outputs, faster on a float32 CPU (as the Predictor's)
     use_fast_rms_norm(vae)
@@ -114,6 +130,10 @@ def build_targets(vae: VideoVAE, source: ClipSource, clips: Sequence[int],
             drawn = (video_to_frames(vae.decode(z))[0] if target == "full"
                      else clip.frames[:usable].copy())
             frames.append(torch.from_numpy(drawn))
+            if masks is not None:
+                mask = (np.zeros(drawn.shape[:3], dtype=np.uint8) if clip.mask is None
+                        else np.asarray(clip.mask[:usable], dtype=np.uint8))
+                masks.append(torch.from_numpy(mask))
             if progress is not None:
                 progress(1)
     shapes = {tuple(z.shape) for z in latents}
@@ -123,29 +143,38 @@ def build_targets(vae: VideoVAE, source: ClipSource, clips: Sequence[int],
     return torch.stack(latents), torch.stack(frames)
 
 
-def _fingerprint(vae_sha256: str, source: ClipSource, clips: Sequence[int], target: str
-                 ) -> dict[str, Any]:
-    return {"vae_sha256": vae_sha256, "clips": len(clips), "target": target,
-            "source": getattr(source, "cache_key", type(source).__name__),
-            "first_last": [int(clips[0]), int(clips[-1])] if clips else []}
+def _fingerprint(vae_sha256: str, source: ClipSource, clips: Sequence[int], target: str,
+                 masks: bool) -> dict[str, Any]:
+    described = {"vae_sha256": vae_sha256, "clips": len(clips), "target": target,
+                 "source": getattr(source, "cache_key", type(source).__name__),
+                 "first_last": [int(clips[0]), int(clips[-1])] if clips else []}
+    if masks:  # a cache without masks keeps the description it was written with
+        described["masks"] = True
+    return described
 
 
 def _load_or_build(run: Path, vae_sha256: str, vae: VideoVAE, source: ClipSource,
-                   clips: Sequence[int], progress: Callable[[int], None] | None, target: str
-                   ) -> tuple[torch.Tensor, torch.Tensor]:
+                   clips: Sequence[int], progress: Callable[[int], None] | None, target: str,
+                   masks: bool = False) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
+    """The run's target cache: latents, target frames and, with ``masks``, object masks (a
+    cache with masks also serves a fit without them)."""
     file, meta_file = run / "targets.safetensors", run / "targets.json"
-    want = _fingerprint(vae_sha256, source, clips, target)
+    want = _fingerprint(vae_sha256, source, clips, target, masks)
     described = meta_file.exists() and json.loads(meta_file.read_text(encoding="utf-8"))
-    if file.exists() and described == want:
+    if file.exists() and described in (want, {**want, "masks": True}):
         data = load_file(str(file))
-        return data["latents"], data["frames"]
+        return data["latents"], data["frames"], data.get("masks") if masks else None
     meta_file.unlink(missing_ok=True)  # no description, no reuse, until the new cache is whole
-    latents, frames = build_targets(vae, source, clips, progress, target)
+    mask_list: list[torch.Tensor] | None = [] if masks else None
+    latents, frames = build_targets(vae, source, clips, progress, target, mask_list)
+    tensors = {"latents": latents.contiguous(), "frames": frames.contiguous()}
+    if mask_list is not None:
+        tensors["masks"] = torch.stack(mask_list).contiguous()
     tmp = file.with_name(f".{file.name}.tmp")
-    save_file({"latents": latents.contiguous(), "frames": frames.contiguous()}, str(tmp))
+    save_file(tensors, str(tmp))
     tmp.replace(file)
     write_text_atomic(meta_file, json.dumps(want))
-    return latents, frames
+    return latents, frames, tensors.get("masks")
 
 
 def _batch(n: int, size: int, step: int, seed: int) -> torch.Tensor:
@@ -155,14 +184,16 @@ def _batch(n: int, size: int, step: int, seed: int) -> torch.Tensor:
 
 def fit_tiny_decoder(checkpoint: str | Path, source: ClipSource, run: str | Path,
                      config: TinyDecoderTrainConfig, *, clips: Sequence[int] | None = None,
-                     held_out: int = 0, resume: bool = False,
+                     held_out: int = 0, resume: bool = False, init: TinyDecoder | None = None,
                      log: Callable[[str], None] = print,
                      progress: Callable[[int], None] | None = None) -> tuple[TinyDecoder,
                                                                              dict[str, Any]]:
     """Fit a tiny decoder to ``checkpoint``'s VAE; returns it and its figures.
 
     ``held_out``: the last N clips are not trained on; the figures give the PSNR against the
-    targets on them (and on the training clips), for the tiny decoder as trained."""
+    targets on them (and on the training clips), for the tiny decoder as trained. ``init``: a
+    tiny decoder of the same sizes, fitted to the same VAE, whose weights a fit that resumes
+    nothing starts from (a resumed run goes on from its own checkpoint)."""
     checkpoint, run = Path(checkpoint), Path(run)
     if run.exists() and any(run.iterdir()) and not resume:
         raise CheckpointError(f"{run} is not empty: pass resume=True (--resume) to continue it")
@@ -172,7 +203,11 @@ def fit_tiny_decoder(checkpoint: str | Path, source: ClipSource, run: str | Path
     if len(rows) <= held_out:
         raise ModelConfigError(f"{len(rows)} clips and held_out = {held_out}: nothing to train on")
     vae_sha256 = vae_fingerprint(checkpoint)  # hashes every VAE weight: once per fit
-    latents, frames = _load_or_build(run, vae_sha256, vae, source, rows, progress, config.target)
+    latents, frames, masks = _load_or_build(run, vae_sha256, vae, source, rows, progress,
+                                            config.target, masks=config.object_weight > 0)
+    if masks is not None and not bool(masks[:len(rows) - held_out].any()):
+        raise ModelConfigError(f"object_weight = {config.object_weight} but no training clip has "
+                               "an object mask (record the dataset with masks, or pass 0)")
     n_train = len(rows) - held_out
     z_dim = int(latents.shape[1])
     dconfig = TinyDecoderConfig(z_dim=z_dim, channels=config.channels,
@@ -181,6 +216,11 @@ def fit_tiny_decoder(checkpoint: str | Path, source: ClipSource, run: str | Path
                                 vae_sha256=vae_sha256)
     torch.manual_seed(config.seed)
     decoder = TinyDecoder(dconfig)
+    if init is not None:
+        if init.config != dconfig:
+            raise CheckpointError(f"the initial tiny decoder has {init.config.to_dict()}; this fit "
+                                  f"needs {dconfig.to_dict()} (the same channels and VAE)")
+        decoder.load_state_dict(init.state_dict())
     opt = torch.optim.AdamW(decoder.parameters(), lr=config.lr, weight_decay=config.weight_decay)
     start = 0
     last = latest_checkpoint(run) if resume else None
@@ -194,6 +234,8 @@ def fit_tiny_decoder(checkpoint: str | Path, source: ClipSource, run: str | Path
             raise CheckpointError(f"{last} was trained with {trained}; resume with the same "
                                   f"options (only the schedule's may change: "
                                   f"{', '.join(_SCHEDULE)})")
+        if init is not None:
+            log(f"resuming {last}: the initial tiny decoder is not used")
         if int(state["step"]) > config.steps:
             raise CheckpointError(f"{last} is at step {state['step']}, past steps = "
                                   f"{config.steps}")
@@ -202,29 +244,39 @@ def fit_tiny_decoder(checkpoint: str | Path, source: ClipSource, run: str | Path
         start = int(state["step"])
         log(f"resumed {run} at step {start}")
     decoder.train()
-    t0, losses = time.perf_counter(), []
+    t0, losses, object_losses = time.perf_counter(), [], []
     for step in range(start, config.steps):
         for group in opt.param_groups:
             group["lr"] = config.lr * lr_factor(step, config)
         idx = _batch(n_train, config.batch_size, step, config.seed)
         pred = decoder(latents[idx].float())
         target = frames[idx].float().div(127.5).sub(1.0).permute(0, 4, 1, 2, 3)
-        loss = F.mse_loss(pred, target)
+        frame_mse = F.mse_loss(pred, target)
+        loss = frame_mse
+        if masks is not None:
+            object_mse = _object_mse(pred, target, masks[idx], config.object_margin)
+            loss = loss + config.object_weight * object_mse
+            object_losses.append(float(object_mse.detach()))
         opt.zero_grad(set_to_none=True)
         loss.backward()
         torch.nn.utils.clip_grad_norm_(decoder.parameters(), config.grad_clip)
         opt.step()
-        losses.append(float(loss.detach()))
+        losses.append(float(frame_mse.detach()))
         done = step + 1
         if done % config.log_every == 0 or done == config.steps:
             mse = float(np.mean(losses))
             entry = {"step": done, "mse": mse, "psnr_vs_target": psnr_from_mse(mse),
                      "step_s": (time.perf_counter() - t0) / len(losses)}
+            if object_losses:  # the object term's error, logged apart from the frame's
+                entry["object_mse"] = float(np.mean(object_losses))
+                entry["object_psnr_vs_target"] = psnr_from_mse(entry["object_mse"])
             with (run / "log.jsonl").open("a", encoding="utf-8") as f:
                 f.write(json.dumps(entry) + "\n")
             log(f"step {done}: mse {mse:.5f} ({entry['psnr_vs_target']:.2f} dB against "
-                f"{_TARGETS[config.target]}), {entry['step_s']:.2f} s/step")
-            t0, losses = time.perf_counter(), []
+                f"{_TARGETS[config.target]}"
+                + (f"; object {entry['object_psnr_vs_target']:.2f} dB" if object_losses else "")
+                + f"), {entry['step_s']:.2f} s/step")
+            t0, losses, object_losses = time.perf_counter(), [], []
         if done % config.checkpoint_every == 0 or done == config.steps:
             _save(run, decoder, opt, done, config)
     decoder.eval().requires_grad_(False)
@@ -232,7 +284,8 @@ def fit_tiny_decoder(checkpoint: str | Path, source: ClipSource, run: str | Path
                "held_out": _psnr(decoder, latents[n_train:], frames[n_train:]) if held_out
                else None,
                "clips": {"train": n_train, "held_out": held_out}, "steps": config.steps,
-               "target": config.target, "against": _TARGETS[config.target]}
+               "target": config.target, "against": _TARGETS[config.target],
+               "object_weight": config.object_weight, "object_margin": config.object_margin}
     return decoder, figures
 
 
@@ -242,9 +295,23 @@ _SCHEDULE = ("steps", "warmup_steps", "decay_steps", "checkpoint_every", "log_ev
 """Options a resumed run may change (a longer run, as the trainer's --resume with more --steps)."""
 
 
-_ADDED_SINCE = {"target": "full"}
+_ADDED_SINCE: dict[str, Any] = {"target": "full", "object_weight": 0.0, "object_margin": 2}
 """Options added after the first fits, with what a checkpoint written before them was fitted
 with (before ``target`` existed, every fit drew the full decoder's output)."""
+
+
+def _object_mse(pred: torch.Tensor, target: torch.Tensor, masks: torch.Tensor, margin: int
+                ) -> torch.Tensor:
+    """Mean squared error of (B, 3, T, H, W) videos over the pixels of (B, T, H, W) object
+    masks grown by ``margin``; 0 for a batch without an object pixel."""
+    grown = masks.float()
+    if margin:
+        grown = F.max_pool2d(grown, 2 * margin + 1, stride=1, padding=margin)
+    weight = grown[:, None]  # (B, 1, T, H, W), broadcast over the colour channels
+    pixels = weight.sum() * pred.shape[1]
+    if not bool(pixels > 0):
+        return pred.new_zeros(())
+    return ((pred - target).square() * weight).sum() / pixels
 
 
 def _fixed(config: dict[str, Any]) -> dict[str, Any]:

@@ -212,6 +212,16 @@ def test_command_writes_the_checkpoint_with_a_fitted_tiny_decoder(
     fit = json.loads((out / "tiny_decoder" / "fit.json").read_text())
     assert fit["clips"]["held_out"] == 1
     assert fit["cameras"] == ["angle"]
+    assert fit["init"] is None
+    assert fit["object_weight"] == 0.0
+    # from the tiny decoder just written; the object term needs masks, which this dataset lacks
+    later = ["tiny-decoder", str(checkpoint), str(tmp_path / "later"), "--init", str(out),
+             *args[3:5], "--run", str(tmp_path / "run_later"), *args[7:]]
+    assert main([*later, "--object-weight", "1"]) == 2
+    assert "no training clip has an object mask" in capsys.readouterr().err
+    assert main([*later, "--overwrite", "--resume"]) == 0
+    assert json.loads((tmp_path / "later" / "tiny_decoder" / "fit.json").read_text())[
+        "init"] == str(out)
     assert main(args) == 2  # OUT exists, the run folder is not empty
     assert "exists: pass --overwrite" in capsys.readouterr().err
     assert main([*args, "--overwrite", "--resume"]) == 0  # the run is at its end: nothing to do
@@ -260,3 +270,68 @@ def test_the_target_cache_is_reused_only_where_it_is_described(tmp_path: Path,
     fit_tiny_decoder(checkpoint, clips, tmp_path / "run", longest, resume=True,
                      log=lambda _: None, progress=built.append)
     assert len(built) == 6  # built again
+
+
+def test_the_object_term_is_the_error_over_the_grown_masks_pixels() -> None:
+    from model.tiny_decoder_train import _object_mse
+
+    pred, target = torch.zeros(1, 3, 2, 8, 8), torch.zeros(1, 3, 2, 8, 8)
+    masks = torch.zeros(1, 2, 8, 8, dtype=torch.uint8)
+    masks[0, 1, 4, 4] = 1  # one pixel; grown by 1, a 3x3 square of frame 1
+    pred[0, :, 1, 3:6, 3:6] = 0.5  # wrong everywhere in that square ...
+    pred[0, :, 0] = 1.0  # ... and, far more, outside every mask
+    assert float(_object_mse(pred, target, masks, margin=1)) == pytest.approx(0.25)
+    assert float(_object_mse(pred, target, masks, margin=0)) == pytest.approx(0.25)
+    pred[0, :, 1, 3, 3] = 1.0  # a corner of the grown square only
+    assert float(_object_mse(pred, target, masks, margin=1)) == pytest.approx((8 * 0.25 + 1) / 9)
+    assert float(_object_mse(pred, target, masks, margin=0)) == pytest.approx(0.25)
+    assert float(_object_mse(pred, target, torch.zeros_like(masks), margin=1)) == 0.0
+    with pytest.raises(ModelConfigError, match="object_weight"):
+        TinyDecoderTrainConfig(object_weight=-1.0)
+    with pytest.raises(ModelConfigError, match="object_margin"):
+        TinyDecoderTrainConfig(object_margin=-1)
+
+
+def test_a_fit_starts_from_another_tiny_decoder_and_weighs_the_object(
+        tmp_path: Path, checkpoint: Path) -> None:
+    clips = SyntheticClips(4, frames=9)
+    longer = TinyDecoderTrainConfig(**{**SMALL.__dict__, "steps": 30, "checkpoint_every": 30})
+    first, _ = fit_tiny_decoder(checkpoint, clips, tmp_path / "a", longer, log=lambda _: None)
+    logged = TinyDecoderTrainConfig(**{**SMALL.__dict__, "log_every": 1})
+
+    def first_mse(run: Path) -> float:
+        return json.loads((run / "log.jsonl").read_text().splitlines()[0])["mse"]
+
+    fit_tiny_decoder(checkpoint, clips, tmp_path / "fresh", logged, log=lambda _: None)
+    fit_tiny_decoder(checkpoint, clips, tmp_path / "init", logged, init=first, log=lambda _: None)
+    assert first_mse(tmp_path / "init") < 0.8 * first_mse(tmp_path / "fresh")
+
+    weighted = TinyDecoderTrainConfig(**{**logged.__dict__, "object_weight": 10.0})
+    with_term, _ = fit_tiny_decoder(checkpoint, clips, tmp_path / "obj", weighted, init=first,
+                                    log=lambda _: None)
+    without, _ = fit_tiny_decoder(checkpoint, clips, tmp_path / "init2", logged, init=first,
+                                  log=lambda _: None)
+    assert any(not torch.equal(a, b) for a, b in zip(
+        with_term.state_dict().values(), without.state_dict().values(), strict=True))
+    entry = json.loads((tmp_path / "obj" / "log.jsonl").read_text().splitlines()[0])
+    assert entry["mse"] == pytest.approx(first_mse(tmp_path / "init"))  # the frame's error alone
+    assert entry["object_mse"] > 0
+    assert json.loads((tmp_path / "obj" / "targets.json").read_text())["masks"] is True
+
+    with pytest.raises(ModelConfigError, match="no training clip has an object mask"):
+        fit_tiny_decoder(checkpoint, SyntheticClips(4, frames=9, with_mask=False),
+                         tmp_path / "nomask", weighted, log=lambda _: None)
+    wider = TinyDecoderTrainConfig(**{**SMALL.__dict__, "channels": (8, 8, 8)})
+    with pytest.raises(CheckpointError, match="the same channels and VAE"):
+        fit_tiny_decoder(checkpoint, clips, tmp_path / "wide", wider, init=first)
+    # an option added later: a checkpoint written without it resumes as a fit without the term
+    state_file = tmp_path / "init" / "checkpoints" / "step-0000006" / "state.json"
+    state = json.loads(state_file.read_text())
+    del state["config"]["object_weight"], state["config"]["object_margin"]
+    state_file.write_text(json.dumps(state))
+    messages: list[str] = []
+    fit_tiny_decoder(checkpoint, clips, tmp_path / "init",
+                     TinyDecoderTrainConfig(**{**logged.__dict__, "steps": 8}), resume=True,
+                     init=first, log=messages.append)
+    assert any("resumed" in m and "step 6" in m for m in messages)
+    assert any("the initial tiny decoder is not used" in m for m in messages)
