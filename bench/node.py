@@ -82,7 +82,13 @@ def main() -> None:
     parser.add_argument("--model-ms", type=float, default=50.0, help="stand-in model latency")
     parser.add_argument("--size", type=int, nargs=2, default=(96, 128), metavar=("H", "W"))
     parser.add_argument("--checkpoint", default="", help="serve this model instead")
+    parser.add_argument("--switch-interval-ms", type=float, default=None, metavar="MS",
+                        help="the interpreter's thread switch interval (sys.setswitchinterval); "
+                             "default: as the process has it")
+    parser.add_argument("--overhead-only", action="store_true", help="skip the load run")
     args = parser.parse_args()
+    if args.switch_interval_ms is not None:
+        sys.setswitchinterval(args.switch_interval_ms / 1e3)
 
     import rclpy
     from diagnostic_msgs.msg import DiagnosticStatus
@@ -167,7 +173,8 @@ def main() -> None:
         queued.append(float(values["queue_ms"]))
         after_model.append(node_overhead[-1] - queued[-1])
         end_to_end.append((received - sent) * 1e3 - model_ms)
-    print(f"overhead ({args.plans} plans, T={horizon}, {model.name}, "
+    print(f"overhead ({args.plans} plans, T={horizon}, {model.name}, switch interval "
+          f"{sys.getswitchinterval() * 1e3:g} ms, "
           f"{model.image_size[0]}x{model.image_size[1]} output): node p50 "
           f"{np.percentile(node_overhead, 50):.2f} ms, p99 {np.percentile(node_overhead, 99):.2f}"
           f" ms; end-to-end minus model p50 {np.percentile(end_to_end, 50):.2f} ms, p99 "
@@ -176,38 +183,39 @@ def main() -> None:
           f"p99 {np.percentile(queued, 99):.2f} ms; model returned -> completion published p50 "
           f"{np.percentile(after_model, 50):.2f} ms, p99 {np.percentile(after_model, 99):.2f} ms")
 
-    # 2. Load: 30 Hz camera, 10 Hz plans, from the feeder process.
-    before = node.counters.snapshot()
-    first = len(done)
-    rss_load = rss_mib()
-    feeder = subprocess.Popen(
-        [sys.executable, "-m", "bench.node_feeder", "--seconds", str(args.seconds),
-         "--horizon", str(horizon), "--first-stamp", str(2 * 10**9)],
-        stdout=subprocess.PIPE, text=True, env=os.environ.copy())
-    rss_samples = []
-    while True:
-        try:
-            out, _ = feeder.communicate(timeout=10.0)
-            break
-        except subprocess.TimeoutExpired:
-            rss_samples.append(round(rss_mib()))
-    if feeder.returncode != 0:
-        raise SystemExit(f"the feeder failed (exit status {feeder.returncode})")
-    fed = json.loads(out.strip().splitlines()[-1])
-    sent_plans = int(fed["plans"])
-    time.sleep(1.5)
-    after = node.counters.snapshot()
-    with lock:
-        latencies = [float(v["latency_ms"]) for _, v in list(done.values())[first:]
-                     if "latency_ms" in v]
-    delta = {k: after.get(k, 0) - before.get(k, 0) for k in after}
-    drops = {k: v for k, v in delta.items() if k.startswith("dropped_") and v}
-    print(f"load ({args.seconds:.0f} s, 30 Hz 480x640 camera, 10 Hz plans, {model.name}): "
-          f"{delta.get('images_received', 0)} of {fed['images']} images, {sent_plans} plans sent, "
-          f"{delta.get('rollouts_served', 0)} served, drops {drops or 'none'}, latency p50 "
-          f"{np.percentile(latencies, 50):.1f} ms, p99 {np.percentile(latencies, 99):.1f} ms; "
-          f"RSS {rss_start:.0f} MiB at start, {rss_load:.0f} MiB before the load run, "
-          f"{rss_mib():.0f} MiB at the end (every 10 s: {rss_samples})")
+    if not args.overhead_only:
+        # 2. Load: 30 Hz camera, 10 Hz plans, from the feeder process.
+        before = node.counters.snapshot()
+        first = len(done)
+        rss_load = rss_mib()
+        feeder = subprocess.Popen(
+            [sys.executable, "-m", "bench.node_feeder", "--seconds", str(args.seconds),
+             "--horizon", str(horizon), "--first-stamp", str(2 * 10**9)],
+            stdout=subprocess.PIPE, text=True, env=os.environ.copy())
+        rss_samples = []
+        while True:
+            try:
+                out, _ = feeder.communicate(timeout=10.0)
+                break
+            except subprocess.TimeoutExpired:
+                rss_samples.append(round(rss_mib()))
+        if feeder.returncode != 0:
+            raise SystemExit(f"the feeder failed (exit status {feeder.returncode})")
+        fed = json.loads(out.strip().splitlines()[-1])
+        sent_plans = int(fed["plans"])
+        time.sleep(1.5)
+        after = node.counters.snapshot()
+        with lock:
+            latencies = [float(v["latency_ms"]) for _, v in list(done.values())[first:]
+                         if "latency_ms" in v]
+        delta = {k: after.get(k, 0) - before.get(k, 0) for k in after}
+        drops = {k: v for k, v in delta.items() if k.startswith("dropped_") and v}
+        print(f"load ({args.seconds:.0f} s, 30 Hz 480x640 camera, 10 Hz plans, {model.name}): "
+              f"{delta.get('images_received', 0)} of {fed['images']} images, {sent_plans} plans sent, "
+              f"{delta.get('rollouts_served', 0)} served, drops {drops or 'none'}, latency p50 "
+              f"{np.percentile(latencies, 50):.1f} ms, p99 {np.percentile(latencies, 99):.1f} ms; "
+              f"RSS {rss_start:.0f} MiB at start, {rss_load:.0f} MiB before the load run, "
+              f"{rss_mib():.0f} MiB at the end (every 10 s: {rss_samples})")
     node.close()
     spinner.stop(timeout_s=10.0)
     node.destroy_node()
