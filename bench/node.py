@@ -83,12 +83,10 @@ def main() -> None:
     parser.add_argument("--size", type=int, nargs=2, default=(96, 128), metavar=("H", "W"))
     parser.add_argument("--checkpoint", default="", help="serve this model instead")
     parser.add_argument("--switch-interval-ms", type=float, default=None, metavar="MS",
-                        help="the interpreter's thread switch interval (sys.setswitchinterval); "
-                             "default: as the process has it")
+                        help="the node's switch_interval_ms parameter (the interpreter's thread "
+                             "switch interval; 0 leaves Python's 5 ms); default: the node's")
     parser.add_argument("--overhead-only", action="store_true", help="skip the load run")
     args = parser.parse_args()
-    if args.switch_interval_ms is not None:
-        sys.setswitchinterval(args.switch_interval_ms / 1e3)
 
     import rclpy
     from diagnostic_msgs.msg import DiagnosticStatus
@@ -116,8 +114,10 @@ def main() -> None:
     horizon = min(args.frames, int(model.max_frames))
     context = Context()
     rclpy.init(context=context)
-    node = PredictorNode(predictor=model, context=context, parameter_overrides=[
-        Parameter("image_qos", value="reliable"), Parameter("max_plan_age", value=1.0)])
+    overrides = [Parameter("image_qos", value="reliable"), Parameter("max_plan_age", value=1.0)]
+    if args.switch_interval_ms is not None:
+        overrides.append(Parameter("switch_interval_ms", value=float(args.switch_interval_ms)))
+    node = PredictorNode(predictor=model, context=context, parameter_overrides=overrides)
     bench = Node("bench", context=context)
     camera = bench.create_publisher(Image, "observation/image", qos_profile("reliable", 2))
     plan_qos = qos_profile("reliable", 64)

@@ -7,6 +7,7 @@
     device: cpu                # torch device: cpu, cuda, cuda:1, ...
     dtype: float32             # float32 | bfloat16 | float16
     threads: 1                 # PyTorch CPU threads; 0 = one per core (idle CPU only)
+    switch_interval_ms: 0.25   # Python's thread switch interval (process-wide); 0 = the interpreter's
     decoder: full              # full (the VAE's) | tiny (the checkpoint's tiny_decoder/, faster)
     steps: 0                   # sampler steps; 0 = the model's default (the distilled student's 4)
     seed: 0                    # noise seed: the same plan and frame give the same rollout

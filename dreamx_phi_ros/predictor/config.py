@@ -43,6 +43,10 @@ PARAMETERS: tuple[ParameterSpec, ...] = (
     ParameterSpec("threads", 1, "PyTorch CPU threads for the model; 0 = PyTorch's default (one "
                   "per core), faster on an idle CPU, far slower on one that other processes "
                   "share (docs/node.md)", 0, 256),
+    ParameterSpec("switch_interval_ms", 0.25, "the Python interpreter's thread switch interval "
+                  "(sys.setswitchinterval), process-wide: how long a thread waits at most for "
+                  "another to yield; shorter hands a complete plan to the model thread sooner "
+                  "(docs/budgets.md); 0 leaves the interpreter's (5 ms by default)", 0.0, 100.0),
     ParameterSpec("decoder", "full", "decoder of the predicted frames: full (the VAE's) or tiny "
                   "(the checkpoint's tiny_decoder/, faster, a little less exact; docs/node.md)",
                   choices=("full", "tiny")),
@@ -92,6 +96,7 @@ class NodeConfig:
     device: str = "cpu"
     dtype: str = "float32"
     threads: int = 1
+    switch_interval_ms: float = 0.25
     decoder: str = "full"
     steps: int = 0
     seed: int = 0

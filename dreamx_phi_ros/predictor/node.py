@@ -141,6 +141,11 @@ class PredictorNode(Node):
         values = {spec.name: self.get_parameter(spec.name).value for spec in PARAMETERS}
         self.config = NodeConfig.from_values(values)
         cfg = self.config
+        if cfg.switch_interval_ms:
+            # Every hand-off between the node's threads (the plan's callback -> the executor ->
+            # the model's callback) waits for the GIL; the interpreter's 5 ms made the handoff's
+            # p99 several milliseconds (docs/budgets.md, "The node's overhead").
+            sys.setswitchinterval(cfg.switch_interval_ms / 1e3)
         if predictor is None:
             checkpoint = cfg.checkpoint or str(shipped.default_model(
                 "pass --ros-args -p checkpoint:=FOLDER (or a --params-file that sets it)"))

@@ -308,3 +308,17 @@ def test_plan_period_zero_takes_the_model_frame_period() -> None:
         done = probe.completed()[0]
         assert done["period_ns"] == str(200_000_000)
         assert done["last_stamp_ns"] == str(6_000 + 2 * 200_000_000)
+
+
+def test_switch_interval_parameter_sets_the_interpreters_and_zero_leaves_it() -> None:
+    import sys
+
+    before = sys.getswitchinterval()
+    try:
+        sys.setswitchinterval(0.005)
+        with start(EncodingPredictor(max_frames=5), warmup=False, switch_interval_ms=0.0):
+            assert sys.getswitchinterval() == pytest.approx(0.005)
+        with start(EncodingPredictor(max_frames=5), warmup=False, switch_interval_ms=0.5):
+            assert sys.getswitchinterval() == pytest.approx(0.0005)
+    finally:
+        sys.setswitchinterval(before)
