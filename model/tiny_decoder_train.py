@@ -297,7 +297,8 @@ _SCHEDULE = ("steps", "warmup_steps", "decay_steps", "checkpoint_every", "log_ev
 
 _ADDED_SINCE: dict[str, Any] = {"target": "full", "object_weight": 0.0, "object_margin": 2}
 """Options added after the first fits, with what a checkpoint written before them was fitted
-with (before ``target`` existed, every fit drew the full decoder's output)."""
+with (before ``target`` existed, every fit drew the full decoder's output; before
+``object_weight``, none weighed the object's pixels)."""
 
 
 def _object_mse(pred: torch.Tensor, target: torch.Tensor, masks: torch.Tensor, margin: int

@@ -143,7 +143,7 @@ class PredictorNode(Node):
         cfg = self.config
         if cfg.switch_interval_ms:
             # Every hand-off between the node's threads (the plan's callback -> the executor ->
-            # the model's callback) waits for the GIL; the interpreter's 5 ms made the handoff's
+            # the model's callback) waits for the GIL; the interpreter's 5 ms made the hand-off's
             # p99 several milliseconds (docs/budgets.md, "The node's overhead").
             sys.setswitchinterval(cfg.switch_interval_ms / 1e3)
         if predictor is None:
