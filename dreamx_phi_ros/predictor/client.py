@@ -41,6 +41,7 @@ from dreamx_phi_ros.errors import DreamXError
 from dreamx_phi_ros.predictor import output
 from dreamx_phi_ros.predictor.api import ARM_NAMES
 from dreamx_phi_ros.predictor.node import instruction_qos, qos_profile
+from dreamx_phi_ros.predictor.spinning import SpinThread
 from msg_adapters.header import make_header
 from msg_adapters.joints import arrays_to_jointtrajectory
 from msg_adapters.pose import matrices_to_posearray
@@ -150,9 +151,9 @@ class PredictorClient:
         self._last_stamp = -1
         self._executor = SingleThreadedExecutor(context=self._context)
         self._executor.add_node(self._node)
-        self._thread = threading.Thread(target=self._executor.spin, daemon=True,
-                                        name="predictor-client")
-        self._thread.start()
+        # Not `executor.spin` in a thread: shutting that executor down while it spins destroys
+        # its guard condition under the spinning thread (dreamx_phi_ros.predictor.spinning).
+        self._spinner = SpinThread(self._executor, name="predictor-client").start()
 
     def __enter__(self) -> PredictorClient:
         return self
@@ -162,14 +163,10 @@ class PredictorClient:
         self.close()
 
     def close(self) -> None:
-        self._executor.shutdown(timeout_sec=5.0)
-        self._thread.join(timeout=5.0)
-        if self._thread.is_alive():
-            # Shutting the context down wakes a spin that missed the executor's shutdown; a node
-            # is only destroyed once nothing spins it (destroying handles in use can block).
-            rclpy.try_shutdown(context=self._context)
-            self._thread.join(timeout=5.0)
-        if not self._thread.is_alive():
+        """Stop spinning, then shut the executor down, destroy the node and the context."""
+        self._spinner.stop(timeout_s=5.0)
+        # A node is only destroyed once nothing spins it (destroying handles in use can block).
+        if not self._spinner.is_alive():
             self._node.destroy_node()
         rclpy.try_shutdown(context=self._context)
 

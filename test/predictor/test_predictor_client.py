@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import time
+
 import numpy as np
 import pytest
 from predictor_doubles import EncodingPredictor
@@ -135,3 +137,40 @@ def test_plan_request_is_validated() -> None:
                     grippers={"left": np.zeros(3), "right": np.zeros(2)})
     with pytest.raises(PredictorError, match="period_s=0.0: expected > 0, or None"):
         plan(0.0, period_s=0.0)
+
+
+def test_a_client_stops_spinning_before_its_executor_shuts_down(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    """An executor's shutdown destroys its guard condition, so shutting it down while a thread
+    spins it can break that thread (dreamx_phi_ros.predictor.spinning): close() stops the
+    spinning first, also while messages arrive."""
+    import threading
+
+    from diagnostic_msgs.msg import DiagnosticStatus
+
+    broken: list[str] = []
+    monkeypatch.setattr(threading, "excepthook",
+                        lambda args: broken.append(f"{args.thread}: {args.exc_value!r}"))
+
+    def chatter_factory(context: Context) -> Node:
+        node = Node("chatter", namespace="/busy", context=context)
+        publisher = node.create_publisher(DiagnosticStatus, "prediction/rollout",
+                                          qos_profile("reliable", 256))
+        node.create_timer(0.002, lambda: publisher.publish(DiagnosticStatus(name="noise")))
+        return node
+
+    spinning_at_shutdown: list[bool] = []
+    with ros_graph(chatter_factory):
+        client = PredictorClient(namespace="/busy")
+        shutdown = client._executor.shutdown
+
+        def spy(timeout_sec: float | None = None) -> bool:
+            spinning_at_shutdown.append(any(t.name == "predictor-client" and t.is_alive()
+                                            for t in threading.enumerate()))
+            return shutdown(timeout_sec)
+
+        monkeypatch.setattr(client._executor, "shutdown", spy)
+        time.sleep(0.3)
+        client.close()
+    assert spinning_at_shutdown == [False]
+    assert broken == []
