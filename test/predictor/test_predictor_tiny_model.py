@@ -37,7 +37,7 @@ def checkpoint(tmp_path_factory: pytest.TempPathFactory) -> Path:
 # Once marked slow because it hung in about one fresh-clone suite run in four, in native code
 # (no Python frame visible to py-spy). That was before the node and the test graph waited for
 # running callbacks before shutting their executor down (dreamx_phi_ros.predictor.spinning);
-# since then it passed 30 runs alone and 12 whole-suite runs in a row, so it runs with the suite
+# since then it passed 30 runs alone and 24 whole-suite runs in a row, so it runs with the suite
 # again. pytest-timeout ends a hung run, and its stack dump names where.
 def test_node_serves_the_tiny_model_and_batches_a_burst(checkpoint: Path) -> None:
     from model.predictor import Predictor
