@@ -166,6 +166,16 @@ def latent_frame_count(num_frames: int, temporal_stride: int) -> int:
     return 1 + (num_frames - 1) // temporal_stride
 
 
+def grow_masks(masks: torch.Tensor, margin: int) -> torch.Tensor:
+    """(..., H, W) 0/1 masks grown by ``margin`` pixels (a square dilation), as floats."""
+    grown = masks.float()
+    if not margin:
+        return grown
+    flat = grown.reshape(-1, 1, *grown.shape[-2:])
+    flat = F.max_pool2d(flat, 2 * margin + 1, stride=1, padding=margin)
+    return flat.reshape(grown.shape)
+
+
 def project_mask_to_tokens(
     mask: torch.Tensor, token_grid: tuple[int, int, int], *, temporal_stride: int = 4,
     threshold: float = 0.0,

@@ -34,6 +34,7 @@ from model.checkpoint import load_checkpoint
 from model.data import ClipSource
 from model.errors import CheckpointError, ModelConfigError
 from model.fast_norm import use_fast_rms_norm
+from model.losses import grow_masks
 from model.onednn import use_onednn_conv3d
 from model.tiny_decoder import TinyDecoder, TinyDecoderConfig, vae_fingerprint
 from model.train_state import atomic_dir, load_optimizer, optimizer_tensors, write_text_atomic
@@ -305,10 +306,7 @@ def _object_mse(pred: torch.Tensor, target: torch.Tensor, masks: torch.Tensor, m
                 ) -> torch.Tensor:
     """Mean squared error of (B, 3, T, H, W) videos over the pixels of (B, T, H, W) object
     masks grown by ``margin``; 0 for a batch without an object pixel."""
-    grown = masks.float()
-    if margin:
-        grown = F.max_pool2d(grown, 2 * margin + 1, stride=1, padding=margin)
-    weight = grown[:, None]  # (B, 1, T, H, W), broadcast over the colour channels
+    weight = grow_masks(masks, margin)[:, None]  # (B, 1, T, H, W), broadcast over the colour channels
     pixels = weight.sum() * pred.shape[1]
     if not bool(pixels > 0):
         return pred.new_zeros(())

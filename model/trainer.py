@@ -71,6 +71,7 @@ from model.losses import (
     flow_matching_loss,
     flow_target,
     future_token_mask,
+    grow_masks,
     object_token_weights,
     paired_difference_loss,
     per_token_error,
@@ -785,8 +786,5 @@ def object_weights(masks: Sequence[np.ndarray | None], shape: tuple[int, ...], m
         if m.shape != (t, h, w):
             raise DatasetError(f"object mask of shape {m.shape} for a clip of {t} frames of "
                                f"{h}x{w}")
-        grown = torch.from_numpy(np.asarray(m, dtype=bool)).float().to(dev)[None]
-        if margin:
-            grown = F.max_pool2d(grown, 2 * margin + 1, stride=1, padding=margin)
-        out[k, 0] = grown[0]
+        out[k, 0] = grow_masks(torch.from_numpy(np.asarray(m, dtype=bool)).to(dev), margin)
     return out if bool(out.any()) else None
