@@ -2,9 +2,10 @@
 
 A thin rclpy shell: messages are converted by :mod:`.convert`, plans assembled, validated and
 queued by :mod:`.core`, outputs built by :mod:`.output`. Threads: the input subscriptions and the
-partial-plan timer share one mutually exclusive callback group; inference runs in a second group,
-woken by a guard condition when a plan completes, so a slow rollout never blocks the camera; the
-diagnostics timer has a third. A :class:`MultiThreadedExecutor` with three threads spins them.
+partial-plan timer share one mutually exclusive callback group, the diagnostics timer has a
+second, and a :class:`MultiThreadedExecutor` spins them. Inference runs in the node's own model
+thread, woken through a condition variable when a plan completes, so a slow rollout never blocks
+the camera (a guard condition through the executor took 0.7 ms more per plan: docs/budgets.md).
 """
 
 from __future__ import annotations
@@ -135,6 +136,7 @@ class PredictorNode(Node):
         node_name: str = "predictor",
         **node_kwargs: Any,
     ) -> None:
+        self._model_thread: threading.Thread | None = None
         super().__init__(node_name, **node_kwargs)
         for spec in PARAMETERS:
             self.declare_parameter(spec.name, spec.default, _descriptor(spec))
@@ -181,14 +183,13 @@ class PredictorNode(Node):
         self._camera_shape: tuple[int, ...] | None = None
         self._instruction: str | None = None
         self._started = time.monotonic()
-        self._serving = threading.Lock()  # held while a rollout runs
+        self._work = threading.Condition()  # notified when a plan is queued or the node closes
         self._closing = False
 
         if cfg.warmup:
             self._warm_up()
 
         input_group = MutuallyExclusiveCallbackGroup()
-        model_group = MutuallyExclusiveCallbackGroup()
         diagnostics_group = MutuallyExclusiveCallbackGroup()
         out_qos = qos_profile(cfg.output_qos, cfg.output_qos_depth)
         self._frame_pub = self.create_publisher(Image, "prediction/image", out_qos)
@@ -219,9 +220,11 @@ class PredictorNode(Node):
                                      plan_qos, callback_group=input_group)
         self.create_subscription(JointTrajectory, "plan/gripper", self._on_gripper, plan_qos,
                                  callback_group=input_group)
-        self._wake = self.create_guard_condition(self._serve, callback_group=model_group)
         self.create_timer(min(cfg.plan_timeout / 4, 0.05), self._expire, input_group)
         self.create_timer(cfg.diagnostics_period, self._publish_diagnostics, diagnostics_group)
+        self._model_thread = threading.Thread(target=self._serve_forever, name="predictor-model",
+                                              daemon=True)
+        self._model_thread.start()
         views = list(trained_on.cameras)
         self.get_logger().info(
             f"serving {self.model_name} ({predictor.image_size[0]}x{predictor.image_size[1]}, "
@@ -306,28 +309,52 @@ class PredictorNode(Node):
         dropped = self._queue.push(plan)
         if dropped is not None:
             self._drop(dropped.stamp_ns, "overflow", "plan queue full; dropped the oldest plan")
-        self._wake.trigger()
+        with self._work:
+            self._work.notify()
+        # Let go of the GIL now, so the model thread starts at once rather than after this
+        # thread's executor work (up to one switch interval; docs/budgets.md).
+        time.sleep(0)
 
     def _expire(self) -> None:
         for stamp in self._assembler.expire(time.monotonic()):
             self._drop(stamp, "partial", f"plan {stamp} timed out waiting for its other parts")
 
-    # -- inference (model group) -----------------------------------------------------------
+    # -- inference (the model thread) ------------------------------------------------------
 
-    def _serve(self) -> None:
-        with self._serving:
-            self._serve_queue()
+    def _serve_forever(self) -> None:
+        while True:
+            with self._work:
+                while not self._closing and not len(self._queue):
+                    self._work.wait()
+                if self._closing:
+                    return
+            try:
+                self._serve_queue()
+            except Exception as error:  # the model's errors are handled in _run; this is ours
+                if not self.context.ok():
+                    return  # shutting down: a publisher refused
+                self.get_logger().error(f"serving plans failed: {error!r}")
+                self.counters.add("serve_errors")
 
     def close(self, timeout_s: float = 60.0) -> bool:
-        """Stop taking plans and wait for a rollout in progress; call before ``destroy_node``.
+        """Stop taking plans and wait for a rollout in progress (``destroy_node`` calls it).
 
-        (rclpy's ``Executor.shutdown`` does not wait for callbacks already running.)
+        Returns False if the model thread was still running after ``timeout_s``.
         """
-        self._closing = True
-        acquired = self._serving.acquire(timeout=timeout_s)
-        if acquired:
-            self._serving.release()
-        return acquired
+        thread = self._model_thread
+        if thread is None:  # __init__ did not get as far as starting it
+            return True
+        with self._work:
+            self._closing = True
+            self._work.notify_all()
+        if thread is not threading.current_thread():
+            thread.join(timeout_s)
+        return not thread.is_alive()
+
+    def destroy_node(self) -> None:
+        """Stop the model thread before the publishers it uses are destroyed."""
+        self.close()
+        super().destroy_node()
 
     def _serve_queue(self) -> None:
         cfg = self.config
@@ -506,7 +533,7 @@ class PredictorNode(Node):
         ))
 
 
-def spin(node: Node, threads: int = 3) -> None:
+def spin(node: Node, threads: int = 2) -> None:
     """Spin ``node`` on a multi-threaded executor until shutdown (SIGINT/SIGTERM), then clean up."""
     executor = MultiThreadedExecutor(num_threads=threads, context=node.context)
     executor.add_node(node)

@@ -322,3 +322,42 @@ def test_switch_interval_parameter_sets_the_interpreters_and_zero_leaves_it() ->
             assert sys.getswitchinterval() == pytest.approx(0.0005)
     finally:
         sys.setswitchinterval(before)
+
+
+def test_close_waits_for_the_rollout_in_progress_then_serves_no_more() -> None:
+    gate = threading.Event()
+    predictor = EncodingPredictor(max_frames=5, gate=gate)
+    with start(predictor, warmup=False) as (node, probe):
+        connect(probe)
+        send_image(probe, node, 1_000, value=3)
+        probe.send_plan(1_000, [0.0] * 3)
+        wait_for(lambda: len(predictor.calls) == 1, what="the first call")
+        assert node.close(timeout_s=0.2) is False  # the model is still held by the gate
+        gate.set()
+        assert node.close(timeout_s=10.0) is True
+        wait_for(lambda: len(probe.completed()) == 1, what="the rollout that was running")
+        probe.send_plan(2_000, [0.0] * 3)
+        wait_for(lambda: node.counters.get("plans_received") == 2, what="the second plan")
+        time.sleep(0.2)
+        assert predictor.calls == [("predict", 1)]  # closed: the second plan is not served
+
+
+def test_an_error_in_the_serving_code_is_counted_and_the_node_keeps_serving(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    predictor = EncodingPredictor(max_frames=5)
+    with start(predictor, warmup=False) as (node, probe):
+        run = node._run
+        failures = [ValueError("a bug in the node")]
+
+        def flaky_run(*args: Any) -> None:
+            if failures:
+                raise failures.pop()
+            run(*args)
+
+        monkeypatch.setattr(node, "_run", flaky_run)
+        connect(probe)
+        send_image(probe, node, 1_000, value=3)
+        probe.send_plan(1_000, [0.0] * 3)
+        wait_for(lambda: node.counters.get("serve_errors") == 1, what="the counted error")
+        probe.send_plan(2_000, [0.0] * 3)
+        wait_for(lambda: len(probe.completed()) == 1, what="the next rollout")
