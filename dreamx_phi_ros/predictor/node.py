@@ -194,6 +194,8 @@ class PredictorNode(Node):
         out_qos = qos_profile(cfg.output_qos, cfg.output_qos_depth)
         self._frame_pub = self.create_publisher(Image, "prediction/image", out_qos)
         self._strip_pub = self.create_publisher(Image, "prediction/filmstrip", out_qos)
+        # Filled in place for each publish, in the model thread only (output.ImageWriter).
+        self._frame_msg, self._strip_msg = output.ImageWriter(), output.ImageWriter()
         self._rollout_pub = self.create_publisher(DiagnosticStatus, "prediction/rollout",
                                                   qos_profile("reliable", cfg.output_qos_depth))
         self._diag_pub = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
@@ -393,11 +395,12 @@ class PredictorNode(Node):
         for plan, rollout in zip(batch, frames, strict=True):
             stamps = plan.frame_stamps_ns()
             if self.config.publish_frames:
-                for msg in output.frame_messages(rollout, stamps, observation.frame_id):
-                    self._frame_pub.publish(msg)
+                for frame, stamp in zip(rollout, stamps, strict=True):
+                    self._frame_pub.publish(
+                        self._frame_msg.fill(frame, stamp, observation.frame_id))
             if self.config.publish_filmstrip:
                 self._strip_pub.publish(
-                    output.filmstrip_message(rollout, plan.stamp_ns, observation.frame_id))
+                    self._strip_msg.fill_filmstrip(rollout, plan.stamp_ns, observation.frame_id))
             with self._lock:
                 goal = self._goal
             extra: dict[str, object] = {}

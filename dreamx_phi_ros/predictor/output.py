@@ -14,6 +14,7 @@ All frames copy ``header.frame_id`` from the camera image the prediction started
 
 from __future__ import annotations
 
+import array
 from collections.abc import Mapping
 
 import numpy as np
@@ -30,36 +31,39 @@ def make_time(ns: int) -> Time:
     return Time(sec=ns // 1_000_000_000, nanosec=ns % 1_000_000_000)
 
 
-def rgb_image(frame: npt.NDArray[np.uint8], stamp_ns: int, frame_id: str) -> Image:
-    """(H, W, 3) uint8 -> rgb8 Image."""
-    height, width = int(frame.shape[0]), int(frame.shape[1])
-    msg = Image(
-        header=Header(stamp=make_time(stamp_ns), frame_id=frame_id),
-        height=height,
-        width=width,
-        encoding="rgb8",
-        is_bigendian=0,
-        step=width * 3,
-    )
-    msg.data = np.ascontiguousarray(frame, dtype=np.uint8).tobytes()
-    return msg
+class ImageWriter:
+    """One rgb8 ``Image`` that is filled in place for every publish.
 
+    A publisher copies a message when it publishes it, so the node fills the same message and
+    its data buffer again for the next frame instead of allocating new ones: a fresh 627 kB
+    filmstrip took about 1.3 ms to build, mostly the pages of new buffers, and a refill 0.2 ms
+    (docs/budgets.md, "The node's overhead"). The returned message is valid until the next fill.
+    """
 
-def frame_messages(
-    frames: npt.NDArray[np.uint8], stamps_ns: list[int], frame_id: str
-) -> list[Image]:
-    """One Image per predicted frame, frame k stamped ``stamps_ns[k]``."""
-    return [rgb_image(frames[k], stamps_ns[k], frame_id) for k in range(frames.shape[0])]
+    def __init__(self) -> None:
+        self.msg = Image(encoding="rgb8", is_bigendian=0)
 
+    def fill(self, frame: npt.NDArray[np.uint8], stamp_ns: int, frame_id: str) -> Image:
+        """(H, W, 3) uint8 -> the message, stamped ``stamp_ns``."""
+        height, width = int(frame.shape[0]), int(frame.shape[1])
+        msg = self.msg
+        msg.header.stamp = make_time(stamp_ns)
+        msg.header.frame_id = frame_id
+        msg.height, msg.width, msg.step = height, width, width * 3
+        if len(msg.data) != frame.size:
+            msg.data = array.array("B", bytes(frame.size))
+        np.frombuffer(msg.data, dtype=np.uint8)[:] = frame.reshape(-1)
+        return msg
 
-def filmstrip_message(frames: npt.NDArray[np.uint8], plan_stamp_ns: int, frame_id: str) -> Image:
-    """(T, H, W, 3) -> one rgb8 Image of height T * H, stamped with the plan stamp."""
-    count, height, width = (int(v) for v in frames.shape[:3])
-    return rgb_image(frames.reshape(count * height, width, 3), plan_stamp_ns, frame_id)
+    def fill_filmstrip(self, frames: npt.NDArray[np.uint8], plan_stamp_ns: int,
+                       frame_id: str) -> Image:
+        """(T, H, W, 3) -> the message as one image of height T * H, stamped with the plan."""
+        count, height, width = (int(v) for v in frames.shape[:3])
+        return self.fill(frames.reshape(count * height, width, 3), plan_stamp_ns, frame_id)
 
 
 def filmstrip_frames(msg: Image, frames: int) -> npt.NDArray[np.uint8]:
-    """Inverse of :func:`filmstrip_message`: (T, H, W, 3) view of a filmstrip."""
+    """Inverse of :meth:`ImageWriter.fill_filmstrip`: (T, H, W, 3) view of a filmstrip."""
     data = np.frombuffer(bytes(msg.data), dtype=np.uint8)
     return data.reshape(frames, int(msg.height) // frames, int(msg.width), 3)
 
