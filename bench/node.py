@@ -2,8 +2,9 @@
 
 Run from the repository root: ``.venv/bin/python -m bench.node`` (``--help`` for options).
 
-1. Overhead: ``--plans`` plans sent one at a time (the next after the previous completed), 480x640
-   camera, horizon ``--frames``. The node's own figure is its ``latency_ms - model_ms`` (last
+1. Overhead: ``--plans`` plans sent one at a time (the next after the previous completed, the
+   planner blocked on a condition variable meanwhile; a plan the node drops is counted apart),
+   480x640 camera, horizon ``--frames``. The node's own figure is its ``latency_ms - model_ms`` (last
    plan part taken -> completion published, minus the model call); end-to-end adds the planner
    side (publishing the parts -> the completion notice received through DDS), minus model time.
 2. Load: a 30 Hz camera (480x640 rgb8) and 10 Hz plans for ``--seconds``, published from a
@@ -20,6 +21,7 @@ domain in ROS_DOMAIN_ID); the load comes from the feeder process, so the RSS is 
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import os
 import random
@@ -125,11 +127,13 @@ def main() -> None:
     gripper = bench.create_publisher(JointTrajectory, "plan/gripper", plan_qos)
     done: dict[int, tuple[float, dict[str, str]]] = {}
     lock = threading.Lock()
+    arrived = threading.Condition(lock)
 
     def on_status(msg: DiagnosticStatus) -> None:
         values = status_values(msg)
         with lock:
             done[int(values["plan_stamp_ns"])] = (time.perf_counter(), values)
+            arrived.notify_all()
 
     bench.create_subscription(DiagnosticStatus, "prediction/rollout", on_status,
                               qos_profile("reliable", 256))
@@ -159,26 +163,31 @@ def main() -> None:
     time.sleep(0.5)
     # 1. Overhead, one plan at a time.
     node_overhead, end_to_end, queued, after_model = [], [], [], []
+    dropped: dict[str, int] = {}
     for _ in range(args.plans):
         sent = time.perf_counter()
         stamp = send_plan()
-        deadline = sent + 30
-        while stamp not in done and time.perf_counter() < deadline:
-            time.sleep(0.0002)
-        if stamp not in done:
-            raise SystemExit(f"no rollout for plan {stamp} within 30 s")
-        received, values = done[stamp]
+        # Block as a planner waiting on its future would: polling here took the GIL from the
+        # node's threads thousands of times a second.
+        with lock:
+            if not arrived.wait_for(functools.partial(done.__contains__, stamp), timeout=30.0):
+                raise SystemExit(f"no rollout for plan {stamp} within 30 s")
+            received, values = done[stamp]
+        if "model_ms" not in values:  # a drop notice
+            dropped[values.get("reason", "?")] = dropped.get(values.get("reason", "?"), 0) + 1
+            continue
         model_ms = float(values["model_ms"])
         node_overhead.append(float(values["latency_ms"]) - model_ms)
         queued.append(float(values["queue_ms"]))
         after_model.append(node_overhead[-1] - queued[-1])
         end_to_end.append((received - sent) * 1e3 - model_ms)
-    print(f"overhead ({args.plans} plans, T={horizon}, {model.name}, switch interval "
+    print(f"overhead ({len(node_overhead)} plans, T={horizon}, {model.name}, switch interval "
           f"{sys.getswitchinterval() * 1e3:g} ms, "
           f"{model.image_size[0]}x{model.image_size[1]} output): node p50 "
           f"{np.percentile(node_overhead, 50):.2f} ms, p99 {np.percentile(node_overhead, 99):.2f}"
           f" ms; end-to-end minus model p50 {np.percentile(end_to_end, 50):.2f} ms, p99 "
-          f"{np.percentile(end_to_end, 99):.2f} ms (budget 5 ms)")
+          f"{np.percentile(end_to_end, 99):.2f} ms (budget 5 ms)"
+          + (f"; dropped by the node, not counted: {dropped}" if dropped else ""))
     print(f"  of the node's: plan taken -> model called p50 {np.percentile(queued, 50):.2f} ms, "
           f"p99 {np.percentile(queued, 99):.2f} ms; model returned -> completion published p50 "
           f"{np.percentile(after_model, 50):.2f} ms, p99 {np.percentile(after_model, 99):.2f} ms")
