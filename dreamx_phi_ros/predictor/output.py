@@ -45,6 +45,9 @@ class ImageWriter:
 
     def fill(self, frame: npt.NDArray[np.uint8], stamp_ns: int, frame_id: str) -> Image:
         """(H, W, 3) uint8 -> the message, stamped ``stamp_ns``."""
+        if frame.ndim != 3 or frame.shape[2] != 3 or frame.dtype != np.uint8:
+            raise ValueError(f"an rgb8 image needs a (H, W, 3) uint8 frame, got {frame.dtype} "
+                             f"{tuple(frame.shape)}")
         height, width = int(frame.shape[0]), int(frame.shape[1])
         msg = self.msg
         msg.header.stamp = make_time(stamp_ns)

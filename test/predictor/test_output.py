@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 from rclpy.serialization import deserialize_message, serialize_message
 from sensor_msgs.msg import Image
 
@@ -37,3 +38,10 @@ def test_a_new_size_gets_a_new_buffer_and_a_filmstrip_stacks_the_frames() -> Non
     assert (strip.height, strip.width, len(strip.data)) == (6, 4, frames.size)
     assert np.array_equal(output.filmstrip_frames(strip, 2), frames)
     assert output.stamp_ns_of(strip) == 5
+
+
+@pytest.mark.parametrize("frame", [np.zeros((4, 5, 4), np.uint8), np.zeros((4, 5, 3), np.float32),
+                                   np.zeros((4, 15), np.uint8)])
+def test_a_frame_that_is_not_rgb8_is_refused_by_name(frame: np.ndarray) -> None:
+    with pytest.raises(ValueError, match=r"\(H, W, 3\) uint8"):
+        output.ImageWriter().fill(frame, 0, "cam")
