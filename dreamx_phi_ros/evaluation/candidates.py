@@ -12,7 +12,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from dreamx_phi_ros.evaluation.config import EvalConfig, EvalError
-from dreamx_phi_ros.evaluation.metrics import fit_frames, mean_or_none, psnr
+from dreamx_phi_ros.evaluation.metrics import fit_frames, mean_or_none, psnr, ratio_interval
 from dreamx_phi_ros.evaluation.models import autoencoded_ends
 from dreamx_phi_ros.predictor.chain import predict_chained
 
@@ -183,6 +183,7 @@ def candidate_figures(student: Any, sets: list[CandidateSet], config: EvalConfig
                                  for k, (a, n) in sorted(by_kind.items())},
         "plan_choice_success": mean_or_none(choice_success),
         "random_choice_success": mean_or_none(random_success),
+        "plan_choice_ratio_interval": ratio_interval(choice_success, random_success),
         "oracle_choice_success": mean_or_none(oracle_success_all),
         "autoencoded_choice_success": mean_or_none(autoencoded_success),
         "autoencoded_lookalike_choice_success": mean_or_none(autoencoded_lookalike),

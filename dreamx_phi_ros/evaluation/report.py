@@ -125,6 +125,10 @@ def markdown(results: dict[str, Any]) -> str:
             lines.append(f"| plan choice success (model's first) | "
                          f"{100 * c['plan_choice_success']:.1f} % ({c['sets_with_a_success']} sets) |")
             lines.append(f"| plan choice success (random) | {100 * c['random_choice_success']:.1f} % |")
+            if c.get("plan_choice_ratio_interval") is not None:
+                low, high = c["plan_choice_ratio_interval"]
+                lines.append(f"| model's first vs random: 95 % bootstrap interval over the "
+                             f"{c['sets_with_a_success']} sets | {low:.2f}x to {high:.2f}x |")
             if c.get("oracle_choice_success") is not None:
                 lines.append(f"| plan choice success of the true futures (a perfect predictor) | "
                              f"{100 * c['oracle_choice_success']:.1f} % |")
@@ -178,6 +182,10 @@ def bars(results: dict[str, Any]) -> dict[str, Any]:
     if c and c["plan_choice_success"] is not None:
         ratio = (c["plan_choice_success"] / c["random_choice_success"]
                  if c["random_choice_success"] else float("inf"))
-        out["plan choice vs random"] = {"required": ">= 2x", "measured": f"{ratio:.2f}x",
+        measured = f"{ratio:.2f}x"
+        if c.get("plan_choice_ratio_interval") is not None:
+            low, high = c["plan_choice_ratio_interval"]
+            measured += f" (95 % interval {low:.2f}x to {high:.2f}x)"
+        out["plan choice vs random"] = {"required": ">= 2x", "measured": measured,
                                         "met": bool(ratio >= 2.0)}
     return out

@@ -11,7 +11,7 @@ import torch
 
 from dreamx_phi_ros.evaluation.candidates import CandidateSet, candidate_figures, read_candidate_set
 from dreamx_phi_ros.evaluation.config import EvalConfig, EvalError
-from dreamx_phi_ros.evaluation.metrics import object_psnr, psnr, ssim
+from dreamx_phi_ros.evaluation.metrics import object_psnr, psnr, ratio_interval, ssim
 from dreamx_phi_ros.evaluation.models import action_blind
 from dreamx_phi_ros.evaluation.report import bars
 
@@ -320,17 +320,39 @@ def test_markdown_has_no_empty_frame_table_when_only_candidates_were_evaluated()
     assert "| action faithfulness | 50.0 % (1/2 pairs) |" in text
 
 
+def test_ratio_interval_collapses_on_identical_sets_and_widens_with_fewer() -> None:
+    assert ratio_interval([1.0, 1.0, 1.0], [0.25, 0.25, 0.25]) == pytest.approx((4.0, 4.0))
+    assert ratio_interval([1.0], [0.5]) is None
+    # six of eighteen sets chosen right at random odds of a quarter: 1.33x, but every draw
+    # keeps a set's two figures together, so the interval is the resampled sets' spread
+    chosen, odds = [1.0] * 6 + [0.0] * 12, [0.25] * 18
+    low, high = ratio_interval(chosen, odds)
+    assert low < 4 / 3 < high
+    assert 0.4 < low < 0.8
+    assert 1.8 < high < 2.4
+    low3, high3 = ratio_interval(chosen * 3, odds * 3)  # three times the sets: narrower
+    assert low < low3 < 4 / 3 < high3 < high
+    assert ratio_interval(chosen, odds) == (low, high)  # seeded: the same sets, the same interval
+    with pytest.raises(EvalError, match="one of each per set"):
+        ratio_interval([1.0, 0.0], [0.5])
+    with pytest.raises(EvalError, match="level"):
+        ratio_interval(chosen, odds, level=95)
+
+
 def test_bars_are_checked_not_adjusted() -> None:
     results = {"frame_quality": {"student": {"psnr_future_mean": 25.0},
                                  "copy": {"psnr_future_mean": 24.0},
                                  "blind": {"psnr_future_mean": 22.0}},
                "candidates": {"faithfulness": 0.9, "plan_choice_success": 0.5,
-                              "random_choice_success": 0.3}}
+                              "random_choice_success": 0.3,
+                              "plan_choice_ratio_interval": [0.9, 2.4]}}
     b = bars(results)
     assert not b["student PSNR - copy PSNR"]["met"]
     assert b["student PSNR - blind PSNR"]["met"]
     assert b["action faithfulness"]["met"]
+    # the measured ratio decides, not the interval's upper end
     assert not b["plan choice vs random"]["met"]
+    assert b["plan choice vs random"]["measured"] == "1.67x (95 % interval 0.90x to 2.40x)"
 
 
 @pytest.mark.slow
