@@ -5,9 +5,10 @@
 Reads what `dreamx-phi eval` wrote for each candidate set (``candidates.sets[*]``: the kinds,
 their simulated success, the goal's plan and ``scores``, the PSNR of each candidate's predicted
 frame at the choice horizon against the goal image) and prints, per evaluation: the first
-choices by kind, the sets where a failing candidate scores above the goal's own plan (which a
-predictor that follows the plans would score highest), which kinds do and by how much, and the
-near-ties (best and second-best score within ``--tie-db``). No model is run.
+choices by kind, the plan-choice ratio to random with a bootstrap interval over the sets, the
+sets where a failing candidate scores above the goal's own plan (which a predictor that follows
+the plans would score highest), which kinds do and by how much, and the near-ties (best and
+second-best score within ``--tie-db``). No model is run.
 """
 
 from __future__ import annotations
@@ -22,6 +23,7 @@ from typing import Any
 import numpy as np
 
 from dreamx_phi_ros.evaluation.candidates import choose
+from dreamx_phi_ros.evaluation.metrics import ratio_interval
 
 
 class ResultsError(ValueError):
@@ -44,6 +46,10 @@ class Margins:
     """Per beaten set: the best failing score minus the goal plan's score (dB)."""
     near_ties: int = 0
     """Sets whose best and second-best scores are within the tie threshold."""
+    chosen: tuple[float, ...] = ()
+    """Per set: the success of the first choice (shared among tied candidates)."""
+    odds: tuple[float, ...] = ()
+    """Per set: the expected success of a random choice."""
 
 
 def margins(results: dict[str, Any], *, tie_db: float = 0.1) -> Margins:
@@ -56,6 +62,8 @@ def margins(results: dict[str, Any], *, tie_db: float = 0.1) -> Margins:
     first: dict[str, float] = {}
     beaten_by: Counter[str] = Counter()
     found: list[float] = []
+    chosen: list[float] = []
+    odds: list[float] = []
     sets = beaten = ties = 0
     for entry in entries:
         if "scores" not in entry:  # no successful candidate: not part of plan choice
@@ -73,6 +81,8 @@ def margins(results: dict[str, Any], *, tie_db: float = 0.1) -> Margins:
         tied, _ = choose(scores, np.asarray(success))  # the evaluation's own rule
         for k in tied:
             first[kinds[k]] = first.get(kinds[k], 0.0) + 1 / len(tied)
+        chosen.append(float(np.mean([success[k] for k in tied])))
+        odds.append(float(np.mean(success)))
         above = [k for k, s in enumerate(scores) if not success[k] and s > scores[goal]]
         if above:
             beaten += 1
@@ -81,13 +91,26 @@ def margins(results: dict[str, Any], *, tie_db: float = 0.1) -> Margins:
         ordered = sorted(scores, reverse=True)
         ties += len(ordered) > 1 and ordered[0] - ordered[1] <= tie_db
     return Margins(sets=sets, first=first, goal_beaten=beaten, beaten_by=beaten_by,
-                   margins_db=tuple(found), near_ties=ties)
+                   margins_db=tuple(found), near_ties=ties, chosen=tuple(chosen),
+                   odds=tuple(odds))
+
+
+def _choice_line(m: Margins) -> list[str]:
+    if not m.sets or not sum(m.odds):
+        return []
+    model, odds = float(np.mean(m.chosen)), float(np.mean(m.odds))
+    line = f"  plan choice: {100 * model:.1f} % vs {100 * odds:.1f} % random, {model / odds:.2f}x"
+    interval = ratio_interval(list(m.chosen), list(m.odds))
+    if interval is not None:
+        line += f" (95 % bootstrap interval over the sets {interval[0]:.2f}x to {interval[1]:.2f}x)"
+    return [line]
 
 
 def _report(path: Path, m: Margins, tie_db: float) -> str:
     first = ", ".join(f"{k} {v:g}" for k, v in sorted(m.first.items(), key=lambda kv: -kv[1]))
     lines = [f"{path}: {m.sets} sets with a success",
              f"  first choices: {first or '-'}",
+             *_choice_line(m),
              f"  a failing candidate above the goal's own plan: {m.goal_beaten} of {m.sets} sets"]
     if m.margins_db:
         by = ", ".join(f"{k} {v}" for k, v in m.beaten_by.most_common())

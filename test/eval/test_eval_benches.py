@@ -100,6 +100,8 @@ def test_choice_margins_counts_the_sets_where_a_failing_plan_beats_the_goals() -
     assert m.margins_db == pytest.approx((0.05,))
     assert m.near_ties == 2  # 0.05 dB apart in a, equal in b
     assert margins(results, tie_db=0.01).near_ties == 1
+    assert m.chosen == (0.0, 1.0)  # a: late_close fails; b: two tied successes
+    assert m.odds == pytest.approx((2 / 3, 2 / 3))
 
 
 def test_choice_margins_names_a_file_that_is_not_eval_results(
@@ -116,6 +118,8 @@ def test_choice_margins_names_a_file_that_is_not_eval_results(
     assert "1 of 1 sets" in out
     assert "early_close 1" in out
     assert "0.300 to 0.300 dB" in out
+    assert "plan choice: 0.0 % vs 50.0 % random, 0.00x" in out  # one set: no interval
+    assert "bootstrap" not in out
     bad = tmp_path / "other.json"
     bad.write_text(json.dumps({"frame_quality": {}}))
     with pytest.raises(SystemExit):
