@@ -1,6 +1,6 @@
 """Where does an evaluation's plan choice go wrong? The margins of the first choice, per set.
 
-    python -m bench.choice_margins runs/eval17/results.json [more results.json ...] [--pool]
+    python -m bench.choice_margins runs/eval17/results.json [more results.json ...]
 
 Reads what `dreamx-phi eval` wrote for each candidate set (``candidates.sets[*]``: the kinds,
 their simulated success, the goal's plan and ``scores``, the PSNR of each candidate's predicted
@@ -127,14 +127,9 @@ def main(argv: list[str] | None = None) -> int:
                         help="results.json files written by `dreamx-phi eval --candidates ...`")
     parser.add_argument("--tie-db", type=float, default=0.1,
                         help="best and second-best scores this close (dB) count as a near-tie")
-    parser.add_argument("--pool", action="store_true",
-                        help="also report the sets of all the files as one evaluation (for one "
-                             "model evaluated on disjoint collections of sets)")
     args = parser.parse_args(argv)
     if not args.tie_db >= 0:
         parser.error(f"--tie-db {args.tie_db}: expected a number >= 0")
-    pooled: list[Any] = []
-    names: list[str] = []
     for path in args.results:
         try:
             results = json.loads(path.read_text())
@@ -142,14 +137,6 @@ def main(argv: list[str] | None = None) -> int:
         except (OSError, json.JSONDecodeError, ResultsError) as exc:
             parser.error(f"{path}: {exc}")
         print(_report(path, m, args.tie_db))
-        for entry in results["candidates"]["sets"] if args.pool else ():
-            if entry.get("set") in names:
-                parser.error(f"--pool: set {entry.get('set')!r} is in more than one file")
-            names.append(entry.get("set"))
-            pooled.append(entry)
-    if args.pool:
-        m = margins({"candidates": {"sets": pooled}}, tie_db=args.tie_db)
-        print(_report(Path(f"pooled ({len(args.results)} files)"), m, args.tie_db))
     return 0
 
 

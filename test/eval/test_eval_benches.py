@@ -120,16 +120,6 @@ def test_choice_margins_names_a_file_that_is_not_eval_results(
     assert "0.300 to 0.300 dB" in out
     assert "plan choice: 0.0 % vs 50.0 % random, 0.00x" in out  # one set: no interval
     assert "bootstrap" not in out
-    more = tmp_path / "more.json"
-    more.write_text(json.dumps({"candidates": {"sets": [
-        _set("b", ["nominal", "early_close"], [True, False], [20.3, 20.0])]}}))
-    assert main([str(good), str(more), "--pool"]) == 0
-    pooled = capsys.readouterr().out.split("pooled (2 files)")[1]
-    assert "2 sets with a success" in pooled
-    assert "plan choice: 50.0 % vs 50.0 % random, 1.00x" in pooled
-    with pytest.raises(SystemExit):  # one set in two files is not two sets
-        main([str(good), str(good), "--pool"])
-    assert "in more than one file" in capsys.readouterr().err
     bad = tmp_path / "other.json"
     bad.write_text(json.dumps({"frame_quality": {}}))
     with pytest.raises(SystemExit):
