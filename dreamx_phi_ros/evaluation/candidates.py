@@ -105,6 +105,8 @@ def candidate_figures(student: Any, sets: list[CandidateSet], config: EvalConfig
     T = config.frames or student.max_frames
     size = student.image_size
     faithful = counted = skipped = 0
+    faithful_per_set: list[float] = []
+    counted_per_set: list[float] = []
     by_kind: dict[str, list[int]] = {}  # kind of plan i -> [faithful, counted]
     choice_success: list[float] = []
     random_success: list[float] = []
@@ -140,6 +142,8 @@ def candidate_figures(student: Any, sets: list[CandidateSet], config: EvalConfig
                 tally[1] += 1
                 pairs.append({"i": cs.kinds[i], "j": cs.kinds[j], "own_psnr": own,
                               "other_psnr": other, "true_diff": diff})
+        faithful_per_set.append(float(sum(p["own_psnr"] > p["other_psnr"] for p in pairs)))
+        counted_per_set.append(float(len(pairs)))
         entry: dict[str, Any] = {"set": cs.name, "kinds": cs.kinds,
                                  "success": cs.success.tolist(), "pairs": pairs}
         if cs.success.any():
@@ -179,6 +183,7 @@ def candidate_figures(student: Any, sets: list[CandidateSet], config: EvalConfig
     return {
         "faithfulness": faithful / counted if counted else None,
         "faithful_pairs": faithful, "pairs": counted, "pairs_skipped_similar_truth": skipped,
+        "faithfulness_interval": ratio_interval(faithful_per_set, counted_per_set),
         "faithfulness_by_kind": {k: {"faithful": a, "pairs": n, "rate": a / n}
                                  for k, (a, n) in sorted(by_kind.items())},
         "plan_choice_success": mean_or_none(choice_success),

@@ -90,25 +90,26 @@ def mean_or_none(values: list[float]) -> float | None:
     return float(np.mean(values)) if values else None
 
 
-def ratio_interval(chosen: list[float], random: list[float], *, level: float = 0.95,
+def ratio_interval(numerators: list[float], denominators: list[float], *, level: float = 0.95,
                    draws: int = 10_000, seed: int = 0) -> tuple[float, float] | None:
-    """Percentile bootstrap interval of ``mean(chosen) / mean(random)`` over sets.
+    """Percentile bootstrap interval of ``sum(numerators) / sum(denominators)`` over sets.
 
-    Each draw resamples the sets with replacement and keeps a set's two figures together (its
-    model choice's success and its random choice's expected success). With the few sets an
-    evaluation has, the interval says how far the plan-choice ratio could move on other sets of
-    the same kinds. None for fewer than two sets.
+    Each draw resamples the sets with replacement and keeps a set's two figures together: for
+    plan choice its model choice's success and its random choice's expected success (the ratio
+    to random), for faithfulness its faithful pairs and its pairs. With the few sets an
+    evaluation has, the interval says how far the figure could move on other sets of the same
+    kinds. None for fewer than two sets.
     """
-    a, b = np.asarray(chosen, dtype=np.float64), np.asarray(random, dtype=np.float64)
+    a, b = np.asarray(numerators, dtype=np.float64), np.asarray(denominators, dtype=np.float64)
     if a.shape != b.shape or a.ndim != 1:
-        raise EvalError(f"ratio_interval: {a.shape} chosen vs {b.shape} random figures; "
+        raise EvalError(f"ratio_interval: {a.shape} numerators vs {b.shape} denominators; "
                         "expected one of each per set")
     if not 0.0 < level < 1.0:
         raise EvalError(f"ratio_interval: level {level} is not in (0, 1)")
     if a.size < 2:
         return None
     index = np.random.default_rng(seed).integers(0, a.size, size=(draws, a.size))
-    num, den = a[index].mean(axis=1), b[index].mean(axis=1)
+    num, den = a[index].sum(axis=1), b[index].sum(axis=1)
     with np.errstate(divide="ignore", invalid="ignore"):
         ratios = np.where(den > 0, num / np.where(den > 0, den, 1.0), np.inf)
     tail = 100.0 * (1.0 - level) / 2.0

@@ -114,6 +114,10 @@ def markdown(results: dict[str, Any]) -> str:
         lines += ["", "| candidate figure | value |", "|---|---|",
                   f"| action faithfulness | {'n/a' if f is None else f'{100 * f:.1f} %'} "
                   f"({c['faithful_pairs']}/{c['pairs']} pairs) |"]
+        if c.get("faithfulness_interval") is not None:
+            low, high = c["faithfulness_interval"]
+            lines.append(f"| action faithfulness: 95 % bootstrap interval over the sets | "
+                         f"{100 * low:.1f} % to {100 * high:.1f} % |")
         for kind, t in c.get("faithfulness_by_kind", {}).items():
             lines.append(f"| faithfulness when predicting `{kind}` | {100 * t['rate']:.1f} % "
                          f"({t['faithful']}/{t['pairs']}) |")
@@ -176,8 +180,11 @@ def bars(results: dict[str, Any]) -> dict[str, Any]:
                                                        "met": bool(gain >= 2.0)}
     c = results.get("candidates")
     if c and c["faithfulness"] is not None:
-        out["action faithfulness"] = {"required": ">= 90 %",
-                                      "measured": f"{100 * c['faithfulness']:.1f} %",
+        measured = f"{100 * c['faithfulness']:.1f} %"
+        if c.get("faithfulness_interval") is not None:
+            low, high = c["faithfulness_interval"]
+            measured += f" (95 % interval {100 * low:.1f} % to {100 * high:.1f} %)"
+        out["action faithfulness"] = {"required": ">= 90 %", "measured": measured,
                                       "met": bool(c["faithfulness"] >= 0.9)}
     if c and c["plan_choice_success"] is not None:
         ratio = (c["plan_choice_success"] / c["random_choice_success"]

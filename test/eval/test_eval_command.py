@@ -138,6 +138,7 @@ def test_faithfulness_is_one_for_an_oracle_and_one_half_for_a_blind_model() -> N
     oracle = candidate_figures(_Replay(frames, blind=False), [cs], NO_VAE,
                                show_progress=False)
     assert oracle["faithfulness"] == 1.0
+    assert oracle["faithfulness_interval"] is None  # one set: nothing to resample
     assert oracle["pairs"] == K * (K - 1)
     assert oracle["plan_choice_success"] == 1.0
     assert oracle["random_choice_success"] == pytest.approx(1 / 3)
@@ -333,6 +334,11 @@ def test_ratio_interval_collapses_on_identical_sets_and_widens_with_fewer() -> N
     low3, high3 = ratio_interval(chosen * 3, odds * 3)  # three times the sets: narrower
     assert low < low3 < 4 / 3 < high3 < high
     assert ratio_interval(chosen, odds) == (low, high)  # seeded: the same sets, the same interval
+    # faithfulness: faithful pairs over pairs, pooled per draw, so a set with more pairs
+    # weighs more; every draw lies between the worst and the best set's rate
+    low_f, high_f = ratio_interval([6.0, 3.0, 5.0], [6.0, 6.0, 6.0])
+    assert 0.5 <= low_f < 14 / 18 < high_f <= 1.0
+    assert ratio_interval([2.0, 2.0], [2.0, 4.0])[0] >= 0.5
     with pytest.raises(EvalError, match="one of each per set"):
         ratio_interval([1.0, 0.0], [0.5])
     with pytest.raises(EvalError, match="level"):
@@ -343,13 +349,15 @@ def test_bars_are_checked_not_adjusted() -> None:
     results = {"frame_quality": {"student": {"psnr_future_mean": 25.0},
                                  "copy": {"psnr_future_mean": 24.0},
                                  "blind": {"psnr_future_mean": 22.0}},
-               "candidates": {"faithfulness": 0.9, "plan_choice_success": 0.5,
+               "candidates": {"faithfulness": 0.9, "faithfulness_interval": [0.85, 0.95],
+                              "plan_choice_success": 0.5,
                               "random_choice_success": 0.3,
                               "plan_choice_ratio_interval": [0.9, 2.4]}}
     b = bars(results)
     assert not b["student PSNR - copy PSNR"]["met"]
     assert b["student PSNR - blind PSNR"]["met"]
     assert b["action faithfulness"]["met"]
+    assert b["action faithfulness"]["measured"] == "90.0 % (95 % interval 85.0 % to 95.0 %)"
     # the measured ratio decides, not the interval's upper end
     assert not b["plan choice vs random"]["met"]
     assert b["plan choice vs random"]["measured"] == "1.67x (95 % interval 0.90x to 2.40x)"
