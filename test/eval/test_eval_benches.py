@@ -187,3 +187,58 @@ def test_change_region_is_where_the_goal_left_the_observation() -> None:
     assert region_psnr(goal, goal, region) == pytest.approx(100.0)
     assert region_psnr(observation, goal, region) == pytest.approx(
         10 * np.log10(255.0 ** 2 / (30.0 ** 2 / 25)))
+
+
+def _scored(name: str, success: list[bool], scores: list[float],
+            wins: list[bool]) -> dict[str, object]:
+    kinds = ["nominal", "wrong_arm", "stop_short"][:len(success)]
+    entry = _set(name, kinds, success, scores)
+    if not any(success):  # as the evaluation writes it: no goal, so no scores
+        del entry["scores"], entry["goal"]
+    entry["pairs"] = [{"i": kinds[k % len(kinds)], "j": "x", "own_psnr": 20.0 + win,
+                       "other_psnr": 20.5} for k, win in enumerate(wins)]
+    return entry
+
+
+def test_pool_eval_adds_disjoint_sets_and_refuses_a_set_twice(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    import json
+
+    from bench.pool_eval import main, pool, tally
+
+    a = {"student": "m", "candidates": {"sets": [
+        _scored("a1", [True, False], [22.0, 21.0], [True, True]),
+        _scored("a2", [False, False], [22.0, 21.0], [True, False])]}}  # no success: no choice
+    b = {"student": "m", "candidates": {"sets": [
+        _scored("b1", [True, False, False], [20.0, 21.0, 19.0], [True, False, False, True])]}}
+    ta, tb = tally(a), tally(b)
+    assert ta.faithful == (2.0, 1.0)
+    assert ta.pairs == (2.0, 2.0)
+    assert ta.chosen == (1.0,)
+    assert ta.odds == (0.5,)
+    both = pool([ta, tb])
+    assert sum(both.faithful) / sum(both.pairs) == 5 / 8
+    assert both.by_kind == {"nominal": (4, 4), "wrong_arm": (1, 3), "stop_short": (0, 1)}
+    assert both.chosen == (1.0, 0.0)
+    assert both.odds == pytest.approx((0.5, 1 / 3))
+    with pytest.raises(ValueError, match="'a1' is in two evaluations"):
+        pool([ta, ta])
+    files = []
+    for name, results in (("a", a), ("b", b)):
+        path = tmp_path / f"{name}.json"
+        path.write_text(json.dumps(results))
+        files.append(str(path))
+    assert main([*files, "--by-kind"]) == 0
+    out = capsys.readouterr().out
+    assert "pooled: 3 sets, 2 with a success" in out
+    assert "faithfulness: 62.5 % (5/8 pairs) (95 % bootstrap interval" in out
+    assert "predicting wrong_arm: 33.3 % (1/3)" in out
+    assert "plan choice: 50.0 % vs 41.7 % random, 1.20x" in out
+    other = tmp_path / "other_model.json"
+    other.write_text(json.dumps({**b, "student": "n"}))
+    with pytest.raises(SystemExit):
+        main([files[0], str(other)])
+    assert "different models" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        main([files[0], files[0]])
+    assert "two evaluations" in capsys.readouterr().err
