@@ -95,7 +95,8 @@ def _lines(label: str, t: Tally, *, by_kind: bool) -> list[str]:
     lines = [f"{label}: {len(t.names)} sets, {len(t.chosen)} with a success"]
     a, n = sum(t.faithful), sum(t.pairs)
     if n:
-        line = f"  faithfulness: {100 * a / n:.1f} % ({a:.0f}/{n:.0f} pairs)"
+        # two decimals: a pool of thousands of pairs can round up onto the 90 % bar
+        line = f"  faithfulness: {100 * a / n:.2f} % ({a:.0f}/{n:.0f} pairs)"
         interval = ratio_interval(list(t.faithful), list(t.pairs))
         if interval is not None:
             line += (f" (95 % bootstrap interval over the sets {100 * interval[0]:.1f} % to "

@@ -231,7 +231,7 @@ def test_pool_eval_adds_disjoint_sets_and_refuses_a_set_twice(
     assert main([*files, "--by-kind"]) == 0
     out = capsys.readouterr().out
     assert "pooled: 3 sets, 2 with a success" in out
-    assert "faithfulness: 62.5 % (5/8 pairs) (95 % bootstrap interval" in out
+    assert "faithfulness: 62.50 % (5/8 pairs) (95 % bootstrap interval" in out
     assert "predicting wrong_arm: 33.3 % (1/3)" in out
     assert "plan choice: 50.0 % vs 41.7 % random, 1.20x" in out
     other = tmp_path / "other_model.json"
