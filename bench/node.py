@@ -15,7 +15,9 @@ Run from the repository root: ``.venv/bin/python -m bench.node`` (``--help`` for
 The model is a fixed-latency stand-in (``--model-ms``, output at the model size ``--size``), so
 the figures are the node's, not the model's; ``--checkpoint`` serves a real model instead.
 The node and the overhead run's planner share this process (one ROS 2 graph, localhost, on the
-domain in ROS_DOMAIN_ID); the load comes from the feeder process, so the RSS is the node's.
+domain in ROS_DOMAIN_ID), each on its own executor and thread: the node on the one `ros2 run`
+gives it (``--multi-threaded N`` for a MultiThreadedExecutor instead); the load comes from the
+feeder process, so the RSS is the node's.
 """
 
 from __future__ import annotations
@@ -88,13 +90,16 @@ def main() -> None:
                         help="the node's switch_interval_ms parameter (the interpreter's thread "
                              "switch interval; 0 leaves Python's 5 ms); default: the node's")
     parser.add_argument("--overhead-only", action="store_true", help="skip the load run")
+    parser.add_argument("--multi-threaded", type=int, default=0, metavar="N",
+                        help="spin the node on a MultiThreadedExecutor of N threads instead of "
+                             "its own executor (the node's before; docs/budgets.md)")
     args = parser.parse_args()
 
     import rclpy
     from diagnostic_msgs.msg import DiagnosticStatus
     from geometry_msgs.msg import PoseArray
     from rclpy.context import Context
-    from rclpy.executors import MultiThreadedExecutor
+    from rclpy.executors import Executor, MultiThreadedExecutor, SingleThreadedExecutor
     from rclpy.node import Node
     from rclpy.parameter import Parameter
     from sensor_msgs.msg import Image
@@ -102,7 +107,7 @@ def main() -> None:
 
     from bench.node_feeder import plan_messages
     from dreamx_phi_ros.predictor.api import PredictorLike, load_predictor
-    from dreamx_phi_ros.predictor.node import PredictorNode, qos_profile
+    from dreamx_phi_ros.predictor.node import PredictorNode, make_executor, qos_profile
     from dreamx_phi_ros.predictor.output import status_values
     from dreamx_phi_ros.predictor.spinning import SpinThread
     from msg_adapters.header import make_header
@@ -137,10 +142,20 @@ def main() -> None:
 
     bench.create_subscription(DiagnosticStatus, "prediction/rollout", on_status,
                               qos_profile("reliable", 256))
-    executor = MultiThreadedExecutor(num_threads=4, context=context)
-    executor.add_node(node)
-    executor.add_node(bench)
-    spinner = SpinThread(executor).start()
+    # The node on the executor `ros2 run` gives it; the planner on one of its own, as a planner
+    # in another process has.
+    if args.multi_threaded:
+        node_executor: Executor = MultiThreadedExecutor(num_threads=args.multi_threaded,
+                                                        context=context)
+        node_executor.add_node(node)
+    else:
+        node_executor = make_executor(node)
+    planner_executor = SingleThreadedExecutor(context=context)
+    planner_executor.add_node(bench)
+    spun_on = (f"node on a {args.multi_threaded}-thread MultiThreadedExecutor" if args.multi_threaded
+               else f"node on {type(node_executor).__name__}")
+    spinners = [SpinThread(node_executor, name="node").start(),
+                SpinThread(planner_executor, name="planner").start()]
     while gripper.get_subscription_count() == 0 or camera.get_subscription_count() == 0:
         time.sleep(0.01)
     frame = np.random.default_rng(0).integers(0, 255, (480, 640, 3), dtype=np.uint8)
@@ -181,7 +196,7 @@ def main() -> None:
         queued.append(float(values["queue_ms"]))
         after_model.append(node_overhead[-1] - queued[-1])
         end_to_end.append((received - sent) * 1e3 - model_ms)
-    print(f"overhead ({len(node_overhead)} plans, T={horizon}, {model.name}, switch interval "
+    print(f"overhead ({len(node_overhead)} plans, T={horizon}, {model.name}, {spun_on}, switch interval "
           f"{sys.getswitchinterval() * 1e3:g} ms, "
           f"{model.image_size[0]}x{model.image_size[1]} output): node p50 "
           f"{np.percentile(node_overhead, 50):.2f} ms, p99 {np.percentile(node_overhead, 99):.2f}"
@@ -219,14 +234,15 @@ def main() -> None:
                          if "latency_ms" in v]
         delta = {k: after.get(k, 0) - before.get(k, 0) for k in after}
         drops = {k: v for k, v in delta.items() if k.startswith("dropped_") and v}
-        print(f"load ({args.seconds:.0f} s, 30 Hz 480x640 camera, 10 Hz plans, {model.name}): "
+        print(f"load ({args.seconds:.0f} s, 30 Hz 480x640 camera, 10 Hz plans, {model.name}, {spun_on}): "
               f"{delta.get('images_received', 0)} of {fed['images']} images, {sent_plans} plans sent, "
               f"{delta.get('rollouts_served', 0)} served, drops {drops or 'none'}, latency p50 "
               f"{np.percentile(latencies, 50):.1f} ms, p99 {np.percentile(latencies, 99):.1f} ms; "
               f"RSS {rss_start:.0f} MiB at start, {rss_load:.0f} MiB before the load run, "
               f"{rss_mib():.0f} MiB at the end (every 10 s: {rss_samples})")
     node.close()
-    spinner.stop(timeout_s=10.0)
+    for spinner in spinners:
+        spinner.stop(timeout_s=10.0)
     node.destroy_node()
     bench.destroy_node()
     rclpy.try_shutdown(context=context)

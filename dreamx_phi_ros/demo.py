@@ -90,14 +90,14 @@ def run_live(checkpoint: Path, out: Path, *, seconds: float, camera: str, task: 
     import numpy as np
     import rclpy
     from diagnostic_msgs.msg import DiagnosticStatus
-    from rclpy.executors import MultiThreadedExecutor, SingleThreadedExecutor
+    from rclpy.executors import SingleThreadedExecutor
     from rclpy.node import Node
     from rclpy.parameter import Parameter
     from sensor_msgs.msg import Image
 
     from dreamx_phi_ros.predictor import output
     from dreamx_phi_ros.predictor.api import load_predictor
-    from dreamx_phi_ros.predictor.node import PredictorNode, qos_profile
+    from dreamx_phi_ros.predictor.node import PredictorNode, make_executor, qos_profile
     from dreamx_phi_ros.predictor.spinning import SpinThread
     from dreamx_phi_ros.scoring import report
     from dreamx_phi_ros.sim.node import make_node
@@ -134,9 +134,8 @@ def run_live(checkpoint: Path, out: Path, *, seconds: float, camera: str, task: 
                                     qos_profile("reliable", 8))
         monitor.create_subscription(DiagnosticStatus, "prediction/rollout", on_status,
                                     qos_profile("reliable", 64))
-        executor = MultiThreadedExecutor(num_threads=3)
-        for each in (node, monitor):
-            executor.add_node(each)
+        executor = make_executor(node)  # the node's own, as `ros2 run` spins it
+        executor.add_node(monitor)
         spinner = SpinThread(executor).start()
         # The simulator renders with an OpenGL context bound to the thread that made it: spin
         # it here, on its own executor.

@@ -3,9 +3,11 @@
 A thin rclpy shell: messages are converted by :mod:`.convert`, plans assembled, validated and
 queued by :mod:`.core`, outputs built by :mod:`.output`. Threads: the input subscriptions and the
 partial-plan timer share one mutually exclusive callback group, the diagnostics timer has a
-second, and a :class:`MultiThreadedExecutor` spins them. Inference runs in the node's own model
-thread, woken through a condition variable when a plan completes, so a slow rollout never blocks
-the camera (a guard condition through the executor took 0.7 ms more per plan: docs/budgets.md).
+second, and a :class:`SingleThreadedExecutor` spins them (:func:`make_executor`; rclpy 7.1's
+``MultiThreadedExecutor`` delayed a plan by tens of ms: docs/budgets.md). Inference runs in the
+node's own model thread, woken through a condition variable when a plan completes, so a slow
+rollout never blocks the camera (a guard condition through the executor took 0.7 ms more per
+plan).
 """
 
 from __future__ import annotations
@@ -32,7 +34,7 @@ from rcl_interfaces.msg import (
     ParameterType,
 )
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
-from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
+from rclpy.executors import Executor, ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.qos import (
     DurabilityPolicy,
@@ -536,10 +538,23 @@ class PredictorNode(Node):
         ))
 
 
-def spin(node: Node, threads: int = 2) -> None:
-    """Spin ``node`` on a multi-threaded executor until shutdown (SIGINT/SIGTERM), then clean up."""
-    executor = MultiThreadedExecutor(num_threads=threads, context=node.context)
+def make_executor(node: Node) -> Executor:
+    """The executor ``ros2 run`` spins the node on, with ``node`` added.
+
+    Single-threaded: every callback is short (inference has its own thread), and the pinned
+    rclpy's ``MultiThreadedExecutor`` re-yields tasks its pool has not started yet, a busy loop
+    that holds the GIL (ros2/rclpy#1452, fixed after 7.1): with two threads it added p50 47 ms,
+    p99 93 ms between a planner's publish and the node's rollout, and under a 30 Hz camera lost
+    a quarter of the images (docs/budgets.md, "The executor").
+    """
+    executor = SingleThreadedExecutor(context=node.context)
     executor.add_node(node)
+    return executor
+
+
+def spin(node: Node) -> None:
+    """Spin ``node`` on :func:`make_executor` until shutdown (SIGINT/SIGTERM), then clean up."""
+    executor = make_executor(node)
     try:
         executor.spin()
     except (KeyboardInterrupt, ExternalShutdownException):

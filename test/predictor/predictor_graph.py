@@ -14,7 +14,7 @@ from builtin_interfaces.msg import Duration
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from geometry_msgs.msg import Pose, PoseArray
 from rclpy.context import Context
-from rclpy.executors import MultiThreadedExecutor
+from rclpy.executors import SingleThreadedExecutor
 from rclpy.node import Node
 from sensor_msgs.msg import Image
 from std_msgs.msg import Header, String
@@ -71,11 +71,11 @@ def wait_for(condition: Callable[[], bool], timeout_s: float = 10.0,
 
 @contextmanager
 def ros_graph(*nodes_factories: Callable[[Context], Node]) -> Iterator[list[Any]]:
-    """A private rclpy context with the given nodes spun by a multi-threaded executor."""
+    """A private rclpy context with the given nodes spun by one single-threaded executor."""
     context = Context()
     rclpy.init(context=context)
     nodes: list[Any] = []
-    executor = MultiThreadedExecutor(num_threads=4, context=context)
+    executor = SingleThreadedExecutor(context=context)  # as `ros2 run` spins the node
     spinner = SpinThread(executor, name="test-graph")
     try:
         for factory in nodes_factories:
