@@ -89,7 +89,7 @@ def test_stop_reports_a_callback_past_the_deadline(context: Context) -> None:
 
 
 def test_stop_executor_after_spin_waits_then_shuts_down(context: Context) -> None:
-    """As the node's own spin ends: a context shutdown ends executor.spin(), a callback runs on."""
+    """A multi-threaded spin ends on a context shutdown while a callback runs on in its pool."""
     node = Blocker(context)
     executor = MultiThreadedExecutor(num_threads=2, context=context)
     executor.add_node(node)
