@@ -94,6 +94,9 @@ def main() -> None:
                         help="spin the node on a MultiThreadedExecutor of N threads instead of "
                              "its own executor (the node's before; docs/budgets.md)")
     args = parser.parse_args()
+    if args.multi_threaded < 0:
+        parser.error(f"--multi-threaded {args.multi_threaded}: expected a thread count >= 1 "
+                     "(0: the node's own executor)")
 
     import rclpy
     from diagnostic_msgs.msg import DiagnosticStatus
