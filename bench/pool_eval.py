@@ -7,7 +7,7 @@ evaluations of the same model on different sets (the original held-out sets and 
 later) are one larger sample. This reads their ``candidates.sets`` (each set's ordered pairs with
 the PSNR of the prediction to its own and to the other plan's true rollout; each set's first
 choice's success and its candidates' outcomes) and prints, per file and pooled: faithfulness
-(faithful pairs over pairs), faithfulness by predicted kind, and plan choice against random,
+(faithful pairs over pairs), optionally by predicted kind and by scene, and plan choice against random,
 each pooled ratio with the evaluation's own bootstrap interval over the sets. Files of
 different models, or two files holding the same set, are refused: the pool would not be one
 model on distinct sets. No model is run.
@@ -37,6 +37,8 @@ class Tally:
     """Per set: ordered pairs counted (pairs with near-identical true futures are not)."""
     by_kind: dict[str, tuple[int, int]] = field(default_factory=dict)
     """Predicted kind -> (faithful pairs, pairs)."""
+    by_scene: dict[str, tuple[int, int]] = field(default_factory=dict)
+    """Scene (task and variant, :func:`scene`) -> (faithful pairs, pairs)."""
     chosen: tuple[float, ...] = ()
     """Per set with a success: the first choice's success."""
     odds: tuple[float, ...] = ()
@@ -44,12 +46,24 @@ class Tally:
     names: tuple[str, ...] = ()
 
 
+def scene(set_name: str) -> str:
+    """The task and variant of a set named as `dreamx-phi sim candidates` names it
+    (``insertion_randomised_seed90300_candidates`` -> ``insertion_randomised``)."""
+    return set_name.split("_seed")[0]
+
+
+def _add(table: dict[str, tuple[int, int]], key: str, faithful: int, pairs: int) -> None:
+    a, n = table.get(key, (0, 0))
+    table[key] = (a + faithful, n + pairs)
+
+
 def tally(results: dict[str, Any]) -> Tally:
     """The per-set figures of one parsed ``results.json``."""
     m = margins(results)  # checks the plan-choice fields, names a broken set
     faithful: list[float] = []
     pairs: list[float] = []
-    by_kind: dict[str, list[int]] = {}
+    by_kind: dict[str, tuple[int, int]] = {}
+    by_scene: dict[str, tuple[int, int]] = {}
     names: list[str] = []
     for entry in results["candidates"]["sets"]:
         try:
@@ -59,15 +73,14 @@ def tally(results: dict[str, Any]) -> Tally:
         except (KeyError, TypeError, ValueError) as exc:
             raise ResultsError(f"set {entry.get('set', '?')!r}: {exc!r}; expected its pairs "
                                "(i, own_psnr, other_psnr) and its name") from exc
-        faithful.append(float(sum(own > other for _, own, other in own_other)))
+        wins = sum(own > other for _, own, other in own_other)
+        faithful.append(float(wins))
         pairs.append(float(len(own_other)))
+        _add(by_scene, scene(names[-1]), wins, len(own_other))
         for kind, own, other in own_other:
-            t = by_kind.setdefault(kind, [0, 0])
-            t[0] += own > other
-            t[1] += 1
-    return Tally(faithful=tuple(faithful), pairs=tuple(pairs),
-                 by_kind={k: (a, n) for k, (a, n) in by_kind.items()},
-                 chosen=m.chosen, odds=m.odds, names=tuple(names))
+            _add(by_kind, kind, int(own > other), 1)
+    return Tally(faithful=tuple(faithful), pairs=tuple(pairs), by_kind=by_kind,
+                 by_scene=by_scene, chosen=m.chosen, odds=m.odds, names=tuple(names))
 
 
 def pool(tallies: list[Tally]) -> Tally:
@@ -80,18 +93,20 @@ def pool(tallies: list[Tally]) -> Tally:
                                "disjoint sets")
         seen.update(t.names)
     by_kind: dict[str, tuple[int, int]] = {}
+    by_scene: dict[str, tuple[int, int]] = {}
     for t in tallies:
         for kind, (a, n) in t.by_kind.items():
-            a0, n0 = by_kind.get(kind, (0, 0))
-            by_kind[kind] = (a0 + a, n0 + n)
+            _add(by_kind, kind, a, n)
+        for name, (a, n) in t.by_scene.items():
+            _add(by_scene, name, a, n)
     return Tally(faithful=sum((t.faithful for t in tallies), ()),
-                 pairs=sum((t.pairs for t in tallies), ()), by_kind=by_kind,
+                 pairs=sum((t.pairs for t in tallies), ()), by_kind=by_kind, by_scene=by_scene,
                  chosen=sum((t.chosen for t in tallies), ()),
                  odds=sum((t.odds for t in tallies), ()),
                  names=sum((t.names for t in tallies), ()))
 
 
-def _lines(label: str, t: Tally, *, by_kind: bool) -> list[str]:
+def _lines(label: str, t: Tally, *, by_kind: bool, by_scene: bool) -> list[str]:
     lines = [f"{label}: {len(t.names)} sets, {len(t.chosen)} with a success"]
     a, n = sum(t.faithful), sum(t.pairs)
     if n:
@@ -105,6 +120,10 @@ def _lines(label: str, t: Tally, *, by_kind: bool) -> list[str]:
     if by_kind:
         for kind, (k_a, k_n) in sorted(t.by_kind.items()):
             lines.append(f"    predicting {kind}: {100 * k_a / k_n:.1f} % ({k_a}/{k_n})")
+    if by_scene:
+        for name, (s_a, s_n) in sorted(t.by_scene.items()):
+            if s_n:
+                lines.append(f"    in {name} sets: {100 * s_a / s_n:.1f} % ({s_a}/{s_n})")
     if t.chosen and sum(t.odds):
         model, odds = float(np.mean(t.chosen)), float(np.mean(t.odds))
         line = (f"  plan choice: {100 * model:.1f} % vs {100 * odds:.1f} % random, "
@@ -123,6 +142,9 @@ def main(argv: list[str] | None = None) -> int:
                              "--candidates ...` on disjoint sets")
     parser.add_argument("--by-kind", action="store_true",
                         help="also print faithfulness by the kind of plan predicted")
+    parser.add_argument("--by-scene", action="store_true",
+                        help="also print faithfulness by task and scene variant (from the sets' "
+                             "names, as `dreamx-phi sim candidates` writes them)")
     args = parser.parse_args(argv)
     tallies: list[Tally] = []
     models: dict[str, Path] = {}
@@ -141,9 +163,9 @@ def main(argv: list[str] | None = None) -> int:
     except ResultsError as exc:
         parser.error(str(exc))
     for path, t in zip(args.results, tallies, strict=True):
-        print("\n".join(_lines(str(path), t, by_kind=args.by_kind)))
+        print("\n".join(_lines(str(path), t, by_kind=args.by_kind, by_scene=args.by_scene)))
     if len(tallies) > 1:
-        print("\n".join(_lines("pooled", pooled, by_kind=args.by_kind)))
+        print("\n".join(_lines("pooled", pooled, by_kind=args.by_kind, by_scene=args.by_scene)))
     return 0
 
 

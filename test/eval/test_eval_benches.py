@@ -204,7 +204,10 @@ def test_pool_eval_adds_disjoint_sets_and_refuses_a_set_twice(
         tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     import json
 
-    from bench.pool_eval import main, pool, tally
+    from bench.pool_eval import main, pool, scene, tally
+
+    assert scene("insertion_randomised_seed90300_candidates") == "insertion_randomised"
+    assert scene("a1") == "a1"  # not named by `sim candidates`: the set is its own scene
 
     a = {"student": "m", "candidates": {"sets": [
         _scored("a1", [True, False], [22.0, 21.0], [True, True]),
@@ -219,6 +222,7 @@ def test_pool_eval_adds_disjoint_sets_and_refuses_a_set_twice(
     both = pool([ta, tb])
     assert sum(both.faithful) / sum(both.pairs) == 5 / 8
     assert both.by_kind == {"nominal": (4, 4), "wrong_arm": (1, 3), "stop_short": (0, 1)}
+    assert both.by_scene == {"a1": (2, 2), "a2": (1, 2), "b1": (2, 4)}
     assert both.chosen == (1.0, 0.0)
     assert both.odds == pytest.approx((0.5, 1 / 3))
     with pytest.raises(ValueError, match="'a1' is in two evaluations"):
@@ -228,11 +232,12 @@ def test_pool_eval_adds_disjoint_sets_and_refuses_a_set_twice(
         path = tmp_path / f"{name}.json"
         path.write_text(json.dumps(results))
         files.append(str(path))
-    assert main([*files, "--by-kind"]) == 0
+    assert main([*files, "--by-kind", "--by-scene"]) == 0
     out = capsys.readouterr().out
     assert "pooled: 3 sets, 2 with a success" in out
     assert "faithfulness: 62.50 % (5/8 pairs) (95 % bootstrap interval" in out
     assert "predicting wrong_arm: 33.3 % (1/3)" in out
+    assert "in b1 sets: 50.0 % (2/4)" in out
     assert "plan choice: 50.0 % vs 41.7 % random, 1.20x" in out
     other = tmp_path / "other_model.json"
     other.write_text(json.dumps({**b, "student": "n"}))
