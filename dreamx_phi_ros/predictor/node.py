@@ -543,9 +543,9 @@ def make_executor(node: Node) -> Executor:
 
     Single-threaded: every callback is short (inference has its own thread), and the pinned
     rclpy's ``MultiThreadedExecutor`` re-yields tasks its pool has not started yet, a busy loop
-    that holds the GIL (ros2/rclpy#1452, fixed after 7.1): with two threads it added p50 44-53
-    ms, p99 87-113 ms between a planner's publish and the node's rollout, and under a 30 Hz
-    camera the node took 309-464 of 600 images (docs/budgets.md, "The executor").
+    that holds the GIL (ros2/rclpy#1452, fixed by #1547 in Rolling): with two threads it added
+    p50 44-53 ms, p99 87-113 ms between a planner's publish and the node's rollout, and under a
+    30 Hz camera the node took 309-464 of 600 images (docs/budgets.md, "The executor").
     """
     executor = SingleThreadedExecutor(context=node.context)
     executor.add_node(node)
