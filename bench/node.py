@@ -90,6 +90,9 @@ def main() -> None:
                         help="the node's switch_interval_ms parameter (the interpreter's thread "
                              "switch interval; 0 leaves Python's 5 ms); default: the node's")
     parser.add_argument("--overhead-only", action="store_true", help="skip the load run")
+    parser.add_argument("--jpeg", action="store_true",
+                        help="the camera sends JPEG (image_transport: compressed), which the "
+                             "node decodes in its executor's thread")
     parser.add_argument("--multi-threaded", type=int, default=0, metavar="N",
                         help="spin the node on a MultiThreadedExecutor of N threads instead of "
                              "its own executor (the node's before; docs/budgets.md)")
@@ -105,14 +108,15 @@ def main() -> None:
     from rclpy.executors import Executor, MultiThreadedExecutor, SingleThreadedExecutor
     from rclpy.node import Node
     from rclpy.parameter import Parameter
-    from sensor_msgs.msg import Image
+    from sensor_msgs.msg import CompressedImage, Image
     from trajectory_msgs.msg import JointTrajectory
 
-    from bench.node_feeder import plan_messages
+    from bench.node_feeder import jpeg_frame, plan_messages
     from dreamx_phi_ros.predictor.api import PredictorLike, load_predictor
     from dreamx_phi_ros.predictor.node import PredictorNode, make_executor, qos_profile
     from dreamx_phi_ros.predictor.output import status_values
     from dreamx_phi_ros.predictor.spinning import SpinThread
+    from msg_adapters.compressed import array_to_compressed
     from msg_adapters.header import make_header
     from msg_adapters.image import array_to_image
 
@@ -124,12 +128,15 @@ def main() -> None:
     horizon = min(args.frames, int(model.max_frames))
     context = Context()
     rclpy.init(context=context)
-    overrides = [Parameter("image_qos", value="reliable"), Parameter("max_plan_age", value=1.0)]
+    overrides = [Parameter("image_qos", value="reliable"), Parameter("max_plan_age", value=1.0),
+                 Parameter("image_transport", value="compressed" if args.jpeg else "raw")]
     if args.switch_interval_ms is not None:
         overrides.append(Parameter("switch_interval_ms", value=float(args.switch_interval_ms)))
     node = PredictorNode(predictor=model, context=context, parameter_overrides=overrides)
     bench = Node("bench", context=context)
-    camera = bench.create_publisher(Image, "observation/image", qos_profile("reliable", 2))
+    camera = (bench.create_publisher(CompressedImage, "observation/image/compressed",
+                                     qos_profile("reliable", 2)) if args.jpeg
+              else bench.create_publisher(Image, "observation/image", qos_profile("reliable", 2)))
     plan_qos = qos_profile("reliable", 64)
     arms = {a: bench.create_publisher(PoseArray, f"plan/{a}", plan_qos) for a in ("left", "right")}
     gripper = bench.create_publisher(JointTrajectory, "plan/gripper", plan_qos)
@@ -165,8 +172,9 @@ def main() -> None:
     stamp_counter = [10**9]
 
     def send_image() -> None:
-        stamp = time.time_ns()
-        camera.publish(array_to_image(frame, "rgb8", header=make_header(stamp, "cam", "rclpy")))
+        header = make_header(time.time_ns(), "cam", "rclpy")
+        camera.publish(array_to_compressed(jpeg_frame(), "jpeg", header=header) if args.jpeg
+                       else array_to_image(frame, "rgb8", header=header))
 
     def send_plan() -> int:
         stamp_counter[0] += 1
@@ -217,7 +225,8 @@ def main() -> None:
         rss_load = rss_mib()
         feeder = subprocess.Popen(
             [sys.executable, "-m", "bench.node_feeder", "--seconds", str(args.seconds),
-             "--horizon", str(horizon), "--first-stamp", str(2 * 10**9)],
+             "--horizon", str(horizon), "--first-stamp", str(2 * 10**9),
+             *(["--jpeg"] if args.jpeg else [])],
             stdout=subprocess.PIPE, text=True, env=os.environ.copy())
         rss_samples = []
         while True:
@@ -237,7 +246,9 @@ def main() -> None:
                          if "latency_ms" in v]
         delta = {k: after.get(k, 0) - before.get(k, 0) for k in after}
         drops = {k: v for k, v in delta.items() if k.startswith("dropped_") and v}
-        print(f"load ({args.seconds:.0f} s, 30 Hz 480x640 camera, 10 Hz plans, {model.name}, {spun_on}): "
+        encoding = "jpeg" if args.jpeg else "rgb8"
+        print(f"load ({args.seconds:.0f} s, 30 Hz 480x640 {encoding} camera, 10 Hz plans, "
+              f"{model.name}, {spun_on}): "
               f"{delta.get('images_received', 0)} of {fed['images']} images, {sent_plans} plans sent, "
               f"{delta.get('rollouts_served', 0)} served, drops {drops or 'none'}, latency p50 "
               f"{np.percentile(latencies, 50):.1f} ms, p99 {np.percentile(latencies, 99):.1f} ms; "

@@ -1,9 +1,10 @@
 """The load of `bench.node`, from a process of its own: a camera and a planner at fixed rates.
 
-Run by `bench.node` (``python -m bench.node_feeder --seconds S``): publishes 480x640 rgb8 images on
-``observation/image`` at ``--camera-hz`` and complete plans (``plan/left``, ``plan/right``,
-``plan/gripper``, stamps counting up from ``--first-stamp``) at ``--plan-hz`` for ``--seconds``
-once the predictor has subscribed, then prints one JSON line: images and plans sent.
+Run by `bench.node` (``python -m bench.node_feeder --seconds S``): publishes 480x640 rgb8 images
+on ``observation/image`` (``--jpeg``: JPEG on ``observation/image/compressed``) at
+``--camera-hz`` and complete plans (``plan/left``, ``plan/right``, ``plan/gripper``, stamps
+counting up from ``--first-stamp``) at ``--plan-hz`` for ``--seconds`` once the predictor has
+subscribed, then prints one JSON line: images and plans sent.
 
 A robot's camera driver and planner are other processes than the predictor. Published from
 the predictor's own process, the camera takes Python time (and the GIL) from the node: in one
@@ -19,6 +20,7 @@ import time
 from typing import Any
 
 import numpy as np
+import numpy.typing as npt
 
 
 def plan_messages(horizon: int, period_s: float, stamp_ns: int) -> tuple[Any, Any]:
@@ -38,6 +40,15 @@ def plan_messages(horizon: int, period_s: float, stamp_ns: int) -> tuple[Any, An
     return arm, gripper
 
 
+def jpeg_frame() -> npt.NDArray[np.uint8]:
+    """A 480x640 frame that compresses as a camera's does (smooth shading, a little noise),
+    not as the raw load's random pixels, which JPEG cannot compress."""
+    rows, cols = np.mgrid[0:480, 0:640]
+    rgb = np.stack([rows * 255 / 479, cols * 255 / 639, (rows + cols) * 255 / 1118], axis=-1)
+    noise = np.random.default_rng(0).normal(0.0, 4.0, rgb.shape)
+    return np.clip(rgb + noise, 0, 255).astype(np.uint8)
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--seconds", type=float, required=True)
@@ -48,6 +59,8 @@ def main(argv: list[str] | None = None) -> int:
                         help="stamp (ns) of the first plan; each next one adds 1")
     parser.add_argument("--wait", type=float, default=30.0,
                         help="seconds to wait for the predictor's subscriptions")
+    parser.add_argument("--jpeg", action="store_true",
+                        help="publish JPEG CompressedImage on observation/image/compressed")
     args = parser.parse_args(argv)
     if args.camera_hz <= 0 or args.plan_hz <= 0 or args.horizon < 1:
         parser.error("--camera-hz and --plan-hz must be > 0 and --horizon >= 1")
@@ -55,16 +68,19 @@ def main(argv: list[str] | None = None) -> int:
     import rclpy
     from geometry_msgs.msg import PoseArray
     from rclpy.node import Node
-    from sensor_msgs.msg import Image
+    from sensor_msgs.msg import CompressedImage, Image
     from trajectory_msgs.msg import JointTrajectory
 
     from dreamx_phi_ros.predictor.node import qos_profile
+    from msg_adapters.compressed import array_to_compressed
     from msg_adapters.header import make_header
     from msg_adapters.image import array_to_image
 
     rclpy.init()
     node = Node("bench_feeder")
-    camera = node.create_publisher(Image, "observation/image", qos_profile("reliable", 2))
+    camera = (node.create_publisher(CompressedImage, "observation/image/compressed",
+                                    qos_profile("reliable", 2)) if args.jpeg
+              else node.create_publisher(Image, "observation/image", qos_profile("reliable", 2)))
     plan_qos = qos_profile("reliable", 64)
     arms = [node.create_publisher(PoseArray, f"plan/{a}", plan_qos) for a in ("left", "right")]
     gripper = node.create_publisher(JointTrajectory, "plan/gripper", plan_qos)
@@ -75,14 +91,18 @@ def main(argv: list[str] | None = None) -> int:
                              f"{gripper.topic_name} within {args.wait} s")
         time.sleep(0.01)
 
-    frame = np.random.default_rng(0).integers(0, 255, (480, 640, 3), dtype=np.uint8)
+    if args.jpeg:
+        image: Any = array_to_compressed(jpeg_frame(), "jpeg", frame_id="cam")
+    else:
+        frame = np.random.default_rng(0).integers(0, 255, (480, 640, 3), dtype=np.uint8)
+        image = array_to_image(frame, "rgb8", header=make_header(0, "cam", "rclpy"))
     stamp, images, plans = args.first_stamp, 0, 0
     started = time.perf_counter()
     next_image = next_plan = started
     while (now := time.perf_counter()) - started < args.seconds:
         if now >= next_image:
-            camera.publish(array_to_image(frame, "rgb8",
-                                          header=make_header(time.time_ns(), "cam", "rclpy")))
+            image.header = make_header(time.time_ns(), "cam", "rclpy")
+            camera.publish(image)
             images += 1
             next_image += 1 / args.camera_hz
         if now >= next_plan:
