@@ -1,0 +1,40 @@
+"""`bench.node` runs end to end on a short load: the overhead and load lines it prints.
+
+A smoke test, not a timing: the figures are printed by the bench and read by people
+(docs/budgets.md); here only that both runs complete and the node served what it was sent.
+"""
+
+from __future__ import annotations
+
+import os
+import re
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+@pytest.mark.parametrize("options", [[], ["--jpeg", "--multi-threaded", "2"]],
+                         ids=["single-raw", "multi-jpeg"])
+def test_bench_node_runs_its_overhead_and_load(options: list[str]) -> None:
+    env = dict(os.environ, PYTHONPATH=str(ROOT))
+    result = subprocess.run(
+        [sys.executable, "-m", "bench.node", "--plans", "5", "--seconds", "2", "--model-ms", "5",
+         *options], capture_output=True, text=True, timeout=120, env=env, cwd=ROOT)
+    assert result.returncode == 0, result.stderr[-2000:]
+    out = result.stdout
+    overhead = re.search(r"overhead \((\d+) plans", out)
+    assert overhead is not None, out
+    assert overhead.group(1) == "5"
+    load = re.search(r"(\d+) of (\d+) images, (\d+) plans sent, (\d+) served", out)
+    assert load is not None, out
+    images, sent_images, plans, served = (int(v) for v in load.groups())
+    # a smoke test on a shared CPU: the node took images and served plans, none invented
+    assert 0 < images <= sent_images
+    assert 0 < served <= plans
+    spun = "2-thread MultiThreadedExecutor" if options else "SingleThreadedExecutor"
+    assert spun in out
+    assert ("jpeg camera" in out) == bool(options)
