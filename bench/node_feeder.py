@@ -91,18 +91,21 @@ def main(argv: list[str] | None = None) -> int:
                              f"{gripper.topic_name} within {args.wait} s")
         time.sleep(0.01)
 
-    if args.jpeg:
-        image: Any = array_to_compressed(jpeg_frame(), "jpeg", frame_id="cam")
-    else:
-        frame = np.random.default_rng(0).integers(0, 255, (480, 640, 3), dtype=np.uint8)
-        image = array_to_image(frame, "rgb8", header=make_header(0, "cam", "rclpy"))
+    # A raw frame is built for every publish, as a driver fills a new one; the JPEG is encoded
+    # once and stamped again (the encode is a camera driver's cost, not the node's).
+    frame = np.random.default_rng(0).integers(0, 255, (480, 640, 3), dtype=np.uint8)
+    jpeg = array_to_compressed(jpeg_frame(), "jpeg", frame_id="cam") if args.jpeg else None
     stamp, images, plans = args.first_stamp, 0, 0
     started = time.perf_counter()
     next_image = next_plan = started
     while (now := time.perf_counter()) - started < args.seconds:
         if now >= next_image:
-            image.header = make_header(time.time_ns(), "cam", "rclpy")
-            camera.publish(image)
+            header = make_header(time.time_ns(), "cam", "rclpy")
+            if jpeg is not None:
+                jpeg.header = header
+                camera.publish(jpeg)
+            else:
+                camera.publish(array_to_image(frame, "rgb8", header=header))
             images += 1
             next_image += 1 / args.camera_hz
         if now >= next_plan:
