@@ -79,6 +79,10 @@ def tally(results: dict[str, Any]) -> Tally:
         _add(by_scene, scene(names[-1]), wins, len(own_other))
         for kind, own, other in own_other:
             _add(by_kind, kind, int(own > other), 1)
+    if len(set(names)) != len(names):
+        twice = sorted({n for n in names if names.count(n) > 1})
+        raise ResultsError(f"set {twice[0]!r} was evaluated twice in one results.json (the same "
+                           "bag given twice to --candidates?): its pairs would count twice")
     return Tally(faithful=tuple(faithful), pairs=tuple(pairs), by_kind=by_kind,
                  by_scene=by_scene, chosen=m.chosen, odds=m.odds, names=tuple(names))
 

@@ -227,6 +227,9 @@ def test_pool_eval_adds_disjoint_sets_and_refuses_a_set_twice(
     assert both.odds == pytest.approx((0.5, 1 / 3))
     with pytest.raises(ValueError, match="'a1' is in two evaluations"):
         pool([ta, ta])
+    doubled = {"candidates": {"sets": a["candidates"]["sets"] * 2}}
+    with pytest.raises(ValueError, match="'a1' was evaluated twice in one results.json"):
+        tally(doubled)
     files = []
     for name, results in (("a", a), ("b", b)):
         path = tmp_path / f"{name}.json"

@@ -563,3 +563,13 @@ def test_eval_decoder_reaches_the_student_and_the_report_says_so(
     folder = save_checkpoint(tmp_path / "tiny", build_model(preset("tiny"), seed=0))
     with pytest.raises(EvalError, match="no tiny decoder here"):
         evaluation.load_model(folder, "tiny")
+
+
+def test_eval_refuses_a_candidate_set_given_twice(tmp_path: Path) -> None:
+    from dreamx_phi_ros.evaluation.command import evaluate
+
+    again = CANDIDATES.parent / ".." / CANDIDATES.parent.name / CANDIDATES.name  # same bag
+    with pytest.raises(EvalError, match="given twice"):
+        evaluate(tmp_path / "no-model", tmp_path / "out", EvalConfig(), teacher_path=None,
+                 dataset=None, candidates=[CANDIDATES, again])
+    assert not (tmp_path / "out").exists()
