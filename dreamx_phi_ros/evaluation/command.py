@@ -52,9 +52,9 @@ def evaluate(student_path: Path, out: Path, config: EvalConfig, *, teacher_path:
         raise EvalError("nothing to evaluate: give --dataset (held-out clips) and/or --candidates")
     seen: dict[Path, Path] = {}
     for bag in candidates:
-        first = seen.setdefault(bag.resolve(), bag)
-        if first is not bag:  # its pairs and its plan choice would count twice
-            raise EvalError(f"candidate set {bag} is given twice (also as {first})")
+        if bag.resolve() in seen:  # its pairs and its plan choice would count twice
+            raise EvalError(f"candidate set {bag} is given twice (also as {seen[bag.resolve()]})")
+        seen[bag.resolve()] = bag
     torch.manual_seed(config.seed)
     started = time.perf_counter()
     student = load_model(student_path, decoder)
