@@ -95,12 +95,14 @@ def margins(results: dict[str, Any], *, tie_db: float = 0.1) -> Margins:
                    odds=tuple(odds))
 
 
-def _choice_line(m: Margins) -> list[str]:
-    if not m.sets or not sum(m.odds):
+def choice_lines(chosen: tuple[float, ...], odds_per_set: tuple[float, ...]) -> list[str]:
+    """The plan-choice line: model vs random, the ratio and its bootstrap interval over the sets
+    (none without a set with a success)."""
+    if not chosen or not sum(odds_per_set):
         return []
-    model, odds = float(np.mean(m.chosen)), float(np.mean(m.odds))
+    model, odds = float(np.mean(chosen)), float(np.mean(odds_per_set))
     line = f"  plan choice: {100 * model:.1f} % vs {100 * odds:.1f} % random, {model / odds:.2f}x"
-    interval = ratio_interval(list(m.chosen), list(m.odds))
+    interval = ratio_interval(list(chosen), list(odds_per_set))
     if interval is not None:
         line += f" (95 % bootstrap interval over the sets {interval[0]:.2f}x to {interval[1]:.2f}x)"
     return [line]
@@ -110,7 +112,7 @@ def _report(path: Path, m: Margins, tie_db: float) -> str:
     first = ", ".join(f"{k} {v:g}" for k, v in sorted(m.first.items(), key=lambda kv: -kv[1]))
     lines = [f"{path}: {m.sets} sets with a success",
              f"  first choices: {first or '-'}",
-             *_choice_line(m),
+             *choice_lines(m.chosen, m.odds),
              f"  a failing candidate above the goal's own plan: {m.goal_beaten} of {m.sets} sets"]
     if m.margins_db:
         by = ", ".join(f"{k} {v}" for k, v in m.beaten_by.most_common())

@@ -21,9 +21,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
-from bench.choice_margins import ResultsError, margins
+from bench.choice_margins import ResultsError, choice_lines, margins
 from dreamx_phi_ros.evaluation.metrics import ratio_interval
 
 
@@ -128,15 +126,7 @@ def _lines(label: str, t: Tally, *, by_kind: bool, by_scene: bool) -> list[str]:
         for name, (s_a, s_n) in sorted(t.by_scene.items()):
             if s_n:
                 lines.append(f"    in {name} sets: {100 * s_a / s_n:.1f} % ({s_a}/{s_n})")
-    if t.chosen and sum(t.odds):
-        model, odds = float(np.mean(t.chosen)), float(np.mean(t.odds))
-        line = (f"  plan choice: {100 * model:.1f} % vs {100 * odds:.1f} % random, "
-                f"{model / odds:.2f}x")
-        interval = ratio_interval(list(t.chosen), list(t.odds))
-        if interval is not None:
-            line += f" (95 % bootstrap interval over the sets {interval[0]:.2f}x to {interval[1]:.2f}x)"
-        lines.append(line)
-    return lines
+    return lines + choice_lines(t.chosen, t.odds)
 
 
 def main(argv: list[str] | None = None) -> int:
