@@ -88,6 +88,14 @@ class Recording:
         """The camera frame closest to ``stamp`` if it is within ``tolerance_ns``."""
         return _nearest(self.stamps_ns, self.frames, stamp, tolerance_ns)
 
+    def observation_at(self, stamp: int, tolerance_ns: int) -> npt.NDArray[np.uint8] | None:
+        """The last camera frame at or before ``stamp`` if it is within ``tolerance_ns``: what a
+        robot had seen when it planned (a later frame would show part of the future)."""
+        index = bisect.bisect_right(self.stamps_ns, stamp) - 1
+        if index < 0 or stamp - self.stamps_ns[index] > tolerance_ns:
+            return None
+        return self.frames[index]
+
     def instruction_at(self, stamp: int) -> str:
         """The last instruction logged at or before ``stamp`` (else the first one, else '')."""
         before = [text for t, text in self.instructions if t <= stamp]

@@ -11,8 +11,13 @@ image. Candidates are ranked by goal distance when there is a goal, else by PSNR
 Plans are predicted up to ``--horizon`` frames (pose 0 included; by default the model's
 ``max_frames``, one window). A longer horizon chains windows, each starting from the previous
 window's last predicted frame (:mod:`dreamx_phi_ros.predictor.chain`), so that a goal reached
-after 1.6 s can be compared; errors compound over the windows. Longer plans are cut at the
-horizon.
+after 1.6 s can be compared; errors compound over the windows. The bag's longer plans are cut at
+the horizon; a ``--candidates`` file's longer plans are refused (they were written for this run).
+With a goal, each candidate's distance is that of its own last predicted frame (a plan that ends
+earlier is judged where it ends). Candidates with equal scores share a rank.
+
+The observation for a plan stamp is the last camera frame at or before it (within half a plan
+period): a frame recorded after the stamp would show the model part of the future.
 
 The report folder holds ``index.html``, ``sheets/*.png``, ``videos/*.mp4``, ``results.json`` and
 ``predictions/`` (an MCAP rosbag2 bag). It is built in a temporary folder and renamed into place.
@@ -22,6 +27,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import re
 import shutil
 import time
 from dataclasses import dataclass
@@ -34,9 +40,12 @@ import numpy.typing as npt
 from dreamx_phi_ros.errors import DreamXError
 from dreamx_phi_ros.predictor.api import ARM_NAMES, PredictorLike
 from dreamx_phi_ros.predictor.chain import predict_chained
-from dreamx_phi_ros.predictor.core import Plan
+from dreamx_phi_ros.predictor.core import GRIPPER_TOLERANCE, Plan
 from dreamx_phi_ros.scoring import metrics, report
 from dreamx_phi_ros.scoring.replay import Candidate, Recording, read_recording
+
+POSE_TOLERANCE = 1e-4
+"""How far a file plan's rotation may be from orthonormal, and its last row from [0, 0, 0, 1]."""
 
 
 class ScoreError(DreamXError):
@@ -126,7 +135,8 @@ def run(args: argparse.Namespace) -> int:
     predictor = load_predictor(str(checkpoint), device=args.device, dtype=args.dtype,
                                threads=args.threads or None, decoder=args.decoder)
     results = score_bag(config, predictor)
-    best = [o["candidates"][0]["name"] for o in results["observations"] if o["candidates"]]
+    best = [" = ".join(c["name"] for c in o["candidates"] if c["rank"] == 1)
+            for o in results["observations"] if o["candidates"]]
     print(f"scored {results['scored']} candidates at {len(results['observations'])} observation "
           f"times (best: {', '.join(best) or 'none'}) in {results['seconds']:.1f} s; report: "
           f"{config.out / 'index.html'}")
@@ -146,6 +156,11 @@ def score_bag(config: ScoreConfig, predictor: PredictorLike) -> dict[str, Any]:
         raise ScoreError(f"bag {config.bag}: {recording.camera_topic} has no images")
     goal = _goal(config.goal, size) if config.goal else None
     extra = _file_candidates(config.candidates_file, horizon)
+    clash = sorted({c.name for c in extra} & {c.name for group in recording.plans.values()
+                                               for c in group})
+    if clash:
+        raise ScoreError(f"--candidates {config.candidates_file}: names {clash} are plan groups "
+                         f"of the bag too; rename them in the file")
     chosen = _choose(recording, config)
     if not chosen:
         raise ScoreError(f"bag {config.bag}: no plan stamp matches the chosen times; plans span "
@@ -209,10 +224,10 @@ def _score_time(index: int, stamp: int, t0: int, candidates: list[Candidate],
                 goal: npt.NDArray[np.uint8] | None, seed: int, folder: Path,
                 bag: report.PredictionBag) -> dict[str, Any]:
     period = candidates[0].plan.period_ns
-    frame = recording.frame_near(stamp, period // 2)
+    frame = recording.observation_at(stamp, period // 2)
     if frame is None:
-        raise ScoreError(f"no {recording.camera_topic} frame within {period / 2e9:.3f} s of the "
-                         f"plan stamp {stamp}")
+        raise ScoreError(f"no {recording.camera_topic} frame at or up to {period / 2e9:.3f} s "
+                         f"before the plan stamp {stamp}")
     instruction = recording.instruction_at(stamp)
     rollouts: dict[str, npt.NDArray[np.uint8]] = {}
     for horizon in sorted({c.plan.horizon for c in candidates}):
@@ -248,18 +263,27 @@ def _score_time(index: int, stamp: int, t0: int, candidates: list[Candidate],
         entry.update(sheet=f"sheets/{base}.png", video=f"videos/{base}.mp4")
         scored.append(entry)
     if goal is not None:
-        scored.sort(key=lambda e: e["goal_distance"])
+        key = [e["goal_distance"] for e in scored]
     elif any(e["psnr_db"] is not None for e in scored):
-        scored.sort(key=lambda e: -(e["psnr_db"] if e["psnr_db"] is not None else -np.inf))
-    for rank, entry in enumerate(scored, start=1):
+        key = [-(e["psnr_db"] if e["psnr_db"] is not None else -np.inf) for e in scored]
+    else:
+        key = [0.0] * len(scored)
+    for entry, rank in zip(scored, competition_ranks(key), strict=True):
         entry["rank"] = rank
+    scored.sort(key=lambda e: e["rank"])
     return {"stamp_ns": stamp, "time_s": (stamp - t0) / 1e9, "instruction": instruction,
             "candidates": scored}
 
 
+def competition_ranks(keys: list[float]) -> list[int]:
+    """Rank 1 for the lowest key; equal keys share a rank and the next rank skips (1, 1, 3)."""
+    order = sorted(keys)
+    return [order.index(k) + 1 for k in keys]
+
+
 def _choose(recording: Recording, config: ScoreConfig) -> list[int]:
     stamps = sorted(s for s in recording.plans
-                    if recording.frame_near(s, recording.plans[s][0].plan.period_ns // 2)
+                    if recording.observation_at(s, recording.plans[s][0].plan.period_ns // 2)
                     is not None)
     if config.at_s:
         t0 = recording.stamps_ns[0]
@@ -297,31 +321,73 @@ def _goal(path: Path, size: tuple[int, ...]) -> npt.NDArray[np.uint8]:
     return fit_frame(np.ascontiguousarray(image[:, :, ::-1]), (int(size[0]), int(size[1])))
 
 
+NAME = re.compile(r"^[A-Za-z0-9_.-]+$")
+"""A candidate's name: it names report files and a bag topic."""
+
+
 def _file_candidates(path: Path | None, max_frames: int) -> list[Candidate]:
+    """The plans of a ``--candidates`` file, checked as the node checks a plan (finite SE(3)
+    poses, openings in [0, 1], a positive period) and with unique, file-safe names."""
     if path is None:
         return []
     try:
         data = np.load(path, allow_pickle=False)
-        poses, grippers = np.asarray(data["poses"], np.float64), np.asarray(data["grippers"])
-        names = [str(n) for n in data["names"]] if "names" in data else None
+        poses, grippers = np.asarray(data["poses"], np.float64), np.asarray(data["grippers"],
+                                                                            np.float64)
+        names = [str(n) for n in np.atleast_1d(data["names"])] if "names" in data else None
         period_s = float(data["period_s"]) if "period_s" in data else 0.1
-    except (OSError, KeyError, ValueError) as error:
+    except (OSError, KeyError, ValueError, TypeError) as error:
         raise ScoreError(f"--candidates {path}: expected an .npz with poses and grippers "
                          f"({error})") from error
     arms = len(ARM_NAMES)
     if poses.ndim != 5 or poses.shape[1:2] != (arms,) or poses.shape[3:] != (4, 4) or (
         grippers.shape != poses.shape[:3]
-    ):
+    ) or poses.shape[0] < 1 or poses.shape[2] < 1:
         raise ScoreError(f"--candidates {path}: poses {poses.shape}, grippers {grippers.shape}; "
-                         f"expected (K, {arms}, T, 4, 4) and (K, {arms}, T)")
+                         f"expected (K, {arms}, T, 4, 4) and (K, {arms}, T) with K, T >= 1")
     if poses.shape[2] > max_frames:
         raise ScoreError(f"--candidates {path}: horizon {poses.shape[2]} exceeds the scoring "
                          f"horizon {max_frames} (the model's max_frames unless --horizon)")
-    names = names or [f"file_{k}" for k in range(poses.shape[0])]
+    if not np.isfinite(period_s) or period_s <= 0.0:
+        raise ScoreError(f"--candidates {path}: period_s = {period_s}; expected a positive "
+                         "number of seconds")
+    count = poses.shape[0]
+    names = names if names is not None else [f"file_{k}" for k in range(count)]
+    if len(names) != count:
+        raise ScoreError(f"--candidates {path}: {len(names)} names for {count} plans")
+    bad = [n for n in names if not NAME.match(n)]
+    if bad:
+        raise ScoreError(f"--candidates {path}: names {bad} are not made of letters, digits, "
+                         "'_', '.' and '-' (a name names report files)")
+    if len(set(names)) != count:
+        raise ScoreError(f"--candidates {path}: names {names} repeat; each plan needs its own")
+    for k in range(count):
+        _check_plan(path, names[k], poses[k], grippers[k])
     return [Candidate(name=names[k], plan=Plan(stamp_ns=0, period_ns=round(period_s * 1e9),
-                                               poses=poses[k], grippers=grippers[k],
+                                               poses=poses[k],
+                                               grippers=np.clip(grippers[k], 0.0, 1.0),
                                                received_s=0.0))
-            for k in range(poses.shape[0])]
+            for k in range(count)]
+
+
+def _check_plan(path: Path, name: str, poses: npt.NDArray[np.float64],
+                grippers: npt.NDArray[np.float64]) -> None:
+    """One file plan: (arms, T, 4, 4) rigid transforms and (arms, T) openings in [0, 1]."""
+    where = f"--candidates {path}: plan {name!r}"
+    if not np.isfinite(poses).all() or not np.isfinite(grippers).all():
+        raise ScoreError(f"{where} holds NaN or infinite values")
+    rotation = poses[..., :3, :3]
+    orthonormal = np.abs(rotation @ np.swapaxes(rotation, -1, -2) - np.eye(3)).max()
+    bottom = np.abs(poses[..., 3, :] - np.array([0.0, 0.0, 0.0, 1.0])).max()
+    if orthonormal > POSE_TOLERANCE or bottom > POSE_TOLERANCE or (
+        np.linalg.det(rotation) <= 0.0
+    ).any():
+        raise ScoreError(f"{where}: the poses are not rigid transforms (rotation off orthonormal "
+                         f"by {orthonormal:.2e}, last row off [0, 0, 0, 1] by {bottom:.2e}; "
+                         f"tolerance {POSE_TOLERANCE})")
+    if (grippers < -GRIPPER_TOLERANCE).any() or (grippers > 1 + GRIPPER_TOLERANCE).any():
+        raise ScoreError(f"{where}: gripper openings span [{grippers.min():.3f}, "
+                         f"{grippers.max():.3f}]; expected [0, 1]")
 
 
 def _restamp(plan: Plan, stamp: int) -> Plan:

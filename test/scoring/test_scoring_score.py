@@ -348,3 +348,70 @@ def test_a_horizon_past_the_model_window_chains_windows(tmp_path: Path) -> None:
     assert predictor.calls.count(("predict", 1)) == later >= 2 * len(own)
     with pytest.raises(ScoreError, match="--horizon 0"):
         ScoreConfig(bag=bag, out=tmp_path / "r2", horizon=0)
+
+
+def _npz(path: Path, count: int = 2, **fields: object) -> Path:
+    """A --candidates file of ``count`` 4-pose plans, with ``fields`` replacing or adding keys."""
+    data: dict[str, object] = {"poses": np.tile(np.eye(4), (count, 2, 4, 1, 1)),
+                               "grippers": np.zeros((count, 2, 4))}
+    data.update(fields)
+    np.savez(path, **data)  # type: ignore[arg-type]
+    return path
+
+
+def _bent() -> np.ndarray:
+    poses = np.tile(np.eye(4), (2, 2, 4, 1, 1))
+    poses[1, 0, 2, 0, 0] = 2.0  # a scaled axis: not a rotation
+    return poses
+
+
+def _with_nan() -> np.ndarray:
+    poses = np.tile(np.eye(4), (2, 2, 4, 1, 1))
+    poses[0, 1, 3, 1, 3] = np.nan
+    return poses
+
+
+@pytest.mark.parametrize(("fields", "message"), [
+    ({"names": np.array(["a", "a"])}, r"names \['a', 'a'\] repeat"),
+    ({"names": np.array(["a"])}, "1 names for 2 plans"),
+    ({"names": np.array(["a", "b/c"])}, r"names \['b/c'\] are not made of letters"),
+    ({"names": np.array(["a", "recorded"])}, r"names \['recorded'\] are plan groups of the bag"),
+    ({"period_s": 0.0}, "period_s = 0.0; expected a positive"),
+    ({"grippers": np.full((2, 2, 4), 7.0)}, r"plan 'file_0': gripper openings span \[7.000"),
+    ({"poses": _with_nan()}, "plan 'file_0' holds NaN"),
+    ({"poses": _bent()}, "plan 'file_1': the poses are not rigid transforms"),
+])
+def test_a_bad_candidates_file_is_named_before_any_prediction(
+        tmp_path: Path, fields: dict[str, object], message: str) -> None:
+    bag = tmp_path / "demo"
+    write_bag(bag, candidates=False)
+    predictor = EncodingPredictor(image_size=(12, 16), max_frames=5)
+    with pytest.raises(ScoreError, match=message):
+        score_bag(ScoreConfig(bag=bag, out=tmp_path / "r", limit=1,
+                              candidates_file=_npz(tmp_path / "c.npz", **fields)), predictor)
+    assert predictor.calls == []
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["c.npz", "demo"]
+
+
+def test_equal_scores_share_a_rank(tmp_path: Path) -> None:
+    bag = tmp_path / "demo"
+    write_bag(bag, candidates=False)
+    file = _npz(tmp_path / "c.npz", names=np.array(["same_a", "same_b"]))  # two identical plans
+    predictor = EncodingPredictor(image_size=(12, 16), max_frames=5)
+    results = score_bag(ScoreConfig(bag=bag, out=tmp_path / "r", limit=1, candidates_file=file),
+                        predictor)
+    ranks = {c["name"]: c["rank"] for c in results["observations"][0]["candidates"]}
+    assert ranks["same_a"] == ranks["same_b"]
+    assert sorted(ranks.values()) in ([1, 1, 3], [1, 2, 2])
+
+
+def test_the_observation_is_the_last_frame_at_or_before_the_plan_stamp() -> None:
+    from dreamx_phi_ros.scoring.replay import Recording
+
+    before, after = np.zeros((2, 2, 3), np.uint8), np.ones((2, 2, 3), np.uint8)
+    recording = Recording(camera_topic="/c", stamps_ns=[940, 1040], frames=[before, after])
+    assert recording.frame_near(1000, 50) is after  # the nearest, for a recorded future
+    assert recording.observation_at(1000, 100) is before  # never a frame from after the stamp
+    assert recording.observation_at(1000, 50) is None  # 60 ns before: outside the tolerance
+    assert recording.observation_at(1040, 0) is after
+    assert recording.observation_at(900, 500) is None
