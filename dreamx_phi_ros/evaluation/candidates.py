@@ -32,6 +32,8 @@ class CandidateSet:
     """(K, N, H, W, 3) true frames."""
     period_s: float = 0.1
     """Seconds between the planned poses, and between the true frames."""
+    seed: int | None = None
+    """The simulator seed of the start state, where the bag's index records it."""
 
 
 def choose(scores: list[float], success: NDArray[np.bool_]) -> tuple[list[int], float]:
@@ -79,22 +81,48 @@ def read_candidate_set(bag: Path, camera: str) -> CandidateSet:
     if index is None or start is None:
         raise EvalError(f"{bag}: no /candidates/index or no /observation/{camera}/image/compressed "
                         "message; expected a bag of `dreamx-phi sim candidates` with that camera")
-    cands = index["candidates"]
+    try:
+        cands = list(index["candidates"])
+        kinds = [str(c["kind"]) for c in cands]
+        success = np.array([bool(c["success"]) for c in cands])
+        ids = [str(c["id"]) for c in cands]
+        period_s = float(index["period_ns"]) / 1e9
+    except (KeyError, TypeError, ValueError) as exc:
+        raise EvalError(f"{bag}: /candidates/index lacks {exc} (expected period_ns and candidates "
+                        "with id, kind and success)") from exc
+    if not cands:
+        raise EvalError(f"{bag}: /candidates/index lists no candidates")
     poses, grips, videos = [], [], []
-    for c in cands:
-        cid = c["id"]
+    for cid in ids:
+        missing = [part for part in ("plan/left", "plan/right", "plan/gripper")
+                   if (cid, part) not in plans] + ([f"{camera}/image/compressed"]
+                                                   if cid not in frames else [])
+        if missing:
+            raise EvalError(f"{bag}: candidate {cid} has no /candidates/{cid}/"
+                            f"{{{', '.join(missing)}}} message")
         left = posearray_to_matrices(plans[(cid, "plan/left")])
         right = posearray_to_matrices(plans[(cid, "plan/right")])
         names, pos, _ = jointtrajectory_to_arrays(plans[(cid, "plan/gripper")])
+        if "left" not in names or "right" not in names or not (
+            left.shape[0] == right.shape[0] == pos.shape[0]
+        ):
+            raise EvalError(f"{bag}: candidate {cid}'s plan has {left.shape[0]} left and "
+                            f"{right.shape[0]} right poses and gripper joints {list(names)} with "
+                            f"{pos.shape[0]} points; expected one length and joints left, right")
         order = [names.index("left"), names.index("right")]
         poses.append(np.stack([left, right]))
         grips.append(pos[:, order].T)
         videos.append(np.stack([f for _, f in sorted(frames[cid], key=lambda t: t[0])]))
-    return CandidateSet(name=bag.name, frame=start, instruction=instruction,
-                        kinds=[c["kind"] for c in cands],
-                        success=np.array([bool(c["success"]) for c in cands]),
-                        poses=np.stack(poses), grippers=np.stack(grips), frames=np.stack(videos),
-                        period_s=float(index["period_ns"]) / 1e9)
+    shapes = {v.shape for v in videos}
+    lengths = {p.shape[1] for p in poses}
+    if len(shapes) > 1 or len(lengths) > 1:
+        raise EvalError(f"{bag}: the candidates differ in frames {sorted(v.shape[0] for v in videos)}"
+                        f" or plan lengths {sorted(lengths)}; expected one future per candidate, "
+                        "all of one length (a truncated bag?)")
+    return CandidateSet(name=bag.name, frame=start, instruction=instruction, kinds=kinds,
+                        success=success, poses=np.stack(poses), grippers=np.stack(grips),
+                        frames=np.stack(videos), period_s=period_s,
+                        seed=index.get("seed") if isinstance(index.get("seed"), int) else None)
 
 
 def candidate_figures(student: Any, sets: list[CandidateSet], config: EvalConfig,
@@ -144,13 +172,18 @@ def candidate_figures(student: Any, sets: list[CandidateSet], config: EvalConfig
                               "other_psnr": other, "true_diff": diff})
         faithful_per_set.append(float(sum(p["own_psnr"] > p["other_psnr"] for p in pairs)))
         counted_per_set.append(float(len(pairs)))
-        entry: dict[str, Any] = {"set": cs.name, "kinds": cs.kinds,
+        entry: dict[str, Any] = {"set": cs.name, "seed": cs.seed, "kinds": cs.kinds,
                                  "success": cs.success.tolist(), "pairs": pairs}
         if cs.success.any():
             h = cs.frames.shape[1] if config.choice_horizon is None else config.choice_horizon
             h = min(h, cs.poses.shape[2], cs.frames.shape[1])
             w = min(h, n)
-            window = set_choice(cs, pred[:, w - 1], true[:, w - 1], w, config)
+            # frame w - 1 of an n-frame rollout also saw poses w..n-1 (the model is not causal
+            # in time): a choice before the window's end is predicted from the poses up to it
+            short = pred if w == n else student.predict_many(
+                fit_frames(cs.frame[None], size)[0], cs.instruction, cs.poses[:, :, :w],
+                cs.grippers[:, :, :w], seed=config.seed)
+            window = set_choice(cs, short[:, w - 1], true[:, w - 1], w, config)
             entry.update(window)
             if h > n:  # past one window: chain windows (dreamx_phi_ros.predictor.chain)
                 chained = predict_chained(student, fit_frames(cs.frame[None], size)[0], cs.instruction,

@@ -7,15 +7,20 @@ import argparse
 import json
 import os
 import shutil
+import sys
 import time
 from dataclasses import asdict
 from pathlib import Path
 from typing import Any
 
-from dreamx_phi_ros.evaluation.candidates import candidate_figures, read_candidate_set
+from dreamx_phi_ros.evaluation.candidates import (
+    CandidateSet,
+    candidate_figures,
+    read_candidate_set,
+)
 from dreamx_phi_ros.evaluation.config import EvalConfig, EvalError
 from dreamx_phi_ros.evaluation.frames import frame_quality, held_out_clips
-from dreamx_phi_ros.evaluation.models import action_blind, load_model
+from dreamx_phi_ros.evaluation.models import action_blind, load_model, with_teacher_sampler
 from dreamx_phi_ros.evaluation.report import bars, contact_sheet, markdown, plot_psnr
 from dreamx_phi_ros.trained_on import frame_period_for, trained_on_of, warn_frame_period
 
@@ -40,6 +45,20 @@ def frame_periods(student: Any, student_path: Path, dataset: Path | None) -> dic
     return periods
 
 
+def warn_not_held_out(cs: CandidateSet) -> None:
+    """Warn when a candidate set starts from a seed outside the held-out range (a training
+    seed's start state may have been seen in training, so its figures are not held-out ones)."""
+    from dreamx_phi_ros.sim.dataset import HELD_OUT_SEEDS
+
+    if cs.seed is None:
+        print(f"warning: candidate set {cs.name} records no seed; it cannot be checked to be "
+              "held out", file=sys.stderr)
+    elif cs.seed not in HELD_OUT_SEEDS:
+        print(f"warning: candidate set {cs.name} starts from seed {cs.seed}, outside the held-out "
+              f"seeds {HELD_OUT_SEEDS.start}-{HELD_OUT_SEEDS.stop - 1}: its figures are not "
+              "held-out figures", file=sys.stderr)
+
+
 def evaluate(student_path: Path, out: Path, config: EvalConfig, *, teacher_path: Path | None,
              dataset: Path | None, candidates: list[Path], show_progress: bool = True,
              decoder: str = "full") -> dict[str, Any]:
@@ -58,7 +77,8 @@ def evaluate(student_path: Path, out: Path, config: EvalConfig, *, teacher_path:
     torch.manual_seed(config.seed)
     started = time.perf_counter()
     student = load_model(student_path, decoder)
-    teacher = load_model(teacher_path) if teacher_path is not None else None
+    teacher = (with_teacher_sampler(load_model(teacher_path)) if teacher_path is not None
+               else None)
     window = config.frames or student.max_frames
     for name, model in (("student", student), ("teacher", teacher)):
         if model is not None and window > model.max_frames:
@@ -74,29 +94,33 @@ def evaluate(student_path: Path, out: Path, config: EvalConfig, *, teacher_path:
     if tmp.exists():
         shutil.rmtree(tmp)
     tmp.mkdir(parents=True)
-    periods = frame_periods(student, student_path, dataset)
-    results["frame_period_s"] = periods
-    if dataset is not None:
-        clips = held_out_clips(dataset, config, window)
-        quality, sheet = frame_quality(student, teacher, action_blind(student), clips, config,
-                                       show_progress)
-        results["frame_quality"] = quality
-        plot_psnr(quality, tmp / "psnr_vs_horizon.png")
-        contact_sheet(sheet, tmp / "contact_sheet.png")
-    if candidates:
-        sets = [read_candidate_set(b, config.camera) for b in candidates]
-        for cs in sets:
-            periods["candidates"][cs.name] = cs.period_s
-            warn_frame_period(trained_on_of(student), cs.period_s,
-                              what=f"candidate set {cs.name}", model=str(student_path))
-        results["candidates"] = candidate_figures(student, sets, config, show_progress)
-    results["bars"] = bars(results)
-    results["seconds"] = time.perf_counter() - started
-    (tmp / "results.json").write_text(json.dumps(results, indent=2) + "\n", encoding="utf-8")
-    (tmp / "results.md").write_text(markdown(results), encoding="utf-8")
-    if out.exists():
-        shutil.rmtree(out)
-    os.replace(tmp, out)
+    try:
+        periods = frame_periods(student, student_path, dataset)
+        results["frame_period_s"] = periods
+        if dataset is not None:
+            clips = held_out_clips(dataset, config, window)
+            quality, sheet = frame_quality(student, teacher, action_blind(student), clips, config,
+                                           show_progress)
+            results["frame_quality"] = quality
+            plot_psnr(quality, tmp / "psnr_vs_horizon.png")
+            contact_sheet(sheet, tmp / "contact_sheet.png")
+        if candidates:
+            sets = [read_candidate_set(b, config.camera) for b in candidates]
+            for cs in sets:
+                periods["candidates"][cs.name] = cs.period_s
+                warn_frame_period(trained_on_of(student), cs.period_s,
+                                  what=f"candidate set {cs.name}", model=str(student_path))
+                warn_not_held_out(cs)
+            results["candidates"] = candidate_figures(student, sets, config, show_progress)
+        results["bars"] = bars(results)
+        results["seconds"] = time.perf_counter() - started
+        (tmp / "results.json").write_text(json.dumps(results, indent=2) + "\n", encoding="utf-8")
+        (tmp / "results.md").write_text(markdown(results), encoding="utf-8")
+        if out.exists():
+            shutil.rmtree(out)
+        os.replace(tmp, out)
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
     return results
 
 

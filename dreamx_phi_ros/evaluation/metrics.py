@@ -98,7 +98,8 @@ def ratio_interval(numerators: list[float], denominators: list[float], *, level:
     plan choice its model choice's success and its random choice's expected success (the ratio
     to random), for faithfulness its faithful pairs and its pairs. With the few sets an
     evaluation has, the interval says how far the figure could move on other sets of the same
-    kinds. None for fewer than two sets.
+    kinds. Draws whose denominators sum to 0 are left out. None for fewer than two sets, or
+    when no draw has a denominator.
     """
     a, b = np.asarray(numerators, dtype=np.float64), np.asarray(denominators, dtype=np.float64)
     if a.shape != b.shape or a.ndim != 1:
@@ -110,8 +111,10 @@ def ratio_interval(numerators: list[float], denominators: list[float], *, level:
         return None
     index = np.random.default_rng(seed).integers(0, a.size, size=(draws, a.size))
     num, den = a[index].sum(axis=1), b[index].sum(axis=1)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        ratios = np.where(den > 0, num / np.where(den > 0, den, 1.0), np.inf)
+    defined = den > 0  # a draw of sets without a single pair has no ratio: it is left out
+    if not defined.any():
+        return None
+    ratios = num[defined] / den[defined]
     tail = 100.0 * (1.0 - level) / 2.0
     low, high = np.percentile(ratios, [tail, 100.0 - tail])
     return float(low), float(high)

@@ -34,6 +34,18 @@ def action_blind(predictor: Any) -> Any:
     return blind
 
 
+def with_teacher_sampler(predictor: Any) -> Any:
+    """``predictor`` sampling with the teacher's N-step Euler sampler whatever its checkpoint
+    records (until the trainer wrote each stage's sampler, a teacher's export recorded the
+    preset's, the student's re-noising one). Changes the object it is given."""
+    import dataclasses
+
+    config = predictor.config
+    predictor.config = dataclasses.replace(
+        config, sampler=dataclasses.replace(config.sampler, kind="teacher"))
+    return predictor
+
+
 def vae_reconstruction(predictor: Any, frames: NDArray[np.uint8]) -> NDArray[np.uint8]:
     """The true clip through the model's VAE (encode, decode): no prediction can beat its PSNR
     by much, so it tells how much of the error is the autoencoder's. A clip of other than 4n + 1

@@ -573,3 +573,108 @@ def test_eval_refuses_a_candidate_set_given_twice(tmp_path: Path) -> None:
         evaluate(tmp_path / "no-model", tmp_path / "out", EvalConfig(), teacher_path=None,
                  dataset=None, candidates=[CANDIDATES, again])
     assert not (tmp_path / "out").exists()
+
+
+def test_ratio_interval_leaves_out_draws_without_pairs() -> None:
+    low, high = ratio_interval([3.0, 0.0], [4.0, 0.0])  # the second set has no counted pair
+    assert (low, high) == (0.75, 0.75)
+    assert ratio_interval([0.0, 0.0], [0.0, 0.0]) is None
+
+
+class _LastPoseOnly:
+    """A model that is not causal in time: every frame shows the plan's last pose (x, left arm)."""
+
+    max_frames = 5
+    image_size = (8, 8)
+
+    def predict_many(self, frame: np.ndarray, instruction: str, poses: np.ndarray,
+                     grippers: np.ndarray, seed: int = 0, steps: int | None = None) -> np.ndarray:
+        K, T = poses.shape[0], poses.shape[2]
+        value = (poses[:, 0, -1, 0, 3] * 50).astype(np.uint8)
+        return np.broadcast_to(value[:, None, None, None, None], (K, T, 8, 8, 3)).copy()
+
+
+def test_a_choice_before_the_window_end_sees_no_pose_after_it() -> None:
+    K, N = 2, 5
+    frames = np.zeros((K, N, 8, 8, 3), np.uint8)
+    frames[1, 3:] = 200  # the true futures part after frame 2
+    poses = np.broadcast_to(np.eye(4), (K, 2, N, 4, 4)).copy()
+    poses[1, 0, 3:, 0, 3] = 4.0  # the plans agree up to pose 2, then the second one moves
+    cs = CandidateSet(name="s", frame=frames[0, 0], instruction="x", kinds=["nominal", "other"],
+                      success=np.array([True, False]), poses=poses,
+                      grippers=np.zeros((K, 2, N)), frames=frames)
+    out = candidate_figures(_LastPoseOnly(), [cs], EvalConfig(choice_horizon=3, autoencoded=False),
+                            show_progress=False)
+    entry = out["sets"][0]
+    assert entry["horizon"] == 3
+    assert entry["scores"][0] == entry["scores"][1]  # one input up to the horizon: a tie
+    assert entry["chosen"] == ["nominal", "other"]
+    assert entry["same_plan_as_goal"] == ["nominal", "other"]
+
+
+def _copy_without(src: Path, dst: Path, drop: str) -> Path:
+    """A copy of the bag at ``src`` without the messages of topic ``drop``."""
+    from rosbags.rosbag2 import Reader, Writer
+
+    with Reader(src) as reader, Writer(dst, version=9) as writer:
+        out = {}
+        for conn in reader.connections:
+            if conn.topic != drop:
+                out[conn.id] = writer.add_connection(conn.topic, conn.msgtype,
+                                                     typestore=None, msgdef=conn.msgdef.data,
+                                                     rihs01=conn.digest)
+        for conn, stamp, raw in reader.messages():
+            if conn.id in out:
+                writer.write(out[conn.id], stamp, raw)
+    return dst
+
+
+@pytest.mark.parametrize(("topic", "message"), [
+    ("/candidates/c03/plan/left", r"candidate c03 has no /candidates/c03/\{plan/left\}"),
+    ("/candidates/c03/angle/image/compressed", r"candidate c03 has no .*angle/image/compressed"),
+])
+def test_a_candidate_bag_missing_a_topic_is_named(tmp_path: Path, topic: str,
+                                                  message: str) -> None:
+    bag = _copy_without(CANDIDATES, tmp_path / "cut", topic)
+    with pytest.raises(EvalError, match=message):
+        read_candidate_set(bag, "angle")
+
+
+def test_a_set_from_a_seed_outside_the_held_out_ones_is_warned_about(
+        capsys: pytest.CaptureFixture[str]) -> None:
+    from dreamx_phi_ros.evaluation.command import warn_not_held_out
+
+    cs = read_candidate_set(CANDIDATES, "angle")
+    assert cs.seed == 2
+    warn_not_held_out(cs)
+    assert "starts from seed 2, outside the held-out seeds 90000-99999" in capsys.readouterr().err
+    warn_not_held_out(CandidateSet(name="h", frame=cs.frame, instruction="", kinds=cs.kinds,
+                                   success=cs.success, poses=cs.poses, grippers=cs.grippers,
+                                   frames=cs.frames, seed=90100))
+    assert capsys.readouterr().err == ""
+
+
+def test_a_failed_eval_leaves_no_partial_folder(tmp_path: Path) -> None:
+    from dreamx_phi_ros.evaluation.command import evaluate
+    from model.checkpoint import build_model, save_checkpoint
+    from model.config import preset
+
+    save_checkpoint(tmp_path / "tiny", build_model(preset("tiny"), seed=0))
+    (tmp_path / "ds" / "meta").mkdir(parents=True)
+    (tmp_path / "ds" / "meta" / "info.json").write_text("{}")  # no fps: the run fails inside
+    with pytest.raises(EvalError, match="fps"):
+        evaluate(tmp_path / "tiny", tmp_path / "out", EvalConfig(), teacher_path=None,
+                 dataset=tmp_path / "ds", candidates=[])
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["ds", "tiny"]
+
+
+def test_the_teacher_is_sampled_with_euler_steps_whatever_its_checkpoint_records(
+        tmp_path: Path) -> None:
+    from dreamx_phi_ros.evaluation.models import load_model, with_teacher_sampler
+    from model.checkpoint import build_model, save_checkpoint
+    from model.config import preset
+
+    save_checkpoint(tmp_path / "tiny", build_model(preset("tiny"), seed=0))
+    model = load_model(tmp_path / "tiny")
+    assert model.config.sampler.kind == "student"
+    assert with_teacher_sampler(model).config.sampler.kind == "teacher"
