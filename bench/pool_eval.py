@@ -129,6 +129,19 @@ def _lines(label: str, t: Tally, *, by_kind: bool, by_scene: bool) -> list[str]:
     return lines + choice_lines(t.chosen, t.odds)
 
 
+SETTINGS = ("seed", "camera", "frames", "choice_horizon", "min_true_diff", "lookalike_psnr",
+            "plan_poses")
+"""The evaluation settings a candidate figure depends on; pooled files must share them."""
+
+
+def candidate_settings(results: dict[str, Any]) -> tuple[tuple[str, str], ...]:
+    """The settings of one results.json that its candidate figures depend on, and its decoder."""
+    config = results.get("config") or {}
+    settings = [(key, repr(config.get(key))) for key in SETTINGS]
+    settings.append(("student_decoder", repr(results.get("student_decoder"))))
+    return tuple(settings)
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("results", type=Path, nargs="+",
@@ -142,6 +155,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     tallies: list[Tally] = []
     models: dict[str, Path] = {}
+    settings: dict[tuple[tuple[str, str], ...], Path] = {}
     for path in args.results:
         try:
             results = json.loads(path.read_text())
@@ -149,9 +163,13 @@ def main(argv: list[str] | None = None) -> int:
         except (OSError, json.JSONDecodeError, ResultsError) as exc:
             parser.error(f"{path}: {exc}")
         models.setdefault(str(results.get("student")), path)
+        settings.setdefault(candidate_settings(results), path)
     if len(models) > 1:
         parser.error("the files evaluate different models (" + ", ".join(
             f"{m} in {p}" for m, p in models.items()) + "): a pool is one model's")
+    if len(settings) > 1:
+        parser.error("the files were evaluated with different settings (" + "; ".join(
+            f"{p}: {dict(s)}" for s, p in settings.items()) + "): a pool is one evaluation's")
     try:
         pooled = pool(tallies)
     except ResultsError as exc:

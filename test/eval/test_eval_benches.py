@@ -250,3 +250,10 @@ def test_pool_eval_adds_disjoint_sets_and_refuses_a_set_twice(
     with pytest.raises(SystemExit):
         main([files[0], files[0]])
     assert "two evaluations" in capsys.readouterr().err
+    seeded = tmp_path / "seed1.json"
+    seeded.write_text(json.dumps({**b, "config": {"seed": 1}}))
+    with pytest.raises(SystemExit):
+        main([files[0], str(seeded)])
+    err = capsys.readouterr().err
+    assert "different settings" in err
+    assert "'seed': '1'" in err
