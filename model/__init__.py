@@ -11,4 +11,10 @@ Modules (import what you need; this package file imports nothing heavy):
 - `model.checkpoint`: safetensors checkpoints and the diffusers-format Wan2.2 loader.
 - `model.predictor`: `Predictor` (from_checkpoint, predict, predict_many).
 - `model.errors`: `ModelError` and its subclasses.
+
+Equation and section numbers cite the paper's Method as DESIGN.md does: its equations counted from
+the end-effector pose (eq. 1) to the total DMD objective (eq. 12), and its Method as section 3.
+The compiled paper numbers each equation one higher (it also numbers the overview's
+p(x_1:T | x_0, a_1:T, c)) and the Method section 4 (Data Curation is section 3): eq. 7 here, the
+mask weighting, is its eq. 8.
 """

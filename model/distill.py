@@ -5,7 +5,7 @@ Players (all receive the same conditions y = (x0, a_1:T, c)):
 - the frozen teacher, the *real score*;
 - the online *fake score* (initialised from the teacher), trained with flow matching on the
   student's detached outputs so that it tracks the student's distribution;
-- a GAN classification head on the fake score's intermediate features (eq. 10-11).
+- a GAN classification head on the features of one of the fake score's blocks (eq. 10-11).
 
 Generator step (eq. 10, 12): backward simulation draws a step k of the fixed schedule, runs the
 student's earlier steps without gradient from pure noise, and takes the student's clean
@@ -19,6 +19,13 @@ Fake-score step (two time-scales: ``fake_updates_per_generator`` of these per ge
 flow matching on noised detached student outputs, plus the discriminator loss
 ``-log D(z_u^r) - log(1 - D(z_u^f))`` = ``softplus(-l_r) + softplus(l_f)`` (eq. 11).
 
+Two choices the paper leaves open, made here: the GAN head reads the output of the fake score's
+last block by default (``gan_block``; the paper names "bottleneck features", which a plain
+transformer stack does not single out, so any block may be chosen), and the GAN noise level u is
+drawn as the DMD level tau in the generator step (shifted U(dmd_sigma_low, dmd_sigma_high)) but
+as the fake score's flow-matching sigma in the discriminator step (shifted U(0, 1)), so that the
+discriminator's real and fake inputs share the noise the fake score is trained at.
+
 The velocity networks are any ``nn.Module`` called as ``net(latents (B, C, F, H, W), sigma (B,),
 cond) -> velocity`` that keeps latent frame 0 as clean conditioning (TI2V: its tokens see
 timestep 0). The GAN head reads the output of one block, captured with a forward hook, so the
@@ -28,7 +35,7 @@ networks need no extra output.
 from __future__ import annotations
 
 import copy
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass
 from typing import Any, Literal
@@ -86,6 +93,10 @@ class DistillConfig:
             )
         if len(set(ts)) != len(ts):
             raise TrainingConfigError(f"DistillConfig.student_timesteps = {ts} repeats a step")
+        if any(float(t) != int(t) for t in ts):
+            raise TrainingConfigError(
+                f"DistillConfig.student_timesteps = {ts}; expected whole timesteps (the exported "
+                "student's sampler stores them as integers)")
         checks = (
             ("shift", self.shift > 0, "> 0"),
             ("dmd_sigma_low", 0 <= self.dmd_sigma_low < self.dmd_sigma_high, "< dmd_sigma_high"),
@@ -102,6 +113,20 @@ class DistillConfig:
                 raise TrainingConfigError(
                     f"DistillConfig.{name} = {getattr(self, name)!r}; expected {expected}"
                 )
+
+
+def _randn(shape: Sequence[int], generator: torch.Generator | None,
+           device: torch.device) -> torch.Tensor:
+    """Normal noise drawn on the generator's device (a CPU generator cannot draw on CUDA), then
+    moved to ``device``."""
+    where = generator.device if generator is not None else device
+    return torch.randn(tuple(shape), generator=generator, device=where).to(device)
+
+
+def _rand(n: int, generator: torch.Generator | None, device: torch.device) -> torch.Tensor:
+    """Uniform [0, 1) draws, as :func:`_randn`."""
+    where = generator.device if generator is not None else device
+    return torch.rand(n, generator=generator, device=where).to(device)
 
 
 def student_sigmas(config: DistillConfig) -> torch.Tensor:
@@ -192,6 +217,10 @@ class DMD2(nn.Module):
                 "DMD2 needs the fake score's transformer blocks (a `blocks` ModuleList) to read "
                 "the GAN head's features"
             )
+        if not -len(blocks) <= config.gan_block < len(blocks):
+            raise TrainingConfigError(
+                f"DistillConfig.gan_block = {config.gan_block}; the fake score has {len(blocks)} "
+                f"blocks, so expected {-len(blocks)} to {len(blocks) - 1}")
         self._gan_block_index = config.gan_block % len(blocks)
         self.register_buffer("sigmas", student_sigmas(config), persistent=False)
 
@@ -223,11 +252,11 @@ class DMD2(nn.Module):
         (the same rule as the few-step sampler at inference).
         """
         device = first.device
-        x = _with_first(torch.randn(shape, generator=generator, device=device), first)
+        x = _with_first(_randn(shape, generator, device), first)
         with torch.no_grad():
             for k in range(grad_step):
                 x0 = _with_first(self.student_step(x, k, cond), first)
-                eps = torch.randn(shape, generator=generator, device=device)
+                eps = _randn(shape, generator, device)
                 x = add_noise(x0, eps, self.sigmas[k + 1].expand(shape[0]))
         return _with_first(self.student_step(x, grad_step, cond), first)
 
@@ -240,7 +269,7 @@ class DMD2(nn.Module):
 
     def _draw(self, n: int, low: float, high: float, generator: torch.Generator | None,
               device: torch.device) -> torch.Tensor:
-        u = low + (high - low) * torch.rand(n, generator=generator, device=device)
+        u = low + (high - low) * _rand(n, generator, device)
         return shift_sigma(u, self.config.shift)
 
     def _real_velocity(self, x: torch.Tensor, sigma: torch.Tensor, cond: Any,
@@ -281,7 +310,7 @@ class DMD2(nn.Module):
         try:
             z0 = self.simulate(first, cond, shape=real.shape, grad_step=k, generator=generator)
             tau = self._draw(b, cfg.dmd_sigma_low, cfg.dmd_sigma_high, generator, device)
-            eps = torch.randn(real.shape, generator=generator, device=device)
+            eps = _randn(real.shape, generator, device)
             with torch.no_grad():
                 zt = add_noise(z0.detach(), eps, tau)
                 x0_real = _x0_from_velocity(zt, self._real_velocity(zt, tau, cond, uncond), tau)
@@ -297,7 +326,7 @@ class DMD2(nn.Module):
                      "sim_step": float(k)}
             if cfg.lambda_adv > 0:
                 u = self._draw(b, cfg.dmd_sigma_low, cfg.dmd_sigma_high, generator, device)
-                eps_u = torch.randn(real.shape, generator=generator, device=device)
+                eps_u = _randn(real.shape, generator, device)
                 _, logit = self._logits(add_noise(z0, eps_u, u), u, cond)
                 adv = F.softplus(-logit).mean()  # -log D(z_u^f)
                 loss = loss + cfg.lambda_adv * adv
@@ -320,14 +349,14 @@ class DMD2(nn.Module):
         with torch.no_grad():
             z0 = self.simulate(first, cond, shape=real.shape, grad_step=k, generator=generator)
         sigma = self._draw(b, 0.0, 1.0, generator, device)
-        eps = torch.randn(real.shape, generator=generator, device=device)
+        eps = _randn(real.shape, generator, device)
         zt = add_noise(z0, eps, sigma)
         v, logit_fake = self._logits(zt, sigma, cond)
         fm = F.mse_loss(v[:, :, 1:].float(), (eps - z0)[:, :, 1:].float())
         loss = fm
         stats = {"fake_fm": float(fm.detach())}
         if self.config.lambda_adv > 0:
-            eps_r = torch.randn(real.shape, generator=generator, device=device)
+            eps_r = _randn(real.shape, generator, device)
             _, logit_real = self._logits(add_noise(real, eps_r, sigma), sigma, cond)
             # -log D(z^r) - log(1 - D(z^f)), D = sigmoid(logit)
             disc = F.softplus(-logit_real).mean() + F.softplus(logit_fake).mean()

@@ -46,7 +46,7 @@ import torch.distributed as dist
 import torch.nn.functional as F
 from torch import nn
 
-from model.config import TrainedOnConfig
+from model.config import ModelConfig, TrainedOnConfig
 from model.data import ClipSource, split_by_episode
 from model.distill import DMD2, capture_output, euler_sample
 from model.distributed import (
@@ -133,7 +133,7 @@ class VelocityNet(nn.Module):
              *, depth: bool = False) -> Any:
         _, _, f, h, w = latents.shape
         p_t, p_h, p_w = self.transformer.patch_size
-        timestep = ti2v_timesteps(sigma * 1000.0, f // p_t, (h // p_h) * (w // p_w))
+        timestep = ti2v_timesteps(sigma * TIMESTEP_SCALE, f // p_t, (h // p_h) * (w // p_w))
         actions = (ActionInputs(A=cond["A"], A_inv=cond["A_inv"], g=cond["g"]) if "A" in cond
                    else None)
         return self.transformer(latents, timestep.to(latents.dtype), cond["text"], actions,
@@ -142,6 +142,40 @@ class VelocityNet(nn.Module):
     def forward(self, latents: torch.Tensor, sigma: torch.Tensor,
                 cond: dict[str, torch.Tensor]) -> torch.Tensor:
         return self.full(latents, sigma, cond).sample
+
+
+TIMESTEP_SCALE = 1000
+"""The transformer sees ``timestep = TIMESTEP_SCALE * sigma`` in training (VelocityNet, DMD2)."""
+
+
+def _check_model_fits(model: ModelConfig, config: TrainConfig) -> None:
+    """Settings the trainer cannot honour are refused before any work: a timestep scale other
+    than the one it trains with, and a JEPA feature block the transformer does not have."""
+    for name, value in (("FlowMatchingConfig.num_train_timesteps", config.fm.num_train_timesteps),
+                        ("the model's sampler.num_train_timesteps",
+                         model.sampler.num_train_timesteps)):
+        if value != TIMESTEP_SCALE:
+            raise TrainingConfigError(f"{name} = {value}; the trainer trains with timesteps "
+                                      f"{TIMESTEP_SCALE} * sigma, so expected {TIMESTEP_SCALE}")
+    blocks = model.transformer.num_layers
+    if not -blocks <= config.jepa.hidden_block < blocks:
+        raise TrainingConfigError(f"JepaConfig.hidden_block = {config.jepa.hidden_block}; the "
+                                  f"transformer has {blocks} blocks, so expected {-blocks} to "
+                                  f"{blocks - 1}")
+
+
+def exported_config(model: ModelConfig, config: TrainConfig) -> ModelConfig:
+    """The model config a stage's export records, with the sampler that stage trained for: a
+    teacher samples with N Euler steps, a distilled student with its fixed schedule (the
+    DistillConfig's timesteps and shift); the other stages keep the config's sampler."""
+    sampler = model.sampler
+    if config.stage == "teacher":
+        sampler = dataclasses.replace(sampler, kind="teacher")
+    elif config.stage == "distill":
+        sampler = dataclasses.replace(
+            sampler, kind="student", student_shift=config.distill.shift,
+            student_timesteps=tuple(int(t) for t in config.distill.student_timesteps))
+    return dataclasses.replace(model, sampler=sampler)
 
 
 # 2. Stage objectives ------------------------------------------------------------------------------
@@ -470,6 +504,7 @@ def train(config: TrainConfig, source: ClipSource, out: str | Path, *,
     if isinstance(trained_on, TrainedOnConfig):
         parts.config = dataclasses.replace(parts.config, trained_on=trained_on)
     mc = parts.config
+    _check_model_fits(mc, config)
     init_path = str(Path(init).resolve()) if init is not None else None
     dev = info.device
     parts.vae.to(dev).eval().requires_grad_(False)
@@ -641,18 +676,20 @@ def train(config: TrainConfig, source: ClipSource, out: str | Path, *,
     # 4.6 Export the EMA model for the Predictor (after the last step only).
     model_dir: Path | None = None
     if end == config.steps and sharded:
-        model_dir = export_sharded(out / "model", parts, trained, ema, info)
+        model_dir = export_sharded(
+            out / "model", dataclasses.replace(parts, config=exported_config(parts.config, config)),
+            trained, ema, info)
     elif end == config.steps and info.main:
         model_dir = out / "model"
         live = {k: p.detach().clone() for k, p in trained.named_parameters()}
         ema.copy_to(trained)
-        export = parts
+        export = dataclasses.replace(parts, config=exported_config(parts.config, config))
         if config.stage == "distill" and dmd is not None:
             student = dmd.student
             if isinstance(student, VelocityNet):
-                export = dataclasses.replace(parts, transformer=student.transformer)
+                export = dataclasses.replace(export, transformer=student.transformer)
         if config.stage == "vae" and not config.vae_decoder_only:
-            export = _with_latent_stats(parts, source, train_rows_all[:16], dev)
+            export = _with_latent_stats(export, source, train_rows_all[:16], dev)
         save_checkpoint(model_dir, export, overwrite=True)
         with torch.no_grad():
             for k, p in trained.named_parameters():

@@ -23,6 +23,14 @@ def test_train_teacher_then_distill_from_the_command_line(tmp_path: Path,
     out = capsys.readouterr().out
     assert "train teacher: steps 0->2 of 2" in out
     assert "train distill: steps 0->1 of 1" in out
+    # Each export records the sampler its stage trained for.
+    from model.config import ModelConfig
+
+    teacher = ModelConfig.load_json(tmp_path / "t" / "model" / "config.json").sampler
+    student = ModelConfig.load_json(tmp_path / "s" / "model" / "config.json").sampler
+    assert teacher.kind == "teacher"
+    assert (student.kind, student.student_timesteps, student.student_shift) == (
+        "student", (1000, 750, 500, 250), 5.0)
 
 
 def test_train_errors_are_one_line(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:

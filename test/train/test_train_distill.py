@@ -141,6 +141,33 @@ def test_config_validation() -> None:
         DistillConfig(student_timesteps=(250.0, 500.0))
     with pytest.raises(TrainingConfigError, match="fake_updates_per_generator = 0"):
         DistillConfig(fake_updates_per_generator=0)
+    with pytest.raises(TrainingConfigError, match="expected whole timesteps"):
+        DistillConfig(student_timesteps=(1000.0, 937.5))
+    p = torch.zeros(1, 2, 3, 2, 2)
+    with pytest.raises(TrainingConfigError, match="gan_block = 5; the fake score has 1 blocks"):
+        DMD2(X0Net(p), DistillConfig(gan_block=5), feature_dim=2)
+
+
+def test_the_trainer_refuses_what_it_cannot_honour() -> None:
+    import dataclasses
+
+    from model.config import preset
+    from model.jepa import JepaConfig
+    from model.train_config import TrainConfig
+    from model.trainer import _check_model_fits
+
+    tiny = preset("tiny")
+    _check_model_fits(tiny, TrainConfig(stage="teacher"))
+    with pytest.raises(TrainingConfigError, match="num_train_timesteps = 500"):
+        _check_model_fits(tiny, TrainConfig(stage="teacher",
+                                            fm=FlowMatchingConfig(num_train_timesteps=500)))
+    scaled = dataclasses.replace(tiny, sampler=dataclasses.replace(
+        tiny.sampler, num_train_timesteps=500, student_timesteps=(500, 250)))
+    with pytest.raises(TrainingConfigError, match="sampler.num_train_timesteps = 500"):
+        _check_model_fits(scaled, TrainConfig(stage="teacher"))
+    blocks = tiny.transformer.num_layers
+    with pytest.raises(TrainingConfigError, match=f"hidden_block = 99; the transformer has {blocks}"):
+        _check_model_fits(tiny, TrainConfig(stage="teacher", jepa=JepaConfig(hidden_block=99)))
 
 
 def _nearest(x: torch.Tensor, ref: torch.Tensor) -> float:
