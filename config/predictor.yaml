@@ -1,6 +1,7 @@
 # Parameters of `ros2 run dreamx_phi_ros predictor --ros-args --params-file config/predictor.yaml`.
 # `/**` matches the node whatever it is named or remapped to. Every parameter is read-only (read
 # once at start); docs/node.md describes each, `ros2 param describe` shows descriptors and ranges.
+# A float parameter also takes an integer (plan_period: 1 is 1.0).
 /**:
   ros__parameters:
     checkpoint: ""             # model folder (config.json + *.safetensors); "" = the shipped model
@@ -30,6 +31,6 @@
     output_qos_depth: 64       # per-frame subscribers need depth >= horizon x plans in a batch
     publish_frames: true       # prediction/image: one Image per frame
     publish_filmstrip: true    # prediction/filmstrip: one Image per rollout (T frames stacked)
-    goal_topic: ""             # e.g. goal/image: completion notices then carry goal_distance
+    goal_topic: ""             # e.g. goal/image (volatile or latched publisher): notices carry goal_distance
     diagnostics_period: 1.0    # s between /diagnostics messages
     warn_period: 5.0           # s between two warnings of one kind

@@ -70,6 +70,7 @@ def load_predictor(checkpoint: str, *, device: str, dtype: str,
     from model.errors import ModelError
     from model.predictor import Predictor
 
+    check_device(device)
     try:
         predictor: PredictorLike = Predictor.from_checkpoint(checkpoint, device=device,
                                                              dtype=dtype, threads=threads,
@@ -77,3 +78,29 @@ def load_predictor(checkpoint: str, *, device: str, dtype: str,
     except ModelError as error:
         raise DreamXError(f"cannot load the model from {checkpoint}: {error}") from error
     return predictor
+
+
+def check_device(device: str) -> None:
+    """Refuse a ``device`` torch cannot parse or cannot use here, before any weights load.
+
+    Raises :class:`~dreamx_phi_ros.predictor.config.ConfigError` naming the parameter and value.
+    """
+    import torch
+
+    from dreamx_phi_ros.predictor.config import ConfigError
+
+    try:
+        parsed = torch.device(device)
+    except (RuntimeError, TypeError, ValueError) as error:
+        raise ConfigError(f"parameter device={device!r}: not a torch device ({error}); expected "
+                          "e.g. cpu, cuda or cuda:1") from error
+    if parsed.type != "cuda":
+        return
+    if not torch.cuda.is_available():
+        build = f"torch {torch.__version__}" + ("" if torch.version.cuda else ", built without CUDA")
+        raise ConfigError(f"parameter device={device!r}: CUDA is not available here ({build}); "
+                          "use device cpu, or a machine and torch build with a CUDA GPU")
+    count = torch.cuda.device_count()
+    if parsed.index is not None and parsed.index >= count:
+        raise ConfigError(f"parameter device={device!r}: this machine has {count} CUDA "
+                          f"device(s), cuda:0 to cuda:{count - 1}")

@@ -4,8 +4,12 @@ A planner calls :meth:`PredictorClient.predict` (one plan) or :meth:`~PredictorC
 (candidates, served by the node in one batched model call) and gets :class:`Rollout` objects back.
 Built on the node's topics only (docs/node.md): the client publishes the plan parts and waits for
 the rollout's filmstrip and its completion notice on ``prediction/rollout``, matched by the plan's
-stamp. Plans are identified by stamp, so candidates sharing an observation time are given stamps
-1 ns apart (far below any plan period).
+stamp. Plans are identified by stamp, so a client never sends two plans with the same stamp:
+a stamp it has used (in this call, an earlier one, or one that timed out) is moved on by 1 ns
+until it is free (far below any plan period), so candidates sharing an observation time get
+stamps 1 ns apart, and a late rollout of a timed-out plan cannot answer a later plan. The
+returned :class:`Rollout` carries the stamp sent; filmstrips and notices for stamps nobody waits
+for are ignored.
 
 The client owns a private rclpy context and a spinning thread; use it as a context manager::
 
@@ -20,6 +24,7 @@ from __future__ import annotations
 import json
 import threading
 import time
+from collections import OrderedDict
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from types import TracebackType
@@ -45,6 +50,9 @@ from dreamx_phi_ros.predictor.spinning import SpinThread
 from msg_adapters.header import make_header
 from msg_adapters.joints import arrays_to_jointtrajectory
 from msg_adapters.pose import matrices_to_posearray
+
+#: How many stamps a client remembers having sent (none of them is sent again).
+STAMP_MEMORY = 4096
 
 
 class PredictorError(DreamXError):
@@ -148,7 +156,7 @@ class PredictorClient:
         self._lock = threading.Lock()
         self._info: dict[str, Any] | None = None
         self._waiters: dict[int, _Waiter] = {}
-        self._last_stamp = -1
+        self._sent: OrderedDict[int, None] = OrderedDict()  # stamps sent, oldest first
         self._executor = SingleThreadedExecutor(context=self._context)
         self._executor.add_node(self._node)
         # Not `executor.spin` in a thread: shutting that executor down while it spins destroys
@@ -239,14 +247,19 @@ class PredictorClient:
         return f"{namespace}/{name}"
 
     def _stamps(self, plans: Sequence[PlanRequest]) -> list[int]:
+        """Each plan's stamp, moved on by 1 ns past every stamp this client sent (the last
+        :data:`STAMP_MEMORY`), so no two plans it sends share one."""
         now = self._node.get_clock().now().nanoseconds
         stamps: list[int] = []
         with self._lock:
             for plan in plans:
                 stamp = now if plan.stamp_ns is None else plan.stamp_ns
-                while stamp in stamps or stamp in self._waiters:
+                while stamp in self._sent:
                     stamp += 1
+                self._sent[stamp] = None
                 stamps.append(stamp)
+            while len(self._sent) > STAMP_MEMORY:
+                self._sent.popitem(last=False)
         return stamps
 
     def _publish(self, stamp: int, plan: PlanRequest, period_s: float) -> None:

@@ -34,6 +34,11 @@ class ParameterSpec:
     high: float | None = None
     choices: tuple[str, ...] = ()
 
+    @property
+    def is_float(self) -> bool:
+        """A float parameter also takes an integer (``plan_period: 1`` is 1.0)."""
+        return isinstance(self.default, float)
+
 
 PARAMETERS: tuple[ParameterSpec, ...] = (
     ParameterSpec("checkpoint", "", "model checkpoint folder (config.json + *.safetensors); "
@@ -81,8 +86,10 @@ PARAMETERS: tuple[ParameterSpec, ...] = (
                   "subscribers need a depth >= the horizon", 1, 10000),
     ParameterSpec("publish_frames", True, "publish prediction/image, one Image per frame"),
     ParameterSpec("publish_filmstrip", True, "publish prediction/filmstrip, one Image per rollout"),
-    ParameterSpec("goal_topic", "", "when set (e.g. goal/image), an Image topic of the goal: each "
-                  "completion notice then carries goal_distance (RMS of final frame - goal)"),
+    ParameterSpec("goal_topic", "", "when set (e.g. goal/image), an Image topic of the goal "
+                  "(reliable, volatile: volatile and transient-local publishers match; the last "
+                  "goal received is kept): each completion notice then carries goal_distance "
+                  "(RMS of final frame - goal)"),
     ParameterSpec("diagnostics_period", 1.0, "seconds between /diagnostics messages", 0.05, 3600.0),
     ParameterSpec("warn_period", 5.0, "seconds between two warnings of one kind", 0.0, 3600.0),
 )
@@ -126,6 +133,12 @@ class NodeConfig:
     def __post_init__(self) -> None:
         for spec in PARAMETERS:
             value = getattr(self, spec.name)
+            if spec.is_float:
+                if isinstance(value, bool) or not isinstance(value, int | float):
+                    raise ConfigError(f"parameter {spec.name}={value!r}: expected a number, "
+                                      f"e.g. {spec.default!r}")
+                value = float(value)
+                object.__setattr__(self, spec.name, value)  # an integer from YAML -> float
             if spec.choices and value not in spec.choices:
                 raise ConfigError(f"parameter {spec.name}={value!r}: expected one of "
                                   f"{list(spec.choices)}")

@@ -3,16 +3,18 @@
 A plan arrives in parts on separate topics: one ``PoseArray`` per configured arm and one
 ``JointTrajectory`` for the grippers, all carrying the same ``header.stamp`` (the time of planned
 pose 0). :class:`PlanAssembler` matches the parts by stamp, times out plans whose parts do not all
-arrive, and validates a complete plan into a :class:`Plan` of model-ready arrays (arms ordered
-``[left, right]``; an arm that is not configured gets identity poses and gripper 0, as the paper's
-single-arm convention says). :class:`PlanQueue` holds complete plans until the model is free,
+arrive, refuses a stamp whose part arrives twice, and validates a complete plan into a
+:class:`Plan` of model-ready arrays (arms ordered ``[left, right]``; an arm that is not configured
+gets identity poses and gripper 0, as the paper's single-arm convention says). For
+``timeout_s`` after a plan is refused or served, parts with its stamp are ignored
+(:class:`IgnoredPartError`). :class:`PlanQueue` holds complete plans until the model is free,
 drops plans that waited too long and hands out batches of plans that share a horizon.
 """
 
 from __future__ import annotations
 
 import threading
-from collections import OrderedDict, deque
+from collections import deque
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -26,8 +28,16 @@ PERIOD_TOLERANCE = 0.01
 #: Gripper openings may overshoot [0, 1] by this much (then they are clipped); beyond, rejected.
 GRIPPER_TOLERANCE = 1e-3
 
-#: How many refused plan stamps are remembered (so their other parts are ignored, not timed out).
-REJECTED_MEMORY = 1024
+#: Most refused (and most served) plan stamps remembered at once; each is remembered for
+#: ``AssemblyConfig.timeout_s`` only, so this bounds memory under a flood of plans.
+RECENT_MEMORY = 1024
+
+
+class IgnoredPartError(InputError):
+    """A part for a plan refused or served less than ``timeout_s`` ago: counted, not a new plan.
+
+    ``reason`` is ``rejected_plan`` or ``served_plan``.
+    """
 
 
 @dataclass(frozen=True, slots=True)
@@ -87,7 +97,8 @@ class AssemblyConfig:
     frame_id: str = "world"
     """Required ``header.frame_id`` of the plans; empty accepts any, if all parts agree."""
     timeout_s: float = 0.5
-    """A partial plan whose first part is older than this is dropped."""
+    """A partial plan whose first part is older than this is dropped; a refused or served plan's
+    stamp is remembered this long (its later parts are ignored, then the stamp is free again)."""
     max_pending: int = 64
     """Most partial plans kept at once; beyond, the oldest is dropped."""
 
@@ -118,13 +129,45 @@ class _Pending:
     gripper: GripperPart | None = None
 
 
+@dataclass(slots=True)
+class _RecentStamps:
+    """Stamps added less than ``window_s`` ago (at most ``limit``, the oldest forgotten first)."""
+
+    window_s: float
+    limit: int = RECENT_MEMORY
+    since_s: dict[int, float] = field(default_factory=dict)  # insertion order = time order
+
+    def add(self, stamp: int, now_s: float) -> None:
+        self.since_s.pop(stamp, None)
+        self.since_s[stamp] = now_s
+        self.forget(now_s)
+
+    def holds(self, stamp: int, now_s: float) -> bool:
+        self.forget(now_s)
+        return stamp in self.since_s
+
+    def forget(self, now_s: float) -> None:
+        """Forget the stamps older than the window, and the oldest beyond ``limit``."""
+        while self.since_s:
+            stamp, since_s = next(iter(self.since_s.items()))
+            if now_s - since_s <= self.window_s and len(self.since_s) <= self.limit:
+                return
+            del self.since_s[stamp]
+
+
 class PlanAssembler:
-    """Matches plan parts by ``header.stamp``; not thread-safe (the node holds a lock)."""
+    """Matches plan parts by ``header.stamp``.
+
+    Not thread-safe: the node calls it only from its input callbacks and partial-plan timer, which
+    share one mutually exclusive callback group (and its executor is single-threaded), so no two
+    calls overlap.
+    """
 
     def __init__(self, config: AssemblyConfig) -> None:
         self.config = config
         self._pending: dict[int, _Pending] = {}
-        self._rejected: OrderedDict[int, None] = OrderedDict()
+        self._rejected = _RecentStamps(config.timeout_s)
+        self._served = _RecentStamps(config.timeout_s)
 
     @property
     def pending(self) -> int:
@@ -133,34 +176,37 @@ class PlanAssembler:
     def add_arm(self, arm: str, stamp: int, part: ArmPart, now_s: float) -> Plan | None:
         """Add one arm's poses; returns the plan when this part completed it.
 
-        Raises :class:`InputError` when the part is refused or completes an invalid plan.
+        Raises :class:`IgnoredPartError` for a part of a plan refused or served within ``timeout_s``,
+        and :class:`InputError` when the part is refused (a second part for the arm is
+        ``duplicate_part``) or completes an invalid plan.
         """
         if arm not in self.config.arms:
             raise InputError("unexpected_arm", f"plan for arm {arm!r}, configured arms are "
                              f"{list(self.config.arms)}")
-        if stamp in self._rejected:
-            return None
-        pending = self._slot(stamp, now_s)
+        pending = self._slot(stamp, now_s, f"plan/{arm}")
+        if arm in pending.arms:
+            raise _duplicate(stamp, f"plan/{arm}")
         pending.arms[arm] = part
         return self._complete(stamp, now_s)
 
     def add_gripper(self, stamp: int, part: GripperPart, now_s: float) -> Plan | None:
-        """Add the gripper trajectory; returns the plan when this part completed it."""
-        if stamp in self._rejected:
-            return None
-        pending = self._slot(stamp, now_s)
+        """Add the gripper trajectory; returns the plan when this part completed it (errors as
+        :meth:`add_arm`)."""
+        pending = self._slot(stamp, now_s, "plan/gripper")
+        if pending.gripper is not None:
+            raise _duplicate(stamp, "plan/gripper")
         pending.gripper = part
         return self._complete(stamp, now_s)
 
-    def reject(self, stamp: int) -> None:
-        """Forget a plan with a refused part; its other parts will be ignored."""
+    def reject(self, stamp: int, now_s: float) -> None:
+        """Forget a plan with a refused part; its parts are ignored for ``timeout_s`` from now."""
         self._pending.pop(stamp, None)
-        self._rejected[stamp] = None
-        while len(self._rejected) > REJECTED_MEMORY:
-            self._rejected.popitem(last=False)
+        self._rejected.add(stamp, now_s)
 
     def expire(self, now_s: float) -> list[int]:
         """Drop partial plans older than the timeout (and the oldest beyond ``max_pending``)."""
+        self._rejected.forget(now_s)
+        self._served.forget(now_s)
         expired = [s for s, p in self._pending.items() if now_s - p.first_s > self.config.timeout_s]
         overflow = len(self._pending) - len(expired) - self.config.max_pending
         if overflow > 0:
@@ -172,8 +218,16 @@ class PlanAssembler:
             del self._pending[stamp]
         return expired
 
-    def _slot(self, stamp: int, now_s: float) -> _Pending:
+    def _slot(self, stamp: int, now_s: float, topic: str) -> _Pending:
         if stamp not in self._pending:
+            window = f"less than plan_timeout={self.config.timeout_s} s ago"
+            if self._rejected.holds(stamp, now_s):
+                raise IgnoredPartError("rejected_plan", f"{topic} {stamp} ignored: plan {stamp} was "
+                                  f"refused {window}; resend the corrected plan after that, or "
+                                  "under a new stamp")
+            if self._served.holds(stamp, now_s):
+                raise IgnoredPartError("served_plan", f"{topic} {stamp} ignored: plan {stamp} was "
+                                  f"complete {window}; give each plan its own header.stamp")
             self._pending[stamp] = _Pending(first_s=now_s)
         return self._pending[stamp]
 
@@ -182,7 +236,14 @@ class PlanAssembler:
         if pending.gripper is None or len(pending.arms) < len(self.config.arms):
             return None
         del self._pending[stamp]
-        return validate_plan(self.config, stamp, pending.arms, pending.gripper, now_s)
+        plan = validate_plan(self.config, stamp, pending.arms, pending.gripper, now_s)
+        self._served.add(stamp, now_s)
+        return plan
+
+
+def _duplicate(stamp: int, topic: str) -> InputError:
+    return InputError("duplicate_part", f"plan {stamp}: a second {topic} part arrived; expected "
+                      "one part per topic for each stamp (give each plan its own header.stamp)")
 
 
 def validate_plan(
@@ -325,15 +386,20 @@ class RateLimiter:
 
 @dataclass(slots=True)
 class LatencyWindow:
-    """The last ``size`` latencies (seconds), for percentiles in diagnostics."""
+    """The last ``size`` latencies (seconds), for percentiles in diagnostics; thread-safe (the
+    model thread adds, the diagnostics timer reads)."""
 
     size: int = 256
     values: deque[float] = field(default_factory=deque)
+    _lock: threading.Lock = field(default_factory=threading.Lock, repr=False, compare=False)
 
     def add(self, value: float) -> None:
-        self.values.append(value)
-        while len(self.values) > self.size:
-            self.values.popleft()
+        with self._lock:
+            self.values.append(value)
+            while len(self.values) > self.size:
+                self.values.popleft()
 
     def percentile(self, q: float) -> float:
-        return float(np.percentile(np.fromiter(self.values, float), q)) if self.values else 0.0
+        with self._lock:
+            values = np.fromiter(self.values, float)
+        return float(np.percentile(values, q)) if values.size else 0.0

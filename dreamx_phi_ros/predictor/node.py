@@ -34,6 +34,7 @@ from rcl_interfaces.msg import (
     ParameterType,
 )
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
+from rclpy.exceptions import ParameterException, ParameterUninitializedException
 from rclpy.executors import Executor, ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.qos import (
@@ -68,6 +69,7 @@ from dreamx_phi_ros.predictor.core import (
     AssemblyConfig,
     Counters,
     GripperPart,
+    IgnoredPartError,
     LatencyWindow,
     Plan,
     PlanAssembler,
@@ -102,9 +104,19 @@ def instruction_qos() -> QoSProfile:
                       durability=DurabilityPolicy.TRANSIENT_LOCAL)
 
 
+def goal_qos() -> QoSProfile:
+    """Reliable, volatile, depth 1: volatile and transient-local publishers both match it."""
+    return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1,
+                      reliability=ReliabilityPolicy.RELIABLE,
+                      durability=DurabilityPolicy.VOLATILE)
+
+
 def _descriptor(spec: ParameterSpec) -> ParameterDescriptor:
     text = spec.description + (f" (one of {list(spec.choices)})" if spec.choices else "")
-    descriptor = ParameterDescriptor(description=text, read_only=True)
+    # Dynamically typed, so `plan_period: 1` in YAML is not refused as an integer: NodeConfig
+    # takes it as 1.0 and refuses anything that is not a number.
+    descriptor = ParameterDescriptor(description=text, read_only=True,
+                                     dynamic_typing=spec.is_float)
     if spec.low is not None and spec.high is not None:
         if isinstance(spec.default, int) and not isinstance(spec.default, bool):
             descriptor.integer_range = [IntegerRange(from_value=int(spec.low),
@@ -216,7 +228,7 @@ class PredictorNode(Node):
                                  callback_group=input_group)
         self._goal: npt.NDArray[np.uint8] | None = None
         if cfg.goal_topic:
-            self.create_subscription(Image, cfg.goal_topic, self._on_goal, instruction_qos(),
+            self.create_subscription(Image, cfg.goal_topic, self._on_goal, goal_qos(),
                                      callback_group=input_group)
         plan_qos = qos_profile(cfg.plan_qos, cfg.plan_qos_depth)
         for arm in cfg.arms:
@@ -289,6 +301,9 @@ class PredictorNode(Node):
             part = ArmPart(frame_id=str(msg.header.frame_id),
                            poses=posearray_to_poses(msg, where=f"plan/{arm} {stamp}"))
             plan = self._assembler.add_arm(arm, stamp, part, time.monotonic())
+        except IgnoredPartError as error:
+            self._bad_input(f"ignored_{error.reason}", str(error))
+            return
         except InputError as error:
             self._invalid(stamp, error)
             return
@@ -301,6 +316,9 @@ class PredictorNode(Node):
             names, positions, times = trajectory_to_arrays(msg, where=f"plan/gripper {stamp}")
             part = GripperPart(names=tuple(names), positions=positions, times_s=times)
             plan = self._assembler.add_gripper(stamp, part, time.monotonic())
+        except IgnoredPartError as error:
+            self._bad_input(f"ignored_{error.reason}", str(error))
+            return
         except InputError as error:
             self._invalid(stamp, error)
             return
@@ -395,37 +413,49 @@ class PredictorNode(Node):
         self.model_time.add(model_s)
         self.counters.add("predict_calls")
         for plan, rollout in zip(batch, frames, strict=True):
-            stamps = plan.frame_stamps_ns()
-            if self.config.publish_frames:
-                for frame, stamp in zip(rollout, stamps, strict=True):
-                    self._frame_pub.publish(
-                        self._frame_msg.fill(frame, stamp, observation.frame_id))
-            if self.config.publish_filmstrip:
-                self._strip_pub.publish(
-                    self._strip_msg.fill_filmstrip(rollout, plan.stamp_ns, observation.frame_id))
-            with self._lock:
-                goal = self._goal
-            extra: dict[str, object] = {}
-            if goal is not None:
-                extra["goal_distance"] = f"{metrics.goal_distance(rollout[-1], goal):.6f}"
-            done = time.monotonic()
-            latency = done - plan.received_s
-            self.latency.add(latency)
-            self.counters.add("rollouts_served")
-            self._rollout_pub.publish(output.rollout_status(
-                plan.stamp_ns, ok=True, message="complete", model=self.model_name,
-                values={
-                    "frames": plan.horizon, "period_ns": plan.period_ns,
-                    "windows": len(chain_windows(plan.horizon, int(self.predictor.max_frames))),
-                    "first_stamp_ns": stamps[0], "last_stamp_ns": stamps[-1],
-                    "height": rollout.shape[1], "width": rollout.shape[2],
-                    "frame_id": observation.frame_id,
-                    "observation_stamp_ns": observation.stamp_ns, "batch_size": len(batch),
-                    "queue_ms": f"{(started - plan.received_s) * 1e3:.3f}",
-                    "model_ms": f"{model_s * 1e3:.3f}", "latency_ms": f"{latency * 1e3:.3f}",
-                    **extra,
-                },
-            ))
+            try:
+                self._serve_rollout(plan, rollout, observation, started_s=started,
+                                    model_s=model_s, batch_size=len(batch))
+            except Exception as error:  # one plan's failure must not leave the others unanswered
+                if not self.context.ok():
+                    raise  # shutting down: a publisher refused
+                self.get_logger().error(f"serving plan {plan.stamp_ns} failed: {error!r}")
+                self.counters.add("serve_errors")
+                self._drop(plan.stamp_ns, "serve_error", f"plan {plan.stamp_ns}: publishing its "
+                           f"rollout failed: {error!r}")
+
+    def _serve_rollout(self, plan: Plan, rollout: npt.NDArray[np.uint8], observation: Observation,
+                       *, started_s: float, model_s: float, batch_size: int) -> None:
+        """Publish one plan's frames, filmstrip and completion notice."""
+        stamps = plan.frame_stamps_ns()
+        if self.config.publish_frames:
+            for frame, stamp in zip(rollout, stamps, strict=True):
+                self._frame_pub.publish(self._frame_msg.fill(frame, stamp, observation.frame_id))
+        if self.config.publish_filmstrip:
+            self._strip_pub.publish(
+                self._strip_msg.fill_filmstrip(rollout, plan.stamp_ns, observation.frame_id))
+        with self._lock:
+            goal = self._goal
+        extra: dict[str, object] = {}
+        if goal is not None:
+            extra["goal_distance"] = f"{metrics.goal_distance(rollout[-1], goal):.6f}"
+        latency = time.monotonic() - plan.received_s
+        self._rollout_pub.publish(output.rollout_status(
+            plan.stamp_ns, ok=True, message="complete", model=self.model_name,
+            values={
+                "frames": plan.horizon, "period_ns": plan.period_ns,
+                "windows": len(chain_windows(plan.horizon, int(self.predictor.max_frames))),
+                "first_stamp_ns": stamps[0], "last_stamp_ns": stamps[-1],
+                "height": rollout.shape[1], "width": rollout.shape[2],
+                "frame_id": observation.frame_id,
+                "observation_stamp_ns": observation.stamp_ns, "batch_size": batch_size,
+                "queue_ms": f"{(started_s - plan.received_s) * 1e3:.3f}",
+                "model_ms": f"{model_s * 1e3:.3f}", "latency_ms": f"{latency * 1e3:.3f}",
+                **extra,
+            },
+        ))
+        self.latency.add(latency)
+        self.counters.add("rollouts_served")
 
     def _predict(
         self, batch: list[Plan], frame: npt.NDArray[np.uint8], instruction: str
@@ -481,7 +511,7 @@ class PredictorNode(Node):
             self.get_logger().warning(message + suffix)
 
     def _invalid(self, stamp: int, error: InputError) -> None:
-        self._assembler.reject(stamp)
+        self._assembler.reject(stamp, time.monotonic())
         self._drop(stamp, f"invalid_{error.reason}", str(error))
 
     def _drop(self, stamp: int, reason: str, message: str) -> None:
@@ -587,6 +617,15 @@ def _parser() -> argparse.ArgumentParser:
     )
 
 
+def parameter_error(error: ParameterException) -> str:
+    """One line for a parameter value rclpy refused (its message ends with the parameter name)."""
+    hint = ""
+    if isinstance(error, ParameterUninitializedException):
+        hint = ("; an empty list ([]) has no type in ROS 2, so the parameter has no value: give "
+                "at least one element, e.g. arms:=[left]")
+    return f"bad parameter: {error}{hint}"
+
+
 def main(argv: Sequence[str] | None = None, *, predictor: PredictorLike | None = None) -> int:
     """Entry point: ``python -m dreamx_phi_ros.predictor.node [--ros-args ...]``.
 
@@ -601,6 +640,9 @@ def main(argv: Sequence[str] | None = None, *, predictor: PredictorLike | None =
             node = PredictorNode(predictor=predictor)
         except DreamXError as error:
             print(f"predictor: error: {error}", file=sys.stderr)
+            return 2
+        except ParameterException as error:  # rclpy refused a value: type, range, empty list
+            print(f"predictor: error: {parameter_error(error)}", file=sys.stderr)
             return 2
         spin(node)
         print("predictor: shut down cleanly", file=sys.stderr)

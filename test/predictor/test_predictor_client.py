@@ -76,8 +76,8 @@ def test_client_predicts_one_and_many_plans_and_reports_drops() -> None:
         assert rollout.frame_id == "top_optical"
 
         # Candidates from one observation share a stamp: the client separates them by 1 ns.
-        rollouts = client.predict_many([plan(0.01 * i) for i in range(1, 5)])
-        assert [r.plan_stamp_ns for r in rollouts] == [1_000, 1_001, 1_002, 1_003]
+        rollouts = client.predict_many([plan(0.01 * i, stamp_ns=2_000) for i in range(1, 5)])
+        assert [r.plan_stamp_ns for r in rollouts] == [2_000, 2_001, 2_002, 2_003]
         assert [int(r.frames[0, 0, 0, 1]) for r in rollouts] == [1, 2, 3, 4]
         assert sum(int(r.info["batch_size"]) for r in rollouts) >= 4
         assert predictor.instructions[-1] == "stack the blocks"
@@ -94,6 +94,35 @@ def test_client_predicts_one_and_many_plans_and_reports_drops() -> None:
         # An explicit period other than the node's is refused by the node, by name.
         with pytest.raises(PlanDroppedError, match="bad_period"):
             client.predict(plan(0.0, stamp_ns=5_000, period_s=0.1))
+
+
+def test_a_timed_out_stamp_is_never_sent_again_so_its_late_rollout_answers_nothing() -> None:
+    predictor = EncodingPredictor(max_frames=6, delay_s=0.6)
+
+    def node_factory(context: Context) -> PredictorNode:
+        return PredictorNode(predictor=predictor, context=context, parameter_overrides=[
+            Parameter("image_qos", value="reliable"), Parameter("warmup", value=False),
+            Parameter("plan_timeout", value=5.0), Parameter("default_instruction", value="x")])
+
+    def camera_factory(context: Context) -> Node:
+        return Node("camera", context=context)
+
+    with ros_graph(node_factory, camera_factory) as (node, camera), PredictorClient(
+        timeout_s=20.0
+    ) as client:
+        publisher = camera.create_publisher(Image, "observation/image", qos_profile("reliable", 5))
+        client.wait_for_predictor(arms=("left", "right"))
+        wait_for(lambda: publisher.get_subscription_count() > 0, what="camera discovery")
+        publisher.publish(rgb_message(1_000, 40))
+        wait_for(lambda: node.counters.get("images_received") == 1, what="the image")
+        with pytest.raises(PredictorTimeoutError, match=r"no rollout for plans \[5000\]"):
+            client.predict(plan(0.11, stamp_ns=5_000), timeout_s=0.2)
+        # Asked again for the same observation time while the first plan's rollout is still on
+        # its way: the new plan gets the next free stamp and its own rollout (green = x in cm).
+        rollout = client.predict(plan(0.22, stamp_ns=5_000))
+        assert rollout.plan_stamp_ns == 5_001
+        assert int(rollout.frames[0, 0, 0, 1]) == 22
+        wait_for(lambda: node.counters.get("rollouts_served") == 2, what="both rollouts")
 
 
 def test_client_times_out_without_a_predictor() -> None:

@@ -18,6 +18,8 @@ from dreamx_phi_ros.predictor.core import (
     ArmPart,
     AssemblyConfig,
     GripperPart,
+    IgnoredPartError,
+    LatencyWindow,
     Plan,
     PlanAssembler,
     PlanQueue,
@@ -62,11 +64,84 @@ def test_partial_plans_time_out_and_the_pending_set_is_bounded() -> None:
     assert assembler.pending == 2
 
 
-def test_rejected_plan_ignores_its_later_parts() -> None:
-    assembler = PlanAssembler(AssemblyConfig())
-    assembler.reject(5)
-    assert assembler.add_arm("left", 5, arm([0.0] * 3), now_s=0.0) is None
+def test_a_refused_stamp_is_ignored_for_plan_timeout_then_a_retry_is_assembled() -> None:
+    assembler = PlanAssembler(AssemblyConfig(timeout_s=0.5))
+    assembler.add_arm("left", 5, arm([0.0] * 3), now_s=0.0)
+    assembler.add_arm("right", 5, arm([0.0] * 3), now_s=0.0)
+    with pytest.raises(InputError) as caught:
+        assembler.add_gripper(5, gripper(3, period=0.2), now_s=0.0)
+    assert caught.value.reason == "bad_period"
+    assembler.reject(5, now_s=0.1)
+    # The refused plan's own parts, still arriving: ignored with a reason, no new partial plan.
+    with pytest.raises(IgnoredPartError, match=r"plan/left 5 ignored: plan 5 was refused") as ignored:
+        assembler.add_arm("left", 5, arm([0.0] * 3), now_s=0.5)
+    assert ignored.value.reason == "rejected_plan"
     assert assembler.pending == 0
+    assert assembler.expire(now_s=0.55) == []
+    # After plan_timeout the stamp is free again: the corrected plan is served.
+    assert assembler.add_arm("left", 5, arm([0.1] * 3), now_s=0.7) is None
+    assert assembler.add_arm("right", 5, arm([0.0] * 3), now_s=0.7) is None
+    plan = assembler.add_gripper(5, gripper(3), now_s=0.7)
+    assert plan is not None
+    assert plan.poses[0, :, 0, 3].tolist() == pytest.approx([0.1] * 3)
+
+
+@pytest.mark.parametrize("topic", ["left", "gripper"])
+def test_a_second_part_for_one_topic_refuses_the_plan(topic: str) -> None:
+    """Two parts for one arm (or two gripper trajectories) with one stamp are two plans: the
+    stamp is refused, never served from pieces of both."""
+    assembler = PlanAssembler(AssemblyConfig())
+
+    def add(x: float) -> object:
+        if topic == "gripper":
+            return assembler.add_gripper(9, gripper(3, value=x), now_s=0.0)
+        return assembler.add_arm("left", 9, arm([x] * 3), now_s=0.0)
+
+    add(0.1)
+    with pytest.raises(InputError, match=f"plan 9: a second plan/{topic} part arrived") as caught:
+        add(0.2)
+    assert caught.value.reason == "duplicate_part"
+
+
+def test_late_parts_of_a_served_plan_are_ignored_not_a_new_partial_plan() -> None:
+    assembler = PlanAssembler(AssemblyConfig(timeout_s=0.5))
+    assembler.add_arm("left", 3, arm([0.0] * 3), now_s=0.0)
+    assembler.add_arm("right", 3, arm([0.0] * 3), now_s=0.0)
+    assert assembler.add_gripper(3, gripper(3), now_s=0.0) is not None
+    with pytest.raises(IgnoredPartError, match="plan 3 was complete") as caught:
+        assembler.add_arm("left", 3, arm([0.0] * 3), now_s=0.1)
+    assert caught.value.reason == "served_plan"
+    assert assembler.pending == 0
+    assert assembler.expire(now_s=1.0) == []  # nothing to time out as `partial`
+
+
+def test_latency_window_reads_wait_for_an_add_in_progress() -> None:
+    """The model thread adds while the diagnostics timer reads: a read never sees half an add."""
+    import threading
+    from collections import deque
+
+    inside, release = threading.Event(), threading.Event()
+
+    class SlowDeque(deque[float]):
+        def append(self, value: float) -> None:
+            super().append(value)
+            inside.set()
+            release.wait(5.0)  # the add is now past its append, before its trim
+
+    window = LatencyWindow(size=2, values=SlowDeque([1.0, 1.0]))
+    adder = threading.Thread(target=window.add, args=(4.0,))
+    adder.start()
+    assert inside.wait(5.0)
+    read: list[float] = []
+    reader = threading.Thread(target=lambda: read.append(window.percentile(100)))
+    reader.start()
+    reader.join(0.2)
+    assert read == []  # still waiting for the add
+    release.set()
+    adder.join(5.0)
+    reader.join(5.0)
+    assert read == [4.0]
+    assert list(window.values) == [1.0, 4.0]
 
 
 @pytest.mark.parametrize(

@@ -25,7 +25,7 @@ from sensor_msgs.msg import Image
 from std_msgs.msg import String
 
 from dreamx_phi_ros.predictor import output
-from dreamx_phi_ros.predictor.node import PredictorNode, instruction_qos
+from dreamx_phi_ros.predictor.node import PredictorNode, instruction_qos, qos_profile
 
 PERIOD_NS = round(PERIOD_S * 1e9)
 
@@ -245,10 +245,13 @@ def test_single_arm_robot_gets_identity_for_the_other_arm(arms: list[str]) -> No
     assert np.allclose(grippers, [[0.25] * 3, [0.0] * 3])
 
 
-def test_goal_topic_adds_the_final_frame_distance_to_the_completion() -> None:
+@pytest.mark.parametrize("durability", ["volatile", "transient_local"])
+def test_goal_topic_adds_the_final_frame_distance_to_the_completion(durability: str) -> None:
+    """An ordinary (volatile) goal publisher matches the node as well as a latched one."""
     predictor = EncodingPredictor(max_frames=5)
+    goal_qos = qos_profile("reliable", 1) if durability == "volatile" else instruction_qos()
     with start(predictor, goal_topic="goal/image", warmup=False) as (node, probe):
-        goal = probe.create_publisher(Image, "goal/image", instruction_qos())
+        goal = probe.create_publisher(Image, "goal/image", goal_qos)
         connect(probe)
         wait_for(lambda: goal.get_subscription_count() > 0, what="goal discovery")
         goal.publish(rgb_message(0, 0, height=12, width=16))
@@ -361,3 +364,59 @@ def test_an_error_in_the_serving_code_is_counted_and_the_node_keeps_serving(
         wait_for(lambda: node.counters.get("serve_errors") == 1, what="the counted error")
         probe.send_plan(2_000, [0.0] * 3)
         wait_for(lambda: len(probe.completed()) == 1, what="the next rollout")
+
+
+def test_a_failure_serving_one_plan_of_a_batch_drops_it_and_serves_the_rest(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    gate = threading.Event()
+    predictor = EncodingPredictor(max_frames=5, gate=gate)
+    with start(predictor, max_plan_age=60.0, warmup=False, warn_period=60.0) as (node, probe):
+        fill = node._strip_msg.fill_filmstrip
+
+        def failing(frames: Any, plan_stamp_ns: int, frame_id: str) -> Any:
+            if plan_stamp_ns == 2_000:
+                raise ValueError("a bug in the filmstrip")
+            return fill(frames, plan_stamp_ns, frame_id)
+
+        monkeypatch.setattr(node._strip_msg, "fill_filmstrip", failing)
+        connect(probe)
+        send_image(probe, node, 1_000, value=3)
+        probe.send_plan(1_000, [0.0] * 3)  # holds the model until the gate opens
+        wait_for(lambda: len(predictor.calls) == 1, what="the first call")
+        probe.send_plan(2_000, [0.0] * 3)
+        probe.send_plan(3_000, [0.0] * 3)
+        wait_for(lambda: node.counters.get("plans_received") == 3, what="the batch")
+        gate.set()
+        wait_for(lambda: len(probe.completed()) == 2 and len(probe.dropped()) == 1,
+                 what=lambda: f"two rollouts and a drop, have {node.counters.snapshot()}")
+        assert predictor.calls == [("predict", 1), ("predict_many", 2)]
+        assert [d["plan_stamp_ns"] for d in probe.completed()] == ["1000", "3000"]
+        with probe.lock:
+            notice = output.status_values(next(s for s in probe.rollouts
+                                               if s.message.startswith("dropped")))
+        assert (notice["plan_stamp_ns"], notice["reason"]) == ("2000", "serve_error")
+        assert "a bug in the filmstrip" in notice["detail"]
+        assert node.counters.get("serve_errors") == 1
+        assert node.counters.get("dropped_serve_error") == 1
+
+
+def test_repeated_parts_refuse_a_plan_and_late_parts_of_a_served_one_are_only_counted() -> None:
+    predictor = EncodingPredictor(max_frames=5)
+    with start(predictor, warmup=False, plan_timeout=5.0, warn_period=60.0) as (node, probe):
+        connect(probe)
+        send_image(probe, node, 1_000, value=3)
+        probe.send_plan(1_000, [0.0] * 3)
+        wait_for(lambda: len(probe.completed()) == 1, what="the rollout")
+        probe.left.publish(pose_array(1_000, [0.0] * 3))  # late: the plan was served
+        wait_for(lambda: node.counters.get("ignored_served_plan") == 1, what="the late part")
+        # One stamp, two left arms: refused by name, not served from pieces of both plans.
+        probe.left.publish(pose_array(2_000, [0.1] * 3))
+        probe.left.publish(pose_array(2_000, [0.2] * 3))
+        wait_for(lambda: probe.dropped() == ["dropped: invalid_duplicate_part"],
+                 what=lambda: f"the duplicate's drop, have {node.counters.snapshot()}")
+        probe.right.publish(pose_array(2_000, [0.0] * 3))
+        probe.gripper.publish(trajectory(2_000, 3))
+        wait_for(lambda: node.counters.get("ignored_rejected_plan") == 2, what="its other parts")
+        assert node._assembler.pending == 0
+        assert len(probe.completed()) == 1
+        assert probe.dropped() == ["dropped: invalid_duplicate_part"]  # no `partial` later

@@ -4,11 +4,13 @@ from __future__ import annotations
 
 import os
 import queue
+import re
 import signal
 import subprocess
 import sys
 import threading
 import time
+from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
@@ -63,6 +65,78 @@ def test_out_of_range_parameter_is_refused() -> None:
             PredictorNode(predictor=EncodingPredictor(), context=context)
     finally:
         rclpy.try_shutdown(context=context)
+
+
+def test_an_integer_for_a_float_parameter_is_taken_as_a_float(tmp_path: Path) -> None:
+    path = tmp_path / "predictor.yaml"
+    path.write_text(yaml.safe_dump({"/**": {"ros__parameters": {"plan_period": 1}}}))
+    context = Context()
+    rclpy.init(args=["--ros-args", "--params-file", str(path), "-p", "plan_timeout:=2"],
+               context=context)
+    try:
+        node = PredictorNode(predictor=EncodingPredictor(), context=context)
+        try:
+            assert node.config.plan_period == 1.0
+            assert isinstance(node.config.plan_period, float)
+            assert node.config.plan_timeout == 2.0
+            assert node.info()["plan_period_s"] == 1.0
+        finally:
+            node.destroy_node()
+    finally:
+        rclpy.try_shutdown(context=context)
+
+
+@pytest.fixture
+def main_in_process() -> Iterator[None]:
+    """``main`` initialises rclpy's default context, which installs its signal handlers."""
+    from rclpy.signals import uninstall_signal_handlers
+
+    yield
+    uninstall_signal_handlers()
+
+
+@pytest.mark.parametrize(
+    ("argument", "message"),
+    [
+        ("arms:=[]", r"bad parameter: The parameter 'arms' is not initialized: arms; an empty "
+                     r"list \(\[\]\) has no type"),
+        ("max_batch:=2.5", r"bad parameter: Trying to set parameter 'max_batch' to '2.5' of type "
+                           r"'DOUBLE', expecting type 'INTEGER': max_batch"),
+        ("max_batch:=500", r"bad parameter: Invalid parameter value \(500\) .* max_batch"),
+        ("plan_period:=abc", r"parameter plan_period='abc': expected a number, e\.g\. 0\.0"),
+        ("plan_timeout:=100", r"parameter plan_timeout=100\.0: expected a value in "
+                              r"\[0\.001, 60\.0\]"),
+    ],
+)
+def test_main_reports_a_refused_parameter_in_one_line_with_status_2(
+        argument: str, message: str, main_in_process: None,
+        capsys: pytest.CaptureFixture[str]) -> None:
+    from dreamx_phi_ros.predictor.node import main
+
+    status = main(["predictor", "--ros-args", "-p", argument], predictor=EncodingPredictor())
+    error = capsys.readouterr().err
+    assert status == 2, error
+    assert re.search(f"^predictor: error: {message}", error), error
+    assert "Traceback" not in error
+
+
+def test_a_device_torch_cannot_use_is_refused_before_the_weights_load(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    from dreamx_phi_ros.predictor.api import load_predictor
+    from dreamx_phi_ros.predictor.config import ConfigError
+
+    torch = pytest.importorskip("torch")
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
+    # The folder does not exist: the device is refused first, not the checkpoint.
+    with pytest.raises(ConfigError, match=r"parameter device='cuda': CUDA is not available here"):
+        load_predictor("/no/such/model", device="cuda", dtype="float32")
+    with pytest.raises(ConfigError, match=r"parameter device='foo': not a torch device \("):
+        load_predictor("/no/such/model", device="foo", dtype="float32")
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: True)
+    monkeypatch.setattr(torch.cuda, "device_count", lambda: 1)
+    with pytest.raises(ConfigError, match=r"parameter device='cuda:1': this machine has 1 CUDA "
+                                          r"device\(s\), cuda:0 to cuda:0"):
+        load_predictor("/no/such/model", device="cuda:1", dtype="float32")
 
 
 def test_config_errors_name_field_value_and_expectation() -> None:
