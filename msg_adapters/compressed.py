@@ -44,13 +44,28 @@ def compressed_to_array(msg: Any) -> npt.NDArray[Any]:
     payload = np.frombuffer(memoryview(msg.data).cast("B"), dtype=np.uint8)
     if payload.size == 0:
         raise CompressionError(f"CompressedImage.data is empty (format {msg.format!r})")
-    if "compresseddepth" in str(msg.format).lower() and payload[:8].tobytes() != PNG_SIGNATURE:
-        payload = payload[COMPRESSED_DEPTH_HEADER_BYTES:]
-    image = cv2.imdecode(payload, cv2.IMREAD_UNCHANGED)
+    if "compresseddepth" in str(msg.format).lower():
+        if original == "32FC1":
+            raise CompressionError(
+                f"CompressedImage.format {msg.format!r}: 32FC1 compressedDepth stores quantised "
+                "inverse depth, which is not decoded here; expected 16UC1 compressedDepth or a "
+                "plain png/jpeg")
+        if payload[:8].tobytes() != PNG_SIGNATURE:
+            payload = payload[COMPRESSED_DEPTH_HEADER_BYTES:]
+        if payload.size == 0:
+            raise CompressionError(f"CompressedImage.data holds only the compressedDepth header "
+                                   f"(format {msg.format!r}); expected a PNG after it")
+    try:
+        image = cv2.imdecode(payload, cv2.IMREAD_UNCHANGED)
+    except cv2.error as error:
+        image = None
+        detail = f" ({error.err})"
+    else:
+        detail = ""
     if image is None:
         raise CompressionError(
             f"CompressedImage.data ({payload.size} bytes, format {msg.format!r}) could not be "
-            "decoded: the payload is corrupt or not of the stated codec"
+            f"decoded: the payload is corrupt or not of the stated codec{detail}"
         )
     if image.ndim == 3 and image.shape[2] == 3:
         image = cv2.cvtColor(image, cv2.COLOR_BGR2RGB)

@@ -97,6 +97,8 @@ def arrays_to_jointtrajectory(
     if times.shape != (values.shape[0],):
         raise JointError(f"times_s: expected shape ({values.shape[0]},), got {times.shape}")
     _check_range(values, names, "positions", None)
+    if not np.isfinite(times).all():
+        raise JointError(f"times_s must be finite, got {times.tolist()}")
     if (np.diff(times) <= 0).any() or (times < 0).any():
         raise JointError(f"times_s must be >= 0 and strictly increasing, got {times.tolist()}")
     empty = float64_sequence([], flavour)

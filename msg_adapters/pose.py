@@ -116,9 +116,14 @@ def compose(positions: npt.ArrayLike, quaternions: npt.ArrayLike, *,
             norm_tolerance: float = DEFAULT_NORM_TOLERANCE, what: str = "pose") -> Float64Array:
     """(..., 3) positions and (..., 4) quaternions -> (..., 4, 4) SE(3) matrices."""
     p = np.asarray(positions, dtype=np.float64)
+    if p.ndim < 1 or p.shape[-1] != 3:
+        raise PoseError(f"{what}: positions of shape {p.shape}; expected (..., 3)")
     if not np.isfinite(p).all():
         raise PoseError(f"{what}: position has a NaN or infinite component; expected finite metres")
     rotation = quaternions_to_rotations(quaternions, norm_tolerance=norm_tolerance, what=what)
+    if rotation.shape[:-2] != p.shape[:-1]:
+        raise PoseError(f"{what}: {p.shape[:-1]} positions for {rotation.shape[:-2]} "
+                        "quaternions; expected one of each")
     m = np.zeros((*p.shape[:-1], 4, 4), dtype=np.float64)
     m[..., :3, :3] = rotation
     m[..., :3, 3] = p

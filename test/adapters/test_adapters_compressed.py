@@ -88,3 +88,20 @@ def test_depth_cannot_be_jpeg() -> None:
 def test_unsupported_array() -> None:
     with pytest.raises(EncodingError, match=r"shape \(4, 4, 2\) and dtype uint8 cannot be compressed"):
         array_to_compressed(np.zeros((4, 4, 2), np.uint8), "png")
+
+
+def test_a_compressed_depth_message_without_its_png_is_named(flavour: str) -> None:
+    from msg_adapters.flavour import make
+    from msg_adapters.header import make_header
+
+    def depth(fmt: str, data: bytes) -> Any:
+        return make("sensor_msgs/msg/CompressedImage", flavour,
+                    header=make_header(0, "", flavour), format=fmt,
+                    data=np.frombuffer(data, np.uint8) if flavour == "rosbags" else data)
+
+    with pytest.raises(CompressionError, match="only the compressedDepth header"):
+        compressed_to_array(depth("16UC1; compressedDepth png", bytes(12)))
+    with pytest.raises(CompressionError, match="could not be decoded"):
+        compressed_to_array(depth("16UC1; compressedDepth png", bytes(13)))
+    with pytest.raises(CompressionError, match="32FC1 compressedDepth stores quantised inverse"):
+        compressed_to_array(depth("32FC1; compressedDepth png", bytes(40)))

@@ -114,3 +114,18 @@ def test_over_long_instruction(flavour: str) -> None:
     msg = make("std_msgs/msg/String", flavour, data="x" * 600)
     with pytest.raises(InstructionError, match="instruction has 600 characters; expected at most 512"):
         string_to_instruction(msg)
+
+
+def test_times_that_a_message_cannot_hold_are_named(flavour: str) -> None:
+    from msg_adapters.header import TimeError, ns_to_time
+    from msg_adapters.joints import arrays_to_jointtrajectory
+
+    with pytest.raises(JointError, match="times_s must be finite"):
+        arrays_to_jointtrajectory(["left"], np.zeros((2, 1)), [0.0, np.nan], flavour=flavour)
+    with pytest.raises(TimeError, match="beyond the int32 seconds of a ROS duration"):
+        arrays_to_jointtrajectory(["left"], np.zeros((2, 1)), [0.0, 3e9], flavour=flavour)
+    with pytest.raises(TimeError, match="beyond the int32 seconds of a ROS time"):
+        ns_to_time(2**31 * 10**9, flavour)
+    with pytest.raises(TimeError, match=">= 0 ns"):
+        ns_to_time(-1, flavour)
+    assert ns_to_time((2**31 - 1) * 10**9, flavour).sec == 2**31 - 1

@@ -132,3 +132,12 @@ def test_non_rigid_matrix_is_rejected() -> None:
         matrix_to_pose(bottom)
     with pytest.raises(PoseError, match=r"expected shape \(N, 4, 4\), got \(4, 4\)"):
         matrices_to_posearray(np.eye(4))
+
+
+def test_compose_names_positions_of_the_wrong_shape() -> None:
+    from msg_adapters.pose import compose
+
+    with pytest.raises(PoseError, match=r"positions of shape \(2, 2\); expected \(\.\.\., 3\)"):
+        compose(np.zeros((2, 2)), np.tile([0.0, 0.0, 0.0, 1.0], (2, 1)))
+    with pytest.raises(PoseError, match=r"\(3,\) positions for \(2,\) quaternions"):
+        compose(np.zeros((3, 3)), np.tile([0.0, 0.0, 0.0, 1.0], (2, 1)))
