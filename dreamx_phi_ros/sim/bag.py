@@ -6,6 +6,7 @@ it is complete; on any error the temporary folder is removed, so no half-written
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import shutil
@@ -16,6 +17,32 @@ from typing import Any
 from dreamx_phi_ros.sim.config import Storage
 from dreamx_phi_ros.sim.errors import SimError
 from dreamx_phi_ros.sim.messages import typestore
+
+LATCHED_TOPICS = ("/instruction", "/candidates/index")
+"""Topics recorded as offered transient local, depth 1 (the live simulator latches the
+instruction): ``ros2 bag play`` replays them so, and a late subscriber still gets them."""
+
+
+def offered_qos(topic: str) -> list[Any]:
+    """The QoS a topic is recorded as offered with (``ros2 bag play`` publishes with it; a bag
+    that records none is played reliable and volatile, which a transient-local subscriber such
+    as the predictor's instruction does not match)."""
+    from rosbags.interfaces import (
+        Qos,
+        QosDurability,
+        QosHistory,
+        QosLiveliness,
+        QosReliability,
+        QosTime,
+    )
+
+    forever = QosTime(sec=9223372036, nsec=854775807)  # rmw's infinite duration, as Jazzy writes
+    latched = topic in LATCHED_TOPICS
+    return [Qos(history=QosHistory.KEEP_LAST, depth=1 if latched else 10,
+                reliability=QosReliability.RELIABLE,
+                durability=QosDurability.TRANSIENT_LOCAL if latched else QosDurability.VOLATILE,
+                deadline=forever, lifespan=forever, liveliness=QosLiveliness.AUTOMATIC,
+                liveliness_lease_duration=forever, avoid_ros_namespace_conventions=False)]
 
 
 class BagWriter:
@@ -42,14 +69,18 @@ class BagWriter:
     def __enter__(self) -> BagWriter:
         from rosbags.rosbag2 import CompressionFormat, CompressionMode, StoragePlugin, Writer
 
-        if self._tmp.exists():
-            shutil.rmtree(self._tmp)
-        self._tmp.mkdir()
-        plugin = StoragePlugin.MCAP if self.storage == "mcap" else StoragePlugin.SQLITE3
-        self._writer = Writer(self._inner, version=9, storage_plugin=plugin)
-        if self.compress:  # zstd-compressed MCAP chunks, what `ros2 bag record` does too
-            self._writer.set_compression(CompressionMode.STORAGE, CompressionFormat.ZSTD)
-        self._writer.open()
+        try:
+            if self._tmp.exists():
+                shutil.rmtree(self._tmp)
+            self._tmp.mkdir()
+            plugin = StoragePlugin.MCAP if self.storage == "mcap" else StoragePlugin.SQLITE3
+            self._writer = Writer(self._inner, version=9, storage_plugin=plugin)
+            if self.compress:  # zstd-compressed MCAP chunks, what `ros2 bag record` does too
+                self._writer.set_compression(CompressionMode.STORAGE, CompressionFormat.ZSTD)
+            self._writer.open()
+        except Exception as error:  # rosbags and the file system raise unrelated types
+            shutil.rmtree(self._tmp, ignore_errors=True)
+            raise SimError(f"cannot start the bag {self.path}: {error}") from error
         return self
 
     def write(self, topic: str, msgtype: str, stamp_ns: int, msg: Any) -> None:
@@ -58,11 +89,17 @@ class BagWriter:
             topic = f"/{topic}"
         connection = self._connections.get(topic)
         if connection is None:
-            connection = self._writer.add_connection(topic, msgtype, typestore=typestore())
+            connection = self._writer.add_connection(topic, msgtype, typestore=typestore(),
+                                                     offered_qos_profiles=offered_qos(topic))
             self._connections[topic] = connection
         elif connection.msgtype != msgtype:
             raise SimError(f"topic {topic} carries {connection.msgtype}; cannot add {msgtype}")
-        self._writer.write(connection, stamp_ns, typestore().serialize_cdr(msg, msgtype))
+        try:
+            raw = typestore().serialize_cdr(msg, msgtype)
+        except (AttributeError, TypeError, ValueError, KeyError) as error:
+            raise SimError(f"topic {topic}: the message is not a valid {msgtype} ({error!r})"
+                           ) from error
+        self._writer.write(connection, stamp_ns, raw)
         self.messages += 1
 
     def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None,
@@ -73,9 +110,13 @@ class BagWriter:
             return
         try:
             for key, value in sorted(self.metadata.items()):
-                self._writer.set_custom_data(key, value)
+                self._writer.set_custom_data(key, str(value))
             self._writer.close()
             os.replace(self._inner, self.path)
+        except Exception as error:  # rosbags and the file system raise unrelated types
+            with contextlib.suppress(Exception):
+                self._writer.abort()
+            raise SimError(f"cannot finish the bag {self.path}: {error}") from error
         finally:
             shutil.rmtree(self._tmp, ignore_errors=True)
 

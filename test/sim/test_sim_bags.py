@@ -198,3 +198,27 @@ def test_failed_write_leaves_nothing(tmp_path: Path) -> None:
     with pytest.raises(RuntimeError, match="boom"), BagWriter(tmp_path / "bag"):
         raise RuntimeError("boom")
     assert list(tmp_path.iterdir()) == []
+
+
+def test_topics_are_recorded_with_the_qos_they_are_published_with(tmp_path: Path) -> None:
+    from rosbags.interfaces import QosDurability
+
+    string = typestore().types["std_msgs/msg/String"]
+    with BagWriter(tmp_path / "bag") as bag:
+        bag.write("/instruction", "std_msgs/msg/String", 1, string(data="go"))
+        bag.write("/observation/x", "std_msgs/msg/String", 2, string(data="x"))
+    with Reader(tmp_path / "bag") as reader:
+        offered = {c.topic: c.ext.offered_qos_profiles for c in reader.connections}
+    # `ros2 bag play` offers what was recorded: the latched instruction reaches a late
+    # transient-local subscriber such as the predictor's
+    (instruction,) = offered["/instruction"]
+    assert (instruction.durability, instruction.depth) == (QosDurability.TRANSIENT_LOCAL, 1)
+    (other,) = offered["/observation/x"]
+    assert other.durability == QosDurability.VOLATILE
+
+
+def test_a_message_of_the_wrong_type_is_named_and_leaves_nothing(tmp_path: Path) -> None:
+    with pytest.raises(SimError, match="topic /x: the message is not a valid std_msgs/msg/String"), \
+            BagWriter(tmp_path / "bag") as bag:
+        bag.write("/x", "std_msgs/msg/String", 1, np.zeros(3))
+    assert list(tmp_path.iterdir()) == []
