@@ -69,6 +69,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     except DreamXError as error:
         print(f"dreamx-phi {args.command}: error: {error}", file=sys.stderr)
         return 2
+    except OSError as error:  # the file system refused: a path that exists, is missing, is full
+        print(f"dreamx-phi {args.command}: error: {error}", file=sys.stderr)
+        return 2
     except KeyboardInterrupt:
         print(f"dreamx-phi {args.command}: interrupted", file=sys.stderr)
         return 130

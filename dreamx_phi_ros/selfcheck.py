@@ -64,7 +64,18 @@ def _checks(rng: np.random.Generator) -> dict[str, Callable[[Flavour], bool]]:
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--seed", type=int, default=0, help="seed of the random test data")
+    parser.add_argument("--seed", type=_seed, default=0, help="seed of the random test data")
+
+
+def _seed(text: str) -> int:
+    """A non-negative integer (numpy's generators refuse negative seeds)."""
+    try:
+        value = int(text)
+    except ValueError:
+        value = -1
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"{text!r}: expected a non-negative integer")
+    return value
 
 
 def run(args: argparse.Namespace) -> int:

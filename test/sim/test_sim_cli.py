@@ -49,3 +49,18 @@ def test_existing_bag_is_an_error(tmp_path: Path, capsys: pytest.CaptureFixture[
 def test_bad_size_is_an_error(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     assert main(["sim", "record", "--out", str(tmp_path), "--height", "4"]) == 2
     assert "height=4 is not valid" in capsys.readouterr().err
+
+
+def test_an_output_path_that_is_a_file_is_one_line(tmp_path: Path,
+                                                   capsys: pytest.CaptureFixture[str]) -> None:
+    (tmp_path / "file").write_text("")
+    assert main(["sim", "record", "--task", "transfer_cube", "--episodes", "1",
+                 "--out", str(tmp_path / "file")]) == 2
+    assert "dreamx-phi sim: error: [Errno 17] File exists" in capsys.readouterr().err
+
+
+def test_selfcheck_refuses_a_negative_seed(capsys: pytest.CaptureFixture[str]) -> None:
+    with pytest.raises(SystemExit) as exit_info:
+        main(["selfcheck", "--seed", "-1"])
+    assert exit_info.value.code == 2
+    assert "'-1': expected a non-negative integer" in capsys.readouterr().err
