@@ -18,6 +18,14 @@
   <exec_depend>trajectory_msgs</exec_depend>
   <exec_depend>diagnostic_msgs</exec_depend>
   <exec_depend>ament_index_python</exec_depend>
+  <exec_depend>builtin_interfaces</exec_depend>
+  <exec_depend>rcl_interfaces</exec_depend>
+  <exec_depend>rosgraph_msgs</exec_depend>
+  <exec_depend>python3-numpy</exec_depend>
+  <exec_depend>python3-opencv</exec_depend>
+  <exec_depend>python3-yaml</exec_depend>
+  <!-- torch, diffusers, rosbags, mcap, av, pyarrow, safetensors, mujoco and the rest have no
+       rosdep keys at the pinned versions: they come from requirements.txt (README, Install). -->
 
   <test_depend>python3-pytest</test_depend>
 
