@@ -83,7 +83,8 @@ def _job(
         result = convert_bag(Path(bag), tmp, topic_map, video, fmt, optional)  # type: ignore[arg-type]
     except ConvertError as error:
         shutil.rmtree(tmp, ignore_errors=True)
-        return {"bag": bag, "error": str(error)}
+        message = str(error)
+        return {"bag": bag, "error": message if bag in message else f"{bag}: {message}"}
     except Exception as error:  # a bug or an unforeseen library failure: report, keep going
         shutil.rmtree(tmp, ignore_errors=True)
         return {"bag": bag, "error": f"{bag}: unexpected {type(error).__name__}: {error}"}
@@ -170,10 +171,17 @@ def run(args: argparse.Namespace) -> int:
             readable.append(bag)
         except BagError as error:
             skipped.append(str(error))
-    optional = {
-        key: bool(readable) and all(any(t in bag_topics[b] for t in cfg.topics) for b in readable)
-        for key, cfg in ep_mod.optional_features(topic_map).items()
-    }
+    optional: dict[str, bool] = {}
+    not_exported: list[str] = []
+    for key, cfg in ep_mod.optional_features(topic_map).items():
+        lacking = [str(b) for b in readable if not any(t in bag_topics[b] for t in cfg.topics)]
+        optional[key] = bool(readable) and not lacking
+        if lacking and len(lacking) < len(readable):  # some bags have it: say why it is left out
+            not_exported.append(
+                f"optional feature {key} is not exported: {', '.join(lacking)} "
+                f"{'has' if len(lacking) == 1 else 'have'} no {' or '.join(cfg.topics)} (a dataset "
+                "has one feature set; convert these bags into another dataset to keep it)"
+            )
     settings = {
         "format": args.format,
         "topic_map": repr(topic_map),
@@ -248,8 +256,16 @@ def run(args: argparse.Namespace) -> int:
     first = staged[0]
     kept: list[layout.Staged] = []
     extras = {
-        k: list(v.names) if v.names else None for k, v in topic_map.extras.items() if k in first.meta["stats"]
+        k: list(names) if (names := topic_map.extras[k].names) else None
+        for k in ep_mod.extra_keys(topic_map, optional)
     }
+    for s in staged:
+        lacking = [k for k in extras if k not in s.meta["stats"]]
+        if lacking:  # every bag has these topics, so only parts staged with other settings lack them
+            raise ConvertError(
+                f"{s.dir}: staged episode lacks extra feature(s) {lacking} (stale parts? delete "
+                f"{parts} and convert again)"
+            )
     for s in staged:
         if s.meta["shapes"] != first.meta["shapes"]:
             diff = ", ".join(
@@ -262,17 +278,11 @@ def run(args: argparse.Namespace) -> int:
                 f"{diff}; convert bags of another size into another dataset"
             )
             continue
-        lacking = [k for k in extras if k not in s.meta["stats"]]
-        other = [
-            k
-            for k in extras
-            if k in s.meta["stats"] and len(s.meta["stats"][k]["mean"]) != len(first.meta["stats"][k]["mean"])
-        ]
-        if lacking or other:
+        other = [k for k in extras if len(s.meta["stats"][k]["mean"]) != len(first.meta["stats"][k]["mean"])]
+        if other:
             skipped.append(
-                f"{s.bag} ({s.dir.name}): extra feature(s) {lacking + other} "
-                f"{'missing' if lacking else 'of another length'}, unlike in {first.bag}; make the "
-                "topic required or convert these bags into another dataset"
+                f"{s.bag} ({s.dir.name}): extra feature(s) {other} of another length than in "
+                f"{first.bag}; convert these bags into another dataset"
             )
             continue
         kept.append(s)
@@ -315,6 +325,7 @@ def run(args: argparse.Namespace) -> int:
                 "depth_max_m": topic_map.depth_max_m,
                 "episodes": episodes_report,
                 "skipped": skipped,
+                "not_exported": not_exported,
             },
         )
         if out.exists():
@@ -340,6 +351,8 @@ def run(args: argparse.Namespace) -> int:
         print(_episode_line(e, s))
     if len(kept) > 20:
         print(f"... {len(kept) - 20} more episode(s) in {out / layout.REPORT_PATH}")
+    for note in not_exported:
+        print(note, file=sys.stderr)
     for reason in skipped:
         print(f"skipped: {reason}", file=sys.stderr)
     print(

@@ -188,26 +188,30 @@ def jpeg_yuv420(msg: Any) -> tuple[int, int, np.ndarray] | None:
         raise BagError(f"JPEG ({len(msg.data)} bytes) does not decode (corrupt?)")
     frame = frames[0]
     height, width = int(frame.height), int(frame.width)
-    if height % 2 or width % 2 or frame.format.name not in ("yuvj420p", "yuv420p"):
-        if frame.format.name.startswith("gray") or height % 2 or width % 2:
-            return None
-        return height, width, frame.reformat(format="yuv420p").to_ndarray()
+    name = frame.format.name
+    if name.startswith("gray") or height % 2 or width % 2:
+        return None
+    full = name.startswith("yuvj")  # JPEG's full range (yuvj420p, yuvj422p, yuvj444p, ...)
+    if name not in ("yuvj420p", "yuv420p"):  # other chroma layouts: resampled, range kept
+        frame = frame.reformat(format="yuvj420p" if full else "yuv420p")
     planes = frame.to_ndarray()
-    if frame.format.name == "yuvj420p":  # full range -> limited range, as yuv420p video expects
+    if full:  # full range -> limited range, as yuv420p video expects
         planes[:height] = cv2.LUT(planes[:height], _Y_LUT)
         planes[height:] = cv2.LUT(planes[height:], _C_LUT)
     return height, width, planes
 
 
 def to_depth_m(msg: Any) -> np.ndarray:
-    """Depth image (16UC1 millimetres or 32FC1 metres) -> HxW float32 metres."""
+    """Depth image (16UC1 millimetres or 32FC1 metres) -> HxW float32 metres. 32FC1 NaN and -Inf
+    (no reading, REP 117) become 0 like a 16UC1 zero; +Inf (beyond the sensor's range) stays +Inf,
+    the far end once clipped to ``depth_max_m``."""
     array, encoding = image_array(msg)
     if array.ndim != 2:
         raise BagError(f"depth image with encoding {encoding!r}: expected one channel")
     if array.dtype == np.uint16:
         return array.astype(np.float32) * np.float32(0.001)
     if array.dtype == np.float32:
-        return np.nan_to_num(array, nan=0.0, posinf=0.0, neginf=0.0)
+        return np.nan_to_num(array, nan=0.0, posinf=np.inf, neginf=0.0)
     raise BagError(f"depth image with encoding {encoding!r}: expected 16UC1 (mm) or 32FC1 (m)")
 
 

@@ -11,9 +11,10 @@ Two passes over the bag, so memory stays bounded whatever its size:
 
 Definitions (docs/convert.md): state per arm = [x, y, z, qx, qy, qz, qw, gripper] of the TCP in
 the world frame; action at frame k = the commanded TCP pose and gripper for time t_k + 1/fps, read
-from the latest plan received at or before t_k (pose j of a plan is at header.stamp + j * period,
-blended linearly / by slerp between poses); where no plan covers that time the action is the
-observed state at t_k + 1/fps (counted as ``fallback`` in the report).
+from the latest plan received at or before t_k (with the default ``stamp: receive`` of the plan
+streams; pose j of a plan is at header.stamp + j * period, gripper point j at header.stamp +
+time_from_start, blended linearly / by slerp between them); where no plan covers that time the
+action is the observed state at t_k + 1/fps (counted as ``fallback`` in the report).
 """
 
 from __future__ import annotations
@@ -57,13 +58,22 @@ def video_keys(topic_map: TopicMap, optional: dict[str, bool]) -> list[tuple[str
 
 
 def optional_features(topic_map: TopicMap) -> dict[str, StreamConfig]:
-    """Optional video features (depth, mask): exported only when every bag has them."""
+    """Optional features (depth, mask, extras with ``required: false``): exported only when every
+    bag has them."""
     out = {}
     for cam, camera in topic_map.cameras.items():
         for kind, stream in (("depth", camera.depth), ("mask", camera.mask)):
             if stream is not None and not stream.required:
                 out[f"observation.{kind}.{cam}"] = stream
+    for key, extra in topic_map.extras.items():
+        if not extra.stream.required:
+            out[key] = extra.stream
     return out
+
+
+def extra_keys(topic_map: TopicMap, optional: dict[str, bool]) -> list[str]:
+    """The exported extras; ``optional[key]`` enables one with ``required: false``."""
+    return [k for k, extra in topic_map.extras.items() if optional.get(k, extra.stream.required)]
 
 
 @dataclass(kw_only=True, slots=True)
@@ -140,7 +150,7 @@ def _value_decoder(kind: str, topic_map: TopicMap, arms: list[str], field_path: 
 
 
 def _open_streams(
-    bag: Bag, topic_map: TopicMap, keys: list[tuple[str, str, str]]
+    bag: Bag, topic_map: TopicMap, keys: list[tuple[str, str, str]], extras: list[str]
 ) -> tuple[dict[str, _Stream], dict[str, str]]:
     """Resolve every stream's topic in the bag (errors list what the bag has)."""
     streams: dict[str, _Stream] = {}
@@ -170,9 +180,9 @@ def _open_streams(
     if topic_map.action_source == "plan" and topic_map.gripper_plan is not None:
         add("gripper.plan", "plan_gripper", topic_map.gripper_plan, topic_map.gripper_plan.required)
     add("task", "instruction", topic_map.instruction, topic_map.default_task is None)
-    for key, extra in topic_map.extras.items():
-        add(key, "extra", extra.stream, extra.stream.required)
-        fields[key] = extra.field
+    for key in extras:  # exported: every bag has it, checked for staleness like the others
+        add(key, "extra", topic_map.extras[key].stream, True)
+        fields[key] = topic_map.extras[key].field
     if topic_map.episodes.split == "marker":
         marker = StreamConfig(topics=(topic_map.episodes.marker_topic,), stamp="receive")
         add("episode.marker", "marker", marker, True)
@@ -389,33 +399,32 @@ def _plan_period(streams: dict[str, _Stream], topic_map: TopicMap, bag_path: Pat
 
 
 def _plan_values(
-    plans: list[tuple[int, np.ndarray]],
+    plans: list[tuple[int, np.ndarray, np.ndarray]],
     plan_stamps: np.ndarray,
     grid: np.ndarray,
     ahead_ns: int,
-    period_s: float,
     quat: bool,
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Plan values at grid + ahead from the latest plan at or before each grid time; returns
-    (values (N, D) with NaN where no plan covers the time, covered mask)."""
+    """Plan values at grid + ahead from the latest plan whose stream stamp (receive time by
+    default) is at or before each grid time. A plan is (header.stamp ns, points (P, D), their
+    times from header.stamp in s (P,), increasing); returns (values (N, D) with NaN where no plan
+    covers the time, covered mask)."""
     dim = plans[0][1].shape[1] if plans else 1
     out = np.full((grid.size, dim), np.nan)
     idx = np.searchsorted(plan_stamps, grid, side="right") - 1
     for k, (t, i) in enumerate(zip(grid, idx, strict=True)):
         if i < 0:
             continue
-        start, poses = plans[i]
-        if poses.shape[0] == 0:
+        start, points, times = plans[i]
+        at = (t + ahead_ns - start) * 1e-9
+        if points.shape[0] == 0 or at < times[0] or at > times[-1]:
             continue
-        j = (t + ahead_ns - start) * 1e-9 / period_s
-        if j < 0 or j > poses.shape[0] - 1:
-            continue
-        j0 = int(np.floor(j))
-        j1 = min(j0 + 1, poses.shape[0] - 1)
-        w = np.array([j - j0])
-        row = poses[j0] * (1 - w) + poses[j1] * w
+        j0 = min(int(np.searchsorted(times, at, side="right")) - 1, points.shape[0] - 1)
+        j1 = min(j0 + 1, points.shape[0] - 1)
+        w = np.array([(at - times[j0]) / (times[j1] - times[j0]) if j1 > j0 else 0.0])
+        row = points[j0] * (1 - w) + points[j1] * w
         if quat:
-            row[3:7] = sync.slerp(poses[j0 : j0 + 1, 3:7], poses[j1 : j1 + 1, 3:7], w)[0]
+            row[3:7] = sync.slerp(points[j0 : j0 + 1, 3:7], points[j1 : j1 + 1, 3:7], w)[0]
         out[k] = row
     return out, ~np.isnan(out).any(axis=1)
 
@@ -450,32 +459,39 @@ def _numeric(
             s = streams.get(f"{arm}.plan")
             covered = np.zeros(grid.size, dtype=bool)
             if s is not None and period_s is not None:
-                vals, covered = _plan_values(s.values, s.stamps, grid, _NS // fps, period_s, True)
+                poses = [(start, p, np.arange(len(p)) * period_s) for start, p in s.values]
+                vals, covered = _plan_values(poses, s.stamps, grid, _NS // fps, True)
                 action[covered, cols] = vals[covered]
             g_cov = np.zeros(grid.size, dtype=bool)
-            if gp is not None and period_s is not None:
+            if gp is not None:
                 joint = topic_map.joint(arm)
                 plans = []
-                for start, (names, positions, _) in gp.values:
+                for start, (names, positions, times) in gp.values:
                     col = names.index(joint) if joint in names else None
                     plans.append(
                         (
                             start,
                             positions[:, col : col + 1] if col is not None else np.zeros((0, 1)),
+                            times,
                         )
                     )
-                g_vals, g_cov = _plan_values(plans, gp.stamps, grid, _NS // fps, period_s, False)
+                g_vals, g_cov = _plan_values(plans, gp.stamps, grid, _NS // fps, False)
                 action[g_cov, a * 8 + 7] = g_vals[g_cov, 0]
             fallback[f"{arm}.pose"] = int((~covered).sum())
             fallback[f"{arm}.gripper"] = int((~g_cov).sum())
     out = {"observation.state": state.astype(np.float32), "action": action.astype(np.float32)}
-    for key in topic_map.extras:
+    for key, extra in topic_map.extras.items():
         if key not in streams:
             continue
         s = streams[key]
         sizes = {v.size for v in s.values}
         if len(sizes) > 1:
             raise BagError(f"{key} on {s.topic}: field length changes between messages {sorted(sizes)}")
+        if extra.names is not None and sizes and {len(extra.names)} != sizes:
+            raise BagError(
+                f"{key} on {s.topic}: {len(extra.names)} names {list(extra.names)} for "
+                f"{sizes.pop()} value(s) of field {extra.field!r} per message; give one name per value"
+            )
         out[key] = _resample(s, piece.selections[key]).astype(np.float32)
     tasks: list[str]
     if "task" in streams:
@@ -623,7 +639,7 @@ def convert_bag(
     the whole bag cannot be converted."""
     keys = video_keys(topic_map, optional)
     with Bag(bag_path) as bag:
-        streams, fields = _open_streams(bag, topic_map, keys)
+        streams, fields = _open_streams(bag, topic_map, keys, extra_keys(topic_map, optional))
         _first_pass(bag, streams, topic_map, fields)
         pieces, skipped = _pieces(streams, topic_map, bag_path)
         period = _plan_period(streams, topic_map, bag_path)
@@ -678,10 +694,12 @@ def convert_bag(
 
 
 def _write_columns(path: Path, columns: dict[str, np.ndarray]) -> None:
+    """Vectors as fixed-size lists; one value per frame (shape [1]) as a plain column, as lerobot
+    writes a shape (1,) feature (``datasets.Value``)."""
     arrays = {}
     for key, value in columns.items():
-        if value.ndim == 1:
-            arrays[key] = pa.array(value)
+        if value.ndim == 1 or value.shape[1] == 1:
+            arrays[key] = pa.array(value.reshape(-1))
         else:
             flat = pa.array(value.reshape(-1))
             arrays[key] = pa.FixedSizeListArray.from_arrays(flat, value.shape[1])

@@ -80,6 +80,11 @@ def build_features(
     }
     for key, names in extras.items():
         dim = extra_dims[key]
+        if names and len(names) != dim:
+            raise ConvertError(
+                f"extras {key!r}: {len(names)} names {list(names)} for {dim} value(s) per frame; "
+                "give one name per value in the topic map"
+            )
         features[key] = {
             "dtype": "float32",
             "shape": [dim],

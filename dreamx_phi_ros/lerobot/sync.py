@@ -108,7 +108,8 @@ def select(
 
 
 def slerp(q0: np.ndarray, q1: np.ndarray, w: np.ndarray) -> np.ndarray:
-    """Row-wise spherical interpolation of unit quaternions (N, 4) by weights (N,)."""
+    """Row-wise spherical interpolation of unit quaternions [x, y, z, w] (N, 4) by weights (N,);
+    the result has w >= 0, like every quaternion the converter writes."""
     q0 = q0 / np.linalg.norm(q0, axis=1, keepdims=True)
     q1 = q1 / np.linalg.norm(q1, axis=1, keepdims=True)
     dot = np.sum(q0 * q1, axis=1)
@@ -121,6 +122,7 @@ def slerp(q0: np.ndarray, q1: np.ndarray, w: np.ndarray) -> np.ndarray:
     a = np.where(small, 1.0 - w, np.sin((1.0 - w) * theta) / safe)
     b = np.where(small, w, np.sin(w * theta) / safe)
     out = a[:, None] * q0 + b[:, None] * q1
+    out = np.where(out[:, 3:4] < 0, -out, out)  # same rotation; the sign a rotation matrix gives
     return out / np.linalg.norm(out, axis=1, keepdims=True)
 
 

@@ -11,7 +11,9 @@ instruction. A YAML file given with ``--config`` overrides any part (unknown key
         image: {topics: [/observation/top/image/compressed, /observation/top/image]}
         depth: {topics: [/observation/top/depth/compressed], required: false}
     arms:
-      left: {pose: {topics: [/observation/left_ee], policy: linear}, plan: {topics: [/plan/left]}}
+      left:
+        pose: {topics: [/observation/left_ee], policy: linear}
+        plan: {topics: [/plan/left], stamp: receive, policy: hold}
     episodes: {split: gap, gap_s: 1.0}
     extras:
       observation.effort: {topics: [/observation/joints], field: effort}
@@ -41,14 +43,16 @@ class StreamConfig:
     topics: tuple[str, ...]
     """Candidate topic names; the first one the bag has is used (e.g. compressed, then raw)."""
     stamp: StampSource = "header"
-    """Which time places a message on the grid: its ``header.stamp`` or the bag's receive time."""
+    """Which time places a message on the grid: its ``header.stamp`` or the bag's receive time.
+    For a plan it decides which plan is in force at a frame (the default map's plans: receive);
+    its poses are timed from ``header.stamp`` either way."""
     policy: Policy = "nearest"
     """hold = last message at or before the frame time; nearest; linear (slerp for quaternions)."""
     max_age_s: float | None = None
     """Largest allowed distance between a frame time and the message(s) used; None = 3 / fps."""
     required: bool = True
-    """A required stream missing from a bag is an error; an optional one is exported only when
-    every input bag has it."""
+    """A required stream missing from a bag is an error; an optional one (depth, mask, an extra) is
+    exported only when every input bag has it."""
 
     def __post_init__(self) -> None:
         if not self.topics or not all(isinstance(t, str) and t.startswith("/") for t in self.topics):
@@ -146,7 +150,7 @@ def _default_arms() -> dict[str, ArmConfig]:
     return {
         arm: ArmConfig(
             pose=_stream(f"/observation/{arm}_ee", policy="linear"),
-            plan=_stream(f"/plan/{arm}", policy="hold", required=False),
+            plan=_stream(f"/plan/{arm}", stamp="receive", policy="hold", required=False),
         )
         for arm in ("left", "right")
     }
@@ -162,7 +166,7 @@ class TopicMap:
     arms: dict[str, ArmConfig] = field(default_factory=_default_arms)
     grippers: StreamConfig = field(default_factory=lambda: _stream("/observation/grippers", policy="linear"))
     gripper_plan: StreamConfig | None = field(
-        default_factory=lambda: _stream("/plan/gripper", policy="hold", required=False)
+        default_factory=lambda: _stream("/plan/gripper", stamp="receive", policy="hold", required=False)
     )
     instruction: StreamConfig = field(
         default_factory=lambda: _stream("/instruction", stamp="receive", policy="hold")
@@ -173,9 +177,11 @@ class TopicMap:
     """plan = the latest plan evaluated one frame ahead (falls back to the next state where no
     plan covers that time, counted in the report); next_state = the state one frame ahead."""
     plan_period_s: float | None = None
-    """Spacing of plan poses; None = read from the gripper plan's time_from_start."""
+    """Spacing of plan poses; None = read from the gripper plan's time_from_start (whose points
+    are placed at header.stamp + time_from_start in any case)."""
     depth_max_m: float = 2.0
-    """Depth is stored as 8-bit video: 0 = 0 m, 255 = this distance or farther."""
+    """Depth is stored as 8-bit video: 0 = 0 m or no reading, 255 = this distance or farther
+    (a 32FC1 +Inf, beyond the sensor's range, included)."""
     on_stale: Literal["skip", "split", "fill"] = "skip"
     """What to do with frames where a required stream is too stale: skip the episode (listed with
     the reason), split around those frames (they are dropped and counted) or fill them with the

@@ -1,9 +1,10 @@
 """`dreamx-phi validate DIR`: check a LeRobot dataset (v2.1 or v3.0) against its format.
 
 Checked: the file set (every referenced file exists, no unreferenced parquet/mp4), totals in
-info.json, per-frame columns (frame_index from 0, timestamp = frame_index / fps, episode_index,
-contiguous index, valid task_index), decoded video frame counts and their times, statistics keys
-and shapes (v3.0 quantiles q01..q99 are optional, as for lerobot's loader, but all or none).
+info.json, the metadata fields read, per-frame columns (their arrow types as the features imply,
+frame_index from 0, timestamp = frame_index / fps, episode_index, contiguous index, valid
+task_index), decoded video frame counts and their times, statistics keys and shapes (v3.0
+quantiles q01..q99 are optional, as for lerobot's loader, but all or none).
 Every problem is printed; the exit status is 1 when there is any.
 """
 
@@ -54,24 +55,42 @@ def _load_json(path: Path) -> Any:
         raise DatasetError(f"{path}: not valid JSON: {error}") from None
 
 
-def _jsonl(path: Path) -> list[dict[str, Any]]:
+class _Fields(dict[str, Any]):
+    """A metadata record (info.json, a feature, an episode row) whose missing field is reported
+    with the file it belongs in, not raised as a KeyError."""
+
+    def __init__(self, data: Any, where: str) -> None:
+        if not isinstance(data, dict):
+            raise DatasetError(f"{where}: expected a JSON object, got {type(data).__name__}")
+        super().__init__(data)
+        self.where = where
+
+    def __missing__(self, key: str) -> Any:
+        raise DatasetError(f"missing field {key!r} in {self.where}")
+
+
+def _jsonl(path: Path) -> list[_Fields]:
+    name = path.relative_to(path.parents[1])
     try:
-        return [json.loads(line) for line in path.read_text(encoding="utf-8").splitlines() if line]
+        lines = path.read_text(encoding="utf-8").splitlines()
     except FileNotFoundError:
-        raise DatasetError(f"missing {path.relative_to(path.parents[1])}") from None
+        raise DatasetError(f"missing {name}") from None
+    return [_Fields(json.loads(line), f"{name} line {i + 1}") for i, line in enumerate(lines) if line]
 
 
 def validate(root: Path, *, decode_videos: bool = True) -> list[str]:
     """All problems found in the dataset at ``root`` (empty = valid)."""
     root = Path(root)
     try:
-        info = _load_json(root / "meta/info.json")
+        info = _Fields(_load_json(root / "meta/info.json"), "meta/info.json")
         version = info.get("codebase_version")
+        if version not in ("v2.1", "v3.0"):
+            return [f"meta/info.json: codebase_version {version!r}, expected 'v2.1' or 'v3.0'"]
+        features = _Fields(info["features"], "meta/info.json features")
+        info["features"] = {k: _Fields(ft, f"meta/info.json feature {k!r}") for k, ft in features.items()}
         if version == "v2.1":
             return _validate_v21(root, info, decode_videos)
-        if version == "v3.0":
-            return _validate_v30(root, info, decode_videos)
-        return [f"meta/info.json: codebase_version {version!r}, expected 'v2.1' or 'v3.0'"]
+        return _validate_v30(root, info, decode_videos)
     except DatasetError as error:
         return [str(error)]
 
@@ -104,6 +123,38 @@ def _check_stats(where: str, st: dict[str, Any], info: dict[str, Any], quantiles
             expected = (1,) if name == "count" else shape
             if got != expected:
                 problems.append(f"{where}: {key}/{name} has shape {got}, expected {expected}")
+    return problems
+
+
+def _check_types(where: str, schema: Any, features: dict[str, Any]) -> list[str]:
+    """Each column's arrow type against its feature's: shape [1] a plain value, shape [n] a
+    fixed-size list of n (lerobot's loader casts the table to these and fails on a mismatch)."""
+    import pyarrow as pa
+
+    problems = []
+    for column in schema:
+        ft = features.get(column.name)
+        if ft is None or ft["dtype"] in ("video", "image") or len(ft["shape"]) != 1:
+            continue
+        try:
+            value = pa.type_for_alias(str(ft["dtype"]))
+        except ValueError:
+            continue  # not a type this check knows
+        n = int(ft["shape"][0])
+        if n == 1:
+            expected, same = value, column.type == value
+        else:
+            expected = pa.list_(value, n)
+            same = (
+                pa.types.is_fixed_size_list(column.type)
+                and column.type.list_size == n
+                and column.type.value_type == value
+            )
+        if not same:
+            problems.append(
+                f"{where}: column {column.name!r} is {column.type}, expected {expected} (feature "
+                f"dtype {ft['dtype']}, shape {list(ft['shape'])} in meta/info.json)"
+            )
     return problems
 
 
@@ -215,16 +266,10 @@ def _validate_v21(root: Path, info: dict[str, Any], decode_videos: bool) -> list
         if not path.exists():
             problems.append(f"episode {e}: missing {path.relative_to(root)}")
         else:
-            problems += _check_frames(
-                f"episode {e} ({path.relative_to(root)})",
-                pq.read_table(path),
-                e,
-                start,
-                length,
-                fps,
-                len(tasks),
-                columns,
-            )
+            where = f"episode {e} ({path.relative_to(root)})"
+            table = pq.read_table(path)
+            types = _check_types(where, table.schema, info["features"])
+            problems += types or _check_frames(where, table, e, start, length, fps, len(tasks), columns)
         for key in videos:
             vpath = root / info["video_path"].format(episode_chunk=chunk, video_key=key, episode_index=e)
             referenced.add(vpath)
@@ -256,9 +301,10 @@ def _validate_v30(root: Path, info: dict[str, Any], decode_videos: bool) -> list
     ep_files = sorted((root / "meta/episodes").glob("*/*.parquet"))
     if not ep_files:
         return [*problems, "missing meta/episodes/chunk-*/file-*.parquet"]
-    rows: list[dict[str, Any]] = []
+    rows: list[_Fields] = []
     for path in ep_files:
-        rows += pq.read_table(path).to_pylist()
+        rel = path.relative_to(root)
+        rows += [_Fields(r, f"{rel} row {i}") for i, r in enumerate(pq.read_table(path).to_pylist())]
     if not (root / "meta/tasks.parquet").exists():
         return [*problems, "missing meta/tasks.parquet"]
     tasks = pq.read_table(root / "meta/tasks.parquet")
@@ -284,6 +330,7 @@ def _validate_v30(root: Path, info: dict[str, Any], decode_videos: bool) -> list
             problems.append(f"meta/info.json: {key} is {info.get(key)!r}, expected {value!r}")
     referenced: set[Path] = set()
     tables: dict[Path, Any] = {}
+    mistyped: set[Path] = set()  # their frames are not checked further
     times: dict[Path, list[float]] = {}
     file_frames: dict[Path, int] = {}
     start = 0
@@ -309,11 +356,15 @@ def _validate_v30(root: Path, info: dict[str, Any], decode_videos: bool) -> list
         else:
             if path not in tables:
                 tables[path] = pq.read_table(path)
+                types = _check_types(str(path.relative_to(root)), tables[path].schema, info["features"])
+                problems += types
+                if types:
+                    mistyped.add(path)
             table = tables[path]
             index = table.column("index").to_numpy() if "index" in table.column_names else None
             if index is None:
                 problems.append(f"{path.relative_to(root)}: no index column")
-            else:
+            elif path not in mistyped:
                 sel = np.flatnonzero((index >= start) & (index < start + length))
                 part = table.take(sel) if sel.size else table.slice(0, 0)
                 problems += _check_frames(

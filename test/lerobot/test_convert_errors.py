@@ -11,7 +11,7 @@ from convert_helpers import ONE_CAMERA, convert
 from rosbags.rosbag2 import StoragePlugin, Writer
 
 from dreamx_phi_ros.lerobot.episode import convert_bag
-from dreamx_phi_ros.lerobot.errors import BagError, ConfigError
+from dreamx_phi_ros.lerobot.errors import BagError, ConfigError, ConvertError
 from dreamx_phi_ros.lerobot.synthetic import TS
 from dreamx_phi_ros.lerobot.topics import load_topic_map, topic_map_from_dict
 from dreamx_phi_ros.lerobot.video import VideoConfig
@@ -156,10 +156,19 @@ def test_unknown_encoding(tmp_path: Path, make_bag: Callable[..., Path]) -> None
         _convert_one(bag, tmp_path)
 
 
-def test_odd_image_size(tmp_path: Path, make_bag: Callable[..., Path]) -> None:
+def test_odd_image_size(
+    tmp_path: Path,
+    make_bag: Callable[..., Path],
+    write_config: Callable[[str], Path],
+    capsys: pytest.CaptureFixture[str],
+) -> None:
     bag = make_bag(frames=4, size=(47, 64))
     with pytest.raises(ConfigError, match=r"image size 64x47: yuv420p video needs an even width"):
         _convert_one(bag, tmp_path)
+    good = make_bag(frames=4)
+    assert convert(bag, good, "--out", tmp_path / "ds", "--config", write_config(ONE_CAMERA)) == 1
+    # the skip names the bag, though the encoder's message does not
+    assert f"skipped: {bag}: image size 64x47: yuv420p video needs" in capsys.readouterr().err
 
 
 @pytest.mark.parametrize(
@@ -225,29 +234,96 @@ def test_bag_of_another_image_size_is_skipped(
     )
 
 
-def test_optional_extra_missing_from_a_bag_skips_it(
+def _effort(values: list[float]) -> object:
+    import numpy as np
+
+    return TS.types["std_msgs/msg/Float64MultiArray"](
+        layout=TS.types["std_msgs/msg/MultiArrayLayout"](dim=[], data_offset=0), data=np.array(values)
+    )
+
+
+OPTIONAL_EFFORT = ONE_CAMERA + (
+    "extras:\n  observation.effort:\n    stream: {topics: [/effort], stamp: receive, policy: hold, "
+    "required: false}\n    field: data\n"
+)
+
+
+@pytest.mark.parametrize("first", ["with", "without"])
+def test_optional_extra_missing_from_a_bag_is_left_out_and_said(
+    tmp_path: Path,
+    make_bag: Callable[..., Path],
+    write_config: Callable[[str], Path],
+    capsys: pytest.CaptureFixture[str],
+    first: str,
+) -> None:
+    import json
+
+    effort = [("/effort", "std_msgs/msg/Float64MultiArray", k / 30 - 0.01, _effort([1.0])) for k in range(6)]
+    bags = {"with": make_bag("with", frames=5, extra=effort), "without": make_bag("without", frames=5)}
+    order = [bags[first], bags["with" if first == "without" else "without"]]
+    out = tmp_path / "ds"
+    # decided over every bag, as depth and mask: whatever the order, the feature is left out
+    assert convert(*order, "--out", out, "--config", write_config(OPTIONAL_EFFORT)) == 0
+    note = (
+        f"optional feature observation.effort is not exported: {bags['without']} has no /effort (a "
+        "dataset has one feature set; convert these bags into another dataset to keep it)"
+    )
+    assert note in capsys.readouterr().err
+    info = json.loads((out / "meta/info.json").read_text())
+    assert "observation.effort" not in info["features"]
+    assert info["total_episodes"] == 2
+    assert json.loads((out / "meta/conversion.json").read_text())["not_exported"] == [note]
+    from dreamx_phi_ros.lerobot.validate import validate
+
+    assert validate(out) == []
+
+
+def test_optional_extra_is_checked_for_staleness_and_the_window(
     tmp_path: Path,
     make_bag: Callable[..., Path],
     write_config: Callable[[str], Path],
     capsys: pytest.CaptureFixture[str],
 ) -> None:
-    import numpy as np
+    def effort(frames: range) -> list[tuple[str, str, float, object]]:
+        return [("/effort", "std_msgs/msg/Float64MultiArray", k / 30, _effort([float(k)])) for k in frames]
 
-    msg = TS.types["std_msgs/msg/Float64MultiArray"](
-        layout=TS.types["std_msgs/msg/MultiArrayLayout"](dim=[], data_offset=0), data=np.array([1.0])
-    )
-    with_effort = make_bag(frames=5, extra=[("/effort", "std_msgs/msg/Float64MultiArray", -0.1, msg)])
-    without = make_bag(frames=5)
-    cfg = write_config(
-        ONE_CAMERA + "extras:\n  observation.effort:\n    stream: {topics: [/effort], "
-        "stamp: receive, policy: hold, required: false, max_age_s: 100}\n    field: data\n"
-    )
-    out = tmp_path / "ds"
-    assert convert(with_effort, without, "--out", out, "--config", cfg) == 1
+    full = make_bag(frames=8, extra=effort(range(-1, 8)))
+    gap = make_bag(frames=8, extra=[*effort(range(-1, 3)), *effort(range(7, 9))])  # none for frames 3-6
+    assert convert(full, gap, "--out", tmp_path / "ds", "--config", write_config(OPTIONAL_EFFORT)) == 1
+    err = capsys.readouterr().err
     assert (
-        f"skipped: {without} (episode-000): extra feature(s) ['observation.effort'] missing, "
-        f"unlike in {with_effort}"
-    ) in capsys.readouterr().err
-    from dreamx_phi_ros.lerobot.validate import validate
+        f"skipped: {gap} episode window 0: 2 of 8 frames have a stale required stream (first at frame 6"
+        in err
+    )
+    assert "observation.effort 2 frame(s) (max age 0.166 s > 0.100 s)" in err
 
-    assert validate(out) == []
+    marker = TS.types["std_msgs/msg/String"](data="next")
+    split = make_bag(
+        frames=20, extra=[*effort(range(-1, 9)), ("/episode_marker", "std_msgs/msg/String", 0.3, marker)]
+    )
+    cfg = write_config(OPTIONAL_EFFORT + "episodes: {split: marker}\n")
+    assert convert(split, "--out", tmp_path / "marker", "--config", cfg) == 1
+    assert (
+        f"skipped: {split} episode window 1: no messages on observation.effort in this window"
+        in capsys.readouterr().err
+    )
+
+
+def test_extra_names_must_match_its_values(
+    tmp_path: Path, make_bag: Callable[..., Path], write_config: Callable[[str], Path]
+) -> None:
+    from dreamx_phi_ros.lerobot.layout import build_features
+
+    extra = [("/effort", "std_msgs/msg/Float64MultiArray", t / 30, _effort([1.0, 2.0])) for t in range(-1, 8)]
+    cfg = write_config(
+        ONE_CAMERA + "extras:\n  observation.effort:\n    stream: {topics: [/effort], stamp: receive, "
+        "policy: hold}\n    field: data\n    names: [a, b, c]\n"
+    )
+    with pytest.raises(
+        BagError,
+        match=r"observation.effort on /effort: 3 names \['a', 'b', 'c'\] for 2 value\(s\) of field "
+        r"'data' per message; give one name per value",
+    ):
+        _convert_one(make_bag(frames=6, extra=extra), tmp_path, cfg)
+    with pytest.raises(ConvertError, match=r"extras 'x': 1 names \['a'\] for 2 value\(s\) per frame"):
+        build_features([], {}, ["s"], {"x": ["a"]}, {"x": 2})

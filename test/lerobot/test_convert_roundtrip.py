@@ -80,6 +80,10 @@ def test_round_trip_two_cameras_depth_mask(
         "left_gripper",
     ]
 
+    report = json.loads((out / "meta/conversion.json").read_text())
+    for episode in report["episodes"]:
+        assert episode["sync"]["streams"]["action.left.pose"]["fallback"] == 1
+
     reader = ClipReader(out, ClipConfig(frames=3))
     assert len(reader) == (12 - 3) + (9 - 3)
     for i in (0, len(reader) - 1):
@@ -94,6 +98,9 @@ def test_round_trip_two_cameras_depth_mask(
         )
         assert _same_rotation(state[:, 3:7], want[:, 3:7]) < 1e-4
         want_action = _expected_action(t, 30)
+        # a plan is used once received: the first, stamped t_0, arrives 1 ms after frame 0, so
+        # frame 0 falls back to the next state (no lift)
+        want_action[np.ix_(frames == 0, [2, 10])] -= PLAN_LIFT
         np.testing.assert_allclose(
             action[:, [0, 1, 2, 7, 8, 10]], want_action[:, [0, 1, 2, 7, 8, 10]], atol=2e-4
         )
@@ -402,3 +409,88 @@ def test_run_killed_during_the_swap_is_recovered(
     assert convert(bag, "--out", out, "--config", cfg, "--resume") == 0
     assert sorted(p.name for p in tmp_path.iterdir() if p.name.startswith("ds")) == ["ds"]
     assert validate(out) == []
+
+
+@pytest.mark.parametrize("fmt", ["v2.1", "v3.0"])
+def test_one_value_extra_is_a_plain_column(
+    tmp_path: Path, make_bag: Callable[..., Path], write_config: Callable[[str], Path], fmt: str
+) -> None:
+    from dreamx_phi_ros.lerobot.synthetic import TS
+
+    extra = [("/probe", "std_msgs/msg/Float64", k / 30, TS.types["std_msgs/msg/Float64"](data=0.5 * k))
+             for k in range(8)]
+    cfg = write_config(ONE_CAMERA + "extras:\n  observation.probe:\n    stream: {topics: [/probe], "
+                       "stamp: receive, policy: hold}\n    field: data\n")
+    out = tmp_path / "ds"
+    assert convert(make_bag(frames=8, extra=extra), "--out", out, "--format", fmt, "--config", cfg) == 0
+    info = json.loads((out / "meta/info.json").read_text())
+    assert info["features"]["observation.probe"]["shape"] == [1]
+    table = pq.read_table(next((out / "data").glob("*/*.parquet")))
+    # shape [1] is a datasets.Value: a plain float32 column, as lerobot writes and reads it
+    assert table.schema.field("observation.probe").type == "float"
+    hf = json.loads(table.schema.metadata[b"huggingface"])["info"]["features"]["observation.probe"]
+    assert hf == {"dtype": "float32", "_type": "Value"}
+    np.testing.assert_allclose(table.column("observation.probe").to_numpy(), 0.5 * np.arange(7))
+    assert validate(out) == []
+
+
+PLAN_SIDE = ONE_CAMERA + "plan_period_s: 0.1\n"
+
+
+def test_plan_is_used_from_its_receive_time(
+    tmp_path: Path, make_bag: Callable[..., Path], write_config: Callable[[str], Path]
+) -> None:
+    from dreamx_phi_ros.lerobot.synthetic import TS, _header, _pose
+
+    stamp, received = 0.3, 0.5  # computed for 0.3 s (pose 0), received at 0.5 s
+    extra = []
+    for a, arm in enumerate(("left", "right")):
+        poses = []
+        for j in range(10):
+            v = pose_at(stamp + j * 0.1, a)
+            v[2] += PLAN_LIFT
+            poses.append(_pose(v))
+        msg = TS.types["geometry_msgs/msg/PoseArray"](header=_header(round((100 + stamp) * 1e9)), poses=poses)
+        extra.append((f"/plan/{arm}", "geometry_msgs/msg/PoseArray", received - 0.001, msg))  # recv 0.5 s
+    out = tmp_path / "ds"
+    assert convert(make_bag(frames=30, plans=False, extra=extra), "--out", out, "--config",
+                   write_config(PLAN_SIDE)) == 0
+    table = pq.read_table(out / "data/chunk-000/file-000.parquet")
+    action = np.asarray(table.column("action").to_pylist())
+    t = np.arange(30) / 30
+    want = _expected_state(t + 1 / 30)
+    want[15:, 2] += PLAN_LIFT  # frame 15 (0.5 s) is the first at or after the plan's receive time
+    want[-1, 7] = gripper_at(t[-1], 0)  # no gripper plan: the last frame takes its own opening
+    np.testing.assert_allclose(action[:, [0, 1, 2, 7]], want[:, [0, 1, 2, 7]], atol=2e-4)
+    report = json.loads((out / "meta/conversion.json").read_text())
+    assert report["episodes"][0]["sync"]["streams"]["action.left.pose"]["fallback"] == 15
+
+
+def test_gripper_plan_points_are_at_their_time_from_start(
+    tmp_path: Path, make_bag: Callable[..., Path], write_config: Callable[[str], Path]
+) -> None:
+    from dreamx_phi_ros.lerobot.synthetic import TS, _header
+
+    offset = 0.05  # tells planned openings from the observed ones
+    points = [  # the first point one period after the stamp, as some planners send them
+        TS.types["trajectory_msgs/msg/JointTrajectoryPoint"](
+            positions=np.array([gripper_at(dt, 0) + offset, gripper_at(dt, 1) + offset]),
+            velocities=np.zeros(0), accelerations=np.zeros(0), effort=np.zeros(0),
+            time_from_start=TS.types["builtin_interfaces/msg/Duration"](sec=0, nanosec=round(dt * 1e9)),
+        )
+        for dt in 0.1 * np.arange(1, 11)
+    ]
+    msg = TS.types["trajectory_msgs/msg/JointTrajectory"](
+        header=_header(round(100 * 1e9)), joint_names=["left", "right"], points=points)
+    out = tmp_path / "ds"
+    bag = make_bag(frames=8, plans=False, extra=[("/plan/gripper", "trajectory_msgs/msg/JointTrajectory", -0.01, msg)])
+    assert convert(bag, "--out", out, "--config", write_config(PLAN_SIDE)) == 0
+    table = pq.read_table(out / "data/chunk-000/file-000.parquet")
+    action = np.asarray(table.column("action").to_pylist())
+    t = np.arange(8) / 30
+    want = np.array([gripper_at(tk + 1 / 30, 0) for tk in t])
+    covered = t + 1 / 30 >= 0.1 - 1e-9  # before the first point: the observed state
+    want[covered] += offset
+    np.testing.assert_allclose(action[:, 7], want, atol=2e-4)
+    report = json.loads((out / "meta/conversion.json").read_text())
+    assert report["episodes"][0]["sync"]["streams"]["action.left.gripper"]["fallback"] == 2

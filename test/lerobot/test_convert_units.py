@@ -317,3 +317,111 @@ def test_clip_plans_take_the_commanded_poses_when_asked(dataset: Callable[[str],
         assert not np.allclose(clip["plan.poses"], own["plan.poses"])
     with pytest.raises(ConfigError, match=r"plan_poses='planned': expected 'action' or"):
         ClipConfig(plan_poses="planned")  # type: ignore[arg-type]
+
+
+def test_slerp_keeps_w_non_negative() -> None:
+    def yaw(deg: float) -> np.ndarray:
+        half = np.radians(deg) / 2
+        q = np.array([[0.0, 0.0, np.sin(half), np.cos(half)]])
+        return q if q[0, 3] >= 0 else -q  # as recorded poses are normalised
+
+    out = sync.slerp(yaw(179.0), yaw(181.0), np.array([0.75]))  # 180.5 deg: w < 0 before the flip
+    assert out[0, 3] >= 0
+    np.testing.assert_allclose(out, -np.array([[0.0, 0.0, np.sin(np.radians(90.25)),
+                                                np.cos(np.radians(90.25))]]), atol=1e-12)
+
+
+def test_jpeg_chroma_layouts_decode_to_the_same_colours() -> None:
+    import cv2
+
+    from dreamx_phi_ros.lerobot import decode
+    from dreamx_phi_ros.lerobot.synthetic import TS
+    from dreamx_phi_ros.lerobot.video import Picture
+
+    rgb = np.zeros((48, 64, 3), np.uint8)  # flat patches: chroma subsampling changes nothing
+    rgb[:, :32] = (250, 250, 250)
+    rgb[:, 32:] = (5, 5, 5)
+    rgb[24:, 16:48] = (200, 60, 30)
+    decoded = {}
+    for name in ("420", "422", "444"):
+        sampling = getattr(cv2, f"IMWRITE_JPEG_SAMPLING_FACTOR_{name}")
+        _, buf = cv2.imencode(".jpg", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR),
+                              [cv2.IMWRITE_JPEG_QUALITY, 100, cv2.IMWRITE_JPEG_SAMPLING_FACTOR, sampling])
+        msg = TS.types["sensor_msgs/msg/CompressedImage"](
+            header=TS.types["std_msgs/msg/Header"](
+                stamp=TS.types["builtin_interfaces/msg/Time"](sec=0, nanosec=0), frame_id="camera"),
+            format="jpeg", data=buf.reshape(-1))
+        planes = decode.jpeg_yuv420(msg)
+        assert planes is not None
+        decoded[name] = Picture(height=planes[0], width=planes[1], yuv=planes[2]).as_rgb().astype(int)
+    inside = (slice(2, 22), slice(2, 30)), (slice(2, 22), slice(34, 62)), (slice(26, 46), slice(20, 44))
+    for name, got in decoded.items():
+        for rows, cols in inside:  # away from the patch edges, which JPEG and 4:2:0 blur
+            assert np.abs(got[rows, cols] - rgb[rows, cols]).max() <= 3, f"{name} vs the source"
+            assert np.abs(got[rows, cols] - decoded["420"][rows, cols]).max() <= 2, f"{name} vs 4:2:0"
+
+
+def test_depth_32fc1_infinity_is_far_nan_is_no_reading() -> None:
+    from dreamx_phi_ros.lerobot.episode import _to_picture
+    from dreamx_phi_ros.lerobot.synthetic import TS
+
+    depth = np.array([[np.nan, -np.inf, np.inf, 1.0, 5.0, 0.0]], dtype=np.float32).repeat(2, axis=0)
+    msg = TS.types["sensor_msgs/msg/Image"](
+        header=TS.types["std_msgs/msg/Header"](
+            stamp=TS.types["builtin_interfaces/msg/Time"](sec=0, nanosec=0), frame_id="camera"),
+        height=2, width=6, encoding="32FC1", is_bigendian=0, step=24, data=depth.view(np.uint8).reshape(-1))
+    picture = _to_picture("depth", msg, 2.0)
+    assert picture.gray is not None
+    # NaN and -Inf: no reading (0, like a 16UC1 zero); +Inf: beyond the range, the far end
+    assert picture.gray[0].tolist() == [0, 0, 255, 128, 255, 0]
+
+
+@pytest.mark.parametrize("fmt", ["v2.1", "v3.0"])
+def test_validate_reports_missing_metadata_fields(dataset: Callable[[str], Path], fmt: str) -> None:
+    import pyarrow.parquet as pq
+
+    root = dataset(fmt)
+    info_path = root / "meta/info.json"
+    info = json.loads(info_path.read_text())
+    field = "chunks_size" if fmt == "v2.1" else "data_path"
+    del info[field]
+    info_path.write_text(json.dumps(info))
+    assert validate(root) == [f"missing field {field!r} in meta/info.json"]
+    info[field] = 1000 if fmt == "v2.1" else "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet"
+    del info["features"]["action"]["shape"]
+    info_path.write_text(json.dumps(info))
+    assert validate(root) == ["missing field 'shape' in meta/info.json feature 'action'"]
+    info["features"]["action"]["shape"] = [16]
+    info_path.write_text(json.dumps(info))
+    assert validate(root) == []
+    if fmt == "v2.1":
+        path = root / "meta/episodes.jsonl"
+        rows = [json.loads(line) for line in path.read_text().splitlines()]
+        del rows[1]["length"]
+        path.write_text("".join(json.dumps(r) + "\n" for r in rows))
+        assert validate(root) == ["missing field 'length' in meta/episodes.jsonl line 2"]
+    else:
+        path = root / "meta/episodes/chunk-000/file-000.parquet"
+        pq.write_table(pq.read_table(path).drop_columns(["dataset_from_index"]), path)
+        assert validate(root) == [
+            "missing field 'dataset_from_index' in meta/episodes/chunk-000/file-000.parquet row 0"
+        ]
+
+
+@pytest.mark.parametrize("fmt", ["v2.1", "v3.0"])
+def test_validate_reports_column_types_unlike_the_features(dataset: Callable[[str], Path], fmt: str) -> None:
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    root = dataset(fmt)
+    path = sorted(root.glob("data/*/*.parquet"))[0]
+    table = pq.read_table(path)
+    i = table.column_names.index("timestamp")  # shape [1]: a plain float32 column, as lerobot reads it
+    listed = pa.FixedSizeListArray.from_arrays(table.column(i).combine_chunks(), 1)
+    pq.write_table(table.set_column(i, "timestamp", listed).replace_schema_metadata(table.schema.metadata),
+                   path)
+    where = "episode 0 (data/chunk-000/episode_000000.parquet)" if fmt == "v2.1" else "data/chunk-000/file-000.parquet"
+    assert validate(root, decode_videos=False) == [
+        f"{where}: column 'timestamp' is fixed_size_list<element: float>[1], expected float (feature "
+        "dtype float32, shape [1] in meta/info.json)"
+    ]
