@@ -55,6 +55,19 @@ def _run_state(folder: Path) -> dict[str, Any]:
     return state
 
 
+def _stage_config(model: ModelConfig, run: dict[str, Any], folder: Path) -> ModelConfig:
+    """``model`` with the sampler of the run's stage, as the trainer's own export records it."""
+    from model.train_config import TrainConfig
+    from model.trainer import exported_config
+
+    try:
+        train_config = TrainConfig.from_dict(run)
+    except (TypeError, ValueError, KeyError) as exc:
+        raise CheckpointError(f"{folder / 'state.json'}: its run config does not load ({exc})"
+                              ) from exc
+    return exported_config(model, train_config)
+
+
 def export_training_checkpoint(folder: str | Path, out: str | Path, *,
                                init: str | Path | None = None, weights: Weights = "ema",
                                overwrite: bool = False) -> Path:
@@ -113,7 +126,7 @@ def export_training_checkpoint(folder: str | Path, out: str | Path, *,
     with torch.no_grad():
         for k, p in expected.items():
             p.copy_(tensors[k].to(p.dtype))
-    model_config = parts.config
+    model_config = _stage_config(parts.config, config, folder)
     horizon = int(config.get("max_frames", 0))  # the run's --frames (older runs: absent, 0)
     if horizon and horizon != model_config.max_frames:
         model_config = dataclasses.replace(model_config, max_frames=horizon)
