@@ -309,9 +309,16 @@ class SamplerConfig:
     """Shift applied to the student timesteps."""
     num_train_timesteps: int = 1000
     """Timestep units: sigma = t / num_train_timesteps before the shift."""
+    action_guidance: float = 1.0
+    """Action guidance w at sampling: the network's output becomes ``out_blind + w (out -
+    out_blind)``, ``out_blind`` its output without the action branch (the plan unseen). 1 is off;
+    above 1 each step costs a second network call. Not in the paper (classifier-free guidance
+    applied to the plan)."""
 
     def __post_init__(self) -> None:
         c = "SamplerConfig"
+        _require(math.isfinite(self.action_guidance) and self.action_guidance >= 0, c,
+                 "action_guidance", self.action_guidance, "a finite number >= 0 (1: off)")
         _require(self.kind in ("student", "teacher"), c, "kind", self.kind,
                  "'student' or 'teacher'")
         _positive_int(c, "teacher_steps", self.teacher_steps)

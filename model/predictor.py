@@ -236,10 +236,18 @@ class Predictor:
                   ) -> Any:
         tokens = self.config.tokens_per_frame()
 
+        guidance = self.config.sampler.action_guidance
+
         def denoise(x: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
             self.network_calls += 1
             ts = ti2v_timesteps(t, frames, tokens).to(self.device)
-            return self.transformer(x, ts, text.expand(x.shape[0], -1, -1), actions).sample
+            cond = text.expand(x.shape[0], -1, -1)
+            out = self.transformer(x, ts, cond, actions).sample
+            if guidance == 1.0:
+                return out
+            self.network_calls += 1
+            blind = self.transformer(x, ts, cond, None).sample  # the plan unseen
+            return blind + guidance * (out - blind)
 
         return denoise
 

@@ -216,3 +216,39 @@ def test_threads_option(tiny: ModelConfig) -> None:
     assert torch.get_num_threads() == 1
     with pytest.raises(ModelInputError, match="threads = 0: expected a positive integer"):
         Predictor.from_config(tiny, threads=0)
+
+
+def test_action_guidance_calls_twice_and_at_zero_ignores_the_plan() -> None:
+    import dataclasses
+
+    from model.config import preset
+
+    base = preset("tiny")
+    pr = Predictor.from_config(base, seed=0)
+    g = torch.Generator().manual_seed(3)
+    with torch.no_grad():  # a live action branch, as in the fixture
+        for m in pr.transformer.modules():
+            if isinstance(m, PRoPEBranch):
+                for p in (m.to_out.weight, m.gripper.weight, m.gripper.bias):
+                    p.copy_(torch.randn(p.shape, generator=g) * 0.5)
+    rng = np.random.default_rng(4)
+    poses, grips = plan(rng, 9, K=2)
+    frame = frame_for(pr, 4)
+    plain = pr.predict_many(frame, "x", poses, grips, seed=2)
+    assert not np.array_equal(plain[0], plain[1])  # the plans matter
+
+    def guided(w: float) -> np.ndarray:
+        pr.config = dataclasses.replace(base, sampler=dataclasses.replace(base.sampler,
+                                                                          action_guidance=w))
+        before = pr.network_calls
+        out = pr.predict_many(frame, "x", poses, grips, seed=2)
+        assert pr.network_calls - before == 8  # two calls for each of the four steps
+        return out
+
+    blind = guided(0.0)
+    np.testing.assert_array_equal(blind[0], blind[1])  # w = 0: the plan unseen
+    assert not np.array_equal(guided(2.0), plain)
+    from model.errors import ModelConfigError
+
+    with pytest.raises(ModelConfigError, match="action_guidance"):
+        dataclasses.replace(base.sampler, action_guidance=-1.0)
