@@ -12,6 +12,7 @@ timed after one warm-up step; the cache is timed on its first (cold) build.
 from __future__ import annotations
 
 import argparse
+import shutil
 import tempfile
 import time
 from pathlib import Path
@@ -36,8 +37,9 @@ def bench(name: str, steps: int, batch: int, clips: int, root: Path) -> None:
     first = train(recipe("teacher", name, steps=1, **common), source, root / "t",
                   show_progress=False, log=_quiet)
     cold = time.perf_counter() - t0
+    shutil.copytree(root / "t" / "cache", root / "t-warm" / "cache")  # a new run, the same cache
     t0 = time.perf_counter()
-    warm = train(recipe("teacher", name, steps=1, **common), source, root / "t",
+    warm = train(recipe("teacher", name, steps=1, **common), source, root / "t-warm",
                  show_progress=False, log=_quiet)
     warm_s = time.perf_counter() - t0
     if not warm.cache_hit or first.cache_hit:

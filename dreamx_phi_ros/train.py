@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import hashlib
 import json
 import re
 from pathlib import Path
@@ -158,15 +159,27 @@ def config_from_args(args: argparse.Namespace) -> Any:
     return config
 
 
-def clip_frames(args: argparse.Namespace, preset_frames: int) -> int:
-    """Frames per training clip: ``--frames``, else the ``--init`` model's horizon, else the
-    preset's (``preset_frames``)."""
+def run_init(args: argparse.Namespace) -> Path | None:
+    """The model folder the run starts from: ``--init``, or on ``--resume`` without it the one
+    the stopped run recorded (`model.train_checkpoint.resume_init` refuses another)."""
+    if not args.resume:
+        return None if args.init is None else Path(args.init)
+    from model.train_checkpoint import resume_init, saved_run
+
+    saved = saved_run(Path(args.out))
+    init = args.init if saved is None else resume_init(saved, args.init)
+    return None if init is None else Path(init)
+
+
+def clip_frames(args: argparse.Namespace, preset_frames: int, init: Path | None) -> int:
+    """Frames per training clip: ``--frames``, else the horizon of ``init`` (the run's model
+    folder, :func:`run_init`), else the preset's (``preset_frames``)."""
     if args.frames is not None:
         return int(args.frames)
-    if args.init is not None and (Path(args.init) / "config.json").is_file():
+    if init is not None and (init / "config.json").is_file():
         from model.config import ModelConfig
 
-        return ModelConfig.load_json(Path(args.init) / "config.json").max_frames
+        return ModelConfig.load_json(init / "config.json").max_frames
     return preset_frames
 
 
@@ -192,6 +205,23 @@ def episode_kind(bag: str) -> str | None:
     name as :func:`start_key` reads it; None for a bag not named so."""
     match = _EPISODE_NAME.match(Path(bag).name)
     return None if match is None else match["kind"]
+
+
+def dataset_digest(root: Path) -> str:
+    """A cheap digest of a LeRobot dataset's content: its metadata files (``meta/info.json``, the
+    episodes, tasks and conversion report) read whole, and the relative path and size of every
+    data and video file. A dataset converted again, or another one in its place, digests
+    otherwise; reading the frames is left to the cache build."""
+    h = hashlib.sha256()
+    meta = root / "meta"
+    files = sorted(p for p in meta.rglob("*") if p.is_file())
+    for path in files:
+        h.update(f"{path.relative_to(root).as_posix()}\0".encode())
+        h.update(path.read_bytes())
+    for folder in ("data", "videos"):
+        for path in sorted(p for p in (root / folder).rglob("*") if p.is_file()):
+            h.update(f"{path.relative_to(root).as_posix()}\0{path.stat().st_size}\0".encode())
+    return h.hexdigest()[:16]
 
 
 def _resize(array: np.ndarray, size: tuple[int, int], nearest: bool) -> np.ndarray:
@@ -230,13 +260,15 @@ class LeRobotClips:
                                           frame_period_s=stride / self.reader.fps)
         """What the trained model records of how these clips were read (its config's
         ``trained_on``), so that evaluation and scoring read their inputs the same way."""
-        key: dict[str, Any] = {"stride": stride, "cameras": cameras, "size": list(size),
-                               "plan_gripper": plan_gripper}
-        if plan_poses != "state":  # named only when not the default, so older caches keep their key
-            key["plan_poses"] = plan_poses
+        self.root = Path(root).resolve()
+        """The dataset folder, resolved (views of one dataset share it)."""
+        key: dict[str, Any] = {"dataset": str(self.root), "content": dataset_digest(self.root),
+                               "stride": stride, "cameras": cameras, "size": list(size),
+                               "plan_gripper": plan_gripper, "plan_poses": plan_poses}
         self.cache_key = json.dumps(key)
-        """What besides the clip count decides the clips' content (the trainer's latent cache
-        fingerprint includes it, so a cache of other cameras or grippers is not reused)."""
+        """What besides the clip count decides the clips' content: the dataset (its folder and a
+        digest of its files) and how it is read. The trainer's latent cache fingerprint includes
+        it, so a cache of another dataset, other cameras or grippers is not reused."""
         have = set(self.reader.video_keys)
         missing = [c for c in cameras if f"observation.images.{c}" not in have]
         if missing:
@@ -313,7 +345,8 @@ def run(args: argparse.Namespace) -> int:
     try:
         mc = preset(args.config)
         config = config_from_args(args)
-        frames = clip_frames(args, mc.max_frames)
+        init = run_init(args)
+        frames = clip_frames(args, mc.max_frames, init)
         episodes = pair_keys = None
         if str(args.dataset).startswith("synthetic:"):
             tail = str(args.dataset).split(":", 1)[1]
@@ -338,7 +371,7 @@ def run(args: argparse.Namespace) -> int:
                 raise TrainCommandError(f"--dataset {root}: no clip of {frames} frames")
             if config.pairs:
                 pair_keys = source.pair_keys()
-        train(config, source, args.out, init=args.init, resume=args.resume, device=args.device,
+        train(config, source, args.out, init=init, resume=args.resume, device=args.device,
               show_progress=not args.no_progress, episodes=episodes, pair_keys=pair_keys)
     except (TrainingError, ModelError) as exc:
         raise TrainCommandError(str(exc)) from exc

@@ -20,6 +20,7 @@ open on the same frame, which phase 0 keeps and `--stagger` (or a `--max-clips` 
 does not; the trainer refuses a run whose clips form no pair.
 `--mix DATASET CAMERA` adds the clips of another dataset (or of another camera of the same one),
 cut the same way, to the pool the batches are drawn from: one model trained on several views.
+Views of one dataset share its episodes, so a held-out episode is held out in every view.
 
     dreamx-phi train-subset teacher --clip-every 16 --dataset DATA --config sim-small --out RUN
 """
@@ -35,7 +36,13 @@ from typing import Any
 
 import numpy as np
 
-from dreamx_phi_ros.train import LeRobotClips, TrainCommandError, clip_frames, config_from_args
+from dreamx_phi_ros.train import (
+    LeRobotClips,
+    TrainCommandError,
+    clip_frames,
+    config_from_args,
+    run_init,
+)
 from dreamx_phi_ros.train import add_arguments as _train_arguments
 
 
@@ -55,6 +62,8 @@ class EveryNthClip:
         first, last = start_range if start_range is not None else (0, None)
         self.source = source
         self.trained_on = getattr(source, "trained_on", None)
+        self.root: Path | None = getattr(source, "root", None)
+        """The dataset folder (resolved) the clips come from; None for a source that names none."""
         self.rows = [i for i, (e, start) in enumerate(starts)
                      if start % every == (e % every if stagger else 0)
                      and first <= start and (last is None or start <= last)]
@@ -92,8 +101,10 @@ class MixedClips:
 
     Every source is one dataset read through one view (``--dataset`` and ``--cameras``, then each
     ``--mix DATASET CAMERA``), so a batch mixes views of the scenes. Episode ids are made distinct
-    across sources (source k adds ``k * EPISODE_STRIDE``), and pair keys stay within a source: a
-    pair is two plans from one start seen from one camera.
+    across datasets (the k-th distinct dataset folder adds ``k * EPISODE_STRIDE``) and shared by
+    the views of one dataset, so the held-out split keeps a held-out episode out of training in
+    every view. Pair keys stay within a source: a pair is two plans from one start seen from one
+    camera.
     """
 
     EPISODE_STRIDE = 1 << 32
@@ -120,6 +131,11 @@ class MixedClips:
         self.trained_on = dataclasses.replace(first, mixed_cameras=mixed)
         self.sources = sources
         self.offsets = np.cumsum([0] + [len(s) for s in sources]).tolist()
+        # One dataset, one episode numbering: key the sources by folder (a source that names
+        # none is a dataset of its own).
+        datasets = [s.root if s.root is not None else k for k, s in enumerate(sources)]
+        first_seen = list(dict.fromkeys(datasets))
+        self.episode_offsets = [first_seen.index(d) * self.EPISODE_STRIDE for d in datasets]
         self.cache_key = json.dumps([s.cache_key for s in sources])
 
     def __len__(self) -> int:
@@ -134,10 +150,10 @@ class MixedClips:
     def __getitem__(self, index: int) -> Any:
         k, i = self._locate(index)
         clip = self.sources[k][i]
-        return dataclasses.replace(clip, episode=clip.episode + k * self.EPISODE_STRIDE)
+        return dataclasses.replace(clip, episode=clip.episode + self.episode_offsets[k])
 
     def episodes(self) -> list[int]:
-        return [e + k * self.EPISODE_STRIDE for k, s in enumerate(self.sources)
+        return [e + self.episode_offsets[k] for k, s in enumerate(self.sources)
                 for e in s.episodes()]
 
     def pair_keys(self) -> list[str | None]:
@@ -208,7 +224,8 @@ def run(args: argparse.Namespace) -> int:
     try:
         mc = preset(args.config)
         config = config_from_args(args)
-        frames = clip_frames(args, mc.max_frames)
+        init = run_init(args)
+        frames = clip_frames(args, mc.max_frames, init)
         subsets: list[EveryNthClip] = []
         total = 0
         for root, cameras, flag in datasets:
@@ -229,7 +246,7 @@ def run(args: argparse.Namespace) -> int:
         views = "" if len(subsets) == 1 else f" from {len(subsets)} dataset views"
         print(f"train-subset: {len(source)} of {total} clips{views} "
               f"(every {args.clip_every}th start, {phase}{within})")
-        train(config, source, args.out, init=args.init, resume=args.resume, device=args.device,
+        train(config, source, args.out, init=init, resume=args.resume, device=args.device,
               show_progress=not args.no_progress, episodes=source.episodes(),
               pair_keys=source.pair_keys() if config.pairs else None)
     except (TrainingError, ModelError) as exc:

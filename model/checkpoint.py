@@ -38,6 +38,7 @@ from torch import nn
 
 from model.config import ModelConfig, TextConfig, TransformerConfig, VAEConfig
 from model.errors import CheckpointError, ModelConfigError
+from model.gripper_tokens import GripperTokenAttention
 from model.prope import PRoPEBranch
 from model.text import TextEncoder, build_text_encoder
 from model.transformer import DreamXTransformer
@@ -306,6 +307,9 @@ def _is_branch_key(key: str) -> bool:
 
 @torch.no_grad()
 def _init_branches(model: DreamXTransformer) -> None:
+    """Initialise what a Wan folder does not hold (the transformer was built uninitialised): the
+    PRoPE branches and the gripper tokens as their constructors do, silent (zero outputs), then
+    the depth branch from the RGB blocks."""
     for module in model.modules():
         if isinstance(module, PRoPEBranch):
             for sub in module.modules():
@@ -313,6 +317,14 @@ def _init_branches(model: DreamXTransformer) -> None:
                 if callable(reset) and sub is not module:
                     reset()
             module.reset_output()
+        elif isinstance(module, GripperTokenAttention):
+            # Its embeddings are bare parameters, drawn in the constructor: copy a fresh one's.
+            fresh = GripperTokenAttention(module.to_q.in_features, module.heads, module.num_arms,
+                                          max_offset=module.max_offset,
+                                          eps=module.norm_q.eps or 1e-6)
+            own = module.state_dict()
+            for name, tensor in fresh.state_dict().items():
+                own[name].copy_(tensor)
     model.init_depth_from_rgb()
 
 

@@ -84,7 +84,8 @@ class ClipSource(Protocol):
     """What the trainer reads: ``len(source)`` clips, ``source[i] -> Clip``.
 
     A source may also have a ``cache_key`` string naming what else decides its clips' content
-    (cameras, frame size, where the plans come from); it enters the latent cache's fingerprint.
+    (the dataset, cameras, frame size, where the plans come from); it enters the latent cache's
+    fingerprint and the checkpoints' record of the data, which a resumed run must match.
     And a ``trained_on`` (`model.config.TrainedOnConfig`), which the trained model's config
     records so that tools read their inputs as the clips were read.
     """
@@ -163,7 +164,8 @@ def split_by_episode(source: ClipSource, episodes: Sequence[int], held_out: int
     """Clip indices for training and for evaluation: the last ``held_out`` episodes are held out.
 
     ``episodes[i]`` is clip i's episode. With ``held_out = 0``, or no more episodes than that,
-    every clip is used for both.
+    every clip is used for both (the trainer then says so and marks its eval records
+    ``on_training_clips``).
     """
     if len(episodes) != len(source):
         raise DatasetError(f"{len(episodes)} episode ids for {len(source)} clips")

@@ -3,9 +3,9 @@ latent-aligned actions, object-mask tokens, V-JEPA targets), since the VAE encod
 part of a step on a CPU.
 
 A cache is a safetensors file named by a fingerprint of what decides its contents (the model
-config, the VAE weights, the clips, the options), so a changed model or dataset builds a new one;
-while it is built, parts of ``CACHE_PART_CLIPS`` clips are saved as they are done and a stopped
-build resumes from them.
+config, the VAE weights, the clips and the source's ``cache_key``, the options, both mask
+thresholds among them), so a changed model or dataset builds a new one; while it is built, parts
+of ``CACHE_PART_CLIPS`` clips are saved as they are done and a stopped build resumes from them.
 """
 
 from __future__ import annotations
@@ -93,6 +93,10 @@ def _fingerprint(parts: Any, source: ClipSource, config: TrainConfig, clips: Seq
         model["action"].pop("gripper_offset_m", None)
     model["transformer"].pop("num_layers", None)
     model.pop("trained_on", None)  # a record for tools; the source's cache_key names the clips
+    # The V-JEPA targets' mask threshold decides which teacher tokens are cached as inside the
+    # object; named when it is not the default, so caches from before keep their key.
+    if jepa and config.jepa.mask_threshold:
+        extra.append(f"jepa.mask_threshold={config.jepa.mask_threshold!r}")
     h = hashlib.sha256()
     h.update(json.dumps([model, len(source), list(clips), config.action_agnostic,
                          config.depth_max_m, config.fm.mask_threshold, config.jepa_teacher,

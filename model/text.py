@@ -11,11 +11,14 @@ transformer's text cross-attention sees the same layout whatever the encoder.
 - `umt5`: umT5-XXL's encoder (the one Wan2.2 uses) from a local folder `TextConfig.path`, holding
   `text_encoder/` and `tokenizer/` (a diffusers Wan folder) or both in one folder. Offline only.
 
-Encoders are frozen (`requires_grad_(False)`, eval mode).
+Encoders are frozen (`requires_grad_(False)`, eval mode). An instruction of more than
+`TextConfig.max_tokens` tokens keeps its first `max_tokens` (the node keeps serving), with a
+`TruncatedInstructionWarning` once per distinct instruction that names both counts.
 """
 
 from __future__ import annotations
 
+import warnings
 import zlib
 from collections.abc import Sequence
 from pathlib import Path
@@ -31,10 +34,16 @@ __all__ = [
     "MiniLMTextEncoder",
     "TextEncoder",
     "TinyTextEncoder",
+    "TruncatedInstructionWarning",
     "UMT5TextEncoder",
     "build_text_encoder",
     "minilm_folder",
 ]
+
+
+class TruncatedInstructionWarning(UserWarning):
+    """An instruction had more tokens than the text encoder's ``max_tokens``; the rest were
+    dropped."""
 
 
 class TextEncoder(nn.Module):
@@ -46,6 +55,18 @@ class TextEncoder(nn.Module):
     def __init__(self, config: TextConfig):
         super().__init__()
         self.config = config
+        self._truncated: set[str] = set()  # instructions already warned about
+
+    def _check_length(self, text: str, tokens: int) -> None:
+        """Warn, once per instruction, when its ``tokens`` exceed ``max_tokens``."""
+        n = self.config.max_tokens
+        if tokens <= n or text in self._truncated:
+            return
+        self._truncated.add(text)
+        shown = text if len(text) <= 80 else text[:77] + "..."
+        warnings.warn(f"instruction {shown!r} has {tokens} tokens, more than the text encoder's "
+                      f"max_tokens = {n}: only its first {n} tokens condition the model",
+                      TruncatedInstructionWarning, stacklevel=3)
 
     @property
     def device(self) -> torch.device:
@@ -82,8 +103,9 @@ class TinyTextEncoder(TextEncoder):
         ids = torch.zeros(len(texts), n, dtype=torch.long)
         mask = torch.zeros(len(texts), n)
         for b, text in enumerate(texts):
-            words = text.lower().split()[:n]
-            for i, word in enumerate(words):
+            words = text.lower().split()
+            self._check_length(text, len(words))
+            for i, word in enumerate(words[:n]):
                 ids[b, i] = zlib.crc32(word.encode()) % self.config.vocab_size
                 mask[b, i] = 1.0
         ids, mask = ids.to(self.device), mask.to(self.device)
@@ -113,6 +135,9 @@ class _HFTextEncoder(TextEncoder):
         self.tokenizer = tokenizer
 
     def encode(self, texts: Sequence[str]) -> torch.Tensor:
+        full = self.tokenizer(list(texts), truncation=False)["input_ids"]
+        for text, ids in zip(texts, full, strict=True):
+            self._check_length(text, len(ids))
         tok = self.tokenizer(list(texts), padding="max_length", truncation=True,
                              max_length=self.config.max_tokens, return_tensors="pt")
         ids = tok["input_ids"].to(self.device)

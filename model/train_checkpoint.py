@@ -3,17 +3,24 @@ from one, and the export of a sharded teacher's EMA weights.
 
 A checkpoint (no pickle) is ``OUT/checkpoints/step-NNNNNNN/``: ``state.json`` (step, config,
 optimizer hyper-parameters, the absolute path of the ``init`` model folder or null, the clips'
-``trained_on`` record) and safetensors of the trainable weights, EMA, optimizer moments and the
-torch RNG state; ``OUT/checkpoints/latest`` names the newest. Under FSDP every rank joins the
-gathers and rank 0 writes full tensors, so a sharded run's files are a replicated run's.
+``trained_on`` record, the dataset's ``data`` record) and safetensors of the trainable weights,
+EMA, optimizer moments and the torch RNG state; ``OUT/checkpoints/latest`` names the newest. Under
+FSDP every rank joins the gathers and rank 0 writes full tensors, so a sharded run's files are a
+replicated run's.
+
+A run continues exactly only with what its checkpoint was saved with: :func:`resume_init` and
+:func:`resume_conflict` compare the saved run with the resuming one before any work, and refuse
+the settings that would change its course (the model, seed, batch, data, trained modules).
 """
 
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import json
 import shutil
 from collections.abc import Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -43,8 +50,19 @@ from model.train_state import (
     write_text_atomic,
 )
 
-__all__ = ["export_sharded", "latest_checkpoint", "load_train_state", "resumable_modules",
-           "save_train_state"]
+__all__ = [
+    "SavedRun",
+    "data_record",
+    "export_sharded",
+    "has_run",
+    "latest_checkpoint",
+    "load_train_state",
+    "resumable_modules",
+    "resume_conflict",
+    "resume_init",
+    "save_train_state",
+    "saved_run",
+]
 
 
 def latest_checkpoint(out: Path) -> Path | None:
@@ -56,6 +74,115 @@ def latest_checkpoint(out: Path) -> Path | None:
     if not (folder / "state.json").exists():
         raise CheckpointError(f"{pointer} names {folder}, which has no state.json")
     return folder
+
+
+def has_run(out: Path) -> bool:
+    """Whether ``out`` holds a run's record: its ``run.json`` or a checkpoint folder."""
+    root = out / "checkpoints"
+    return (out / "run.json").exists() or (root.is_dir() and (
+        (root / "latest").exists() or any(p.is_dir() for p in root.glob("step-*"))))
+
+
+def data_record(source: Any) -> dict[str, Any]:
+    """What a checkpoint records of its clips: their count and a digest of the source's
+    ``cache_key`` (the dataset and how it is read), so a resume on other data is refused."""
+    key = getattr(source, "cache_key", None)
+    record: dict[str, Any] = {"clips": len(source)}
+    if key is not None:
+        record["key"] = hashlib.sha256(str(key).encode()).hexdigest()[:16]
+    return record
+
+
+@dataclass(frozen=True, kw_only=True, slots=True)
+class SavedRun:
+    """What a stopped run recorded: in its newest checkpoint, else (stopped before the first) in
+    its ``run.json``."""
+
+    where: Path
+    """The file it was read from."""
+    config: TrainConfig
+    init: str | None
+    """The absolute path of the run's ``--init`` folder; None when it started from the preset."""
+    has_init: bool
+    """False for a record of an older trainer, which did not record the init."""
+    data: dict[str, Any] | None
+    """:func:`data_record` of its clips; None for a record of an older trainer."""
+
+
+def saved_run(out: Path) -> SavedRun | None:
+    """The record of the run in ``out`` (see :class:`SavedRun`); None when it has none."""
+    folder = latest_checkpoint(out)
+    file = folder / "state.json" if folder is not None else out / "run.json"
+    if not file.is_file():
+        return None
+    try:
+        record = json.loads(file.read_text(encoding="utf-8"))
+        config = TrainConfig.from_dict(record["config" if folder is not None else "train"])
+    except (OSError, ValueError, KeyError, TypeError) as exc:
+        raise CheckpointError(f"{file}: unreadable run record ({exc})") from exc
+    init = record.get("init")
+    data = record.get("data")
+    return SavedRun(where=file, config=config, init=None if init is None else str(init),
+                    has_init="init" in record, data=data if isinstance(data, dict) else None)
+
+
+def resume_init(saved: SavedRun, init: str | Path | None) -> str | Path | None:
+    """The ``--init`` a resumed run starts from: the one its record names when none is given.
+    Another one is refused (its weights are not what the run trained from); a given one is taken
+    only when the recorded folder has gone (a moved copy)."""
+    if not saved.has_init:  # an older trainer's record: it cannot tell
+        return init
+    if init is None:
+        if saved.init is not None and not Path(saved.init).is_dir():
+            raise CheckpointError(
+                f"{saved.where}: the run started from --init {saved.init}, which is not a folder "
+                "any more; pass --init with that model folder (or a copy of it)")
+        return saved.init
+    given = str(Path(init).resolve())
+    if saved.init is None:
+        raise CheckpointError(
+            f"{saved.where}: saved with no --init (the {saved.config.model!r} preset, seed "
+            f"{saved.config.seed}), this run gives --init {given}; resume without --init, or "
+            "start a new run with another --out")
+    if given != saved.init and Path(saved.init).is_dir():
+        raise CheckpointError(
+            f"{saved.where}: saved with --init {saved.init}, this run gives --init {given}; "
+            "resume with the saved one (or without --init), or start a new run with another --out")
+    return init
+
+
+# Settings whose change makes a resumed run differ from the uninterrupted one: the weights built,
+# the draws of clips and noise, the clips themselves.
+_EXACT = ("stage", "model", "seed", "batch_size", "pairs", "held_out_episodes", "max_frames",
+          "action_agnostic", "motion_threshold", "vae_decoder_only")
+
+
+def resume_conflict(saved: TrainConfig, config: TrainConfig, *,
+                    saved_data: dict[str, Any] | None = None,
+                    data: dict[str, Any] | None = None) -> str | None:
+    """Why a run of ``config`` (on ``data``) cannot continue one saved with ``saved`` (on
+    ``saved_data``), or None when it can. Options that a resume may change (steps, learning
+    rate and its schedule, EMA decay, evaluation, checkpoints) are not compared."""
+    for name in _EXACT:
+        a, b = getattr(saved, name), getattr(config, name)
+        if a != b:
+            return (f"saved with {name} = {a!r}, this run has {b!r}; a run resumes exactly "
+                    f"only with its saved {name}")
+    if config.stage == "teacher" and (saved.jepa.weight > 0) != (config.jepa.weight > 0):
+        return (f"saved with jepa.weight = {saved.jepa.weight}, this run has "
+                f"{config.jepa.weight}: the V-JEPA projector is trained only with a weight > 0, "
+                "so the checkpoint's modules differ (resume with a weight on the same side of 0)")
+    scale = config.optim.gripper_lr_scale
+    if (saved.optim.gripper_lr_scale == 1.0) != (scale == 1.0):
+        return (f"saved with gripper_lr_scale = {saved.optim.gripper_lr_scale}, this run has "
+                f"{scale}: the optimizer's parameter groups differ (a scale of 1 is one group, "
+                "any other two; resume with a scale on the same side of 1)")
+    if saved_data is not None and data is not None and saved_data != data:
+        return (f"saved with a dataset of {saved_data.get('clips')} clips (key "
+                f"{saved_data.get('key')}), this run reads {data.get('clips')} clips (key "
+                f"{data.get('key')}): other data, or the same read otherwise (cameras, stride, "
+                "frames, plans); resume on the saved dataset")
+    return None
 
 
 def resumable_modules(stage: Stage, trained: nn.Module, objective: nn.Module | None,
@@ -77,7 +204,8 @@ def save_train_state(out: Path, step: int, config: TrainConfig, trained: nn.Modu
                      opt: torch.optim.Optimizer, opt_fake: torch.optim.Optimizer | None,
                      info: DistInfo, *, sharded: bool = False,
                      init: str | None = None,
-                     trained_on: TrainedOnConfig | None = None) -> None:
+                     trained_on: TrainedOnConfig | None = None,
+                     data: dict[str, Any] | None = None) -> None:
     """Write ``OUT/checkpoints/step-NNNNNNN/`` atomically, point ``latest`` at it and keep the
     newest ``config.keep_checkpoints`` (the module docstring lists the files)."""
     modules = resumable_modules(config.stage, trained, objective, dmd)
@@ -107,6 +235,8 @@ def save_train_state(out: Path, step: int, config: TrainConfig, trained: nn.Modu
                                     "init": init}
             if trained_on is not None and trained_on != TrainedOnConfig():
                 state["trained_on"] = dataclasses.asdict(trained_on)
+            if data is not None:
+                state["data"] = data
             if opt_fake is not None:
                 tensors, meta = optimizer_tensors(opt_fake)
                 save_file(tensors, str(tmp / "optim_fake.safetensors"))
@@ -115,10 +245,37 @@ def save_train_state(out: Path, step: int, config: TrainConfig, trained: nn.Modu
             save_file(rng, str(tmp / "rng.safetensors"))
             (tmp / "state.json").write_text(json.dumps(state, indent=1), encoding="utf-8")
         write_text_atomic(root / "latest", name)
-        kept = sorted(p for p in root.glob("step-*") if p.is_dir())
-        for old in kept[: max(0, len(kept) - config.keep_checkpoints)]:
+        # The one just written always stays; of the others, the newest keep_checkpoints - 1.
+        others = sorted((p for p in root.glob("step-*") if p.is_dir() and p.name != name),
+                        key=_step_of)
+        for old in others[: max(0, len(others) + 1 - config.keep_checkpoints)]:
             shutil.rmtree(old, ignore_errors=True)
     barrier(info)
+
+
+def _step_of(folder: Path) -> int:
+    """The step of a ``step-NNNNNNN`` folder (-1 for another name: removed first)."""
+    tail = folder.name.removeprefix("step-")
+    return int(tail) if tail.isdigit() else -1
+
+
+def _load_module(module: nn.Module, tensors: dict[str, torch.Tensor], where: Path,
+                 prefix: str) -> None:
+    """``module.load_state_dict(tensors)``, strictly, with a mismatch named as a CheckpointError."""
+    own = module.state_dict()
+    missing, unexpected = sorted(set(own) - set(tensors)), sorted(set(tensors) - set(own))
+    shaped = sorted(k for k in set(own) & set(tensors) if own[k].shape != tensors[k].shape)
+    if missing or unexpected or shaped:
+        parts = [f"{label} {names[:4]}{' ...' if len(names) > 4 else ''}"
+                 for label, names in (("missing", missing), ("unexpected", unexpected),
+                                      ("mis-shaped", shaped)) if names]
+        raise CheckpointError(
+            f"{where}: its {prefix!r} weights do not fit this run's model ({', '.join(parts)}); "
+            "resume with the --config, --init and options the run was saved with")
+    try:
+        module.load_state_dict(tensors, strict=True)
+    except RuntimeError as exc:
+        raise CheckpointError(f"{where}: its {prefix!r} weights do not load ({exc})") from exc
 
 
 def load_train_state(folder: Path, config: TrainConfig, trained: nn.Module,
@@ -130,36 +287,47 @@ def load_train_state(folder: Path, config: TrainConfig, trained: nn.Module,
     learning rate, which apply in place of the saved ones, as this run's learning rate does."""
     state = json.loads((folder / "state.json").read_text(encoding="utf-8"))
     saved = TrainConfig.from_dict(state["config"])
-    if saved.stage != config.stage:
-        raise CheckpointError(
-            f"{folder}: a {saved.stage!r} checkpoint; this run is {config.stage!r}"
-        )
-    scale = config.optim.gripper_lr_scale
-    if (saved.optim.gripper_lr_scale == 1.0) != (scale == 1.0):
-        raise CheckpointError(
-            f"{folder}: saved with gripper_lr_scale = {saved.optim.gripper_lr_scale}, this run "
-            f"has {scale}: the optimizer's parameter groups differ (a scale of 1 "
-            "is one group, any other two; resume with a scale on the same side of 1)")
-    weights = load_file(str(folder / "weights.safetensors"))
-    for name, module in resumable_modules(config.stage, trained, objective, dmd).items():
+    conflict = resume_conflict(saved, config)
+    if conflict is not None:
+        raise CheckpointError(f"{folder}: {conflict}")
+    file = folder / "weights.safetensors"
+    weights = load_file(str(file))
+    modules = resumable_modules(config.stage, trained, objective, dmd)
+    extra = sorted({k.split(".", 1)[0] for k in weights} - set(modules))
+    if extra:
+        raise CheckpointError(f"{file}: holds {extra} weights, which this run does not train; "
+                              "resume with the options the run was saved with")
+    for name, module in modules.items():
         sub = {k[len(name) + 1:]: v for k, v in weights.items() if k.startswith(name + ".")}
         if sharded:
-            load_module_full(module, sub, folder / "weights.safetensors")
+            load_module_full(module, sub, file)
         else:
-            module.load_state_dict(sub, strict=True)
-    if sharded and objective is not None:
-        ema.load_full(trained, load_file(str(folder / "ema.safetensors")))
-        load_optimizer_full(objective, opt, optimizer_state(
-            load_file(str(folder / "optim.safetensors")), state["optim"]))
-    else:
-        ema.shadow = {k: v.to(dev) for k, v in
-                      load_file(str(folder / "ema.safetensors")).items()}
-        load_optimizer(opt, load_file(str(folder / "optim.safetensors")), state["optim"])
+            _load_module(module, sub, file, name)
+    ema_file = folder / "ema.safetensors"
+    shadow = load_file(str(ema_file))
+    own = {k for k, _ in trained.named_parameters()}
+    if set(shadow) != own:
+        raise CheckpointError(
+            f"{ema_file}: its EMA holds {len(shadow)} tensors, this run's trained module "
+            f"{len(own)} (missing {sorted(own - set(shadow))[:4]}, unexpected "
+            f"{sorted(set(shadow) - own)[:4]})")
+    try:
+        if sharded and objective is not None:
+            ema.load_full(trained, shadow)
+            load_optimizer_full(objective, opt, optimizer_state(
+                load_file(str(folder / "optim.safetensors")), state["optim"]))
+        else:
+            ema.shadow = {k: v.to(dev) for k, v in shadow.items()}
+            load_optimizer(opt, load_file(str(folder / "optim.safetensors")), state["optim"])
+        if opt_fake is not None:
+            load_optimizer(opt_fake, load_file(str(folder / "optim_fake.safetensors")),
+                           state["optim_fake"])
+    except (ValueError, KeyError, RuntimeError) as exc:
+        raise CheckpointError(
+            f"{folder}: its optimizer state does not fit this run's parameters ({exc}); resume "
+            "with the options the run was saved with") from exc
     for group, mult in zip(opt.param_groups, lr_mults, strict=True):
         group["lr_mult"] = mult
-    if opt_fake is not None:
-        load_optimizer(opt_fake, load_file(str(folder / "optim_fake.safetensors")),
-                       state["optim_fake"])
     torch.set_rng_state(load_file(str(folder / "rng.safetensors"))["torch"])
     return int(state["step"])
 

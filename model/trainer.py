@@ -79,11 +79,16 @@ from model.losses import (
 )
 from model.prope import ActionInputs
 from model.train_checkpoint import (
+    data_record,
     export_sharded,
+    has_run,
     latest_checkpoint,
     load_train_state,
     resumable_modules,
+    resume_conflict,
+    resume_init,
     save_train_state,
+    saved_run,
 )
 from model.train_config import OptimConfig, TrainConfig, recipe
 from model.train_errors import CheckpointError, DatasetError, TrainingConfigError
@@ -470,11 +475,25 @@ def train(config: TrainConfig, source: ClipSource, out: str | Path, *,
     t_start = time.perf_counter()
     info = init_distributed(device)
     out = Path(out)
+    data = data_record(source)
+    if not resume and has_run(out):
+        # A second run into one folder would mix two runs' checkpoints, logs and exports.
+        raise CheckpointError(f"{out} already holds a run (run.json or checkpoints/): pass "
+                              "--resume to continue it, or give another --out for a new run")
     if resume and latest_checkpoint(out) is None and not (
         (out / "run.json").exists() or (out / "cache").is_dir()
     ):
         raise CheckpointError(f"--resume: {out / 'checkpoints'} holds no checkpoint, and {out} "
                               "has no run.json or latent cache of a stopped run")
+    saved = saved_run(out) if resume else None
+    if saved is not None:
+        # Before any work: the run continues from what it started from, with what it was saved
+        # with (a changed seed, batch or dataset would silently continue another run).
+        conflict = resume_conflict(saved.config, config, saved_data=saved.data, data=data)
+        if conflict is not None:
+            raise CheckpointError(f"{saved.where}: {conflict}")
+        init = resume_init(saved, init)
+    barrier(info)  # every rank has looked at the folder before rank 0 writes to it
     if config.batch_size % info.world:
         raise TrainingConfigError(
             f"batch_size = {config.batch_size} does not split over {info.world} ranks"
@@ -514,6 +533,14 @@ def train(config: TrainConfig, source: ClipSource, out: str | Path, *,
     ids = list(episodes) if episodes is not None else [source[i].episode
                                                        for i in range(len(source))]
     train_rows_all, eval_rows_all = split_by_episode(source, ids, config.held_out_episodes)
+    # Without an episode to hold out, the evaluation runs on training clips: said, and marked in
+    # every eval record (`on_training_clips`), since its PSNR then measures fitting, not
+    # generalisation.
+    on_training_clips = eval_rows_all == train_rows_all
+    if on_training_clips and config.held_out_episodes > 0 and info.main:
+        log(f"held_out_episodes = {config.held_out_episodes}, but the clips come from "
+            f"{len(set(ids))} episode(s): none is held out, so the evaluation runs on training "
+            "clips")
     if config.motion_threshold > 0:
         from model.data import motion_energy
 
@@ -580,12 +607,14 @@ def train(config: TrainConfig, source: ClipSource, out: str | Path, *,
                                  mults, sharded=sharded, dev=dev)
         if info.main:
             log(f"resumed from {folder} at step {start}")
+    if resume and info.main:
+        _truncate_log(out / "log.jsonl", start)
 
     if info.main:
         out.mkdir(parents=True, exist_ok=True)
         write_text_atomic(out / "run.json", json.dumps(
             {"train": config.to_dict(), "model": mc.to_dict(), "world_size": info.world,
-             "init": init_path}, indent=2))
+             "init": init_path, "data": data}, indent=2))
 
     # 4.5 Steps.
     losses: list[float] = []
@@ -597,10 +626,11 @@ def train(config: TrainConfig, source: ClipSource, out: str | Path, *,
                disable=not (show_progress and info.main), initial=start, total=config.steps)
     # Sharded weights are gathered block by block in forward, so every rank joins an evaluation.
     evaluates = info.main or sharded
+    eval_mark = {"on_training_clips": 1.0} if on_training_clips else {}
     if config.stage != "vae" and config.eval_every and start == 0 and evaluates and eval_rows:
         first_eval = _run_eval(parts, cache, eval_rows, net, dmd, config, dev, ema)
         if info.main:
-            evals.append({"step": 0.0, **first_eval})
+            evals.append({"step": 0.0, **first_eval, **eval_mark})
     for step in bar:
         t_step = time.perf_counter()
         for group in opt.param_groups:
@@ -663,14 +693,15 @@ def train(config: TrainConfig, source: ClipSource, out: str | Path, *,
             if evaluates and eval_rows:
                 scores = _run_eval(parts, cache, eval_rows, net, dmd, config, dev, ema)
                 if info.main:
-                    evals.append({"step": float(done), **scores})
+                    evals.append({"step": float(done), **scores, **eval_mark})
                     log(f"eval at step {done}: " + ", ".join(
-                        f"{k} {v:.2f}" for k, v in evals[-1].items() if k != "step"))
+                        f"{k} {v:.2f}" for k, v in scores.items())
+                        + (" (on training clips)" if on_training_clips else ""))
             barrier(info)
         if (config.checkpoint_every and done % config.checkpoint_every == 0) or done == end:
             save_train_state(out, done, config, trained, objective, dmd, ema, opt, opt_fake,
                               info, sharded=sharded, init=init_path,
-                              trained_on=mc.trained_on)
+                              trained_on=mc.trained_on, data=data)
     bar.close()
 
     # 4.6 Export the EMA model for the Predictor (after the last step only).
@@ -704,6 +735,24 @@ def train(config: TrainConfig, source: ClipSource, out: str | Path, *,
                        model_dir=model_dir, seconds=seconds, cache_hit=cache_hit,
                        stats=all_stats,
                        modules=resumable_modules(config.stage, trained, objective, dmd))
+
+
+def _truncate_log(file: Path, step: int) -> None:
+    """Drop the lines of ``log.jsonl`` past ``step`` (logged by the run after its last
+    checkpoint, and logged again as the resumed run repeats those steps), atomically. A line
+    that does not parse is a stopped run's unfinished write and goes too."""
+    if not file.is_file():
+        return
+    kept: list[str] = []
+    for line in file.read_text(encoding="utf-8").splitlines():
+        try:
+            record = json.loads(line)
+        except ValueError:
+            continue
+        if isinstance(record, dict) and isinstance(record.get("step"), int) and (
+                record["step"] <= step):
+            kept.append(line)
+    write_text_atomic(file, "".join(f"{line}\n" for line in kept))
 
 
 def _run_eval(parts: Any, cache: LatentCache, rows: Sequence[int], net: nn.Module,

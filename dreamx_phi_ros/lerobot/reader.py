@@ -89,6 +89,9 @@ class ClipReader:
         if not info_path.exists():
             raise DatasetError(f"{self.root}: no meta/info.json (not a LeRobot dataset?)")
         self.info: dict[str, Any] = json.loads(info_path.read_text(encoding="utf-8"))
+        absent = [k for k in ("codebase_version", "fps", "features") if k not in self.info]
+        if absent:
+            raise DatasetError(f"{info_path}: no {absent} (not written by a LeRobot converter?)")
         self.version = self.info["codebase_version"]
         if self.version not in ("v2.1", "v3.0"):
             raise DatasetError(f"{self.root}: codebase_version {self.version!r}, expected v2.1 or v3.0")
@@ -101,7 +104,14 @@ class ClipReader:
                 raise ConfigError(f"video_keys {unknown} not in the dataset; it has {videos}")
             videos = list(self.config.video_keys)
         self.video_keys = videos
-        names = features["observation.state"]["names"]
+        state = features.get("observation.state")
+        names = state.get("names") if isinstance(state, dict) else None
+        if not isinstance(names, list) or not names:
+            what = "no feature" if state is None else "a feature without names for"
+            raise DatasetError(
+                f"{info_path}: {what} 'observation.state'; the clips' plans are read from it "
+                "(8 values per arm, named <arm>_<value>: convert the dataset with "
+                "`dreamx-phi convert`)")
         self.arms = list(dict.fromkeys(n.rsplit("_", 1)[0] for n in names))
         report = self.root / "meta/conversion.json"
         meta = json.loads(report.read_text(encoding="utf-8")) if report.exists() else {}

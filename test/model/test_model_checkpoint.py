@@ -140,6 +140,35 @@ def test_diffusers_format_folder_loads_with_silent_branches(tiny: ModelConfig, t
         load_diffusers_wan(tmp_path / "wan", base=tiny)
 
 
+def test_diffusers_format_folder_initialises_the_gripper_tokens(tiny: ModelConfig,
+                                                                 tmp_path) -> None:
+    import dataclasses
+
+    from model.gripper_tokens import GripperTokenAttention
+
+    torch.manual_seed(0)
+    WanTransformer3DModel(**tiny.transformer.diffusers_kwargs()).save_pretrained(
+        tmp_path / "wan" / "transformer", safe_serialization=True)
+    AutoencoderKLWan(**tiny.vae.diffusers_kwargs()).save_pretrained(
+        tmp_path / "wan" / "vae", safe_serialization=True)
+    base = dataclasses.replace(tiny, action=dataclasses.replace(tiny.action, gripper_tokens=True))
+    junk = [torch.full((1 << 16,), float("nan")) for _ in range(200)]  # fill the allocator
+    del junk
+    parts = load_diffusers_wan(tmp_path / "wan", base=base)
+    modules = [m for m in parts.transformer.modules() if isinstance(m, GripperTokenAttention)]
+    assert modules
+    for m in modules:
+        for name, p in m.named_parameters():
+            assert bool(p.isfinite().all()), name
+            assert float(p.abs().max()) < 2.0, name  # the constructor's init, not memory left over
+        assert float(m.to_out.weight.abs().max()) == 0  # silent until trained
+        assert float(m.arm.abs().max()) > 0
+    latents, timestep, text, actions, _ = tiny_inputs(base)
+    with torch.no_grad():
+        out = parts.transformer(latents, timestep, text, actions, depth=True)
+    assert bool(out.sample.isfinite().all())
+
+
 def test_5b_preset_on_meta_has_the_expected_parameter_count() -> None:
     cfg = preset("wan2.2-ti2v-5b")
     with torch.device("meta"):

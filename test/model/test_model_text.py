@@ -2,12 +2,19 @@
 
 from __future__ import annotations
 
+import warnings
+
 import pytest
 import torch
 
 from model.config import TextConfig
 from model.errors import TextEncoderError
-from model.text import MiniLMTextEncoder, TinyTextEncoder, build_text_encoder
+from model.text import (
+    MiniLMTextEncoder,
+    TinyTextEncoder,
+    TruncatedInstructionWarning,
+    build_text_encoder,
+)
 
 
 def test_tiny_encoder_is_deterministic_and_zero_padded() -> None:
@@ -41,3 +48,21 @@ def test_umt5_needs_a_local_folder(tmp_path) -> None:
         build_text_encoder(TextConfig(kind="umt5", dim=4096, max_tokens=512))
     with pytest.raises(TextEncoderError, match="cannot load the umT5 encoder offline"):
         build_text_encoder(TextConfig(kind="umt5", dim=4096, max_tokens=512, path=str(tmp_path)))
+
+
+@pytest.mark.parametrize(("kind", "dim", "tokens"), [("tiny", 8, 11), ("minilm", 384, 13)])
+def test_a_long_instruction_is_truncated_with_a_warning_once(kind: str, dim: int,
+                                                             tokens: int) -> None:
+    enc = build_text_encoder(TextConfig(kind=kind, dim=dim, max_tokens=6, vocab_size=64))
+    long = "pick up the red cube and place it on the plate"  # 11 words; 13 MiniLM tokens
+    with pytest.warns(TruncatedInstructionWarning,
+                      match=rf"has {tokens} tokens, more than the text encoder's max_tokens = 6"):
+        out = enc.encode([long, "stack"])
+    assert out.shape == (2, 6, dim)  # still encoded: its first 6 tokens
+    torch.testing.assert_close(out[0], enc.encode([long])[0])
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        enc.encode([long, "stack"])  # once per instruction
+        enc.encode(["pick up the cube"])  # short ones never
+    with pytest.warns(TruncatedInstructionWarning, match="'place the red cube on the"):
+        enc.encode(["place the red cube on the plate, then pick it up"])

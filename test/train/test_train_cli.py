@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 
 import pytest
@@ -179,3 +180,25 @@ def test_episode_kind_reads_the_plan_kind_from_a_bag_name() -> None:
         assert episode_kind(episode_name("transfer_cube", "clean", 10800, kind,
                                          switched=True)) == kind
     assert episode_kind("/bags/run_2026_12_01") is None
+
+
+def test_resume_reads_its_clips_for_the_init_the_run_recorded(tmp_path: Path) -> None:
+    import argparse
+
+    from dreamx_phi_ros.train import add_arguments, clip_frames, run_init
+    from model.checkpoint import build_model, save_checkpoint
+    from model.config import preset
+
+    torch.set_num_threads(1)
+    tiny = preset("tiny")
+    longer = dataclasses.replace(tiny, max_frames=tiny.max_frames + 4)
+    init = save_checkpoint(tmp_path / "init", build_model(longer, seed=0))
+    base = ["teacher", "--dataset", "synthetic:2", "--config", "tiny", "--no-progress",
+            "--out", str(tmp_path / "run")]
+    assert main(["train", *base, "--steps", "1", "--init", str(init)]) == 0
+    parser = argparse.ArgumentParser()
+    add_arguments(parser)
+    args = parser.parse_args([*base, "--steps", "2", "--resume"])
+    assert run_init(args) == init.resolve()
+    assert clip_frames(args, tiny.max_frames, run_init(args)) == longer.max_frames
+    assert main(["train", *base, "--steps", "2", "--resume"]) == 0

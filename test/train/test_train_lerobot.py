@@ -39,13 +39,18 @@ def test_teacher_trains_on_a_converted_dataset(tmp_path: Path) -> None:
     assert torch.allclose(torch.as_tensor(measured[0].grippers),
                           torch.as_tensor(raw["observation.state"][:, [7, 15]].T).double())
     assert clips.cache_key != measured.cache_key
-    # The commanded poses come from the action rows and are told apart as well; the default's
-    # key does not name them, so caches from before the option keep their key.
+    # The commanded poses come from the action rows and are told apart as well.
     commanded = LeRobotClips(data, frames=8, stride=1, cameras=["top", "angle"], size=(32, 32),
                              plan_poses="action")
     assert commanded[0].poses is not None
-    assert "plan_poses" not in clips.cache_key
     assert commanded.cache_key != clips.cache_key
+    # The key names the dataset: a copy elsewhere is another dataset to the cache.
+    import shutil
+
+    assert str(data.resolve()) in clips.cache_key
+    copy = LeRobotClips(shutil.copytree(data, tmp_path / "copy"), frames=8, stride=1,
+                        cameras=["top", "angle"], size=(32, 32))
+    assert copy.cache_key != clips.cache_key
     out = tmp_path / "run"
     assert main(["train", "teacher", "--dataset", str(data), "--config", "tiny",
                  "--out", str(out), "--steps", "2", "--no-progress"]) == 0
@@ -107,3 +112,50 @@ def test_train_subset_mixes_views_of_two_datasets(tmp_path: Path,
     assert "warning" not in capsys.readouterr().err
     camera_for(record, "front", model="m")
     assert "trained on ['top', 'angle']" in capsys.readouterr().err
+
+
+def _layout(root: Path, info: dict[str, object], video: bytes) -> Path:
+    """The files of a LeRobot dataset as far as its digest reads them."""
+    import json
+
+    (root / "meta").mkdir(parents=True)
+    (root / "meta" / "info.json").write_text(json.dumps(info))
+    (root / "meta" / "episodes.jsonl").write_text('{"episode_index": 0, "length": 14}\n')
+    (root / "data" / "chunk-000").mkdir(parents=True)
+    (root / "data" / "chunk-000" / "episode_000000.parquet").write_bytes(b"rows")
+    (root / "videos" / "chunk-000").mkdir(parents=True)
+    (root / "videos" / "chunk-000" / "episode_000000.mp4").write_bytes(video)
+    return root
+
+
+def test_the_dataset_digest_tells_datasets_of_one_layout_apart(tmp_path: Path) -> None:
+    from dreamx_phi_ros.train import dataset_digest
+
+    info = {"codebase_version": "v2.1", "fps": 10, "total_frames": 14}
+    digest = dataset_digest(_layout(tmp_path / "a", info, b"frames"))
+    assert dataset_digest(_layout(tmp_path / "b", info, b"frames")) == digest  # same content
+    # Other frames (a video of another size), other metadata: other digests.
+    assert dataset_digest(_layout(tmp_path / "c", info, b"other frames")) != digest
+    assert dataset_digest(_layout(tmp_path / "d", {**info, "total_frames": 15},
+                                  b"frames")) != digest
+
+
+def test_a_dataset_without_observation_state_is_named(tmp_path: Path) -> None:
+    import json
+
+    info = {"codebase_version": "v2.1", "fps": 10, "features": {
+        "observation.images.top": {"dtype": "video", "shape": [32, 32, 3]}}}
+    (tmp_path / "meta").mkdir()
+    (tmp_path / "meta" / "info.json").write_text(json.dumps(info))
+    with pytest.raises(reader.DatasetError, match=(
+            r"meta/info\.json: no feature 'observation\.state'; the clips' plans are read "
+            "from it")):
+        reader.ClipReader(tmp_path)
+    info["features"]["observation.state"] = {"dtype": "float32", "shape": [16]}
+    (tmp_path / "meta" / "info.json").write_text(json.dumps(info))
+    with pytest.raises(reader.DatasetError, match="a feature without names for 'observation.state'"):
+        reader.ClipReader(tmp_path)
+    del info["fps"]
+    (tmp_path / "meta" / "info.json").write_text(json.dumps(info))
+    with pytest.raises(reader.DatasetError, match=r"info\.json: no \['fps'\]"):
+        reader.ClipReader(tmp_path)

@@ -124,10 +124,12 @@ def test_a_reversed_start_range_is_refused_by_name(tmp_path: Path,
     assert "--start-range 40 8: expected 0 <= FIRST <= LAST" in capsys.readouterr().err
 
 
-def _view(episodes: int, starts: int, camera: str, period: float = 0.1) -> EveryNthClip:
+def _view(episodes: int, starts: int, camera: str, period: float = 0.1,
+          root: Path | None = None) -> EveryNthClip:
     from model.config import TrainedOnConfig
 
     source = _Source(episodes, starts)
+    source.root = root  # type: ignore[attr-defined]
     source.pair_keys = lambda: [f"s{e}@{s}" for e, s in source._pairs]  # type: ignore[attr-defined]
     source.trained_on = TrainedOnConfig(  # type: ignore[attr-defined]
         cameras=(camera,), plan_poses="state", plan_gripper="action", frame_period_s=period)
@@ -152,6 +154,23 @@ def test_mixed_clips_join_the_sources_with_distinct_episodes_and_pairs() -> None
     assert mixed.cache_key != MixedClips([b, a]).cache_key
     with pytest.raises(IndexError):
         _ = mixed[len(mixed)]
+
+
+def test_views_of_one_dataset_share_its_episodes_and_are_held_out_together(
+        tmp_path: Path) -> None:
+    from dreamx_phi_ros.train_subset import MixedClips
+    from model.data import split_by_episode
+
+    other = _view(3, 17, "top", root=tmp_path / "other")
+    top, angle = (_view(3, 17, camera, root=tmp_path / "data") for camera in ("top", "angle"))
+    mixed = MixedClips([other, top, angle])  # 6 clips each: episodes 0, 1, 2 at starts 0 and 16
+    episodes = mixed.episodes()
+    assert episodes[6:12] == episodes[12:]  # one dataset, one numbering
+    assert not set(episodes[:6]) & set(episodes[6:])  # another dataset's episode 0 is another
+    # The last episode is held out: the data's episode 2, in both of its views.
+    train_rows, held = split_by_episode(mixed, episodes, 1)
+    assert held == [10, 11, 16, 17]
+    assert not set(held) & set(train_rows)
 
 
 def test_mixed_clips_refuse_sources_read_otherwise() -> None:

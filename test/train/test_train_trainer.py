@@ -100,14 +100,21 @@ def test_distillation_resume_is_exact_and_exports_the_student(tmp_path: Path) ->
     assert predictor.image_size == (32, 32)
 
 
+def _cache_of(run: Path, out: Path) -> Path:
+    """A new run folder ``out`` that starts with the latent cache of ``run``."""
+    shutil.copytree(run / "cache", out / "cache")
+    return out
+
+
 def test_latent_cache_is_reused_and_gives_the_same_run(tmp_path: Path) -> None:
     cfg = recipe("teacher", "tiny", steps=2)
-    first = train(cfg, _clips(), tmp_path, show_progress=False, log=_quiet)
-    again = train(cfg, _clips(), tmp_path, show_progress=False, log=_quiet)
+    first = train(cfg, _clips(), tmp_path / "a", show_progress=False, log=_quiet)
+    again = train(cfg, _clips(), _cache_of(tmp_path / "a", tmp_path / "b"), show_progress=False,
+                  log=_quiet)
     assert not first.cache_hit
     assert again.cache_hit
     assert again.losses == first.losses
-    assert len(list((tmp_path / "cache").glob("latents-*.safetensors"))) == 1
+    assert len(list((tmp_path / "b" / "cache").glob("latents-*.safetensors"))) == 1
 
 
 class _Keyed(SyntheticClips):
@@ -120,10 +127,12 @@ class _Keyed(SyntheticClips):
 
 def test_a_source_of_other_content_does_not_reuse_the_cache(tmp_path: Path) -> None:
     cfg = recipe("teacher", "tiny", steps=1)
-    assert not train(cfg, _Keyed("a"), tmp_path, show_progress=False, log=_quiet).cache_hit
-    assert train(cfg, _Keyed("a"), tmp_path, show_progress=False, log=_quiet).cache_hit
-    assert not train(cfg, _Keyed("b"), tmp_path, show_progress=False, log=_quiet).cache_hit
-    assert len(list((tmp_path / "cache").glob("latents-*.safetensors"))) == 2
+    assert not train(cfg, _Keyed("a"), tmp_path / "1", show_progress=False, log=_quiet).cache_hit
+    assert train(cfg, _Keyed("a"), _cache_of(tmp_path / "1", tmp_path / "2"),
+                 show_progress=False, log=_quiet).cache_hit
+    assert not train(cfg, _Keyed("b"), _cache_of(tmp_path / "2", tmp_path / "3"),
+                     show_progress=False, log=_quiet).cache_hit
+    assert len(list((tmp_path / "3" / "cache").glob("latents-*.safetensors"))) == 2
 
 
 class _Refusing:
@@ -508,12 +517,12 @@ def test_a_gated_or_deepened_copy_of_the_init_reuses_its_latent_cache(tmp_path: 
     cfg = recipe("teacher", "tiny", steps=1)
     run = tmp_path / "run"
     assert not train(cfg, _clips(), run, init=plain, show_progress=False, log=_quiet).cache_hit
-    assert train(cfg, _clips(), run, init=gated, show_progress=False, log=_quiet).cache_hit
     deeper = deepen(gated, tmp_path / "deeper", layers=4)
-    assert train(cfg, _clips(), run, init=deeper, show_progress=False, log=_quiet).cache_hit
     tokens = with_gripper_tokens(plain, tmp_path / "tokens")
-    assert train(cfg, _clips(), run, init=tokens, show_progress=False, log=_quiet).cache_hit
-    assert len(list((run / "cache").glob("latents-*.safetensors"))) == 1
+    for name, init in (("gated", gated), ("deeper", deeper), ("tokens", tokens)):
+        out = _cache_of(run, tmp_path / f"run_{name}")
+        assert train(cfg, _clips(), out, init=init, show_progress=False, log=_quiet).cache_hit
+        assert len(list((out / "cache").glob("latents-*.safetensors"))) == 1
 
 
 class _Twinned:
@@ -597,3 +606,33 @@ def test_the_cache_and_the_predictor_move_the_poses_by_the_gripper_offset() -> N
     predictor = Predictor.from_config(offset)
     actions = predictor.actions_for(clip.poses[None], clip.grippers[None])
     np.testing.assert_allclose(actions.A[0].double().numpy(), want.A, atol=1e-5)
+
+
+def test_an_evaluation_on_training_clips_is_said_and_marked(tmp_path: Path) -> None:
+    cfg = recipe("teacher", "tiny", steps=1, held_out_episodes=1)
+    said: list[str] = []
+    # Three clips of one episode: none can be held out.
+    result = train(cfg, _clips(), tmp_path / "one", episodes=[0, 0, 0], show_progress=False,
+                   log=said.append)
+    assert any("held_out_episodes = 1, but the clips come from 1 episode(s)" in line
+               and "the evaluation runs on training clips" in line for line in said)
+    assert any(line.startswith("eval at step 1") and line.endswith("(on training clips)")
+               for line in said)
+    assert result.evals[-1]["on_training_clips"] == 1.0
+    held = train(cfg, _clips(), tmp_path / "three", show_progress=False, log=_quiet)
+    assert "on_training_clips" not in held.evals[-1]
+
+
+def test_the_jepa_mask_threshold_is_in_the_cache_key() -> None:
+    from model.checkpoint import build_model
+    from model.config import preset
+    from model.latent_cache import _fingerprint
+
+    parts, clips = build_model(preset("tiny"), seed=0), _clips()
+    cfg = recipe("teacher", "tiny")
+    other = dataclasses.replace(cfg, jepa=dataclasses.replace(cfg.jepa, mask_threshold=0.5))
+    assert _fingerprint(parts, clips, cfg, [0, 1], True) != _fingerprint(parts, clips, other,
+                                                                         [0, 1], True)
+    # Without V-JEPA targets in the cache the threshold decides nothing in it.
+    assert _fingerprint(parts, clips, cfg, [0, 1], False) == _fingerprint(parts, clips, other,
+                                                                          [0, 1], False)
