@@ -15,6 +15,7 @@ A candidate built for a start time after 0 fades from the nominal plan into the 
 from __future__ import annotations
 
 import json
+import math
 from collections.abc import Iterator
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
@@ -82,10 +83,11 @@ class CandidateConfig:
             for kind in self.kinds:
                 if kind not in KINDS:
                     raise SimError(f"kinds has {kind!r}; expected names from {sorted(KINDS)}")
-        if self.start_time < 0.0:
-            raise SimError(f"start_time={self.start_time} is not valid; expected >= 0 s")
-        if not self.blend > 0.0:
-            raise SimError(f"blend={self.blend} is not valid; expected > 0 s")
+        if not (math.isfinite(self.start_time) and self.start_time >= 0.0):
+            raise SimError(f"start_time={self.start_time} is not valid; expected a finite "
+                           ">= 0 s")
+        if not (math.isfinite(self.blend) and self.blend > 0.0):
+            raise SimError(f"blend={self.blend} is not valid; expected a finite > 0 s")
 
     def kinds_for(self, task: str) -> tuple[str, ...]:
         kinds = self.kinds or DEFAULT_KINDS[task]

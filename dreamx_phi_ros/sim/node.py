@@ -17,6 +17,7 @@ Example: ``ros2 run dreamx_phi_ros sim --ros-args -p task:=insertion -p variant:
 from __future__ import annotations
 
 import argparse
+import math
 import sys
 from collections.abc import Sequence
 from typing import Any
@@ -60,6 +61,8 @@ def configs_from(values: dict[str, Any]) -> tuple[SceneConfig, RenderConfig, Rec
 def make_node(args: Sequence[str] | None = None) -> Any:
     """Build the node (rclpy must be initialised)."""
     from rcl_interfaces.msg import ParameterDescriptor
+    from rclpy.clock import Clock as RosClock
+    from rclpy.clock import ClockType
     from rclpy.node import Node
     from rclpy.qos import DurabilityPolicy, QoSProfile
     from rosgraph_msgs.msg import Clock
@@ -74,10 +77,19 @@ def make_node(args: Sequence[str] | None = None) -> Any:
             super().__init__("sim")
             values = {}
             for name, (default, text) in PARAMETERS.items():
-                self.declare_parameter(name, default, ParameterDescriptor(description=text))
+                # a float parameter also takes an integer (rate:=2), checked below
+                self.declare_parameter(name, default, ParameterDescriptor(
+                    description=text, dynamic_typing=isinstance(default, float)))
                 values[name] = self.get_parameter(name).value
-            if float(values["rate"]) <= 0:
+                if isinstance(default, float) and (isinstance(values[name], bool) or
+                                                   not isinstance(values[name], int | float)):
+                    raise SimError(f"parameter {name}={values[name]!r} is not valid; expected a "
+                                   "number")
+            if not float(values["rate"]) > 0 or not math.isfinite(float(values["rate"])):
                 raise SimError(f"parameter rate={values['rate']} is not valid; expected > 0")
+            if int(values["episodes"]) < 0:
+                raise SimError(f"parameter episodes={values['episodes']} is not valid; expected "
+                               "0 (run forever) or more")
             self.episodes = int(values["episodes"])
             scene, render, record, bag = configs_from(values)
             ensure_headless_gl()
@@ -92,7 +104,10 @@ def make_node(args: Sequence[str] | None = None) -> Any:
             self.done = False
             self.logged = 0
             self._publish(self.sim.messages())
-            self.timer = self.create_timer(self.sim.period / float(values["rate"]), self._tick)
+            # paced on the steady clock: with use_sim_time the node clock follows the /clock
+            # that this very timer publishes, and would never move
+            self.timer = self.create_timer(self.sim.period / float(values["rate"]), self._tick,
+                                           clock=RosClock(clock_type=ClockType.STEADY_TIME))
             self.get_logger().info(
                 f"simulating {scene.task} ({scene.variant}) from seed {self.sim.seed}, "
                 f"{1.0 / self.sim.period:.0f} Hz of simulated time on {len(self.pubs)} topics")
@@ -134,6 +149,7 @@ def _parser() -> argparse.ArgumentParser:
 
 def main(args: Sequence[str] | None = None) -> int:
     import rclpy
+    from rclpy.exceptions import ParameterException
     from rclpy.executors import ExternalShutdownException
     from rclpy.utilities import remove_ros_args
 
@@ -147,6 +163,9 @@ def main(args: Sequence[str] | None = None) -> int:
             rclpy.spin_once(node, timeout_sec=0.1)
     except SimError as error:
         print(f"sim: error: {error}", file=sys.stderr)
+        return 2
+    except ParameterException as error:  # rclpy refused a value: type, range
+        print(f"sim: error: bad parameter: {error}", file=sys.stderr)
         return 2
     except (KeyboardInterrupt, ExternalShutdownException):
         pass

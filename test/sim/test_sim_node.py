@@ -80,3 +80,35 @@ def test_node_publishes_contract(ros: Any) -> None:
     assert len(got["plan/left"][-1].poses) == 17
     assert "cube" in got["instruction"][0].data
     assert got["observation/angle/mask"][-1].encoding == "mono8"
+
+
+def test_node_runs_with_sim_time_and_an_integer_rate() -> None:
+    rclpy = pytest.importorskip("rclpy")
+    from geometry_msgs.msg import PoseStamped
+    from rclpy.executors import SingleThreadedExecutor
+
+    from dreamx_phi_ros.sim.node import make_node
+
+    # use_sim_time: the node's clock follows the /clock it publishes itself, so its timer must
+    # not run on that clock; rate:=4 is an integer for a float parameter
+    rclpy.init(args=["--ros-args", "-p", "height:=32", "-p", "width:=48", "-p", "rate:=4",
+                     "-p", "cameras:=['angle']", "-p", "use_sim_time:=true"])
+    try:
+        node = make_node()
+        listener = rclpy.create_node("sim_time_listener")
+        got: list[Any] = []
+        listener.create_subscription(PoseStamped, "observation/right_ee", got.append, 10)
+        executor = SingleThreadedExecutor()
+        executor.add_node(node)
+        executor.add_node(listener)
+        deadline = time.monotonic() + 20.0
+        try:
+            while time.monotonic() < deadline and len(got) < 3:
+                executor.spin_once(timeout_sec=0.05)
+        finally:
+            executor.shutdown()
+            node.destroy_node()
+            listener.destroy_node()
+    finally:
+        rclpy.shutdown()
+    assert len(got) >= 3
