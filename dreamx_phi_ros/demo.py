@@ -12,6 +12,8 @@ The checkpoint is ``--checkpoint``, else the package's shipped default model whe
 from __future__ import annotations
 
 import argparse
+import os
+import shutil
 import sys
 import threading
 import time
@@ -154,16 +156,21 @@ def run_live(checkpoint: Path, out: Path, *, seconds: float, camera: str, task: 
             each.destroy_node()
     finally:
         rclpy.try_shutdown()
-    tmp = out.parent / f".{out.name}.partial"
-    tmp.mkdir(parents=True, exist_ok=False)
+    tmp = out.parent / f".{out.name}.partial-{os.getpid()}"
+    shutil.rmtree(tmp, ignore_errors=True)
+    tmp.mkdir(parents=True)
     served = [s for s in statuses if "latency_ms" in s]
-    if strip is not None:
-        frames = int(served[-1]["frames"]) if served else int(predictor.max_frames)
-        report.write_png(tmp / "last_rollout.png",
-                         report.contact_sheet(np.array(output.filmstrip_frames(strip, frames))))
-    report.write_json(tmp / "summary.json", {"seconds": seconds, "checkpoint": str(checkpoint),
-                                             "diagnostics": values, "rollouts": served})
-    tmp.rename(out)
+    try:
+        if strip is not None:
+            frames = int(served[-1]["frames"]) if served else int(predictor.max_frames)
+            report.write_png(tmp / "last_rollout.png", report.contact_sheet(
+                np.array(output.filmstrip_frames(strip, frames))))
+        report.write_json(tmp / "summary.json", {"seconds": seconds,
+                                                 "checkpoint": str(checkpoint),
+                                                 "diagnostics": values, "rollouts": served})
+        tmp.rename(out)
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
     print(f"live for {seconds:.0f} s: {values['plans_received']} plans received, "
           f"{values['rollouts_served']} rollouts served (latency p50 {values['latency_p50_ms']} "
           f"ms), dropped: stale {values['plans_dropped_stale']}, partial "

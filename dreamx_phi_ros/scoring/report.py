@@ -9,6 +9,7 @@ from __future__ import annotations
 import html
 import json
 from collections.abc import Sequence
+from fractions import Fraction
 from pathlib import Path
 from typing import Any
 
@@ -48,7 +49,8 @@ def write_mp4(path: Path, frames: Frames, fps: float, *, scale: int = 2) -> None
     height, width = frames.shape[1] * scale, frames.shape[2] * scale
     height, width = height + height % 2, width + width % 2
     with av.open(str(path), mode="w") as container:
-        stream = container.add_stream("libx264", rate=max(1, round(fps)))
+        # the exact rate as a fraction (3.33 fps is 10/3, not 3): the video lasts as the plan
+        stream = container.add_stream("libx264", rate=Fraction(fps).limit_denominator(1000))
         stream.width, stream.height, stream.pix_fmt = width, height, "yuv420p"
         for frame in frames:
             big = cv2.resize(frame, (width, height), interpolation=cv2.INTER_NEAREST)

@@ -321,8 +321,8 @@ def _goal(path: Path, size: tuple[int, ...]) -> npt.NDArray[np.uint8]:
     return fit_frame(np.ascontiguousarray(image[:, :, ::-1]), (int(size[0]), int(size[1])))
 
 
-NAME = re.compile(r"^[A-Za-z0-9_.-]+$")
-"""A candidate's name: it names report files and a bag topic."""
+NAME = re.compile(r"^[A-Za-z_][A-Za-z0-9_]*$")
+"""A candidate's name: it names report files and a ROS topic (``/prediction/NAME/image``)."""
 
 
 def _file_candidates(path: Path | None, max_frames: int) -> list[Candidate]:
@@ -357,8 +357,8 @@ def _file_candidates(path: Path | None, max_frames: int) -> list[Candidate]:
         raise ScoreError(f"--candidates {path}: {len(names)} names for {count} plans")
     bad = [n for n in names if not NAME.match(n)]
     if bad:
-        raise ScoreError(f"--candidates {path}: names {bad} are not made of letters, digits, "
-                         "'_', '.' and '-' (a name names report files)")
+        raise ScoreError(f"--candidates {path}: names {bad} are not ROS name tokens (a letter "
+                         "or '_', then letters, digits and '_'; a name names a topic)")
     if len(set(names)) != count:
         raise ScoreError(f"--candidates {path}: names {names} repeat; each plan needs its own")
     for k in range(count):

@@ -374,7 +374,8 @@ def _with_nan() -> np.ndarray:
 @pytest.mark.parametrize(("fields", "message"), [
     ({"names": np.array(["a", "a"])}, r"names \['a', 'a'\] repeat"),
     ({"names": np.array(["a"])}, "1 names for 2 plans"),
-    ({"names": np.array(["a", "b/c"])}, r"names \['b/c'\] are not made of letters"),
+    ({"names": np.array(["a", "b/c"])}, r"names \['b/c'\] are not ROS name tokens"),
+    ({"names": np.array(["a", "0b"])}, r"names \['0b'\] are not ROS name tokens"),
     ({"names": np.array(["a", "recorded"])}, r"names \['recorded'\] are plan groups of the bag"),
     ({"period_s": 0.0}, "period_s = 0.0; expected a positive"),
     ({"grippers": np.full((2, 2, 4), 7.0)}, r"plan 'file_0': gripper openings span \[7.000"),
@@ -415,3 +416,17 @@ def test_the_observation_is_the_last_frame_at_or_before_the_plan_stamp() -> None
     assert recording.observation_at(1000, 50) is None  # 60 ns before: outside the tolerance
     assert recording.observation_at(1040, 0) is after
     assert recording.observation_at(900, 500) is None
+
+
+def test_a_report_video_lasts_as_long_as_its_plan(tmp_path: Path) -> None:
+    import av
+
+    from dreamx_phi_ros.scoring.report import write_mp4
+
+    frames = np.zeros((17, 12, 16, 3), np.uint8)
+    write_mp4(tmp_path / "v.mp4", frames, 10 / 3)  # a 0.3 s plan period
+    with av.open(str(tmp_path / "v.mp4")) as container:
+        stream = container.streams.video[0]
+        assert float(stream.average_rate) == pytest.approx(10 / 3, rel=1e-3)
+        decoded = sum(1 for _ in container.decode(stream))
+    assert decoded == 17
