@@ -5,32 +5,19 @@ from __future__ import annotations
 
 import dataclasses
 import json
-from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
 import torch
 from safetensors.torch import load_file
+from train_helpers import quiet as _quiet
+from train_helpers import tiny_clips as _clips
 
 from model.data import SyntheticClips
 from model.train_errors import CheckpointError
 from model.trainer import TrainConfig, recipe, train
 
-
-@pytest.fixture(autouse=True)
-def _one_thread() -> Iterator[None]:
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
-
-
-def _clips(n: int = 3) -> SyntheticClips:
-    return SyntheticClips(n, frames=9, height=32, width=32)
-
-
-def _quiet(_: str) -> None:
-    pass
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 def _stopped(out: Path, config: TrainConfig, init: Path | None = None) -> None:

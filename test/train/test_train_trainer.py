@@ -8,33 +8,20 @@ import os
 import shutil
 import subprocess
 import sys
-from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
 from safetensors.torch import load_file
+from train_helpers import quiet as _quiet
+from train_helpers import tiny_clips as _clips
 
 from model.data import Clip, SyntheticClips, split_by_episode
 from model.train_errors import CheckpointError, DatasetError, TrainingConfigError
 from model.trainer import OptimConfig, TrainConfig, lr_scale, recipe, train
 
-
-@pytest.fixture(autouse=True)
-def _one_thread() -> Iterator[None]:
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
-
-
-def _clips(n: int = 3) -> SyntheticClips:
-    return SyntheticClips(n, frames=9, height=32, width=32)
-
-
-def _quiet(_: str) -> None:
-    pass
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 def test_tiny_teacher_overfits_two_clips(tmp_path: Path) -> None:
