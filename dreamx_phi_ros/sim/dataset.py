@@ -269,6 +269,35 @@ class DatasetEpisode:
     seconds: float
 
 
+EPISODE_SETTINGS_KEY = "dreamx.episode_settings"
+"""The bag custom-data key of :func:`episode_settings`."""
+
+
+def episode_settings(config: DatasetConfig) -> str:
+    """What shapes an episode beyond its bag's name (task, variant, seed, kind), as JSON: a bag of
+    that name recorded with other settings is another episode."""
+    return json.dumps({"episode_duration": config.episode_duration,
+                       "waypoint_noise_m": config.waypoint_noise_m,
+                       "switch_time": config.switch_time, "switch_blend": config.switch_blend,
+                       "weights": [list(w) for w in config.weights],
+                       "every_kind": config.every_kind}, sort_keys=True)
+
+
+def recorded_settings(bag: Path) -> str | None:
+    """The :func:`episode_settings` a dataset bag records; None for a bag that records none (an
+    older recorder's)."""
+    import yaml
+
+    try:
+        info = yaml.safe_load((bag / "metadata.yaml").read_text(encoding="utf-8"))
+        custom = info["rosbag2_bagfile_information"].get("custom_data") or {}
+    except (OSError, yaml.YAMLError, KeyError, TypeError, AttributeError) as error:
+        raise SimError(f"{bag}: not a readable rosbag2 bag ({error}); delete it to record it "
+                       "again") from error
+    value = custom.get(EPISODE_SETTINGS_KEY)
+    return None if value is None else str(value)
+
+
 def planned_episodes(config: DatasetConfig) -> Iterator[tuple[str, str, int, str]]:
     """(task, variant, seed, kind) of every episode, interleaved so a partial run is balanced."""
     for i in range(config.episodes):
@@ -289,14 +318,17 @@ def record_one(out: Path, task: Task, variant: Variant, seed: int, kind: str,
     plan, params = make_plan(world, kind, seed, config)
     metadata = {"dreamx.task": task, "dreamx.variant": variant, "dreamx.seed": str(seed),
                 "dreamx.plan_kind": kind, "dreamx.plan_params": json.dumps(params, sort_keys=True),
-                "dreamx.config": config_json(scene, render, record, bag)}
+                "dreamx.config": config_json(scene, render, record, bag),
+                EPISODE_SETTINGS_KEY: episode_settings(config)}
     return write_episode_bag(out, world, plan, scene, render, record, bag, metadata).success
 
 
 def record_dataset(out: Path, config: DatasetConfig, render: RenderConfig,
                    record: RecordConfig, bag: BagConfig, *,
                    show_progress: bool = True) -> list[DatasetEpisode]:
-    """Record every planned episode into ``out`` (one bag each), skipping bags that exist."""
+    """Record every planned episode into ``out`` (one bag each), skipping bags that exist; a bag
+    that exists with other :func:`episode_settings` is refused (an older bag that records none is
+    taken as it is)."""
     from tqdm import tqdm
 
     out.mkdir(parents=True, exist_ok=True)
@@ -323,6 +355,11 @@ def record_dataset(out: Path, config: DatasetConfig, render: RenderConfig,
         path = out / episode_name(task, variant, seed, kind, config.switch_time is not None)
         started = time.perf_counter()
         if path.exists():
+            recorded = recorded_settings(path)
+            if recorded is not None and recorded != episode_settings(config):
+                raise SimError(
+                    f"{path} exists, recorded with other episode settings ({recorded}); this run "
+                    f"asks for {episode_settings(config)}: use a new --out folder")
             done.append(DatasetEpisode(path, task, variant, seed, kind, None, 0.0))
             continue
         ok = record_one(path, task, variant, seed, kind, config,

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from collections import Counter
 from pathlib import Path
@@ -104,6 +105,11 @@ def test_record_dataset_writes_bags_and_resumes(tmp_path: Path) -> None:
     with pytest.raises(SimError, match="other settings"):
         record_dataset(tmp_path, config, RenderConfig(cameras=("top",), height=48, width=64),
                        record, BagConfig(), show_progress=False)
+    # The same bag names with another waypoint noise would be other episodes: refused, by name.
+    noisier = dataclasses.replace(config, waypoint_noise_m=0.08)
+    with pytest.raises(SimError, match=r"seed10000_\w+ exists, recorded with other episode "
+                                       r"settings .*\"waypoint_noise_m\": 0.04"):
+        record_dataset(tmp_path, noisier, render, record, BagConfig(), show_progress=False)
 
 
 def test_switched_plan_follows_the_scripted_plan_until_its_switch_time(world: World) -> None:
