@@ -64,12 +64,19 @@ class PredictorTimeoutError(PredictorError):
 
 
 class PlanDroppedError(PredictorError):
-    """The node refused or dropped the plan; ``reason`` is its diagnostics reason."""
+    """The node refused or dropped the plan; ``reason`` is its diagnostics reason.
+
+    Raised by :meth:`PredictorClient.predict_many` for the first dropped plan of the call, with
+    ``index`` its position there and ``served`` the rollouts of the call's served plans by
+    position, so that a planner can still rank those.
+    """
 
     def __init__(self, stamp_ns: int, reason: str, detail: str) -> None:
         super().__init__(f"plan {stamp_ns} was dropped by the predictor ({reason}): {detail}")
         self.stamp_ns = stamp_ns
         self.reason = reason
+        self.index = 0
+        self.served: dict[int, Rollout] = {}
 
 
 @dataclass(frozen=True, kw_only=True, slots=True)
@@ -234,7 +241,18 @@ class PredictorClient:
                     missing = [s for s in stamps if not waiters[s].done.is_set()]
                     raise PredictorTimeoutError(f"no rollout for plans {missing} within "
                                            f"{timeout_s or self.timeout_s} s")
-            return [self._rollout(stamp, waiters[stamp]) for stamp in stamps]
+            rollouts: dict[int, Rollout] = {}
+            dropped: PlanDroppedError | None = None
+            for index, stamp in enumerate(stamps):
+                try:
+                    rollouts[index] = self._rollout(stamp, waiters[stamp])
+                except PlanDroppedError as error:
+                    if dropped is None:
+                        error.index, dropped = index, error
+            if dropped is not None:
+                dropped.served = rollouts
+                raise dropped
+            return [rollouts[index] for index in range(len(stamps))]
         finally:
             with self._lock:
                 for stamp in stamps:

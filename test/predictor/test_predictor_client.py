@@ -91,6 +91,13 @@ def test_client_predicts_one_and_many_plans_and_reports_drops() -> None:
         with pytest.raises(PlanDroppedError, match="too_long") as caught:
             client.predict(plan(0.0, horizon=9))
         assert caught.value.reason == "invalid_too_long"
+        # One dropped candidate of several: the served ones still come back, on the error.
+        with pytest.raises(PlanDroppedError, match="too_long") as caught:
+            client.predict_many([plan(0.01, stamp_ns=3_000), plan(0.0, horizon=9, stamp_ns=3_000),
+                                 plan(0.03, stamp_ns=3_000)])
+        assert caught.value.index == 1
+        assert sorted(caught.value.served) == [0, 2]
+        assert [int(caught.value.served[k].frames[0, 0, 0, 1]) for k in (0, 2)] == [1, 3]
         # An explicit period other than the node's is refused by the node, by name.
         with pytest.raises(PlanDroppedError, match="bad_period"):
             client.predict(plan(0.0, stamp_ns=5_000, period_s=0.1))
