@@ -11,6 +11,7 @@ split off by episode, never by clip (:func:`split_by_episode`).
 
 from __future__ import annotations
 
+import json
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Protocol
@@ -113,6 +114,9 @@ class SyntheticClips:
         self.count, self.frames, self.height, self.width = count, frames, height, width
         self.seed, self.arms = seed, arms
         self.with_mask, self.with_depth, self.with_actions = with_mask, with_depth, with_actions
+        self.cache_key = json.dumps({"synthetic": [frames, height, width, seed, arms, with_mask,
+                                                   with_depth, with_actions]})
+        """What besides the count decides the clips (the latent cache and a resume check it)."""
 
     def __len__(self) -> int:
         return self.count

@@ -133,6 +133,8 @@ def test_resume_refuses_a_setting_that_changes_the_run(tmp_path: Path) -> None:
          "saved with stage = 'teacher', this run has 'vae'"),
         (jepa, _clips(), "saved with jepa.weight = 0.05, this run has 0.0"),
         (cfg, _clips(4), "saved with a dataset of 3 clips .* this run reads 4 clips"),
+        (cfg, SyntheticClips(3, frames=9, height=32, width=32, seed=1),
+         r"saved with a dataset of 3 clips \(key \w+\), this run reads 3 clips \(key \w+\)"),
     ]
     for config, clips, message in changed:
         with pytest.raises(CheckpointError, match=rf"step-0000001/state\.json: {message}"):
