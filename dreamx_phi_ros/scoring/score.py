@@ -43,6 +43,8 @@ from dreamx_phi_ros.predictor.chain import predict_chained
 from dreamx_phi_ros.predictor.core import GRIPPER_TOLERANCE, Plan
 from dreamx_phi_ros.scoring import metrics, report
 from dreamx_phi_ros.scoring.replay import Candidate, Recording, read_recording
+from msg_adapters.errors import PoseError
+from msg_adapters.pose import check_rigid
 
 POSE_TOLERANCE = 1e-4
 """How far a file plan's rotation may be from orthonormal, and its last row from [0, 0, 0, 1]."""
@@ -376,15 +378,10 @@ def _check_plan(path: Path, name: str, poses: npt.NDArray[np.float64],
     where = f"--candidates {path}: plan {name!r}"
     if not np.isfinite(poses).all() or not np.isfinite(grippers).all():
         raise ScoreError(f"{where} holds NaN or infinite values")
-    rotation = poses[..., :3, :3]
-    orthonormal = np.abs(rotation @ np.swapaxes(rotation, -1, -2) - np.eye(3)).max()
-    bottom = np.abs(poses[..., 3, :] - np.array([0.0, 0.0, 0.0, 1.0])).max()
-    if orthonormal > POSE_TOLERANCE or bottom > POSE_TOLERANCE or (
-        np.linalg.det(rotation) <= 0.0
-    ).any():
-        raise ScoreError(f"{where}: the poses are not rigid transforms (rotation off orthonormal "
-                         f"by {orthonormal:.2e}, last row off [0, 0, 0, 1] by {bottom:.2e}; "
-                         f"tolerance {POSE_TOLERANCE})")
+    try:
+        check_rigid(poses, tolerance=POSE_TOLERANCE, what="poses")
+    except PoseError as error:
+        raise ScoreError(f"{where}: the poses are not rigid transforms ({error})") from error
     if (grippers < -GRIPPER_TOLERANCE).any() or (grippers > 1 + GRIPPER_TOLERANCE).any():
         raise ScoreError(f"{where}: gripper openings span [{grippers.min():.3f}, "
                          f"{grippers.max():.3f}]; expected [0, 1]")
