@@ -5,7 +5,7 @@ Players (all receive the same conditions y = (x0, a_1:T, c)):
 - the frozen teacher, the *real score*;
 - the online *fake score* (initialised from the teacher), trained with flow matching on the
   student's detached outputs so that it tracks the student's distribution;
-- a GAN classification head on the features of one of the fake score's blocks (eq. 10-11).
+- a GAN classification head on the features of one of the fake score's blocks (eq. 11).
 
 Generator step (eq. 10, 12): backward simulation draws a step k of the fixed schedule, runs the
 student's earlier steps without gradient from pure noise, and takes the student's clean
@@ -127,6 +127,12 @@ def _rand(n: int, generator: torch.Generator | None, device: torch.device) -> to
     """Uniform [0, 1) draws, as :func:`_randn`."""
     where = generator.device if generator is not None else device
     return torch.rand(n, generator=generator, device=where).to(device)
+
+
+def _randint(n: int, generator: torch.Generator | None) -> int:
+    """A uniform draw from ``0 .. n - 1`` on the generator's device (the CPU without one)."""
+    where = generator.device if generator is not None else torch.device("cpu")
+    return int(torch.randint(n, (1,), generator=generator, device=where).item())
 
 
 def student_sigmas(config: DistillConfig) -> torch.Tensor:
@@ -304,7 +310,7 @@ class DMD2(nn.Module):
         cfg = self.config
         b, device = real.shape[0], real.device
         first = real[:, :, :1]
-        k = int(torch.randint(len(self.sigmas), (1,), generator=generator).item())
+        k = _randint(len(self.sigmas), generator)
         self.fake_score.requires_grad_(False)
         self.gan_head.requires_grad_(False)
         try:
@@ -345,7 +351,7 @@ class DMD2(nn.Module):
         """
         b, device = real.shape[0], real.device
         first = real[:, :, :1]
-        k = int(torch.randint(len(self.sigmas), (1,), generator=generator).item())
+        k = _randint(len(self.sigmas), generator)
         with torch.no_grad():
             z0 = self.simulate(first, cond, shape=real.shape, grad_step=k, generator=generator)
         sigma = self._draw(b, 0.0, 1.0, generator, device)

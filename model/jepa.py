@@ -222,7 +222,8 @@ def stratified_select(inside: torch.Tensor, max_tokens: int,
     picked = []
     for k, q in sorted(quota.items()):
         idx = per_frame[k]
-        order = torch.randperm(len(idx), generator=generator)[:q]
+        where = generator.device if generator is not None else torch.device("cpu")
+        order = torch.randperm(len(idx), generator=generator, device=where)[:q]
         yx = idx[order.to(idx.device)]
         picked.append(torch.cat([torch.full_like(yx[:, :1], k), yx], dim=1))
     if not picked:

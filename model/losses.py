@@ -103,8 +103,13 @@ def sample_sigmas(
     batch: int, config: FlowMatchingConfig, *, generator: torch.Generator | None = None,
     device: torch.device | str = "cpu",
 ) -> torch.Tensor:
-    """One shifted noise level per sample, ``(B,)`` float32."""
-    u = torch.rand(batch, generator=generator, device=device)
+    """One shifted noise level per sample, ``(B,)`` float32, on ``device``.
+
+    Drawn on the generator's device and then moved (PyTorch refuses a CPU generator for a CUDA
+    draw), so a seeded CPU generator gives the same levels whatever ``device`` is.
+    """
+    where = generator.device if generator is not None else device
+    u = torch.rand(batch, generator=generator, device=where).to(device)
     u = config.sigma_low + (config.sigma_high - config.sigma_low) * u
     return shift_sigma(u, config.shift)
 
@@ -228,6 +233,12 @@ def object_token_weights(
             )
         raw = 1.0 + (lambda_mask - 1.0) * mask_tokens.float()
         if has_mask is not None:
+            if has_mask.numel() != raw.shape[0]:
+                # One flag would otherwise broadcast over the whole batch.
+                raise TrainingInputError(
+                    f"has_mask has shape {tuple(has_mask.shape)}; expected ({raw.shape[0]},), "
+                    "one flag per sample"
+                )
             keep = has_mask.to(raw.device).bool().view(-1, *([1] * (raw.ndim - 1)))
             raw = torch.where(keep, raw, torch.ones_like(raw))
     raw = raw * valid_f
@@ -320,5 +331,11 @@ def depth_latent_loss(
     per_sample = (pred.float() - target.float()).pow(2).flatten(1).mean(dim=1)
     if has_depth is None:
         return per_sample.mean()
+    if tuple(has_depth.shape) != (pred.shape[0],):
+        # A (B, 1) flag would broadcast against the (B,) losses into a (B, B) sum.
+        raise TrainingInputError(
+            f"has_depth has shape {tuple(has_depth.shape)}; expected ({pred.shape[0]},), one "
+            "flag per sample"
+        )
     keep = has_depth.to(per_sample.device).float()
     return (per_sample * keep).sum() / keep.sum().clamp_min(1.0)
