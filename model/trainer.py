@@ -141,8 +141,9 @@ class VelocityNet(nn.Module):
         timestep = ti2v_timesteps(sigma * TIMESTEP_SCALE, f // p_t, (h // p_h) * (w // p_w))
         actions = (ActionInputs(A=cond["A"], A_inv=cond["A_inv"], g=cond["g"]) if "A" in cond
                    else None)
-        return self.transformer(latents, timestep.to(latents.dtype), cond["text"], actions,
-                                depth=depth)
+        # The timesteps stay float32 whatever the latents' dtype (as diffusers' Wan pipelines
+        # pass them): in bfloat16, 1000 sigma would be rounded to a multiple of 4 (937.5 -> 936).
+        return self.transformer(latents, timestep, cond["text"], actions, depth=depth)
 
     def forward(self, latents: torch.Tensor, sigma: torch.Tensor,
                 cond: dict[str, torch.Tensor]) -> torch.Tensor:
@@ -296,8 +297,11 @@ class TeacherObjective(nn.Module):
             stats["depth"] = float(depth.detach())
         if self.jepa is not None and seen:
             hidden = seen[-1].view(b, *grid, -1)  # (B, L, D) -> (B, F, Hq, Wq, D)
+            # The latent frames' times follow the VAE's temporal factor (not always 4).
+            stride = self.net.transformer.config.vae.scale_factor_temporal
             jl, js = self.jepa(hidden, batch["jepa_tokens"], batch["jepa_inside"], sigma,
-                               step=step, has_mask=batch["has_mask"], generator=gen)
+                               step=step, has_mask=batch["has_mask"], generator=gen,
+                               temporal_stride=stride)
             loss = loss + cfg.jepa.weight * jl
             stats["jepa"] = float(jl.detach())
             stats["jepa_gated_in"] = js["jepa_gated_in"]
