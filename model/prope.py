@@ -11,7 +11,10 @@ replacing every A by A M (one invertible M) leaves the logits unchanged. Attenti
 PyTorch's `scaled_dot_product_attention` (fast kernels apply). Then (eq. 4) the gripper bias
 b_t^k = W_g g_t^k + b_g (one adapter shared by the arms, one width-|H_k| d_h vector per arm and
 latent frame, broadcast over the frame's spatial tokens) is added to arm k's heads, and the output
-projection maps back to the model width. `to_out` and the gripper adapter are zero-initialised, so
+projection maps back to the model width. The paper's b_t^k has no head index, which reads as one
+d_h vector repeated over arm k's heads. Here each head has its own, which contains that case
+(|H_k| - 1 more d_h vectors in W_g and b_g); the shipped weights use it (their heads' vectors
+differ), so it stays. `to_out` and the gripper adapter are zero-initialised, so
 a fresh branch is silent; the block adds the branch output to the pretrained self-attention output
 before the block's gate (as the authors' DreamX-World code does). Optionally
 (`ActionConfig.gripper_gate`, not in the paper) the attention output is also scaled per channel
