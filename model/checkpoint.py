@@ -201,8 +201,8 @@ def load_checkpoint(path: str | Path, *, device: str | torch.device = "cpu",
     _refuse_pickles(path)
     try:
         config = ModelConfig.load_json(path / CONFIG)
-    except ModelConfigError as exc:
-        raise CheckpointError(f"{path / CONFIG}: {exc}") from exc
+    except ModelConfigError as exc:  # it names the file
+        raise CheckpointError(str(exc)) from exc
 
     transformer = fresh_transformer(config, dtype)
     tensors = _read_safetensors(path / TRANSFORMER)

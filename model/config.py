@@ -501,9 +501,14 @@ class ModelConfig:
         """Read a `config.json` written by `save_json`."""
         try:
             data = json.loads(Path(path).read_text())
-        except (OSError, json.JSONDecodeError) as exc:
+        except OSError as exc:  # its message repeats the path
+            raise ModelConfigError(f"{path}: cannot read the model config: {exc.strerror or exc}") from exc
+        except json.JSONDecodeError as exc:
             raise ModelConfigError(f"{path}: cannot read the model config: {exc}") from exc
-        return cls.from_dict(data)
+        try:
+            return cls.from_dict(data)
+        except ModelConfigError as exc:
+            raise ModelConfigError(f"{path}: {exc}") from exc
 
 
 def _checked_keys(cls: type, data: dict[str, Any], where: str) -> dict[str, Any]:

@@ -107,6 +107,11 @@ def test_bad_config_is_a_checkpoint_error(tiny: ModelConfig, tmp_path) -> None:
         load_checkpoint(path)
     with pytest.raises(CheckpointError, match="not a checkpoint folder"):
         load_checkpoint(tmp_path / "nowhere")
+    (path / "config.json").unlink()  # the file is named once, not once per wrapper
+    with pytest.raises(CheckpointError) as missing:
+        load_checkpoint(path)
+    assert str(missing.value).count("config.json") == 1
+    assert str(missing.value).endswith("cannot read the model config: No such file or directory")
 
 
 def test_diffusers_format_folder_loads_with_silent_branches(tiny: ModelConfig, tmp_path) -> None:
