@@ -36,6 +36,7 @@ from rcl_interfaces.msg import (
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
 from rclpy.exceptions import ParameterException, ParameterUninitializedException
 from rclpy.executors import Executor, ExternalShutdownException, SingleThreadedExecutor
+from rclpy.impl.implementation_singleton import rclpy_implementation
 from rclpy.node import Node
 from rclpy.qos import (
     DurabilityPolicy,
@@ -50,7 +51,7 @@ from std_msgs.msg import String
 from trajectory_msgs.msg import JointTrajectory
 
 from dreamx_phi_ros import shipped
-from dreamx_phi_ros.errors import DreamXError
+from dreamx_phi_ros.errors import DreamXError, ros_arguments_error
 from dreamx_phi_ros.predictor import output
 from dreamx_phi_ros.predictor.api import ARM_NAMES, PredictorLike, load_predictor
 from dreamx_phi_ros.predictor.chain import chain_windows, predict_chained
@@ -633,7 +634,12 @@ def main(argv: Sequence[str] | None = None, *, predictor: PredictorLike | None =
     the running rollout (if any) finishes, the node is destroyed and the process exits with 0.
     """
     args = list(sys.argv if argv is None else argv)
-    _parser().parse_args(remove_ros_args(args)[1:])  # --help, and refuses unknown options
+    try:
+        plain = remove_ros_args(args)
+    except rclpy_implementation.RCLError as error:  # no such params file, `-p` without :=
+        print(f"predictor: error: {ros_arguments_error(error)}", file=sys.stderr)
+        return 2
+    _parser().parse_args(plain[1:])  # --help, and refuses unknown options
     rclpy.init(args=args)
     try:
         try:

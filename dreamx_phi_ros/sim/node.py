@@ -151,10 +151,18 @@ def main(args: Sequence[str] | None = None) -> int:
     import rclpy
     from rclpy.exceptions import ParameterException
     from rclpy.executors import ExternalShutdownException
+    from rclpy.impl.implementation_singleton import rclpy_implementation
     from rclpy.utilities import remove_ros_args
 
+    from dreamx_phi_ros.errors import ros_arguments_error
+
     argv = list(sys.argv[1:] if args is None else args)
-    _parser().parse_args(remove_ros_args(["sim", *argv])[1:])  # --help exits here
+    try:
+        plain = remove_ros_args(["sim", *argv])
+    except rclpy_implementation.RCLError as error:  # no such params file, `-p` without :=
+        print(f"sim: error: {ros_arguments_error(error)}", file=sys.stderr)
+        return 2
+    _parser().parse_args(plain[1:])  # --help exits here
     rclpy.init(args=["sim", *argv])
     node = None
     try:

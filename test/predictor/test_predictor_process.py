@@ -120,6 +120,32 @@ def test_main_reports_a_refused_parameter_in_one_line_with_status_2(
     assert "Traceback" not in error
 
 
+@pytest.mark.parametrize(
+    ("arguments", "message"),
+    [
+        (["--params-file", "no_such_file.yaml"],
+         r"Couldn't parse params file: '--params-file no_such_file\.yaml'\. Error: Error opening "
+         r"YAML file$"),
+        (["-p", "max_batch"], r"Couldn't parse parameter override rule: '-p max_batch'"),
+        (["-r"], r"Couldn't parse trailing -r flag\. No remap rule found\.$"),
+    ],
+)
+def test_main_reports_bad_ros_arguments_in_one_line_with_status_2(
+        arguments: list[str], message: str, capsys: pytest.CaptureFixture[str]) -> None:
+    from dreamx_phi_ros.predictor.node import main
+    from dreamx_phi_ros.sim.node import main as sim_main
+
+    status = main(["predictor", "--ros-args", *arguments], predictor=EncodingPredictor())
+    error = capsys.readouterr().err
+    assert status == 2, error
+    assert re.search(f"^predictor: error: bad ROS arguments: {message}", error), error
+    assert "Traceback" not in error
+    assert " at /" not in error
+    assert len(error.splitlines()) == 1
+    assert sim_main(["--ros-args", *arguments]) == 2
+    assert capsys.readouterr().err.startswith("sim: error: bad ROS arguments: ")
+
+
 def test_a_device_torch_cannot_use_is_refused_before_the_weights_load(
         monkeypatch: pytest.MonkeyPatch) -> None:
     from dreamx_phi_ros.predictor.api import load_predictor
