@@ -34,6 +34,37 @@ def listed_topics(path: Path) -> dict[str, int] | None:
         return None
 
 
+def is_candidate_set(path: Path) -> bool:
+    """Whether the bag's ``metadata.yaml`` marks it as a simulator candidate set
+    (``custom_data`` ``dreamx.kind: candidates``, ``dreamx-phi sim candidates``)."""
+    try:
+        text = (Path(path) / "metadata.yaml").read_text(encoding="utf-8")
+        info = yaml.load(text, Loader=getattr(yaml, "CSafeLoader", yaml.SafeLoader))
+        custom = info["rosbag2_bagfile_information"].get("custom_data") or {}
+        return str(custom.get("dreamx.kind", "")) == "candidates"
+    except (OSError, yaml.YAMLError, KeyError, TypeError, AttributeError):
+        return False
+
+
+def bags_inside(path: Path) -> list[str]:
+    """The names of the bags (sub-folders with a ``metadata.yaml``) in a folder that is not a bag
+    itself; [] for a bag, a file or a folder without bags. Says "a folder of bags, not a bag"
+    where opening it would only say that its metadata is missing."""
+    path = Path(path)
+    if not path.is_dir() or (path / "metadata.yaml").exists():
+        return []
+    try:
+        return sorted(p.name for p in path.iterdir() if (p / "metadata.yaml").is_file())
+    except OSError:
+        return []
+
+
+def folder_of_bags(path: Path, names: list[str]) -> str:
+    """``path is a folder of N bags (a, b, c, ...), not a bag`` for :func:`bags_inside`'s names."""
+    shown = ", ".join(names[:3]) + (", ..." if len(names) > 3 else "")
+    return f"{path} is a folder of {len(names)} bag(s) ({shown}), not a bag"
+
+
 class Bag:
     """An open rosbag2 recording; use as a context manager."""
 
@@ -41,6 +72,10 @@ class Bag:
         self.path = Path(path)
         if not self.path.exists():
             raise BagError(f"{self.path}: no such bag")
+        inside = bags_inside(self.path)
+        if inside:
+            raise BagError(f"{folder_of_bags(self.path, inside)}: pass the bags themselves, "
+                           f"e.g. {self.path}/*/")
         try:
             self._reader = Reader(self.path)
             self._reader.open()

@@ -128,7 +128,7 @@ def run(args: argparse.Namespace) -> int:
 
     from dreamx_phi_ros.lerobot import episode as ep_mod
     from dreamx_phi_ros.lerobot import layout, writer_v21, writer_v30
-    from dreamx_phi_ros.lerobot.bag import Bag, listed_topics
+    from dreamx_phi_ros.lerobot.bag import Bag, is_candidate_set, listed_topics
     from dreamx_phi_ros.lerobot.errors import BagError
     from dreamx_phi_ros.lerobot.topics import load_topic_map
     from dreamx_phi_ros.lerobot.video import VideoConfig
@@ -162,6 +162,13 @@ def run(args: argparse.Namespace) -> int:
     readable: list[Path] = []
     bag_topics: dict[Path, set[str]] = {}
     for bag in args.bags:
+        if is_candidate_set(bag):
+            skipped.append(
+                f"{bag}: a candidate set (`dreamx-phi sim candidates`: one start observation, "
+                "then each candidate plan's simulated future), not a recorded episode; "
+                "`dreamx-phi score` and `dreamx-phi eval --candidates` read it"
+            )
+            continue
         try:
             topics = listed_topics(bag)
             if topics is None:  # no usable metadata.yaml: open the bag for its error message

@@ -81,6 +81,12 @@ def _jsonl(path: Path) -> list[_Fields]:
 def validate(root: Path, *, decode_videos: bool = True) -> list[str]:
     """All problems found in the dataset at ``root`` (empty = valid)."""
     root = Path(root)
+    if not root.is_dir():
+        return ["no such folder" if not root.exists() else "not a folder: expected a LeRobot "
+                "dataset folder (meta/info.json, data/, videos/)"]
+    if not (root / "meta/info.json").exists() and (root / "metadata.yaml").is_file():
+        return ["a rosbag2 bag, not a LeRobot dataset: convert it first (dreamx-phi convert "
+                "BAG --out DATASET)"]
     try:
         info = _Fields(_load_json(root / "meta/info.json"), "meta/info.json")
         version = info.get("codebase_version")

@@ -91,6 +91,37 @@ def test_no_such_bag(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None
     assert "no episode could be converted" in err
 
 
+def test_a_folder_of_bags_says_to_pass_the_bags(
+    tmp_path: Path, make_bag: Callable[..., Path], capsys: pytest.CaptureFixture[str]
+) -> None:
+    (tmp_path / "bags").mkdir()
+    make_bag("bags/a", frames=4)
+    make_bag("bags/b", frames=4)
+    assert convert(tmp_path / "bags", "--out", tmp_path / "ds") == 2
+    err = capsys.readouterr().err
+    assert f"{tmp_path / 'bags'} is a folder of 2 bag(s) (a, b), not a bag: pass the bags " in err
+    assert "truncated or corrupt" not in err
+
+
+def test_a_candidate_set_is_skipped_as_such(
+    tmp_path: Path,
+    make_bag: Callable[..., Path],
+    write_config: Callable[[str], Path],
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    good = make_bag(frames=4)
+    cands = make_bag("seed0002_candidates", frames=4)
+    meta = cands / "metadata.yaml"
+    info = yaml.safe_load(meta.read_text(encoding="utf-8"))
+    info["rosbag2_bagfile_information"]["custom_data"] = {"dreamx.kind": "candidates"}
+    meta.write_text(yaml.safe_dump(info), encoding="utf-8")
+    out = tmp_path / "ds"
+    assert convert(good, cands, "--out", out, "--config", write_config(ONE_CAMERA)) == 1
+    captured = capsys.readouterr()
+    assert f"skipped: {cands}: a candidate set (`dreamx-phi sim candidates`" in captured.err
+    assert "converted 1/2 bag(s) -> 1 episode(s)" in captured.out
+
+
 def test_non_monotonic_stamps(
     tmp_path: Path, make_bag: Callable[..., Path], write_config: Callable[[str], Path]
 ) -> None:

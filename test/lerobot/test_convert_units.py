@@ -174,6 +174,17 @@ def test_validate_cli(dataset: Callable[[str], Path], capsys: pytest.CaptureFixt
     assert "missing stats.json" in capsys.readouterr().out
 
 
+def test_validate_names_a_missing_folder_and_a_bag(tmp_path: Path) -> None:
+    assert validate(tmp_path / "nope") == ["no such folder"]
+    (tmp_path / "file").write_text("x")
+    assert validate(tmp_path / "file")[0].startswith("not a folder")
+    (tmp_path / "bag").mkdir()
+    (tmp_path / "bag" / "metadata.yaml").write_text("rosbag2_bagfile_information: {}\n")
+    assert validate(tmp_path / "bag") == [
+        "a rosbag2 bag, not a LeRobot dataset: convert it first (dreamx-phi convert BAG --out "
+        "DATASET)"]
+
+
 @pytest.mark.parametrize("fmt", ["v2.1", "v3.0"])
 def test_clip_reader_rules(dataset: Callable[[str], Path], fmt: str) -> None:
     root = dataset(fmt)
