@@ -23,6 +23,7 @@ import numpy.typing as npt
 from tqdm import tqdm
 
 from dreamx_phi_ros.errors import DreamXError
+from dreamx_phi_ros.lerobot.bag import bags_inside, folder_of_bags
 from dreamx_phi_ros.predictor.convert import (
     InputError,
     compressed_to_rgb,
@@ -131,6 +132,10 @@ def read_recording(
 
     if not path.exists():
         raise ReplayError(f"bag {path} does not exist")
+    inside = bags_inside(path)
+    if inside:
+        raise ReplayError(f"{folder_of_bags(path, inside)}: score one bag, e.g. "
+                          f"{path / inside[0]}")
     try:
         reader = AnyReader([path], default_typestore=get_typestore(Stores.ROS2_JAZZY))
         reader.open()
@@ -150,12 +155,19 @@ def read_recording(
         if camera_topic not in topics or not complete:
             cameras = sorted({t.split("/")[2] for t in topics if t.startswith("/observation/")
                               and t.split("/")[3:4] == ["image"]})
-            missing = [] if camera_topic in topics else [f"{raw} (or {compressed})"]
+            missing, remedies = [], []
+            if camera_topic not in topics:
+                missing.append(f"{raw} (or {compressed})")
+                remedies.append(f"choose --camera among {cameras}" if cameras else
+                                "record a camera's images")
             if not complete:
                 missing.append(f"/plan/{{{','.join(sorted(needed))}}}")
+                remedies.append("record the plans too (/plan/left, /plan/right and "
+                                "/plan/gripper, or a candidate set's /candidates/cNN/plan/*): "
+                                "their stamps are the observation times")
             raise ReplayError(
                 f"bag {path} lacks {' and '.join(missing)}; it has cameras {cameras} and topics "
-                f"{sorted(topics)}. Choose --camera among the cameras, or record plans"
+                f"{sorted(topics)}. To score it, {'; and '.join(remedies)}"
             )
         future_topics: dict[str, str] = {}
         for prefix in complete:

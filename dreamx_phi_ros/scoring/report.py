@@ -106,8 +106,11 @@ def index_html(results: dict[str, Any]) -> str:
         f"<p>Model <b>{e(str(results['model']))}</b>, camera <b>{e(str(results['camera']))}</b>, "
         f"ranked by <b>{e(str(results['ranked_by']))}</b>. Top row of each sheet: predicted "
         "frames k = 0..T-1; bottom row: what the bag recorded at those times (black = not "
-        "recorded). Predictions as a bag: <code>predictions/</code> (open the .mcap in "
-        "Foxglove); all numbers: <a href='results.json'>results.json</a>.</p>",
+        "recorded). <i>Compared with</i>: <i>own rollout</i> is the future the simulator "
+        "rendered for that candidate plan, <i>bag camera</i> the bag's camera at the predicted "
+        "times; n/a where nothing was recorded then. Equal scores share a rank: plans that agree "
+        "up to the horizon are predicted alike. Predictions as a bag: <code>predictions/</code> "
+        "(open the .mcap in Foxglove); all numbers: <a href='results.json'>results.json</a>.</p>",
     ]
     for index, item in enumerate(results["observations"]):
         parts.append(f"<h2>Observation {index}: t = {item['time_s']:.3f} s "

@@ -76,8 +76,9 @@ class ScoreConfig:
     """Frames predicted per plan (pose 0 included); None = the model's ``max_frames``."""
 
     def __post_init__(self) -> None:
-        if self.horizon is not None and self.horizon < 1:
-            raise ScoreError(f"--horizon {self.horizon}: expected at least 1 frame")
+        if self.horizon is not None and self.horizon < 2:
+            raise ScoreError(f"--horizon {self.horizon}: expected at least 2 frames (pose 0, the "
+                             "observation, and one predicted frame)")
         if self.limit < 0:
             raise ScoreError(f"--limit {self.limit}: expected 0 (every plan) or more")
         if self.out.exists():

@@ -120,6 +120,7 @@ def test_score_writes_a_ranked_report(tmp_path: Path) -> None:
     html = (out / "index.html").read_text()
     assert "candidates_1" in html
     assert "PSNR" in html
+    assert "<i>own rollout</i> is the future the simulator rendered" in html  # the column's values
     for item in results["observations"]:
         for c in item["candidates"]:
             sheet = cv2.imread(str(out / c["sheet"]))
@@ -166,6 +167,29 @@ def test_bag_without_needed_topics_is_a_clear_error(tmp_path: Path) -> None:
     with pytest.raises(ReplayError, match=r"lacks /observation/top/image .*cameras \['angle'\]"):
         score_bag(ScoreConfig(bag=bag, out=tmp_path / "r", camera="top"), predictor)
     assert not (tmp_path / "r").exists()
+
+
+def test_missing_topics_name_their_own_remedy(tmp_path: Path) -> None:
+    predictor = EncodingPredictor(image_size=(12, 16), max_frames=5)
+    write_bag(tmp_path / "noplans", plans=False)
+    with pytest.raises(ReplayError) as info:
+        score_bag(ScoreConfig(bag=tmp_path / "noplans", out=tmp_path / "r"), predictor)
+    assert "To score it, record the plans too" in str(info.value)
+    assert "--camera" not in str(info.value)
+    write_bag(tmp_path / "plans", camera="angle")
+    with pytest.raises(ReplayError) as info:
+        score_bag(ScoreConfig(bag=tmp_path / "plans", out=tmp_path / "r", camera="top"), predictor)
+    assert str(info.value).endswith("To score it, choose --camera among ['angle']")
+
+
+def test_a_folder_of_bags_or_a_one_frame_horizon_is_a_clear_error(tmp_path: Path) -> None:
+    write_bag(tmp_path / "bags" / "one")
+    predictor = EncodingPredictor(image_size=(12, 16), max_frames=5)
+    with pytest.raises(ReplayError, match=r"bags is a folder of 1 bag\(s\) \(one\), not a bag: "
+                                          r"score one bag, e.g. .*bags/one"):
+        score_bag(ScoreConfig(bag=tmp_path / "bags", out=tmp_path / "r"), predictor)
+    with pytest.raises(ScoreError, match="--horizon 1: expected at least 2 frames"):
+        ScoreConfig(bag=tmp_path / "bags" / "one", out=tmp_path / "r", horizon=1)
 
 
 def test_existing_report_and_missing_checkpoint_are_refused(tmp_path: Path,
