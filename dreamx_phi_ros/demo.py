@@ -171,9 +171,16 @@ def run_live(checkpoint: Path, out: Path, *, seconds: float, camera: str, task: 
         tmp.rename(out)
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
-    print(f"live for {seconds:.0f} s: {values['plans_received']} plans received, "
-          f"{values['rollouts_served']} rollouts served (latency p50 {values['latency_p50_ms']} "
-          f"ms), dropped: stale {values['plans_dropped_stale']}, partial "
-          f"{values['plans_dropped_partial']}, invalid {values['plans_dropped_invalid']}; "
-          f"output: {out}")
+    print(live_summary(seconds, values, out))
     return 0
+
+
+def live_summary(seconds: float, values: dict[str, Any], out: Path) -> str:
+    """The live demo's closing line: where every received plan went (served, each drop reason,
+    still queued when the demo stopped), so that the counts add up to the plans received."""
+    drops = ", ".join(f"{reason} {values.get(f'plans_dropped_{reason}', 0)}"
+                      for reason in ("stale", "overflow", "partial", "invalid", "no_image"))
+    return (f"live for {seconds:.0f} s: {values['plans_received']} plans received, "
+            f"{values['rollouts_served']} rollouts served (latency p50 "
+            f"{values['latency_p50_ms']} ms), dropped: {drops}; still queued at the end "
+            f"{values.get('queued_plans', 0)}; output: {out}")

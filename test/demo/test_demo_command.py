@@ -48,3 +48,15 @@ def test_demo_live_serves_the_simulator_plans(checkpoint: Path, tmp_path: Path,
     assert summary["diagnostics"]["plans_dropped_invalid"] == 0
     assert (out / "last_rollout.png").is_file()
     assert "rollouts served" in capsys.readouterr().out
+
+
+def test_live_summary_accounts_for_every_plan_received(tmp_path: Path) -> None:
+    from dreamx_phi_ros.demo import live_summary
+
+    values = {"plans_received": 98, "rollouts_served": 9, "latency_p50_ms": "7602.53",
+              "plans_dropped_stale": 21, "plans_dropped_overflow": 36, "plans_dropped_partial": 0,
+              "plans_dropped_invalid": 0, "plans_dropped_no_image": 0, "queued_plans": 32}
+    line = live_summary(10.0, values, tmp_path)
+    assert line == (f"live for 10 s: 98 plans received, 9 rollouts served (latency p50 7602.53 "
+                    f"ms), dropped: stale 21, overflow 36, partial 0, invalid 0, no_image 0; "
+                    f"still queued at the end 32; output: {tmp_path}")
