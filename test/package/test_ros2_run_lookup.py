@@ -81,6 +81,15 @@ def test_sample_bags_are_installed_under_share(pip_prefix: Path) -> None:
             assert installed.read_bytes() == source.read_bytes(), installed
 
 
+def test_launch_files_and_parameters_are_installed_under_share(pip_prefix: Path) -> None:
+    share = pip_prefix / "share" / PACKAGE
+    for folder, pattern in (("launch", "*.launch.py"), ("config", "*.yaml")):
+        shipped = sorted((REPO / folder).glob(pattern))
+        assert shipped
+        for source in shipped:
+            assert (share / folder / source.name).read_bytes() == source.read_bytes()
+
+
 def test_every_executable_answers_help(pip_prefix: Path) -> None:
     lib = Path(_lookup(pip_prefix)) / "lib" / PACKAGE
     executables = sorted(p for p in lib.iterdir() if p.is_file())
@@ -99,3 +108,17 @@ def test_console_script_is_installed(pip_prefix: Path) -> None:
                           capture_output=True, text=True, timeout=120, check=False)
     assert done.returncode == 0, done.stderr
     assert "selfcheck" in done.stdout
+
+
+def test_a_source_tree_in_the_current_folder_does_not_shadow_the_install(
+        pip_prefix: Path, tmp_path: Path) -> None:
+    """`ros2 run` from a checkout's root must run the installed package, not the folder's."""
+    shadow = tmp_path / PACKAGE
+    shadow.mkdir()
+    (shadow / "__init__.py").write_text("raise SystemExit('imported the shadowing copy')\n")
+    lib = Path(_lookup(pip_prefix)) / "lib" / PACKAGE
+    for exe in sorted(p for p in lib.iterdir() if p.is_file()):
+        done = subprocess.run([str(exe), "--help"], cwd=tmp_path, env=_env(pip_prefix),
+                              capture_output=True, text=True, timeout=120, check=False)
+        assert done.returncode == 0, f"{exe.name}: {done.stderr}"
+        assert "shadowing" not in done.stderr
