@@ -156,7 +156,9 @@ class MiniLMTextEncoder(_HFTextEncoder):
 
         folder = minilm_folder()
         verbosity = hf_logging.get_verbosity()
+        bar = hf_logging.is_progress_bar_enabled()
         hf_logging.set_verbosity_error()  # the unused pooler weights are expected: no report
+        hf_logging.disable_progress_bar()  # "Loading weights" on every command's stderr
         try:
             model = BertModel.from_pretrained(str(folder), local_files_only=True,
                                               use_safetensors=True, add_pooling_layer=False)
@@ -165,6 +167,8 @@ class MiniLMTextEncoder(_HFTextEncoder):
             raise TextEncoderError(f"{folder}: cannot load all-MiniLM-L6-v2: {exc}") from exc
         finally:
             hf_logging.set_verbosity(verbosity)
+            if bar:
+                hf_logging.enable_progress_bar()
         super().__init__(config, model, tokenizer)
 
 
