@@ -40,6 +40,7 @@ setup(
         ("share/ament_index/resource_index/packages", [f"resource/{PACKAGE}"]),
         (f"share/{PACKAGE}", ["package.xml"]),
         (f"share/{PACKAGE}/config", _relative(_files("config", "*.yaml"))),
+        (f"share/{PACKAGE}/launch", _relative(_files("launch", "*.launch.py"))),
         (f"lib/{PACKAGE}", _relative(_files("launchers"))),
         (f"share/{PACKAGE}/bags", ["bags/README.md"]),
         *[(f"share/{PACKAGE}/bags/{bag.name}", _relative(_files(f"bags/{bag.name}")))
