@@ -9,13 +9,17 @@ gets identity poses and gripper 0, as the paper's single-arm convention says). F
 ``timeout_s`` after a plan is refused or served, parts with its stamp are ignored
 (:class:`IgnoredPartError`). :class:`PlanQueue` holds complete plans until the model is free,
 drops plans that waited too long and hands out batches of plans that share a horizon.
+:class:`ObservationMemory` keeps the last camera images by stamp, so that each plan is predicted
+from the image it was planned from.
 """
 
 from __future__ import annotations
 
+import bisect
 import threading
 from collections import deque
 from dataclasses import dataclass, field
+from typing import Generic, TypeVar
 
 import numpy as np
 import numpy.typing as npt
@@ -342,6 +346,56 @@ class PlanQueue:
                     rest.append(plan)
             self._plans = deque(rest)
             return batch, stale
+
+
+T = TypeVar("T")
+
+
+class ObservationMemory(Generic[T]):
+    """The last ``size`` camera observations, ordered by stamp; thread-safe.
+
+    A plan's stamp is the time of its pose 0, the time of the observation it was planned from
+    (`PredictorClient` stamps each candidate with the observation's stamp plus its index in ns).
+    :meth:`at` gives the last observation at or before a stamp, so a rollout starts from that
+    image even when newer ones arrived while the plan was made or waited for the model; a plan
+    newer than every image gets the newest. An image older than the newest (out of order) is
+    kept in stamp order; one with a stamp already kept replaces it.
+    """
+
+    def __init__(self, size: int) -> None:
+        if size < 1:
+            raise ValueError(f"ObservationMemory size={size}: expected >= 1")
+        self._size = size
+        self._stamps: list[int] = []
+        self._items: list[T] = []
+        self._lock = threading.Lock()
+
+    def __len__(self) -> int:
+        with self._lock:
+            return len(self._items)
+
+    def add(self, stamp_ns: int, item: T) -> None:
+        with self._lock:
+            index = bisect.bisect_right(self._stamps, stamp_ns)
+            if index and self._stamps[index - 1] == stamp_ns:
+                self._items[index - 1] = item
+                return
+            self._stamps.insert(index, stamp_ns)
+            self._items.insert(index, item)
+            if len(self._items) > self._size:
+                del self._stamps[0], self._items[0]
+
+    def at(self, stamp_ns: int) -> tuple[T, bool] | None:
+        """``(observation, kept)``: the last one at or before ``stamp_ns``; None when there is
+        none at all. ``kept`` is False when ``stamp_ns`` precedes every kept observation (the
+        plan's own image has been dropped from memory): the oldest one is given then."""
+        with self._lock:
+            if not self._items:
+                return None
+            index = bisect.bisect_right(self._stamps, stamp_ns)
+            if index == 0:
+                return self._items[0], False
+            return self._items[index - 1], True
 
 
 class Counters:

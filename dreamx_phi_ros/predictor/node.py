@@ -72,6 +72,7 @@ from dreamx_phi_ros.predictor.core import (
     GripperPart,
     IgnoredPartError,
     LatencyWindow,
+    ObservationMemory,
     Plan,
     PlanAssembler,
     PlanQueue,
@@ -194,7 +195,8 @@ class PredictorNode(Node):
             frame_id=cfg.plan_frame, timeout_s=cfg.plan_timeout,
         ))
         self._queue = PlanQueue(cfg.plan_queue_depth)
-        self._observation: Observation | None = None
+        self._observations: ObservationMemory[Observation] = ObservationMemory(
+            cfg.observation_memory)
         self._camera_shape: tuple[int, ...] | None = None
         self._instruction: str | None = None
         self._started = time.monotonic()
@@ -274,8 +276,7 @@ class PredictorNode(Node):
         self._camera_shape = frame.shape
         fitted = fit_frame(frame, tuple(self.predictor.image_size))  # type: ignore[arg-type]
         observation = Observation(fitted, stamp_ns(msg.header.stamp), str(msg.header.frame_id))
-        with self._lock:
-            self._observation = observation
+        self._observations.add(observation.stamp_ns, observation)
 
     def _on_goal(self, msg: Image) -> None:
         try:
@@ -389,17 +390,32 @@ class PredictorNode(Node):
             if not batch:
                 return
             with self._lock:
-                observation, instruction = self._observation, self._instruction
-            if observation is None:
-                for plan in batch:
-                    self._drop(plan.stamp_ns, "no_image", "plan arrived before any camera image")
-                continue
+                instruction = self._instruction
             if instruction is None:
                 instruction = cfg.default_instruction
                 if not instruction:
                     self._bad_input("instruction_missing", "no instruction yet; predicting with "
                                     "an empty one (set default_instruction)")
-            self._run(batch, observation, instruction)
+            for plans, observation in self._observed(batch):
+                self._run(plans, observation, instruction)
+
+    def _observed(self, batch: list[Plan]) -> list[tuple[list[Plan], Observation]]:
+        """The batch split by the observation each plan is predicted from (the last image at or
+        before its stamp), in order; plans with no image at all are dropped."""
+        groups: dict[int, tuple[list[Plan], Observation]] = {}
+        for plan in batch:
+            found = self._observations.at(plan.stamp_ns)
+            if found is None:
+                self._drop(plan.stamp_ns, "no_image", "plan arrived before any camera image")
+                continue
+            observation, kept = found
+            if not kept and self.config.observation_memory > 1:
+                self._bad_input("observation_not_kept", f"plan {plan.stamp_ns} is older than "
+                                f"every kept camera image (observation_memory="
+                                f"{self.config.observation_memory}); predicting from the oldest, "
+                                f"{observation.stamp_ns}")
+            groups.setdefault(observation.stamp_ns, ([], observation))[0].append(plan)
+        return list(groups.values())
 
     def _run(self, batch: list[Plan], observation: Observation, instruction: str) -> None:
         started = time.monotonic()
@@ -559,8 +575,7 @@ class PredictorNode(Node):
 
     def _publish_diagnostics(self) -> None:
         values = self.diagnostics_values()
-        with self._lock:
-            waiting = self._observation is None
+        waiting = len(self._observations) == 0
         level = DiagnosticStatus.WARN if waiting else DiagnosticStatus.OK
         message = "waiting for a camera image" if waiting else "serving"
         self._diag_pub.publish(output.diagnostics_array(

@@ -20,6 +20,7 @@ from dreamx_phi_ros.predictor.core import (
     GripperPart,
     IgnoredPartError,
     LatencyWindow,
+    ObservationMemory,
     Plan,
     PlanAssembler,
     PlanQueue,
@@ -260,3 +261,21 @@ def test_rate_limiter_lets_one_warning_through_per_period_and_counts_the_rest() 
     assert limiter.allow("x", 0.6) is None
     assert limiter.allow("y", 0.6) == 0
     assert limiter.allow("x", 1.1) == 2
+
+
+def test_observation_memory_gives_the_last_image_at_or_before_a_stamp() -> None:
+    memory: ObservationMemory[str] = ObservationMemory(3)
+    assert memory.at(5) is None
+    for stamp in (10, 30, 20):  # one out of order: kept in stamp order
+        memory.add(stamp, f"image {stamp}")
+    assert memory.at(25) == ("image 20", True)
+    assert memory.at(30) == ("image 30", True)
+    assert memory.at(99) == ("image 30", True)  # a plan newer than every image: the newest
+    assert memory.at(9) == ("image 10", False)  # older than every kept image: the oldest, flagged
+    memory.add(20, "image 20 again")  # the same stamp replaces
+    assert memory.at(20) == ("image 20 again", True)
+    memory.add(40, "image 40")  # the oldest leaves
+    assert len(memory) == 3
+    assert memory.at(15) == ("image 20 again", False)
+    with pytest.raises(ValueError, match="size=0"):
+        ObservationMemory(0)

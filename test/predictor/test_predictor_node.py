@@ -420,3 +420,33 @@ def test_repeated_parts_refuse_a_plan_and_late_parts_of_a_served_one_are_only_co
         assert node._assembler.pending == 0
         assert len(probe.completed()) == 1
         assert probe.dropped() == ["dropped: invalid_duplicate_part"]  # no `partial` later
+
+
+def test_each_plan_is_predicted_from_the_image_at_or_before_its_stamp() -> None:
+    gate = threading.Event()
+    predictor = EncodingPredictor(max_frames=5, gate=gate)
+    with start(predictor, max_batch=8, max_plan_age=60.0, warmup=False,
+               observation_memory=3) as (node, probe):
+        connect(probe)
+        for second in (1, 2, 3, 4):  # the image of second 1 leaves the memory of 3
+            send_image(probe, node, second * 1_000_000_000, value=10 * second)
+        probe.send_plan(9_000_000_000, [0.0] * 5)  # newer than every image: the newest; holds
+        wait_for(lambda: len(predictor.calls) == 1, what="the first call")
+        plans = {2_000_000_000: 20, 2_000_000_001: 20, 3_500_000_000: 30,  # at or before
+                 500_000_000: 20}  # older than every kept image: the oldest kept, and counted
+        for stamp in plans:
+            probe.send_plan(stamp, [0.0] * 5)
+        wait_for(lambda: node.counters.get("plans_received") == 5, what="the plans")
+        gate.set()
+        wait_for(lambda: len(probe.completed()) == 5, timeout_s=15.0, what="five rollouts")
+        done = {int(d["plan_stamp_ns"]): d for d in probe.completed()}
+        assert done[9_000_000_000]["observation_stamp_ns"] == str(4_000_000_000)
+        with probe.lock:
+            strips = {output.stamp_ns_of(s): output.filmstrip_frames(s, 5) for s in probe.strips}
+        assert strips[9_000_000_000][0, 0, 0, 2] == 40
+        for stamp, value in plans.items():
+            assert strips[stamp][0, 0, 0, 2] == value, stamp
+            assert done[stamp]["observation_stamp_ns"] == str(value // 10 * 1_000_000_000)
+        # one call per observation, in queue order: 2 s (three plans), then 3 s
+        assert predictor.calls == [("predict", 1), ("predict_many", 3), ("predict", 1)]
+        assert node.counters.get("observation_not_kept") == 1
