@@ -17,11 +17,19 @@ import shutil
 import tempfile
 import time
 from pathlib import Path
+from typing import cast
+
+import numpy as np
 
 from dreamx_phi_ros.lerobot.bag import Bag
+from dreamx_phi_ros.lerobot.decode import header_stamp_ns
 from dreamx_phi_ros.lerobot.episode import _to_picture
+from dreamx_phi_ros.lerobot.sync import check_monotonic, select
 from dreamx_phi_ros.lerobot.synthetic import SyntheticBag, write_bag
-from dreamx_phi_ros.lerobot.video import VideoConfig, VideoEncoder
+from dreamx_phi_ros.lerobot.topics import Policy
+from dreamx_phi_ros.lerobot.video import Picture, VideoConfig, VideoEncoder
+
+_NS = 1_000_000_000
 
 
 def _scene_bags(root: Path, count: int, frames: int, size: tuple[int, int]) -> list[Path]:
@@ -42,10 +50,24 @@ def _cpu_s() -> float:
     return own.ru_utime + own.ru_stime + kids.ru_utime + kids.ru_stime
 
 
+def frame_pictures(
+    stamps: list[int], pictures: list[Picture], grid: np.ndarray, policy: str
+) -> list[Picture]:
+    """The picture each frame of ``grid`` (ns) takes under the stream's sync ``policy``, as the
+    converter chooses it: a camera slower than the dataset's fps has its messages held over
+    several frames, and each of those frames is encoded again."""
+    order = np.argsort(np.asarray(stamps, dtype=np.int64), kind="stable")
+    ordered = np.asarray(stamps, dtype=np.int64)[order]
+    keep = check_monotonic(ordered, "", "")  # the last of equal stamps, as the converter keeps
+    chosen = select(ordered[keep], grid, cast(Policy, policy))  # hold or nearest: never blended
+    return [pictures[int(order[keep[i]])] for i in chosen.lo]
+
+
 def _encode_limit(dataset: Path, video: VideoConfig) -> tuple[int, float, float]:
     """(frames, wall s, CPU s) of encoding alone what the converter encoded: for every episode
-    and video key, as many frames of the same topic, decoded beforehand into the very pictures
-    the converter hands its encoder (I420 planes), so only PyAV encoding is timed."""
+    and video key, the frames of the same topic on the episode's fps grid (:func:`frame_pictures`),
+    decoded beforehand into the very pictures the converter hands its encoder (I420 planes), so
+    only PyAV encoding is timed."""
     report = json.loads((dataset / "meta/conversion.json").read_text())
     fps = int(json.loads((dataset / "meta/info.json").read_text())["fps"])
     total, seconds, cpu = 0, 0.0, 0.0
@@ -58,16 +80,23 @@ def _encode_limit(dataset: Path, video: VideoConfig) -> tuple[int, float, float]
                     if kind not in ("images", "depth", "mask"):
                         continue
                     topic = stream["topic"]
-                    pictures = []
+                    grid = round(float(episode["start_s"]) * _NS) + np.round(
+                        np.arange(length) * (_NS / fps)
+                    ).astype(np.int64)
+                    margin = _NS  # a message a second off the grid is used by no frame
+                    stamps, decoded = [], []
                     for _, _, raw in reader.messages([topic]):
+                        stamp = header_stamp_ns(raw)  # camera streams are timed by their header
+                        if not grid[0] - margin <= stamp <= grid[-1] + margin:
+                            continue
                         msg = reader.deserialize(raw, topic)
                         picture = _to_picture(
                             "image" if kind == "images" else kind, msg, float(report["depth_max_m"])
                         )
                         picture.as_yuv()
-                        pictures.append(picture)
-                        if len(pictures) == length:
-                            break
+                        stamps.append(stamp)
+                        decoded.append(picture)
+                    pictures = frame_pictures(stamps, decoded, grid, stream["policy"])
                     path = Path(tmp) / f"{e}-{key}.mp4"
                     start, cpu_start = time.perf_counter(), _cpu_s()
                     with VideoEncoder(
@@ -131,12 +160,14 @@ def main() -> None:
         frames = info["total_frames"] * len(keys)
         peak_mb = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024
         self_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+        # one bag, or --workers 1: the converter runs in this process, no worker's peak to show
+        workers = f"worker {peak_mb:.0f} MB, " if peak_mb > 0 else "no worker process, "
         print(
             f"convert --workers {args.workers} ({args.vcodec}, {args.format}): {frames} video "
             f"frames of {info['features'][keys[0]]['shape'][:2]} from {len(bags)} bag(s), "
             f"{mb:.1f} MB, in {elapsed:.2f} s -> {frames / elapsed:.1f} frames/s, "
-            f"{mb / elapsed:.1f} MB/s, {cpu / frames * 1e3:.1f} CPU ms/frame; peak RSS: worker "
-            f"{peak_mb:.0f} MB, main {self_mb:.0f} MB"
+            f"{mb / elapsed:.1f} MB/s, {cpu / frames * 1e3:.1f} CPU ms/frame; peak RSS: "
+            f"{workers}main {self_mb:.0f} MB"
         )
         video = VideoConfig(vcodec=args.vcodec)
         n, seconds, enc_cpu = _encode_limit(out, video)

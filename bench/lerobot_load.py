@@ -11,19 +11,22 @@ query and the statistics keys.
 
 from __future__ import annotations
 
+import argparse
 import os
-import sys
 from importlib.metadata import version
 from pathlib import Path
 
 
-def main() -> None:
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("datasets", type=Path, nargs="+",
+                        help="LeRobot dataset folders, each ending in <owner>/<name>")
+    args = parser.parse_args(argv)  # before lerobot's import: --help needs no lerobot
     os.environ["HF_HUB_OFFLINE"] = "1"
     import torch
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
-    for arg in sys.argv[1:]:
-        root = Path(arg)
+    for root in args.datasets:
         repo_id = f"{root.parent.name}/{root.name}"
         dataset = LeRobotDataset(repo_id=repo_id, root=root)
         print(
