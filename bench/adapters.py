@@ -29,10 +29,11 @@ def _time_us(fn: Callable[[], Any], repeat: int) -> tuple[float, float]:
     return statistics.median(samples), min(samples)
 
 
-def main() -> None:
+def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--repeat", type=int, default=200)
-    args = parser.parse_args()
+    parser.add_argument("--repeat", type=int, default=200,
+                        help="timed runs per conversion; a tenth of it (at least 20) for jpeg and png")
+    args = parser.parse_args(argv)
     rng = np.random.default_rng(0)
     yy, xx = np.mgrid[0:480, 0:640]
     frame = np.stack([xx % 256, yy % 256, (xx + yy) % 256], axis=-1).astype(np.uint8)
@@ -53,9 +54,11 @@ def main() -> None:
         "PoseArray(64) -> (64,4,4)": lambda: posearray_to_matrices(pose_array),
         "(64,4,4) -> PoseArray(64)": lambda: matrices_to_posearray(poses),
     }
-    print(f"480x640 rgb8 frames; {args.repeat} runs each; microseconds (median / best)")
+    codec_repeat = max(20, args.repeat // 10)
+    print(f"480x640 rgb8 frames; {args.repeat} runs each ({codec_repeat} for jpeg and png); "
+          "microseconds (median / best)")
     for name, fn in cases.items():
-        repeat = args.repeat if "png" not in name and "jpeg" not in name else max(20, args.repeat // 10)
+        repeat = args.repeat if "png" not in name and "jpeg" not in name else codec_repeat
         median, best = _time_us(fn, repeat)
         print(f"  {name:<32} {median:>10.1f} / {best:>10.1f}")
     out = image_to_array(raw)

@@ -149,9 +149,10 @@ def bench_preset(name: str, repeats: int, bar: tqdm, teacher_steps: int = 50,
             f"[{name}] K={k}: decode alone        {t_dec * 1e3:8.1f} ms "
             f"({fl_dec / 1e9:7.2f} GFLOP, {fl_dec / t_dec / 1e9:6.1f} GFLOP/s)",
             f"[{name}] K={k}: 4-step rollout      {t_4 * 1e3:8.1f} ms (decode included)",
-            f"[{name}] K={k}: {teacher_steps}-step rollout     {t_50 * 1e3:8.1f} ms "
-            "(teacher, decode included, 1 run)",
         ]
+        if teacher_steps:  # --teacher-steps 0 skips the teacher: no line rather than a NaN
+            lines.append(f"[{name}] K={k}: {f'{teacher_steps}-step rollout':19s} "
+                         f"{t_50 * 1e3:8.1f} ms (teacher, decode included, 1 run)")
     return lines
 
 

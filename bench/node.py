@@ -97,6 +97,8 @@ def main() -> None:
                         help="spin the node on a MultiThreadedExecutor of N threads instead of "
                              "its own executor (the node's before; docs/budgets.md)")
     args = parser.parse_args()
+    if args.plans < 1:
+        parser.error(f"--plans {args.plans}: expected an int >= 1")
     if args.multi_threaded < 0:
         parser.error(f"--multi-threaded {args.multi_threaded}: expected a thread count >= 1 "
                      "(0: the node's own executor)")
@@ -207,6 +209,8 @@ def main() -> None:
         queued.append(float(values["queue_ms"]))
         after_model.append(node_overhead[-1] - queued[-1])
         end_to_end.append((received - sent) * 1e3 - model_ms)
+    if not node_overhead:
+        raise SystemExit(f"every one of the {args.plans} plans was dropped by the node: {dropped}")
     print(f"overhead ({len(node_overhead)} plans, T={horizon}, {model.name}, {spun_on}, switch interval "
           f"{sys.getswitchinterval() * 1e3:g} ms, "
           f"{model.image_size[0]}x{model.image_size[1]} output): node p50 "
@@ -247,12 +251,16 @@ def main() -> None:
         delta = {k: after.get(k, 0) - before.get(k, 0) for k in after}
         drops = {k: v for k, v in delta.items() if k.startswith("dropped_") and v}
         encoding = "jpeg" if args.jpeg else "rgb8"
+        # plans still queued or in the model when the load stops (a model slower than 10 Hz)
+        open_plans = sent_plans - delta.get("rollouts_served", 0) - sum(drops.values())
         print(f"load ({args.seconds:.0f} s, 30 Hz 480x640 {encoding} camera, 10 Hz plans, "
               f"{model.name}, {spun_on}): "
               f"{delta.get('images_received', 0)} of {fed['images']} images, {sent_plans} plans sent, "
-              f"{delta.get('rollouts_served', 0)} served, drops {drops or 'none'}, latency p50 "
-              f"{np.percentile(latencies, 50):.1f} ms, p99 {np.percentile(latencies, 99):.1f} ms; "
-              f"RSS {rss_start:.0f} MiB at start, {rss_load:.0f} MiB before the load run, "
+              f"{delta.get('rollouts_served', 0)} served, drops {drops or 'none'}"
+              + (f", {open_plans} neither served nor dropped by the end" if open_plans else "")
+              + (f", latency p50 {np.percentile(latencies, 50):.1f} ms, p99 "
+                 f"{np.percentile(latencies, 99):.1f} ms" if latencies else ", no rollout served")
+              + f"; RSS {rss_start:.0f} MiB at start, {rss_load:.0f} MiB before the load run, "
               f"{rss_mib():.0f} MiB at the end (every 10 s: {rss_samples})")
     node.close()
     for spinner in spinners:

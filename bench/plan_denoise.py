@@ -147,7 +147,8 @@ def main(argv: list[str] | None = None) -> int:
             print(f"{key} {kind}: region {int(region.sum())} px ({int(tok.sum())} tokens), plan "
                   + " ".join(f"{p:+.2f}" for p in plan), flush=True)
     if not rows:
-        parser.error(f"{args.dataset}: no scripted clip with a clip of {args.kinds} at one start")
+        parser.error(f"{args.dataset}: no start with a scripted clip and one of {args.kinds} "
+                     f"whose last frames differ in {args.min_pixels} pixels or more")
     print(f"\n<d_hat, d> / |d|^2 over the fate region's tokens of the last latent frame, by sigma "
           f"(teacher grid, {args.sigma_steps} steps, shift {sc.teacher_shift:g}); own: each clip's "
           f"own noisy latents, plan: the scripted clip's under both plans")

@@ -43,11 +43,11 @@ def main(argv: list[str] | None = None) -> int:
     model = load_model(args.model)
     T, size = model.max_frames, model.image_size
     rows = []
-    print(f"{'set':44s} {'|d_true|':>8s} {'|d_pred|':>8s} {'corr':>6s} {'gain':>6s}")
+    print(f"{'set':45s} {'|d_true|':>8s} {'|d_pred|':>8s} {'corr':>6s} {'gain':>6s}")
     for bag in args.candidates:
         cs = read_candidate_set(bag, args.camera)
         if args.kind not in cs.kinds or args.against not in cs.kinds:
-            print(f"{cs.name:44s} (no {args.kind} or {args.against})")
+            print(f"{cs.name:45s} (no {args.kind} or {args.against})")
             continue
         pick = [cs.kinds.index(args.kind), cs.kinds.index(args.against)]
         n = min(T, cs.poses.shape[2], cs.frames.shape[1])
@@ -60,10 +60,10 @@ def main(argv: list[str] | None = None) -> int:
         corr = float(d_true @ d_pred / (np.linalg.norm(d_true) * np.linalg.norm(d_pred) + 1e-12))
         gain = float(d_true @ d_pred / (d_true @ d_true + 1e-12))
         rows.append((np.abs(d_true).mean(), np.abs(d_pred).mean(), corr, gain))
-        print(f"{cs.name:44s} {rows[-1][0]:8.2f} {rows[-1][1]:8.2f} {corr:+6.2f} {gain:+6.2f}")
+        print(f"{cs.name:45s} {rows[-1][0]:8.2f} {rows[-1][1]:8.2f} {corr:+6.2f} {gain:+6.2f}")
     if rows:
         mean = np.mean(rows, axis=0)
-        print(f"{'mean over ' + str(len(rows)) + ' sets':44s} {mean[0]:8.2f} {mean[1]:8.2f} "
+        print(f"{'mean over ' + str(len(rows)) + ' sets':45s} {mean[0]:8.2f} {mean[1]:8.2f} "
               f"{mean[2]:+6.2f} {mean[3]:+6.2f}")
     return 0
 

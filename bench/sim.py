@@ -29,6 +29,8 @@ def main() -> None:
     parser.add_argument("--width", type=int, default=RenderConfig().width)
     parser.add_argument("--candidates", action="store_true", help="also time a candidate set")
     args = parser.parse_args()
+    if args.episodes < 1 or args.record_every < 1:
+        parser.error("--episodes and --record-every: expected ints >= 1")
 
     from dreamx_phi_ros.sim.candidates import CandidateConfig, write_candidates
     from dreamx_phi_ros.sim.episode import command

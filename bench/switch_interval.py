@@ -45,11 +45,13 @@ def main() -> None:
     stop = threading.Event()
 
     def busy() -> None:
+        tick = time.perf_counter()
         while not stop.is_set():
             start = time.perf_counter()
             while time.perf_counter() - start < args.busy_ms / 1e3:
                 sum(range(200))
-            time.sleep(1.0 / args.rate)
+            tick += 1.0 / args.rate  # --rate bursts a second, each burst included in its period
+            time.sleep(max(0.0, tick - time.perf_counter()))
 
     thread = threading.Thread(target=busy, daemon=True)
     thread.start()

@@ -10,6 +10,7 @@ the runs, and the per-step losses.
 
 from __future__ import annotations
 
+import argparse
 import json
 import os
 import subprocess
@@ -31,7 +32,9 @@ def _max_diff(a: Path, b: Path) -> tuple[int, float, bool]:
     return len(x), max(diffs), all(x[k].equal(y[k]) for k in x)
 
 
-def main() -> int:
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.parse_args(argv)  # no options; --help says what it runs instead of running it
     root = Path(__file__).resolve().parents[1]
     torchrun = Path(sys.executable).with_name("torchrun")
     with tempfile.TemporaryDirectory() as tmp:

@@ -38,3 +38,11 @@ def test_bench_node_runs_its_overhead_and_load(options: list[str]) -> None:
     spun = "2-thread MultiThreadedExecutor" if options else "SingleThreadedExecutor"
     assert spun in out
     assert ("jpeg camera" in out) == bool(options)
+
+
+def test_bench_node_refuses_an_overhead_run_of_no_plans() -> None:
+    env = dict(os.environ, PYTHONPATH=str(ROOT))
+    result = subprocess.run([sys.executable, "-m", "bench.node", "--plans", "0"],
+                            capture_output=True, text=True, timeout=60, env=env, cwd=ROOT)
+    assert result.returncode == 2  # refused before any node starts: no percentile of nothing
+    assert "--plans 0: expected an int >= 1" in result.stderr
