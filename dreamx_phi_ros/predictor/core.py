@@ -358,8 +358,11 @@ class ObservationMemory(Generic[T]):
     (`PredictorClient` stamps each candidate with the observation's stamp plus its index in ns).
     :meth:`at` gives the last observation at or before a stamp, so a rollout starts from that
     image even when newer ones arrived while the plan was made or waited for the model; a plan
-    newer than every image gets the newest. An image older than the newest (out of order) is
-    kept in stamp order; one with a stamp already kept replaces it.
+    newer than every image gets the newest. A plan older than every kept image gets the newest
+    too, flagged: its stamp is on another clock than the camera's (then no kept image is its
+    observation, and the newest is what a node without memory would use), or its image has
+    left the memory. An image older than the newest (out of order) is kept in stamp order; one
+    with a stamp already kept replaces it.
     """
 
     def __init__(self, size: int) -> None:
@@ -387,14 +390,14 @@ class ObservationMemory(Generic[T]):
 
     def at(self, stamp_ns: int) -> tuple[T, bool] | None:
         """``(observation, kept)``: the last one at or before ``stamp_ns``; None when there is
-        none at all. ``kept`` is False when ``stamp_ns`` precedes every kept observation (the
-        plan's own image has been dropped from memory): the oldest one is given then."""
+        none at all. ``kept`` is False when ``stamp_ns`` precedes every kept observation: the
+        newest one is given then."""
         with self._lock:
             if not self._items:
                 return None
             index = bisect.bisect_right(self._stamps, stamp_ns)
             if index == 0:
-                return self._items[0], False
+                return self._items[-1], False
             return self._items[index - 1], True
 
 

@@ -412,7 +412,8 @@ class PredictorNode(Node):
             if not kept and self.config.observation_memory > 1:
                 self._bad_input("observation_not_kept", f"plan {plan.stamp_ns} is older than "
                                 f"every kept camera image (observation_memory="
-                                f"{self.config.observation_memory}); predicting from the oldest, "
+                                f"{self.config.observation_memory}): is it stamped on another "
+                                f"clock than the camera? Predicting from the newest, "
                                 f"{observation.stamp_ns}")
             groups.setdefault(observation.stamp_ns, ([], observation))[0].append(plan)
         return list(groups.values())

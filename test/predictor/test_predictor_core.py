@@ -271,11 +271,11 @@ def test_observation_memory_gives_the_last_image_at_or_before_a_stamp() -> None:
     assert memory.at(25) == ("image 20", True)
     assert memory.at(30) == ("image 30", True)
     assert memory.at(99) == ("image 30", True)  # a plan newer than every image: the newest
-    assert memory.at(9) == ("image 10", False)  # older than every kept image: the oldest, flagged
+    assert memory.at(9) == ("image 30", False)  # older than every kept image: the newest, flagged
     memory.add(20, "image 20 again")  # the same stamp replaces
     assert memory.at(20) == ("image 20 again", True)
     memory.add(40, "image 40")  # the oldest leaves
     assert len(memory) == 3
-    assert memory.at(15) == ("image 20 again", False)
+    assert memory.at(15) == ("image 40", False)
     with pytest.raises(ValueError, match="size=0"):
         ObservationMemory(0)

@@ -433,7 +433,7 @@ def test_each_plan_is_predicted_from_the_image_at_or_before_its_stamp() -> None:
         probe.send_plan(9_000_000_000, [0.0] * 5)  # newer than every image: the newest; holds
         wait_for(lambda: len(predictor.calls) == 1, what="the first call")
         plans = {2_000_000_000: 20, 2_000_000_001: 20, 3_500_000_000: 30,  # at or before
-                 500_000_000: 20}  # older than every kept image: the oldest kept, and counted
+                 500_000_000: 40}  # older than every kept image: the newest, and counted
         for stamp in plans:
             probe.send_plan(stamp, [0.0] * 5)
         wait_for(lambda: node.counters.get("plans_received") == 5, what="the plans")
@@ -447,6 +447,7 @@ def test_each_plan_is_predicted_from_the_image_at_or_before_its_stamp() -> None:
         for stamp, value in plans.items():
             assert strips[stamp][0, 0, 0, 2] == value, stamp
             assert done[stamp]["observation_stamp_ns"] == str(value // 10 * 1_000_000_000)
-        # one call per observation, in queue order: 2 s (three plans), then 3 s
-        assert predictor.calls == [("predict", 1), ("predict_many", 3), ("predict", 1)]
+        # one call per observation, in queue order: 2 s (two plans), 3 s, then 4 s
+        assert predictor.calls == [("predict", 1), ("predict_many", 2), ("predict", 1),
+                                   ("predict", 1)]
         assert node.counters.get("observation_not_kept") == 1
