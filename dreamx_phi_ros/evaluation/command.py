@@ -59,6 +59,41 @@ def warn_not_held_out(cs: CandidateSet) -> None:
               "held-out figures", file=sys.stderr)
 
 
+def warn_dataset_not_held_out(dataset: Path, episodes: list[int]) -> None:
+    """Warn when a clip comes from an episode whose bag's seed is outside the held-out range, or
+    whose seed the dataset does not record (`meta/conversion.json`, the bags' ``custom_data``)."""
+    from dreamx_phi_ros.lerobot.bag import custom_data
+    from dreamx_phi_ros.sim.dataset import HELD_OUT_SEEDS
+
+    try:
+        report = json.loads((dataset / "meta/conversion.json").read_text(encoding="utf-8"))
+        bag_of = {int(e["episode_index"]): str(e["bag"]) for e in report["episodes"]}
+        recorded = {str(b["bag"]): b.get("custom_data", {}) for b in report["bags"]}
+    except (OSError, ValueError, KeyError, TypeError):
+        print(f"warning: {dataset} has no readable meta/conversion.json; its clips cannot be "
+              "checked to be held out", file=sys.stderr)
+        return
+    unknown: list[str] = []
+    outside: list[str] = []
+    for episode in sorted(set(episodes)):
+        bag = bag_of.get(episode, "")
+        # datasets converted before the report held custom_data: the bag itself, where it is
+        # (a relative path was relative to where the converter ran, often the dataset's folder)
+        seed = (recorded.get(bag) or custom_data(Path(bag))
+                or custom_data(dataset.parent / bag)).get("dreamx.seed")
+        if seed is None or not seed.lstrip("-").isdigit():
+            unknown.append(f"{episode}")
+        elif int(seed) not in HELD_OUT_SEEDS:
+            outside.append(f"{episode} (seed {seed})")
+    if outside:
+        print(f"warning: {dataset}: clips from episodes {', '.join(outside)}, outside the held-out "
+              f"seeds {HELD_OUT_SEEDS.start}-{HELD_OUT_SEEDS.stop - 1}: their figures are not "
+              "held-out figures", file=sys.stderr)
+    if unknown:
+        print(f"warning: {dataset}: episodes {', '.join(unknown)} record no seed; their clips "
+              "cannot be checked to be held out", file=sys.stderr)
+
+
 def evaluate(student_path: Path, out: Path, config: EvalConfig, *, teacher_path: Path | None,
              dataset: Path | None, candidates: list[Path], show_progress: bool = True,
              decoder: str = "full") -> dict[str, Any]:
@@ -99,6 +134,7 @@ def evaluate(student_path: Path, out: Path, config: EvalConfig, *, teacher_path:
         results["frame_period_s"] = periods
         if dataset is not None:
             clips = held_out_clips(dataset, config, window)
+            warn_dataset_not_held_out(dataset, [c.episode for c in clips])
             quality, sheet = frame_quality(student, teacher, action_blind(student), clips, config,
                                            show_progress)
             results["frame_quality"] = quality

@@ -34,16 +34,22 @@ def listed_topics(path: Path) -> dict[str, int] | None:
         return None
 
 
-def is_candidate_set(path: Path) -> bool:
-    """Whether the bag's ``metadata.yaml`` marks it as a simulator candidate set
-    (``custom_data`` ``dreamx.kind: candidates``, ``dreamx-phi sim candidates``)."""
+def custom_data(path: Path) -> dict[str, str]:
+    """The ``custom_data`` of the bag's ``metadata.yaml`` (the simulator's ``dreamx.seed``,
+    ``dreamx.task``, ...); {} where it has none or cannot be read."""
     try:
         text = (Path(path) / "metadata.yaml").read_text(encoding="utf-8")
         info = yaml.load(text, Loader=getattr(yaml, "CSafeLoader", yaml.SafeLoader))
         custom = info["rosbag2_bagfile_information"].get("custom_data") or {}
-        return str(custom.get("dreamx.kind", "")) == "candidates"
+        return {str(k): str(v) for k, v in custom.items()}
     except (OSError, yaml.YAMLError, KeyError, TypeError, AttributeError):
-        return False
+        return {}
+
+
+def is_candidate_set(path: Path) -> bool:
+    """Whether the bag's ``metadata.yaml`` marks it as a simulator candidate set
+    (``custom_data`` ``dreamx.kind: candidates``, ``dreamx-phi sim candidates``)."""
+    return custom_data(path).get("dreamx.kind") == "candidates"
 
 
 def bags_inside(path: Path) -> list[str]:

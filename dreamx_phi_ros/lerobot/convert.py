@@ -128,7 +128,7 @@ def run(args: argparse.Namespace) -> int:
 
     from dreamx_phi_ros.lerobot import episode as ep_mod
     from dreamx_phi_ros.lerobot import layout, writer_v21, writer_v30
-    from dreamx_phi_ros.lerobot.bag import Bag, is_candidate_set, listed_topics
+    from dreamx_phi_ros.lerobot.bag import Bag, custom_data, is_candidate_set, listed_topics
     from dreamx_phi_ros.lerobot.errors import BagError
     from dreamx_phi_ros.lerobot.topics import load_topic_map
     from dreamx_phi_ros.lerobot.video import VideoConfig
@@ -328,7 +328,9 @@ def run(args: argparse.Namespace) -> int:
         layout.write_json(
             tmp / layout.REPORT_PATH,
             {
-                "bags": [{"bag": str(b), "fingerprint": _fingerprint(b)} for b in readable],
+                "bags": [{"bag": str(b), "fingerprint": _fingerprint(b),
+                          **({"custom_data": c} if (c := custom_data(b)) else {})}
+                         for b in readable],
                 "depth_max_m": topic_map.depth_max_m,
                 "episodes": episodes_report,
                 "skipped": skipped,

@@ -678,3 +678,28 @@ def test_the_teacher_is_sampled_with_euler_steps_whatever_its_checkpoint_records
     model = load_model(tmp_path / "tiny")
     assert model.config.sampler.kind == "student"
     assert with_teacher_sampler(model).config.sampler.kind == "teacher"
+
+
+def test_clips_from_episodes_outside_the_held_out_seeds_are_warned_about(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    from dreamx_phi_ros.evaluation.command import warn_dataset_not_held_out
+
+    (tmp_path / "ds" / "meta").mkdir(parents=True)
+    (tmp_path / "ds" / "meta" / "conversion.json").write_text(json.dumps({
+        "bags": [{"bag": "b/train", "custom_data": {"dreamx.seed": "10001"}},
+                 {"bag": "b/held", "custom_data": {"dreamx.seed": "90002"}},
+                 {"bag": "b/plain"}],
+        "episodes": [{"episode_index": 0, "bag": "b/train"}, {"episode_index": 1, "bag": "b/held"},
+                     {"episode_index": 2, "bag": "b/plain"}]}))
+    warn_dataset_not_held_out(tmp_path / "ds", [1, 1])
+    assert capsys.readouterr().err == ""
+    warn_dataset_not_held_out(tmp_path / "ds", [0, 1, 2])
+    err = capsys.readouterr().err
+    assert "clips from episodes 0 (seed 10001), outside the held-out seeds 90000-99999" in err
+    assert "episodes 2 record no seed" in err
+    # a dataset converted before the report held custom_data: the bag beside the dataset
+    (tmp_path / "b" / "plain").mkdir(parents=True)
+    (tmp_path / "b" / "plain" / "metadata.yaml").write_text(
+        "rosbag2_bagfile_information:\n  custom_data:\n    dreamx.seed: '90001'\n")
+    warn_dataset_not_held_out(tmp_path / "ds", [2])
+    assert capsys.readouterr().err == ""

@@ -358,3 +358,21 @@ def test_extra_names_must_match_its_values(
         _convert_one(make_bag(frames=6, extra=extra), tmp_path, cfg)
     with pytest.raises(ConvertError, match=r"extras 'x': 1 names \['a'\] for 2 value\(s\) per frame"):
         build_features([], {}, ["s"], {"x": ["a"]}, {"x": 2})
+
+
+def test_the_report_keeps_each_bags_custom_data(
+    tmp_path: Path, make_bag: Callable[..., Path], write_config: Callable[[str], Path]
+) -> None:
+    import json
+
+    seeded, plain = make_bag("seeded", frames=4), make_bag("plain", frames=4)
+    meta = seeded / "metadata.yaml"
+    info = yaml.safe_load(meta.read_text(encoding="utf-8"))
+    info["rosbag2_bagfile_information"]["custom_data"] = {"dreamx.seed": "90003"}
+    meta.write_text(yaml.safe_dump(info), encoding="utf-8")
+    out = tmp_path / "ds"
+    assert convert(seeded, plain, "--out", out, "--config", write_config(ONE_CAMERA)) == 0
+    report = json.loads((out / "meta" / "conversion.json").read_text())
+    by_bag = {Path(b["bag"]).name: b for b in report["bags"]}
+    assert by_bag["seeded"]["custom_data"] == {"dreamx.seed": "90003"}
+    assert "custom_data" not in by_bag["plain"]
