@@ -1,7 +1,7 @@
 """`PredictorClient`: ask a running predictor node what the camera will see for a plan.
 
 A planner calls :meth:`PredictorClient.predict` (one plan) or :meth:`~PredictorClient.predict_many`
-(candidates, served by the node in one batched model call) and gets :class:`Rollout` objects back.
+(candidates, sent at once for the node to batch) and gets :class:`Rollout` objects back.
 Built on the node's topics only (docs/node.md): the client publishes the plan parts and waits for
 the rollout's filmstrip and its completion notice on ``prediction/rollout``, matched by the plan's
 stamp. Plans are identified by stamp, so a client never sends two plans with the same stamp:
@@ -91,7 +91,8 @@ class PlanRequest:
     """Seconds between planned poses; None = the node's (``plan_period_s`` on its
     ``prediction/info``, read by :meth:`PredictorClient.wait_for_predictor`)."""
     stamp_ns: int | None = None
-    """Time of pose 0 (the observation's time); None = the client's clock now."""
+    """Time of pose 0 (the observation's time): the node predicts from its camera image at or
+    before this stamp (docs/node.md); None = the client's clock now."""
     frame_id: str = "world"
 
     def __post_init__(self) -> None:
