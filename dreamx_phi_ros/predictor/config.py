@@ -91,8 +91,9 @@ PARAMETERS: tuple[ParameterSpec, ...] = (
     ParameterSpec("publish_frames", True, "publish prediction/image, one Image per frame"),
     ParameterSpec("publish_filmstrip", True, "publish prediction/filmstrip, one Image per rollout"),
     ParameterSpec("goal_topic", "", "when set (e.g. goal/image), an Image topic of the goal "
-                  "(reliable, volatile: volatile and transient-local publishers match; the last "
-                  "goal received is kept): each completion notice then carries goal_distance "
+                  "(reliable; subscribed volatile and transient local, so any publisher matches and "
+                  "a latched goal also reaches a node started after it; the last goal received "
+                  "is kept): each completion notice then carries goal_distance "
                   "(RMS of final frame - goal)"),
     ParameterSpec("diagnostics_period", 1.0, "seconds between /diagnostics messages", 0.05, 3600.0),
     ParameterSpec("warn_period", 5.0, "seconds between two warnings of one kind", 0.0, 3600.0),

@@ -106,11 +106,12 @@ def instruction_qos() -> QoSProfile:
                       durability=DurabilityPolicy.TRANSIENT_LOCAL)
 
 
-def goal_qos() -> QoSProfile:
-    """Reliable, volatile, depth 1: volatile and transient-local publishers both match it."""
+def goal_qos(durability: DurabilityPolicy = DurabilityPolicy.VOLATILE) -> QoSProfile:
+    """Reliable, depth 1. The node subscribes to the goal twice: volatile (which volatile and
+    transient-local publishers both match) and transient-local (which only a transient-local
+    publisher matches, and which also receives a goal it latched before the node started)."""
     return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1,
-                      reliability=ReliabilityPolicy.RELIABLE,
-                      durability=DurabilityPolicy.VOLATILE)
+                      reliability=ReliabilityPolicy.RELIABLE, durability=durability)
 
 
 def _descriptor(spec: ParameterSpec) -> ParameterDescriptor:
@@ -230,9 +231,10 @@ class PredictorNode(Node):
         self.create_subscription(String, "instruction", self._on_instruction, instruction_qos(),
                                  callback_group=input_group)
         self._goal: npt.NDArray[np.uint8] | None = None
-        if cfg.goal_topic:
-            self.create_subscription(Image, cfg.goal_topic, self._on_goal, goal_qos(),
-                                     callback_group=input_group)
+        if cfg.goal_topic:  # the same goal may come on both; the last one received is kept
+            for durability in (DurabilityPolicy.VOLATILE, DurabilityPolicy.TRANSIENT_LOCAL):
+                self.create_subscription(Image, cfg.goal_topic, self._on_goal,
+                                         goal_qos(durability), callback_group=input_group)
         plan_qos = qos_profile(cfg.plan_qos, cfg.plan_qos_depth)
         for arm in cfg.arms:
             self.create_subscription(PoseArray, f"plan/{arm}", functools.partial(self._on_arm, arm),

@@ -451,3 +451,29 @@ def test_each_plan_is_predicted_from_the_image_at_or_before_its_stamp() -> None:
         assert predictor.calls == [("predict", 1), ("predict_many", 2), ("predict", 1),
                                    ("predict", 1)]
         assert node.counters.get("observation_not_kept") == 1
+
+
+def test_a_goal_latched_before_the_node_started_reaches_it() -> None:
+    from rclpy.node import Node
+
+    predictor = EncodingPredictor(max_frames=5)
+
+    def planner(context: Context) -> Node:  # made first: its goal is out before the node subscribes
+        node = Node("latching_planner", context=context)
+        node.goal = node.create_publisher(Image, "goal/image", instruction_qos())  # type: ignore[attr-defined]
+        node.goal.publish(rgb_message(0, 0, height=12, width=16))  # type: ignore[attr-defined]
+        return node
+
+    overrides = [Parameter("image_qos", value="reliable"), Parameter("goal_topic", value="goal/image"),
+                 Parameter("warmup", value=False)]
+
+    def factory(context: Context) -> PredictorNode:
+        return PredictorNode(predictor=predictor, context=context, parameter_overrides=overrides)
+
+    with ros_graph(planner, factory, Probe) as (_, node, probe):
+        wait_for(lambda: node._goal is not None, what="the latched goal")
+        connect(probe)
+        send_image(probe, node, 1_000, value=0)
+        probe.send_plan(1_000, [0.0] * 3)
+        wait_for(lambda: len(probe.completed()) == 1, what="the rollout")
+    assert float(probe.completed()[0]["goal_distance"]) == pytest.approx(2 / 255 / np.sqrt(3), abs=1e-6)
