@@ -171,7 +171,7 @@ def main() -> None:
     while gripper.get_subscription_count() == 0 or camera.get_subscription_count() == 0:
         time.sleep(0.01)
     frame = np.random.default_rng(0).integers(0, 255, (480, 640, 3), dtype=np.uint8)
-    stamp_counter = [10**9]
+    last_stamp = [0]
 
     def send_image() -> None:
         header = make_header(time.time_ns(), "cam", "rclpy")
@@ -179,8 +179,8 @@ def main() -> None:
                        else array_to_image(frame, "rgb8", header=header))
 
     def send_plan() -> int:
-        stamp_counter[0] += 1
-        stamp = stamp_counter[0]
+        # stamped now, as a planner planning from the newest image stamps its plan
+        stamp = last_stamp[0] = max(time.time_ns(), last_stamp[0] + 1)
         arm, grip = plan_messages(horizon, 0.1, stamp)
         for publisher in arms.values():
             publisher.publish(arm)
@@ -229,7 +229,7 @@ def main() -> None:
         rss_load = rss_mib()
         feeder = subprocess.Popen(
             [sys.executable, "-m", "bench.node_feeder", "--seconds", str(args.seconds),
-             "--horizon", str(horizon), "--first-stamp", str(2 * 10**9),
+             "--horizon", str(horizon),
              *(["--jpeg"] if args.jpeg else [])],
             stdout=subprocess.PIPE, text=True, env=os.environ.copy())
         rss_samples = []

@@ -2,9 +2,11 @@
 
 Run by `bench.node` (``python -m bench.node_feeder --seconds S``): publishes 480x640 rgb8 images
 on ``observation/image`` (``--jpeg``: JPEG on ``observation/image/compressed``) at
-``--camera-hz`` and complete plans (``plan/left``, ``plan/right``, ``plan/gripper``, stamps
-counting up from ``--first-stamp``) at ``--plan-hz`` for ``--seconds`` once the predictor has
-subscribed, then prints one JSON line: images and plans sent.
+``--camera-hz`` and complete plans (``plan/left``, ``plan/right``, ``plan/gripper``) at
+``--plan-hz`` for ``--seconds`` once the predictor has subscribed, then prints one JSON line:
+images and plans sent. Images and plans are stamped with the wall clock, as a camera driver and
+a planner planning from the newest image stamp theirs (a plan 1 ns after the last if the clock
+has not moved), so the node predicts each plan from the last image at or before it.
 
 A robot's camera driver and planner are other processes than the predictor. Published from
 the predictor's own process, the camera takes Python time (and the GIL) from the node: in one
@@ -55,8 +57,6 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--camera-hz", type=float, default=30.0)
     parser.add_argument("--plan-hz", type=float, default=10.0)
     parser.add_argument("--horizon", type=int, default=17, help="poses per plan")
-    parser.add_argument("--first-stamp", type=int, default=2 * 10**9,
-                        help="stamp (ns) of the first plan; each next one adds 1")
     parser.add_argument("--wait", type=float, default=30.0,
                         help="seconds to wait for the predictor's subscriptions")
     parser.add_argument("--jpeg", action="store_true",
@@ -95,7 +95,7 @@ def main(argv: list[str] | None = None) -> int:
     # once and stamped again (the encode is a camera driver's cost, not the node's).
     frame = np.random.default_rng(0).integers(0, 255, (480, 640, 3), dtype=np.uint8)
     jpeg = array_to_compressed(jpeg_frame(), "jpeg", frame_id="cam") if args.jpeg else None
-    stamp, images, plans = args.first_stamp, 0, 0
+    stamp, images, plans = 0, 0, 0
     started = time.perf_counter()
     next_image = next_plan = started
     while (now := time.perf_counter()) - started < args.seconds:
@@ -109,11 +109,12 @@ def main(argv: list[str] | None = None) -> int:
             images += 1
             next_image += 1 / args.camera_hz
         if now >= next_plan:
+            stamp = max(time.time_ns(), stamp + 1)
             arm, grip = plan_messages(args.horizon, 1 / args.plan_hz, stamp)
             for publisher in arms:
                 publisher.publish(arm)
             gripper.publish(grip)
-            stamp, plans = stamp + 1, plans + 1
+            plans += 1
             next_plan += 1 / args.plan_hz
         time.sleep(max(0.0, min(next_image, next_plan) - time.perf_counter()))
     print(json.dumps({"images": images, "plans": plans}), flush=True)
