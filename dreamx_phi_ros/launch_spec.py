@@ -1,9 +1,10 @@
 """What the launch files start, as data: each node's executable, parameters and remappings.
 
 ``ros2 launch dreamx_phi_ros predictor.launch.py`` and ``ros2 launch dreamx_phi_ros
-live.launch.py`` (the files in ``launch/``, installed into ``share/dreamx_phi_ros/launch``) turn
-these specs into launch_ros ``Node`` actions. The wiring lives here, in plain functions, so that
-it is tested without the launch packages (they are not on PyPI).
+live.launch.py`` (the files in ``launch/``, installed into ``share/dreamx_phi_ros/launch``) are
+one line each: :func:`launch_description` of their argument table and of the function that turns
+the arguments' values into :class:`NodeSpec`s. Everything but that last step lives here in plain
+functions, so that it is tested without the launch packages (they are not on PyPI).
 
 Camera topics follow image_transport's convention: a base topic (``/camera/image``) carries raw
 ``sensor_msgs/Image`` and ``<base>/compressed`` the ``CompressedImage`` stream, so one remapping
@@ -12,6 +13,7 @@ argument serves either of the predictor's transports.
 
 from __future__ import annotations
 
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -22,7 +24,9 @@ from dreamx_phi_ros.trained_on import camera_for, frame_period_for
 from model.config import ModelConfig
 from model.errors import ModelConfigError
 
-__all__ = ["LaunchSpecError", "NodeSpec", "flag", "integer", "live_specs", "predictor_spec", "real"]
+__all__ = ["LIVE_ARGUMENTS", "PREDICTOR_ARGUMENTS", "LaunchSpecError", "NodeSpec", "flag",
+           "integer", "launch_description", "live_from_arguments", "live_specs",
+           "predictor_from_arguments", "predictor_spec", "real"]
 
 PACKAGE = "dreamx_phi_ros"
 PREDICTOR_IMAGE = "observation/image"
@@ -132,3 +136,74 @@ def live_specs(*, checkpoint: str = "", task: str = "transfer_cube", variant: st
                                camera=f"observation/{camera}/image",
                                extra={"max_plan_age": LIVE_PLAN_AGE_S})
     return sim, predictor
+
+
+Arguments = Mapping[str, tuple[str, str]]
+"""A launch file's arguments: name -> (default, description)."""
+
+PREDICTOR_ARGUMENTS: Arguments = {
+    "checkpoint": ("", "model folder; empty: the model shipped with the package"),
+    "params_file": ("", "parameters file; empty: the package's installed config/predictor.yaml"),
+    "camera": ("", "base image topic of the camera (compressed on <camera>/compressed)"),
+    "image_transport": ("", "raw or compressed; empty: the parameters file's"),
+    "device": ("", "torch device; empty: the parameters file's"),
+    "use_sim_time": ("false", "follow /clock"),
+}
+LIVE_ARGUMENTS: Arguments = {
+    "checkpoint": ("", "model folder; empty: the model shipped with the package"),
+    "task": ("transfer_cube", "transfer_cube or insertion"),
+    "variant": ("clean", "clean or randomised"),
+    "seed": ("0", "seed of the first episode"),
+    "camera": ("", "simulator camera; empty: the one the model was trained on"),
+    "rate": ("1.0", "simulated seconds per wall-clock second"),
+}
+
+
+def installed_params_file() -> str:
+    """``share/dreamx_phi_ros/config/predictor.yaml`` of the installed package (ament index)."""
+    from ament_index_python.packages import PackageNotFoundError, get_package_share_directory
+
+    try:
+        return str(Path(get_package_share_directory(PACKAGE)) / "config" / "predictor.yaml")
+    except PackageNotFoundError as exc:
+        raise LaunchSpecError(f"{PACKAGE} is not in the ament index (AMENT_PREFIX_PATH): pass "
+                              "params_file:=FILE") from exc
+
+
+def predictor_from_arguments(values: Mapping[str, str]) -> list[NodeSpec]:
+    """`predictor.launch.py`: the predictor node from its arguments' text values."""
+    return [predictor_spec(checkpoint=values["checkpoint"],
+                           params_file=values["params_file"] or installed_params_file(),
+                           camera=values["camera"], image_transport=values["image_transport"],
+                           device=values["device"],
+                           use_sim_time=flag("use_sim_time", values["use_sim_time"]))]
+
+
+def live_from_arguments(values: Mapping[str, str]) -> list[NodeSpec]:
+    """`live.launch.py`: the simulator and the predictor from the arguments' text values."""
+    return list(live_specs(checkpoint=values["checkpoint"], task=values["task"],
+                           variant=values["variant"], seed=integer("seed", values["seed"]),
+                           camera=values["camera"], rate=real("rate", values["rate"])))
+
+
+def launch_description(arguments: Arguments,
+                       specs: Callable[[Mapping[str, str]], Sequence[NodeSpec]]) -> Any:
+    """A launch description that declares ``arguments`` and, at launch time, starts a launch_ros
+    ``Node`` for each spec of ``specs(values)``. Imports the launch packages, which a ROS 2
+    install that runs ``ros2 launch`` has."""
+    from launch import LaunchContext, LaunchDescription
+    from launch.actions import DeclareLaunchArgument, OpaqueFunction
+    from launch.substitutions import LaunchConfiguration
+    from launch_ros.actions import Node
+
+    def nodes(context: LaunchContext) -> list[Node]:
+        values = {name: LaunchConfiguration(name).perform(context) for name in arguments}
+        return [Node(package=PACKAGE, executable=spec.executable, name=spec.name,
+                     parameters=list(spec.parameters), remappings=list(spec.remappings),
+                     output="screen", emulate_tty=True) for spec in specs(values)]
+
+    return LaunchDescription([
+        *(DeclareLaunchArgument(name, default_value=default, description=text)
+          for name, (default, text) in arguments.items()),
+        OpaqueFunction(function=nodes),
+    ])

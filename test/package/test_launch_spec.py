@@ -1,24 +1,28 @@
 """The launch files' wiring (`dreamx_phi_ros.launch_spec`) and the files themselves.
 
-The launch packages are not on PyPI, so the files are checked here as source (their arguments are
-the spec functions' own); where `launch_ros` is importable, the last test also builds their nodes.
+The launch packages are not on PyPI, so each file is checked here as source (it is its argument
+table and its function); where `launch_ros` is importable, the last test also builds its nodes.
 """
 
 from __future__ import annotations
 
 import ast
 import importlib.util
-import inspect
+from collections.abc import Mapping
 from pathlib import Path
 
 import pytest
 
 from dreamx_phi_ros.launch_spec import (
+    LIVE_ARGUMENTS,
+    PREDICTOR_ARGUMENTS,
     LaunchSpecError,
     NodeSpec,
     flag,
     integer,
+    live_from_arguments,
     live_specs,
+    predictor_from_arguments,
     predictor_spec,
     real,
 )
@@ -94,22 +98,46 @@ def test_launch_argument_values_are_checked() -> None:
         real("rate", "fast")
 
 
-def _declared_arguments(path: Path) -> set[str]:
-    """The keys of the launch file's ``ARGUMENTS`` dictionary, read from its source."""
-    for node in ast.parse(path.read_text()).body:
-        if isinstance(node, ast.Assign) and any(
-                isinstance(t, ast.Name) and t.id == "ARGUMENTS" for t in node.targets):
-            assert isinstance(node.value, ast.Dict)
-            return {k.value for k in node.value.keys if isinstance(k, ast.Constant)}
-    raise AssertionError(f"{path.name} declares no ARGUMENTS")
+def _defaults(arguments: Mapping[str, tuple[str, str]]) -> dict[str, str]:
+    return {name: default for name, (default, _) in arguments.items()}
 
 
-@pytest.mark.parametrize(("file", "function"), [("predictor.launch.py", predictor_spec),
-                                                ("live.launch.py", live_specs)])
-def test_each_launch_argument_is_one_of_the_spec(file: str, function: object) -> None:
-    declared = _declared_arguments(LAUNCH / file)
-    accepted = set(inspect.signature(function).parameters) - {"extra"}  # type: ignore[arg-type]
-    assert declared == accepted
+def test_the_launch_arguments_reach_the_nodes(tmp_path: Path) -> None:
+    values = {**_defaults(PREDICTOR_ARGUMENTS), "params_file": "p.yaml", "camera": "/cam/image",
+              "use_sim_time": "true"}
+    (spec,) = predictor_from_arguments(values)
+    assert spec.parameters == ("p.yaml", {"use_sim_time": True})
+    assert spec.remappings[0] == ("observation/image", "/cam/image")
+    with pytest.raises(LaunchSpecError, match="use_sim_time:='1'"):
+        predictor_from_arguments({**values, "use_sim_time": "1"})
+    sim, _ = live_from_arguments({**_defaults(LIVE_ARGUMENTS), "seed": "3", "rate": "2"})
+    assert isinstance(sim.parameters[0], dict)
+    assert (sim.parameters[0]["seed"], sim.parameters[0]["rate"]) == (3, 2.0)
+    with pytest.raises(LaunchSpecError, match="seed:='x'"):
+        live_from_arguments({**_defaults(LIVE_ARGUMENTS), "seed": "x"})
+
+
+def test_an_empty_params_file_is_the_installed_one(monkeypatch: pytest.MonkeyPatch,
+                                                    tmp_path: Path) -> None:
+    monkeypatch.setenv("AMENT_PREFIX_PATH", str(tmp_path))
+    with pytest.raises(LaunchSpecError, match="not in the ament index"):
+        predictor_from_arguments(_defaults(PREDICTOR_ARGUMENTS))
+    marker = tmp_path / "share" / "ament_index" / "resource_index" / "packages" / "dreamx_phi_ros"
+    marker.parent.mkdir(parents=True)
+    marker.touch()
+    (tmp_path / "share" / "dreamx_phi_ros").mkdir()
+    (spec,) = predictor_from_arguments(_defaults(PREDICTOR_ARGUMENTS))
+    assert spec.parameters == (str(tmp_path / "share" / "dreamx_phi_ros" / "config" / "predictor.yaml"),)
+
+
+@pytest.mark.parametrize(("file", "names"), [
+    ("predictor.launch.py", {"PREDICTOR_ARGUMENTS", "predictor_from_arguments"}),
+    ("live.launch.py", {"LIVE_ARGUMENTS", "live_from_arguments"})])
+def test_each_launch_file_is_its_table_and_its_function(file: str, names: set[str]) -> None:
+    imported = {alias.name for node in ast.walk(ast.parse((LAUNCH / file).read_text()))
+                if isinstance(node, ast.ImportFrom) and node.module == "dreamx_phi_ros.launch_spec"
+                for alias in node.names}
+    assert imported == names | {"launch_description"}
     assert sorted(p.name for p in LAUNCH.iterdir() if p.suffix == ".py") == [
         "live.launch.py", "predictor.launch.py"]
 
