@@ -22,7 +22,7 @@
     max_batch: 8               # plans per predict_many call
     plan_queue_depth: 32       # complete plans waiting; beyond, the oldest is dropped
     image_transport: raw       # raw (observation/image) | compressed (observation/image/compressed)
-    observation_memory: 30     # images kept by stamp; a plan starts from the last one at or before its stamp
+    observation_memory: 60     # images kept by stamp (2 s at 30 Hz); a plan starts from the last one at or before its stamp
     default_instruction: ""    # used until a message arrives on instruction
     image_qos: sensor_data     # sensor_data | reliable | best_effort
     image_qos_depth: 1

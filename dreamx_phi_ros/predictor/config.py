@@ -76,10 +76,10 @@ PARAMETERS: tuple[ParameterSpec, ...] = (
                   "the oldest is dropped", 1, 1024),
     ParameterSpec("image_transport", "raw", "camera input: raw (observation/image) or compressed "
                   "(observation/image/compressed)", choices=TRANSPORTS),
-    ParameterSpec("observation_memory", 30, "camera images kept by stamp: each plan is predicted "
+    ParameterSpec("observation_memory", 60, "camera images kept by stamp: each plan is predicted "
                   "from the last one at or before its stamp (the time of pose 0, when its "
                   "observation was taken), the newest for a plan newer than all; 1 = always the "
-                  "newest image", 1, 1000),
+                  "last image received", 1, 1000),
     ParameterSpec("default_instruction", "", "instruction used until one arrives on instruction"),
     ParameterSpec("image_qos", "sensor_data", "QoS of the camera subscription", choices=QOS_NAMES),
     ParameterSpec("image_qos_depth", 1, "history depth of the camera subscription", 1, 1000),
@@ -122,7 +122,7 @@ class NodeConfig:
     max_batch: int = 8
     plan_queue_depth: int = 32
     image_transport: str = "raw"
-    observation_memory: int = 30
+    observation_memory: int = 60
     default_instruction: str = ""
     image_qos: str = "sensor_data"
     image_qos_depth: int = 1

@@ -362,7 +362,9 @@ class ObservationMemory(Generic[T]):
     too, flagged: its stamp is on another clock than the camera's (then no kept image is its
     observation, and the newest is what a node without memory would use), or its image has
     left the memory. An image older than the newest (out of order) is kept in stamp order; one
-    with a stamp already kept replaces it.
+    with a stamp already kept replaces it. An image older than every kept one means that the
+    camera's clock went back (a simulator or a bag replay restarted): the memory starts over
+    from it, rather than dropping every new image until the clock passes the old ones.
     """
 
     def __init__(self, size: int) -> None:
@@ -379,6 +381,9 @@ class ObservationMemory(Generic[T]):
 
     def add(self, stamp_ns: int, item: T) -> None:
         with self._lock:
+            if self._stamps and stamp_ns < self._stamps[0]:  # the clock went back: start over
+                self._stamps.clear()
+                self._items.clear()
             index = bisect.bisect_right(self._stamps, stamp_ns)
             if index and self._stamps[index - 1] == stamp_ns:
                 self._items[index - 1] = item
@@ -393,12 +398,21 @@ class ObservationMemory(Generic[T]):
         none at all. ``kept`` is False when ``stamp_ns`` precedes every kept observation: the
         newest one is given then."""
         with self._lock:
-            if not self._items:
-                return None
-            index = bisect.bisect_right(self._stamps, stamp_ns)
-            if index == 0:
-                return self._items[-1], False
-            return self._items[index - 1], True
+            return self._at(stamp_ns)
+
+    def at_each(self, stamps_ns: list[int]) -> list[tuple[T, bool] | None]:
+        """:meth:`at` for each stamp, all on one state of the memory: an image that arrives
+        meanwhile cannot give plans that share an observation (a batch) two different ones."""
+        with self._lock:
+            return [self._at(stamp) for stamp in stamps_ns]
+
+    def _at(self, stamp_ns: int) -> tuple[T, bool] | None:
+        if not self._items:
+            return None
+        index = bisect.bisect_right(self._stamps, stamp_ns)
+        if index == 0:
+            return self._items[-1], False
+        return self._items[index - 1], True
 
 
 class Counters:

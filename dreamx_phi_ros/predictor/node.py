@@ -34,6 +34,7 @@ from rcl_interfaces.msg import (
     ParameterType,
 )
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
+from rclpy.event_handler import SubscriptionEventCallbacks
 from rclpy.exceptions import ParameterException, ParameterUninitializedException
 from rclpy.executors import Executor, ExternalShutdownException, SingleThreadedExecutor
 from rclpy.impl.implementation_singleton import rclpy_implementation
@@ -232,9 +233,14 @@ class PredictorNode(Node):
                                  callback_group=input_group)
         self._goal: npt.NDArray[np.uint8] | None = None
         if cfg.goal_topic:  # the same goal may come on both; the last one received is kept
-            for durability in (DurabilityPolicy.VOLATILE, DurabilityPolicy.TRANSIENT_LOCAL):
+            # A volatile publisher is incompatible with the transient-local subscription (the
+            # volatile one takes it): no "offering incompatible QoS" warning for it.
+            quiet = SubscriptionEventCallbacks(incompatible_qos=self._on_volatile_goal_publisher)
+            for durability, events in ((DurabilityPolicy.VOLATILE, None),
+                                       (DurabilityPolicy.TRANSIENT_LOCAL, quiet)):
                 self.create_subscription(Image, cfg.goal_topic, self._on_goal,
-                                         goal_qos(durability), callback_group=input_group)
+                                         goal_qos(durability), callback_group=input_group,
+                                         event_callbacks=events)
         plan_qos = qos_profile(cfg.plan_qos, cfg.plan_qos_depth)
         for arm in cfg.arms:
             self.create_subscription(PoseArray, f"plan/{arm}", functools.partial(self._on_arm, arm),
@@ -288,6 +294,9 @@ class PredictorNode(Node):
             return
         with self._lock:
             self._goal = goal
+
+    def _on_volatile_goal_publisher(self, _info: Any) -> None:
+        self.counters.add("goal_volatile_publishers")
 
     def _on_instruction(self, msg: String) -> None:
         text = str(msg.data).strip()
@@ -405,8 +414,8 @@ class PredictorNode(Node):
         """The batch split by the observation each plan is predicted from (the last image at or
         before its stamp), in order; plans with no image at all are dropped."""
         groups: dict[int, tuple[list[Plan], Observation]] = {}
-        for plan in batch:
-            found = self._observations.at(plan.stamp_ns)
+        found_each = self._observations.at_each([plan.stamp_ns for plan in batch])
+        for plan, found in zip(batch, found_each, strict=True):
             if found is None:
                 self._drop(plan.stamp_ns, "no_image", "plan arrived before any camera image")
                 continue
@@ -415,8 +424,9 @@ class PredictorNode(Node):
                 self._bad_input("observation_not_kept", f"plan {plan.stamp_ns} is older than "
                                 f"every kept camera image (observation_memory="
                                 f"{self.config.observation_memory}): is it stamped on another "
-                                f"clock than the camera? Predicting from the newest, "
-                                f"{observation.stamp_ns}")
+                                f"clock than the camera, or did it wait longer than that many "
+                                f"images take to arrive (then raise observation_memory)? "
+                                f"Predicting from the newest, {observation.stamp_ns}")
             groups.setdefault(observation.stamp_ns, ([], observation))[0].append(plan)
         return list(groups.values())
 

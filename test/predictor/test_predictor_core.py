@@ -279,3 +279,28 @@ def test_observation_memory_gives_the_last_image_at_or_before_a_stamp() -> None:
     assert memory.at(15) == ("image 40", False)
     with pytest.raises(ValueError, match="size=0"):
         ObservationMemory(0)
+
+
+def test_observation_memory_starts_over_when_the_cameras_clock_goes_back() -> None:
+    # A simulator or a bag replay restarted: its images are older than every kept one. Dropping
+    # them would leave the node predicting from the old run's last image until the clock passed it.
+    memory: ObservationMemory[str] = ObservationMemory(3)
+    for stamp in (50, 60, 70):
+        memory.add(stamp, f"old {stamp}")
+    memory.add(1, "new 1")
+    assert len(memory) == 1
+    assert memory.at(2) == ("new 1", True)
+    memory.add(2, "new 2")
+    assert memory.at(5) == ("new 2", True)
+    single: ObservationMemory[str] = ObservationMemory(1)  # 1: always the last image received
+    single.add(70, "old")
+    single.add(1, "new")
+    assert single.at(99) == ("new", True)
+
+
+def test_observation_memory_looks_up_a_batch_on_one_state() -> None:
+    memory: ObservationMemory[str] = ObservationMemory(3)
+    assert memory.at_each([1, 2]) == [None, None]
+    memory.add(10, "a")
+    memory.add(20, "b")
+    assert memory.at_each([15, 25, 5]) == [("a", True), ("b", True), ("b", False)]

@@ -477,3 +477,74 @@ def test_a_goal_latched_before_the_node_started_reaches_it() -> None:
         probe.send_plan(1_000, [0.0] * 3)
         wait_for(lambda: len(probe.completed()) == 1, what="the rollout")
     assert float(probe.completed()[0]["goal_distance"]) == pytest.approx(2 / 255 / np.sqrt(3), abs=1e-6)
+
+
+def test_a_batch_keeps_one_observation_while_images_arrive() -> None:
+    from dreamx_phi_ros.predictor.core import ObservationMemory, Plan
+    from dreamx_phi_ros.predictor.node import Observation
+
+    class Arriving(ObservationMemory[Observation]):
+        """An image arrives right after each lookup, as the camera's callback may, on the
+        executor thread, while the model thread looks up a batch."""
+
+        def at(self, stamp_ns: int) -> tuple[Observation, bool] | None:
+            found = super().at(stamp_ns)
+            self.add(len(self) + 1, Observation(np.zeros((12, 16, 3), np.uint8), len(self) + 1, "c"))
+            return found
+
+        def at_each(self, stamps_ns: list[int]) -> list[tuple[Observation, bool] | None]:
+            found = super().at_each(stamps_ns)
+            self.add(len(self) + 1, Observation(np.zeros((12, 16, 3), np.uint8), len(self) + 1, "c"))
+            return found
+
+    with start(EncodingPredictor(max_frames=5), warmup=False) as (node, _):
+        node._observations = Arriving(30)
+        node._observations.add(1, Observation(np.zeros((12, 16, 3), np.uint8), 1, "c"))
+        plans = [Plan(stamp_ns=10**9 + k, period_ns=1, poses=np.zeros((2, 3, 4, 4)),
+                      grippers=np.zeros((2, 3)), received_s=0.0) for k in range(3)]
+        groups = node._observed(plans)  # all newer than every image: the newest, one for all
+        assert [(len(p), o.stamp_ns) for p, o in groups] == [(3, 1)]
+
+
+def test_a_volatile_goal_publisher_is_no_incompatible_qos_warning(
+        capfd: pytest.CaptureFixture[str]) -> None:
+    from rclpy.node import Node
+
+    from dreamx_phi_ros.predictor.node import goal_qos
+
+    def planner(context: Context) -> Node:
+        node = Node("volatile_planner", context=context)
+        node.goal = node.create_publisher(Image, "goal/image", goal_qos())  # type: ignore[attr-defined]
+        return node
+
+    overrides = [Parameter("goal_topic", value="goal/image"), Parameter("warmup", value=False)]
+
+    def factory(context: Context) -> PredictorNode:
+        return PredictorNode(predictor=EncodingPredictor(max_frames=5), context=context,
+                             parameter_overrides=overrides)
+
+    with ros_graph(factory, planner) as (node, publisher):
+        wait_for(lambda: node.counters.get("goal_volatile_publishers") == 1,
+                 what="the transient-local subscription's incompatible-QoS event")
+        publisher.goal.publish(rgb_message(0, 0, height=12, width=16))
+        wait_for(lambda: node._goal is not None, what="the goal, on the volatile subscription")
+    logged = capfd.readouterr().err
+    assert "[predictor]: New publisher discovered on topic 'goal/image'" not in logged
+
+
+def test_a_plan_older_than_the_memory_names_both_causes(monkeypatch: pytest.MonkeyPatch) -> None:
+    from dreamx_phi_ros.predictor.core import Plan
+    from dreamx_phi_ros.predictor.node import Observation
+
+    with start(EncodingPredictor(max_frames=5), warmup=False, observation_memory=2) as (node, _):
+        warned: list[str] = []
+        monkeypatch.setattr(node, "_bad_input", lambda counter, message: warned.append(message))
+        for stamp in (5, 6):
+            node._observations.add(stamp, Observation(np.zeros((12, 16, 3), np.uint8), stamp, "c"))
+        plan = Plan(stamp_ns=1, period_ns=1, poses=np.zeros((2, 3, 4, 4)),
+                    grippers=np.zeros((2, 3)), received_s=0.0)
+        ((plans, observation),) = node._observed([plan])
+        assert (plans, observation.stamp_ns) == ([plan], 6)
+        # a plan that waited in the queue while its image left the memory, not only a clock
+        assert "another clock than the camera, or did it wait longer" in warned[0]
+        assert "raise observation_memory" in warned[0]
