@@ -176,8 +176,9 @@ def run_live(checkpoint: Path, out: Path, *, seconds: float, camera: str, task: 
 
 
 def live_summary(seconds: float, values: dict[str, Any], out: Path) -> str:
-    """The live demo's closing line: where every received plan went (served, each drop reason,
-    still queued when the demo stopped), so that the counts add up to the plans received."""
+    """The live demo's closing line: the plans received, served, dropped (by reason) and still
+    queued when the demo stopped. On the simulator's graph, where no plan is partial, invalid
+    or failed by the model, they add up to the plans received."""
     drops = ", ".join(f"{reason} {values.get(f'plans_dropped_{reason}', 0)}"
                       for reason in ("stale", "overflow", "partial", "invalid", "no_image"))
     return (f"live for {seconds:.0f} s: {values['plans_received']} plans received, "

@@ -79,8 +79,8 @@ def warn_dataset_not_held_out(dataset: Path, episodes: list[int]) -> None:
         bag = bag_of.get(episode, "")
         # datasets converted before the report held custom_data: the bag itself, where it is
         # (a relative path was relative to where the converter ran, often the dataset's folder)
-        seed = (recorded.get(bag) or custom_data(Path(bag))
-                or custom_data(dataset.parent / bag)).get("dreamx.seed")
+        seed = (recorded.get(bag) or (custom_data(Path(bag)) or custom_data(dataset.parent / bag)
+                                      if bag else {})).get("dreamx.seed")
         if seed is None or not seed.lstrip("-").isdigit():
             unknown.append(f"{episode}")
         elif int(seed) not in HELD_OUT_SEEDS:
