@@ -97,6 +97,7 @@ def run_live(checkpoint: Path, out: Path, *, seconds: float, camera: str, task: 
     from rclpy.parameter import Parameter
     from sensor_msgs.msg import Image
 
+    from dreamx_phi_ros.launch_spec import LIVE_PREDICTOR
     from dreamx_phi_ros.predictor import output
     from dreamx_phi_ros.predictor.api import load_predictor
     from dreamx_phi_ros.predictor.node import PredictorNode, make_executor, qos_profile
@@ -119,7 +120,7 @@ def run_live(checkpoint: Path, out: Path, *, seconds: float, camera: str, task: 
                  f"observation/image/compressed:=observation/{camera}/image/compressed"]
         node = PredictorNode(predictor=predictor, cli_args=remap, parameter_overrides=[
             Parameter("image_transport", value="compressed"),
-            Parameter("max_plan_age", value=1.0)])
+            *(Parameter(name, value=value) for name, value in LIVE_PREDICTOR.items())])
         monitor = Node("demo_monitor")
         last: dict[str, Any] = {}
         lock = threading.Lock()

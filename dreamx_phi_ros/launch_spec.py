@@ -31,8 +31,11 @@ __all__ = ["LIVE_ARGUMENTS", "PREDICTOR_ARGUMENTS", "LaunchSpecError", "NodeSpec
 PACKAGE = "dreamx_phi_ros"
 PREDICTOR_IMAGE = "observation/image"
 """The predictor's raw camera subscription; the compressed one is this plus ``/compressed``."""
-LIVE_PLAN_AGE_S = 1.0
-"""The live graph's ``max_plan_age``: the simulator plans every tick, so older plans are moot."""
+LIVE_PREDICTOR: dict[str, Any] = {"max_plan_age": 1.0, "plan_queue_depth": 1, "max_batch": 1}
+"""The predictor's settings on the live graph (also `dreamx-phi demo --live`'s): the simulator
+plans every tick, each plan from its own image, faster than a CPU rollout, so each rollout takes
+the newest plan (a newer one replaces a waiting one, counted as `overflow`) and older plans are
+moot."""
 
 
 class LaunchSpecError(DreamXError):
@@ -134,7 +137,7 @@ def live_specs(*, checkpoint: str = "", task: str = "transfer_cube", variant: st
     },))
     predictor = predictor_spec(checkpoint=str(folder), image_transport="compressed",
                                camera=f"observation/{camera}/image",
-                               extra={"max_plan_age": LIVE_PLAN_AGE_S})
+                               extra=LIVE_PREDICTOR)
     return sim, predictor
 
 

@@ -75,7 +75,8 @@ def test_the_live_graph_follows_the_shipped_model() -> None:
         "observation/image": f"observation/{camera}/image",
         "observation/image/compressed": f"observation/{camera}/image/compressed"}
     assert predictor.parameters[-1] == {"checkpoint": str(DEFAULT_MODEL),
-                                        "image_transport": "compressed", "max_plan_age": 1.0}
+                                        "image_transport": "compressed", "max_plan_age": 1.0,
+                                        "plan_queue_depth": 1, "max_batch": 1}
     assert _parameter_names(sim) <= KNOWN["sim"]
     assert _parameter_names(predictor) <= KNOWN["predictor"]
 
