@@ -297,7 +297,7 @@ def run(args: argparse.Namespace) -> int:
     features = layout.build_features(
         [k for k, _, _ in keys],
         first.meta["shapes"],
-        ep_mod.state_names(list(topic_map.arms)),
+        layout.state_names(list(topic_map.arms)),
         extras,
         extra_dims,
     )

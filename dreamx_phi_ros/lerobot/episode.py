@@ -36,13 +36,7 @@ from dreamx_phi_ros.lerobot.errors import BagError
 from dreamx_phi_ros.lerobot.topics import StreamConfig, TopicMap
 from dreamx_phi_ros.lerobot.video import Picture, VideoConfig, VideoEncoder
 
-STATE_PARTS = ("x", "y", "z", "qx", "qy", "qz", "qw", "gripper")
 _NS = 1_000_000_000
-
-
-def state_names(arms: list[str]) -> list[str]:
-    """Names of the observation.state / action entries, in order."""
-    return [f"{arm}_{part}" for arm in arms for part in STATE_PARTS]
 
 
 def video_keys(topic_map: TopicMap, optional: dict[str, bool]) -> list[tuple[str, str, str]]:

@@ -28,6 +28,13 @@ DEFAULT_FEATURES: dict[str, dict[str, Any]] = {
     "task_index": {"dtype": "int64", "shape": [1], "names": None},
 }
 CHUNKS_SIZE = 1000
+STATE_PARTS = ("x", "y", "z", "qx", "qy", "qz", "qw", "gripper")
+"""The values of one arm in ``observation.state`` and ``action``, in order (docs/convert.md)."""
+
+
+def state_names(arms: list[str]) -> list[str]:
+    """Names of the observation.state / action entries, in order."""
+    return [f"{arm}_{part}" for arm in arms for part in STATE_PARTS]
 INFO_PATH = "meta/info.json"
 REPORT_PATH = "meta/conversion.json"
 

@@ -25,7 +25,9 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from dreamx_phi_ros.lerobot.errors import ConfigError, DatasetError
+from dreamx_phi_ros.lerobot.layout import state_names
 from dreamx_phi_ros.lerobot.video import decode_at
+from msg_adapters.errors import PoseError
 from msg_adapters.pose import quaternions_to_rotations
 
 
@@ -68,12 +70,14 @@ class ClipConfig:
             raise ConfigError(f"plan_poses={self.plan_poses!r}: expected 'action' or 'state'")
 
 
-def state_to_plan(state: np.ndarray, arms: list[str]) -> tuple[np.ndarray, np.ndarray]:
-    """(N, 8 * arms) state rows -> poses (arms, N, 4, 4) and grippers (arms, N)."""
+def state_to_plan(state: np.ndarray, arms: list[str], *, what: str = "observation.state"
+                  ) -> tuple[np.ndarray, np.ndarray]:
+    """(N, 8 * arms) state (or action) rows -> poses (arms, N, 4, 4) and grippers (arms, N);
+    ``what`` names the rows in the error of a quaternion that is not a unit one."""
     n = state.shape[0]
     per_arm = state.reshape(n, len(arms), 8).transpose(1, 0, 2).astype(np.float64)
     poses = np.zeros((len(arms), n, 4, 4))
-    poses[..., :3, :3] = quaternions_to_rotations(per_arm[..., 3:7], what="observation.state")
+    poses[..., :3, :3] = quaternions_to_rotations(per_arm[..., 3:7], what=what)
     poses[..., :3, 3] = per_arm[..., :3]
     poses[..., 3, 3] = 1.0
     return poses, per_arm[..., 7]
@@ -113,6 +117,17 @@ class ClipReader:
                 "(8 values per arm, named <arm>_<value>: convert the dataset with "
                 "`dreamx-phi convert`)")
         self.arms = list(dict.fromkeys(n.rsplit("_", 1)[0] for n in names))
+        expected = state_names(self.arms)
+        if names != expected:
+            raise DatasetError(
+                f"{info_path}: 'observation.state' has the names {names}; the clips' plans read "
+                f"8 values per arm, {expected} (convert the dataset with `dreamx-phi convert`)")
+        action = features.get("action")
+        if not isinstance(action, dict) or action.get("names") != names:
+            what = "no feature" if action is None else "a feature with other names than the state for"
+            raise DatasetError(
+                f"{info_path}: {what} 'action'; the clips read the commanded poses and openings "
+                f"from it, named as the state ({expected})")
         report = self.root / "meta/conversion.json"
         meta = json.loads(report.read_text(encoding="utf-8")) if report.exists() else {}
         self.depth_max_m = float(meta.get("depth_max_m", 2.0))
@@ -209,15 +224,21 @@ class ClipReader:
             "action": rows["action"].astype(np.float32),
             "task": self.tasks[int(rows["task_index"][0])],
         }
-        clip["plan.poses"], clip["plan.grippers"] = state_to_plan(rows["observation.state"], self.arms)
-        if "action" in (self.config.plan_gripper, self.config.plan_poses):
-            # the command for frame k's time: the action row of frame k - 1
-            commanded = self._rows(e, np.maximum(frames - 1, 0))["action"]
-            poses, grippers = state_to_plan(commanded, self.arms)
-            if self.config.plan_gripper == "action":
-                clip["plan.grippers"] = grippers.copy()
-            if self.config.plan_poses == "action":
-                clip["plan.poses"] = poses
+        episode = int(self.episodes[e]["episode_index"])
+        where = f"{self.root}: episode {episode}, frames {frames[0]}-{frames[-1]}:"
+        try:
+            clip["plan.poses"], clip["plan.grippers"] = state_to_plan(
+                rows["observation.state"], self.arms, what=f"{where} observation.state")
+            if "action" in (self.config.plan_gripper, self.config.plan_poses):
+                # the command for frame k's time: the action row of frame k - 1
+                commanded = self._rows(e, np.maximum(frames - 1, 0))["action"]
+                poses, grippers = state_to_plan(commanded, self.arms, what=f"{where} action")
+                if self.config.plan_gripper == "action":
+                    clip["plan.grippers"] = grippers.copy()
+                if self.config.plan_poses == "action":
+                    clip["plan.poses"] = poses
+        except PoseError as error:
+            raise DatasetError(str(error)) from None
         for key in self.video_keys:
             path, from_ts = self._video(e, key)
             times = [from_ts + float(f) / self.fps for f in frames]
