@@ -171,6 +171,10 @@ def installed_params_file() -> str:
     except PackageNotFoundError as exc:
         raise LaunchSpecError(f"{PACKAGE} is not in the ament index (AMENT_PREFIX_PATH): pass "
                               "params_file:=FILE") from exc
+    except OSError as exc:  # ament_index_python's error for an unset AMENT_PREFIX_PATH
+        raise LaunchSpecError("AMENT_PREFIX_PATH is not set, so the installed predictor.yaml "
+                              "cannot be found: source the install's setup script or pass "
+                              "params_file:=FILE") from exc
 
 
 def predictor_from_arguments(values: Mapping[str, str]) -> list[NodeSpec]:

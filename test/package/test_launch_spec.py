@@ -120,6 +120,9 @@ def test_the_launch_arguments_reach_the_nodes(tmp_path: Path) -> None:
 
 def test_an_empty_params_file_is_the_installed_one(monkeypatch: pytest.MonkeyPatch,
                                                     tmp_path: Path) -> None:
+    monkeypatch.delenv("AMENT_PREFIX_PATH", raising=False)
+    with pytest.raises(LaunchSpecError, match="AMENT_PREFIX_PATH is not set"):
+        predictor_from_arguments(_defaults(PREDICTOR_ARGUMENTS))
     monkeypatch.setenv("AMENT_PREFIX_PATH", str(tmp_path))
     with pytest.raises(LaunchSpecError, match="not in the ament index"):
         predictor_from_arguments(_defaults(PREDICTOR_ARGUMENTS))
