@@ -347,6 +347,16 @@ class PlanQueue:
             self._plans = deque(rest)
             return batch, stale
 
+    def put_back(self, plans: list[Plan]) -> list[Plan]:
+        """Return taken plans to the front of the queue, in order (the model ran only part of a
+        batch); returns the oldest ones that no longer fit, as :meth:`push` drops them."""
+        with self._lock:
+            self._plans.extendleft(reversed(plans))
+            dropped: list[Plan] = []
+            while len(self._plans) > self._depth:
+                dropped.append(self._plans.popleft())
+            return dropped
+
 
 T = TypeVar("T")
 
@@ -362,10 +372,14 @@ class ObservationMemory(Generic[T]):
     too, flagged: its stamp is on another clock than the camera's (then no kept image is its
     observation, and the newest is what a node without memory would use), or its image has
     left the memory. An image older than the newest (out of order) is kept in stamp order; one
-    with a stamp already kept replaces it. An image older than every kept one means that the
+    with a stamp already kept replaces it. An image older than every kept one, or older than the
+    newest by more than ``REORDER_GAPS`` typical gaps between kept images, means that the
     camera's clock went back (a simulator or a bag replay restarted): the memory starts over
-    from it, rather than dropping every new image until the clock passes the old ones.
+    from it, rather than mixing two runs' images or dropping every new image until the clock
+    passes the old ones.
     """
+
+    REORDER_GAPS = 3
 
     def __init__(self, size: int) -> None:
         if size < 1:
@@ -381,7 +395,7 @@ class ObservationMemory(Generic[T]):
 
     def add(self, stamp_ns: int, item: T) -> None:
         with self._lock:
-            if self._stamps and stamp_ns < self._stamps[0]:  # the clock went back: start over
+            if self._went_back(stamp_ns):
                 self._stamps.clear()
                 self._items.clear()
             index = bisect.bisect_right(self._stamps, stamp_ns)
@@ -392,6 +406,14 @@ class ObservationMemory(Generic[T]):
             self._items.insert(index, item)
             if len(self._items) > self._size:
                 del self._stamps[0], self._items[0]
+
+    def _went_back(self, stamp_ns: int) -> bool:
+        if not self._stamps or stamp_ns < self._stamps[0]:
+            return bool(self._stamps)
+        if len(self._stamps) < 2:
+            return False
+        gaps = sorted(b - a for a, b in zip(self._stamps, self._stamps[1:], strict=False))
+        return self._stamps[-1] - stamp_ns > self.REORDER_GAPS * gaps[len(gaps) // 2]
 
     def at(self, stamp_ns: int) -> tuple[T, bool] | None:
         """``(observation, kept)``: the last one at or before ``stamp_ns``; None when there is

@@ -407,19 +407,30 @@ class PredictorNode(Node):
                 if not instruction:
                     self._bad_input("instruction_missing", "no instruction yet; predicting with "
                                     "an empty one (set default_instruction)")
-            for plans, observation in self._observed(batch):
-                self._run(plans, observation, instruction)
+            taken = self._observed(batch)
+            if taken is not None:
+                self._run(*taken, instruction)
 
-    def _observed(self, batch: list[Plan]) -> list[tuple[list[Plan], Observation]]:
-        """The batch split by the observation each plan is predicted from (the last image at or
-        before its stamp), in order; plans with no image at all are dropped."""
-        groups: dict[int, tuple[list[Plan], Observation]] = {}
+    def _observed(self, batch: list[Plan]) -> tuple[list[Plan], Observation] | None:
+        """The first plan's observation (the last image at or before its stamp) and the plans
+        of the batch that share it. One model call per take: plans of other observations go
+        back to the queue, so that their age and a close are checked again before they run.
+        Plans with no image at all are dropped."""
         found_each = self._observations.at_each([plan.stamp_ns for plan in batch])
+        chosen: Observation | None = None
+        plans: list[Plan] = []
+        later: list[Plan] = []
         for plan, found in zip(batch, found_each, strict=True):
             if found is None:
                 self._drop(plan.stamp_ns, "no_image", "plan arrived before any camera image")
                 continue
             observation, kept = found
+            if chosen is None:
+                chosen = observation
+            if observation.stamp_ns != chosen.stamp_ns:
+                later.append(plan)
+                continue
+            plans.append(plan)
             if not kept and self.config.observation_memory > 1:
                 self._bad_input("observation_not_kept", f"plan {plan.stamp_ns} is older than "
                                 f"every kept camera image (observation_memory="
@@ -427,8 +438,9 @@ class PredictorNode(Node):
                                 f"clock than the camera, or did it wait longer than that many "
                                 f"images take to arrive (then raise observation_memory)? "
                                 f"Predicting from the newest, {observation.stamp_ns}")
-            groups.setdefault(observation.stamp_ns, ([], observation))[0].append(plan)
-        return list(groups.values())
+        for plan in self._queue.put_back(later):
+            self._drop(plan.stamp_ns, "overflow", "plan queue full; dropped the oldest plan")
+        return None if chosen is None else (plans, chosen)
 
     def _run(self, batch: list[Plan], observation: Observation, instruction: str) -> None:
         started = time.monotonic()

@@ -254,6 +254,20 @@ def test_queue_overflow_drops_the_oldest() -> None:
     assert dropped.stamp_ns == 1
 
 
+def test_queue_takes_back_plans_at_its_front() -> None:
+    queue = PlanQueue(depth=3)
+    for stamp in (1, 2, 3):
+        queue.push(_plan(stamp, 0.0))
+    batch, _ = queue.take(now_s=0.0, max_age_s=1.0, max_batch=2)
+    queue.push(_plan(4, 0.0))
+    queue.push(_plan(5, 0.0))
+    dropped = queue.put_back(batch[1:])  # 2 back in front of 3, 4, 5: one too many
+    assert [p.stamp_ns for p in dropped] == [2]
+    assert queue.put_back([]) == []
+    batch, _ = queue.take(now_s=0.0, max_age_s=1.0, max_batch=8)
+    assert [p.stamp_ns for p in batch] == [3, 4, 5]
+
+
 def test_rate_limiter_lets_one_warning_through_per_period_and_counts_the_rest() -> None:
     limiter = RateLimiter(period_s=1.0)
     assert limiter.allow("x", 0.0) == 0
@@ -292,6 +306,16 @@ def test_observation_memory_starts_over_when_the_cameras_clock_goes_back() -> No
     assert memory.at(2) == ("new 1", True)
     memory.add(2, "new 2")
     assert memory.at(5) == ("new 2", True)
+    # A restart into the kept window: more than REORDER_GAPS frame gaps behind the newest image
+    # is a clock that went back, not an image that came late; the old run's images leave.
+    window: ObservationMemory[str] = ObservationMemory(10)
+    for stamp in range(50, 110, 10):
+        window.add(stamp, f"old {stamp}")
+    window.add(75, "late 75")  # 2.5 gaps behind: out of order, kept
+    assert len(window) == 7
+    window.add(60, "new 60")  # 4 gaps behind: the clock went back
+    assert len(window) == 1
+    assert window.at(95) == ("new 60", True)
     single: ObservationMemory[str] = ObservationMemory(1)  # 1: always the last image received
     single.add(70, "old")
     single.add(1, "new")

@@ -502,8 +502,28 @@ def test_a_batch_keeps_one_observation_while_images_arrive() -> None:
         node._observations.add(1, Observation(np.zeros((12, 16, 3), np.uint8), 1, "c"))
         plans = [Plan(stamp_ns=10**9 + k, period_ns=1, poses=np.zeros((2, 3, 4, 4)),
                       grippers=np.zeros((2, 3)), received_s=0.0) for k in range(3)]
-        groups = node._observed(plans)  # all newer than every image: the newest, one for all
-        assert [(len(p), o.stamp_ns) for p, o in groups] == [(3, 1)]
+        taken = node._observed(plans)  # all newer than every image: the newest, one for all
+        assert taken is not None
+        assert (len(taken[0]), taken[1].stamp_ns) == (3, 1)
+
+
+def test_plans_of_another_observation_wait_for_the_next_model_call() -> None:
+    # One model call per take: the plans of a later image go back to the queue, where their age
+    # and a close are checked again, rather than running one call after another unchecked.
+    from dreamx_phi_ros.predictor.core import Plan
+    from dreamx_phi_ros.predictor.node import Observation
+
+    with start(EncodingPredictor(max_frames=5), warmup=False) as (node, _):
+        for stamp in (5, 10):
+            node._observations.add(stamp, Observation(np.zeros((12, 16, 3), np.uint8), stamp, "c"))
+        plans = [Plan(stamp_ns=stamp, period_ns=1, poses=np.zeros((2, 3, 4, 4)),
+                      grippers=np.zeros((2, 3)), received_s=0.0) for stamp in (6, 11, 7)]
+        taken = node._observed(plans)
+        assert taken is not None
+        assert ([p.stamp_ns for p in taken[0]], taken[1].stamp_ns) == ([6, 7], 5)
+        assert len(node._queue) == 1
+        later, stale = node._queue.take(0.0, 1.0, 8)
+        assert ([p.stamp_ns for p in later], stale) == ([11], [])
 
 
 def test_a_volatile_goal_publisher_is_no_incompatible_qos_warning(
@@ -543,7 +563,9 @@ def test_a_plan_older_than_the_memory_names_both_causes(monkeypatch: pytest.Monk
             node._observations.add(stamp, Observation(np.zeros((12, 16, 3), np.uint8), stamp, "c"))
         plan = Plan(stamp_ns=1, period_ns=1, poses=np.zeros((2, 3, 4, 4)),
                     grippers=np.zeros((2, 3)), received_s=0.0)
-        ((plans, observation),) = node._observed([plan])
+        taken = node._observed([plan])
+        assert taken is not None
+        plans, observation = taken
         assert (plans, observation.stamp_ns) == ([plan], 6)
         # a plan that waited in the queue while its image left the memory, not only a clock
         assert "another clock than the camera, or did it wait longer" in warned[0]
