@@ -25,17 +25,27 @@ Float64Array = npt.NDArray[np.float64]
 
 
 def quaternions_to_rotations(
-    quaternions: npt.ArrayLike, *, norm_tolerance: float = DEFAULT_NORM_TOLERANCE, what: str = "pose"
+    quaternions: npt.ArrayLike, *, norm_tolerance: float = DEFAULT_NORM_TOLERANCE, what: str = "pose",
+    names: Sequence[str] | None = None,
 ) -> Float64Array:
-    """(..., 4) quaternions (x, y, z, w) -> (..., 3, 3) rotation matrices, after the policy check."""
+    """(..., 4) quaternions (x, y, z, w) -> (..., 3, 3) rotation matrices, after the policy check.
+
+    An error names the bad quaternion as ``what[i]`` (its flat index), or ``what names[i]``.
+    """
     q = np.asarray(quaternions, dtype=np.float64)
     if q.shape[-1:] != (4,):
         raise PoseError(f"{what}: quaternions must have shape (..., 4), got {q.shape}")
+    if names is not None and len(names) != q.size // 4:
+        raise ValueError(f"{len(names)} names for {q.size // 4} quaternions")
+
+    def orientation(index: int) -> str:
+        return f"{what}[{index}].orientation" if names is None else f"{what} {names[index]}: orientation"
+
     finite = np.isfinite(q).all(axis=-1)
     if not finite.all():
         index = int(np.flatnonzero(~finite.reshape(-1))[0])
         raise PoseError(
-            f"{what}[{index}].orientation has a NaN or infinite component "
+            f"{orientation(index)} has a NaN or infinite component "
             f"{q.reshape(-1, 4)[index].tolist()}; expected a finite unit quaternion (x, y, z, w)"
         )
     norms = np.linalg.norm(q, axis=-1)
@@ -43,7 +53,7 @@ def quaternions_to_rotations(
     if bad.any():
         index = int(np.flatnonzero(bad.reshape(-1))[0])
         raise PoseError(
-            f"{what}[{index}].orientation has norm {norms.reshape(-1)[index]:.6g}; expected a unit "
+            f"{orientation(index)} has norm {norms.reshape(-1)[index]:.6g}; expected a unit "
             f"quaternion (|norm - 1| <= {norm_tolerance})"
         )
     x, y, z, w = np.moveaxis(q / norms[..., None], -1, 0)

@@ -16,6 +16,7 @@ targets are in ``action``; ``ClipConfig.plan_poses`` takes the poses from there 
 from __future__ import annotations
 
 import json
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal
@@ -70,14 +71,17 @@ class ClipConfig:
             raise ConfigError(f"plan_poses={self.plan_poses!r}: expected 'action' or 'state'")
 
 
-def state_to_plan(state: np.ndarray, arms: list[str], *, what: str = "observation.state"
-                  ) -> tuple[np.ndarray, np.ndarray]:
+def state_to_plan(state: np.ndarray, arms: list[str], *, what: str = "observation.state",
+                  frames: Sequence[int] | None = None) -> tuple[np.ndarray, np.ndarray]:
     """(N, 8 * arms) state (or action) rows -> poses (arms, N, 4, 4) and grippers (arms, N);
-    ``what`` names the rows in the error of a quaternion that is not a unit one."""
+    ``what`` and each row's frame index (``frames``) name the row and arm in the error of a
+    quaternion that is not a unit one."""
     n = state.shape[0]
     per_arm = state.reshape(n, len(arms), 8).transpose(1, 0, 2).astype(np.float64)
+    names = None if frames is None else [f"row of frame {int(f)} ({arm} arm)"
+                                         for arm in arms for f in frames]
     poses = np.zeros((len(arms), n, 4, 4))
-    poses[..., :3, :3] = quaternions_to_rotations(per_arm[..., 3:7], what=what)
+    poses[..., :3, :3] = quaternions_to_rotations(per_arm[..., 3:7], what=what, names=names)
     poses[..., :3, 3] = per_arm[..., :3]
     poses[..., 3, 3] = 1.0
     return poses, per_arm[..., 7]
@@ -228,11 +232,14 @@ class ClipReader:
         where = f"{self.root}: episode {episode}, frames {frames[0]}-{frames[-1]}:"
         try:
             clip["plan.poses"], clip["plan.grippers"] = state_to_plan(
-                rows["observation.state"], self.arms, what=f"{where} observation.state")
+                rows["observation.state"], self.arms, what=f"{where} observation.state",
+                frames=rows["frame_index"].tolist())
             if "action" in (self.config.plan_gripper, self.config.plan_poses):
                 # the command for frame k's time: the action row of frame k - 1
-                commanded = self._rows(e, np.maximum(frames - 1, 0))["action"]
-                poses, grippers = state_to_plan(commanded, self.arms, what=f"{where} action")
+                command_rows = self._rows(e, np.maximum(frames - 1, 0))
+                poses, grippers = state_to_plan(command_rows["action"], self.arms,
+                                                what=f"{where} action",
+                                                frames=command_rows["frame_index"].tolist())
                 if self.config.plan_gripper == "action":
                     clip["plan.grippers"] = grippers.copy()
                 if self.config.plan_poses == "action":

@@ -92,6 +92,20 @@ def test_non_unit_quaternion_is_rejected(flavour: str) -> None:
         pose_to_matrix(_pose(flavour, (0.0, 0.0, 0.0, 2.0)))
 
 
+def test_a_bad_quaternion_is_named_by_its_index_or_its_name() -> None:
+    from msg_adapters.pose import quaternions_to_rotations
+
+    q = np.tile([0.0, 0.0, 0.0, 1.0], (2, 3, 1))
+    q[1, 0] = 0.0  # flat index 3
+    with pytest.raises(PoseError, match=r"^plan\[3\]\.orientation has norm 0"):
+        quaternions_to_rotations(q, what="plan")
+    names = [f"frame {f} ({arm} arm)" for arm in ("left", "right") for f in (7, 8, 9)]
+    with pytest.raises(PoseError, match=r"^plan frame 7 \(right arm\): orientation has norm 0"):
+        quaternions_to_rotations(q, what="plan", names=names)
+    with pytest.raises(ValueError, match="2 names for 6 quaternions"):
+        quaternions_to_rotations(q, names=names[:2])
+
+
 def test_tolerance_is_a_parameter(flavour: str) -> None:
     pose = _pose(flavour, (0.0, 0.0, 0.0, 1.05))
     with pytest.raises(PoseError, match="norm 1.05"):

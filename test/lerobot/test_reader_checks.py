@@ -62,6 +62,6 @@ def test_a_bad_action_quaternion_names_the_action_rows(converted: Path) -> None:
     measured = ClipReader(converted, ClipConfig(frames=2, video_keys=(), plan_gripper="state"))
     assert np.isfinite(measured[1]["plan.poses"]).all()  # the state rows are fine
     commanded = ClipReader(converted, ClipConfig(frames=2, video_keys=()))
-    with pytest.raises(DatasetError, match=r"episode 0, frames 1-3: action\[\d+\]\.orientation has "
-                                           r"norm 0"):
+    with pytest.raises(DatasetError, match=r"episode 0, frames 1-3: action row of frame 2 \(left "
+                                           r"arm\): orientation has norm 0"):
         commanded[1]
