@@ -88,7 +88,7 @@ def camera_remappings(subscription: str, camera: str) -> tuple[tuple[str, str], 
 
 
 def predictor_spec(*, checkpoint: str = "", params_file: str = "", camera: str = "",
-                   image_transport: str = "", device: str = "", use_sim_time: bool = False,
+                   image_transport: str = "", device: str = "", use_sim_time: bool | None = None,
                    extra: dict[str, Any] | None = None) -> NodeSpec:
     """The predictor node: ``params_file`` first, then each argument that is set (an empty one
     leaves the file's value, or the node's default, in place), then ``extra`` parameters."""
@@ -101,8 +101,8 @@ def predictor_spec(*, checkpoint: str = "", params_file: str = "", camera: str =
         overrides["image_transport"] = image_transport
     if device:
         overrides["device"] = device
-    if use_sim_time:
-        overrides["use_sim_time"] = True
+    if use_sim_time is not None:
+        overrides["use_sim_time"] = use_sim_time
     overrides.update(extra or {})
     parameters: tuple[str | dict[str, Any], ...] = (
         *((params_file,) if params_file else ()), *((overrides,) if overrides else ()))
@@ -150,7 +150,7 @@ PREDICTOR_ARGUMENTS: Arguments = {
     "camera": ("", "base image topic of the camera (compressed on <camera>/compressed)"),
     "image_transport": ("", "raw or compressed; empty: the parameters file's"),
     "device": ("", "torch device; empty: the parameters file's"),
-    "use_sim_time": ("false", "follow /clock"),
+    "use_sim_time": ("", "true: follow /clock; false: the system clock"),
 }
 LIVE_ARGUMENTS: Arguments = {
     "checkpoint": ("", "model folder; empty: the model shipped with the package"),
@@ -183,7 +183,8 @@ def predictor_from_arguments(values: Mapping[str, str]) -> list[NodeSpec]:
                            params_file=values["params_file"] or installed_params_file(),
                            camera=values["camera"], image_transport=values["image_transport"],
                            device=values["device"],
-                           use_sim_time=flag("use_sim_time", values["use_sim_time"]))]
+                           use_sim_time=(flag("use_sim_time", values["use_sim_time"])
+                                         if values["use_sim_time"] else None))]
 
 
 def live_from_arguments(values: Mapping[str, str]) -> list[NodeSpec]:

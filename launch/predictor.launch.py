@@ -7,7 +7,7 @@ Arguments (`name:=value`; an empty one keeps the parameters file's value):
   camera           the camera's base image topic (raw on it, compressed on <camera>/compressed)
   image_transport  raw | compressed
   device           torch device (cpu, cuda, cuda:1, ...)
-  use_sim_time     true | false
+  use_sim_time     true | false; "" = the parameters file's value (else false)
 
 Example: `ros2 launch dreamx_phi_ros predictor.launch.py camera:=/camera/color/image_raw
 image_transport:=compressed`. The wiring is `dreamx_phi_ros.launch_spec.predictor_from_arguments`.

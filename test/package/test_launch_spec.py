@@ -109,6 +109,11 @@ def test_the_launch_arguments_reach_the_nodes(tmp_path: Path) -> None:
     (spec,) = predictor_from_arguments(values)
     assert spec.parameters == ("p.yaml", {"use_sim_time": True})
     assert spec.remappings[0] == ("observation/image", "/cam/image")
+    # false is written too: it overrides a parameters file that turns sim time on
+    (spec,) = predictor_from_arguments({**values, "use_sim_time": "false"})
+    assert spec.parameters == ("p.yaml", {"use_sim_time": False})
+    (spec,) = predictor_from_arguments({**values, "use_sim_time": ""})
+    assert spec.parameters == ("p.yaml",)
     with pytest.raises(LaunchSpecError, match="use_sim_time:='1'"):
         predictor_from_arguments({**values, "use_sim_time": "1"})
     sim, _ = live_from_arguments({**_defaults(LIVE_ARGUMENTS), "seed": "3", "rate": "2"})
