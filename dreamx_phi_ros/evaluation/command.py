@@ -59,6 +59,14 @@ def warn_not_held_out(cs: CandidateSet) -> None:
               "held-out figures", file=sys.stderr)
 
 
+def _seed(text: object) -> int | None:
+    """A recorded ``dreamx.seed`` as an integer; None when it is missing or not an integer."""
+    try:
+        return int(str(text)) if text is not None else None
+    except ValueError:
+        return None
+
+
 def warn_dataset_not_held_out(dataset: Path, episodes: list[int]) -> None:
     """Warn when a clip comes from an episode whose bag's seed is outside the held-out range, or
     whose seed the dataset does not record (`meta/conversion.json`, the bags' ``custom_data``)."""
@@ -78,12 +86,13 @@ def warn_dataset_not_held_out(dataset: Path, episodes: list[int]) -> None:
     for episode in sorted(set(episodes)):
         bag = bag_of.get(episode, "")
         # datasets converted before the report held custom_data: the bag itself, where it is
-        # (a relative path was relative to where the converter ran, often the dataset's folder)
-        seed = (recorded.get(bag) or (custom_data(Path(bag)) or custom_data(dataset.parent / bag)
-                                      if bag else {})).get("dreamx.seed")
-        if seed is None or not seed.lstrip("-").isdigit():
+        # (a relative path was relative to where the converter ran, often the dataset's parent)
+        data = recorded.get(bag) or (custom_data(Path(bag)) or custom_data(dataset.parent / bag)
+                                     if bag else {})
+        seed = _seed(data.get("dreamx.seed") if isinstance(data, dict) else None)
+        if seed is None:
             unknown.append(f"{episode}")
-        elif int(seed) not in HELD_OUT_SEEDS:
+        elif seed not in HELD_OUT_SEEDS:
             outside.append(f"{episode} (seed {seed})")
     if outside:
         print(f"warning: {dataset}: clips from episodes {', '.join(outside)}, outside the held-out "

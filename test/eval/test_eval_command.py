@@ -688,15 +688,17 @@ def test_clips_from_episodes_outside_the_held_out_seeds_are_warned_about(
     (tmp_path / "ds" / "meta" / "conversion.json").write_text(json.dumps({
         "bags": [{"bag": "b/train", "custom_data": {"dreamx.seed": "10001"}},
                  {"bag": "b/held", "custom_data": {"dreamx.seed": "90002"}},
-                 {"bag": "b/plain"}],
+                 {"bag": "b/plain"}, {"bag": "b/odd", "custom_data": {"dreamx.seed": "--5"}},
+                 {"bag": "b/list", "custom_data": ["dreamx.seed"]}],
         "episodes": [{"episode_index": 0, "bag": "b/train"}, {"episode_index": 1, "bag": "b/held"},
-                     {"episode_index": 2, "bag": "b/plain"}]}))
+                     {"episode_index": 2, "bag": "b/plain"}, {"episode_index": 3, "bag": "b/odd"},
+                     {"episode_index": 4, "bag": "b/list"}]}))
     warn_dataset_not_held_out(tmp_path / "ds", [1, 1])
     assert capsys.readouterr().err == ""
-    warn_dataset_not_held_out(tmp_path / "ds", [0, 1, 2])
+    warn_dataset_not_held_out(tmp_path / "ds", [0, 1, 2, 3, 4])
     err = capsys.readouterr().err
     assert "clips from episodes 0 (seed 10001), outside the held-out seeds 90000-99999" in err
-    assert "episodes 2 record no seed" in err
+    assert "episodes 2, 3, 4 record no seed" in err  # none, not an integer, not a mapping
     # a dataset converted before the report held custom_data: the bag beside the dataset
     (tmp_path / "b" / "plain").mkdir(parents=True)
     (tmp_path / "b" / "plain" / "metadata.yaml").write_text(
