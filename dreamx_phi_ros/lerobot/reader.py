@@ -220,15 +220,15 @@ class ClipReader:
         e, start = self._starts[i]
         frames = start + np.arange(self.config.frames + 1) * self.config.stride
         rows = self._rows(e, frames)
+        episode = int(self.episodes[e]["episode_index"])
         clip: dict[str, Any] = {
-            "episode_index": e,
+            "episode_index": episode,
             "frame_index": rows["frame_index"],
             "timestamp": rows["timestamp"],
             "observation.state": rows["observation.state"].astype(np.float32),
             "action": rows["action"].astype(np.float32),
             "task": self.tasks[int(rows["task_index"][0])],
         }
-        episode = int(self.episodes[e]["episode_index"])
         where = f"{self.root}: episode {episode}, frames {frames[0]}-{frames[-1]}:"
         try:
             clip["plan.poses"], clip["plan.grippers"] = state_to_plan(
