@@ -42,6 +42,7 @@ from rclpy.node import Node
 from rclpy.qos import (
     DurabilityPolicy,
     HistoryPolicy,
+    QoSPolicyKind,
     QoSProfile,
     ReliabilityPolicy,
     qos_profile_sensor_data,
@@ -295,8 +296,11 @@ class PredictorNode(Node):
         with self._lock:
             self._goal = goal
 
-    def _on_volatile_goal_publisher(self, _info: Any) -> None:
-        self.counters.add("goal_volatile_publishers")
+    def _on_volatile_goal_publisher(self, info: Any) -> None:
+        # Another mismatch (a best-effort publisher) fails the volatile subscription too, which
+        # warns about it; only a volatile publisher is expected here.
+        if info.last_policy_kind == QoSPolicyKind.DURABILITY:
+            self.counters.add("goal_volatile_publishers")
 
     def _on_instruction(self, msg: String) -> None:
         text = str(msg.data).strip()
