@@ -83,18 +83,27 @@ def _encode_limit(dataset: Path, video: VideoConfig) -> tuple[int, float, float]
                     grid = round(float(episode["start_s"]) * _NS) + np.round(
                         np.arange(length) * (_NS / fps)
                     ).astype(np.int64)
-                    margin = _NS  # a message a second off the grid is used by no frame
-                    stamps, decoded = [], []
+                    margin = _NS  # a message a second off the grid is used by no frame...
+                    stamps, raws, before = [], [], None  # ...but the last one before it may be held
                     for _, _, raw in reader.messages([topic]):
                         stamp = header_stamp_ns(raw)  # camera streams are timed by their header
-                        if not grid[0] - margin <= stamp <= grid[-1] + margin:
-                            continue
-                        msg = reader.deserialize(raw, topic)
-                        picture = _to_picture(
-                            "image" if kind == "images" else kind, msg, float(report["depth_max_m"])
-                        )
+                        if stamp < grid[0] - margin:
+                            if before is None or stamp >= before[0]:
+                                before = (stamp, raw)
+                        elif stamp <= grid[-1] + margin:
+                            stamps.append(stamp)
+                            raws.append(raw)
+                    if before is not None:
+                        stamps.insert(0, before[0])
+                        raws.insert(0, before[1])
+                    if not raws:
+                        raise SystemExit(f"{episode['bag']}: no {topic} message for episode {e}")
+                    decoded = []
+                    for raw in raws:
+                        picture = _to_picture("image" if kind == "images" else kind,
+                                              reader.deserialize(raw, topic),
+                                              float(report["depth_max_m"]))
                         picture.as_yuv()
-                        stamps.append(stamp)
                         decoded.append(picture)
                     pictures = frame_pictures(stamps, decoded, grid, stream["policy"])
                     path = Path(tmp) / f"{e}-{key}.mp4"
