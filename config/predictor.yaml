@@ -28,7 +28,7 @@
     image_qos_depth: 1
     plan_qos: reliable
     plan_qos_depth: 32         # >= the number of candidate plans sent at once
-    output_qos: reliable
+    output_qos: reliable       # prediction/image and /filmstrip; prediction/rollout is always reliable
     output_qos_depth: 64       # per-frame subscribers need depth >= horizon x plans in a batch
     publish_frames: true       # prediction/image: one Image per frame
     publish_filmstrip: true    # prediction/filmstrip: one Image per rollout (T frames stacked)

@@ -104,15 +104,18 @@ def run_live(checkpoint: Path, out: Path, *, seconds: float, camera: str, task: 
     from dreamx_phi_ros.predictor.spinning import SpinThread
     from dreamx_phi_ros.scoring import report
     from dreamx_phi_ros.sim.node import make_node
+    from dreamx_phi_ros.trained_on import frame_period_for, trained_on_of
 
     if out.exists():
         raise DemoError(f"output folder {out} exists already; choose another --out")
     predictor = load_predictor(str(checkpoint), device="cpu", dtype="float32")
     height, width = predictor.image_size
-    # The simulator reads its parameters from the global ROS arguments; the plan horizon is cut
-    # to what the model predicts (pose 0 + plan_horizon poses).
+    # The simulator reads its parameters from the global ROS arguments; its plans are one model
+    # window (pose 0 + plan_horizon poses) at the model's frame period, as `live_specs` sets them.
+    period = frame_period_for(trained_on_of(predictor))
     rclpy.init(args=["demo", "--ros-args", "-p", f"task:={task}", "-p", f"cameras:=[{camera}]",
                      "-p", f"height:={height * 2}", "-p", f"width:={width * 2}",
+                     "-p", f"plan_period:={period!r}",
                      "-p", f"plan_horizon:={int(predictor.max_frames) - 1}"])
     try:
         sim = make_node()

@@ -85,7 +85,9 @@ PARAMETERS: tuple[ParameterSpec, ...] = (
     ParameterSpec("image_qos_depth", 1, "history depth of the camera subscription", 1, 1000),
     ParameterSpec("plan_qos", "reliable", "QoS of the plan subscriptions", choices=QOS_NAMES),
     ParameterSpec("plan_qos_depth", 32, "history depth of each plan subscription", 1, 1000),
-    ParameterSpec("output_qos", "reliable", "QoS of the prediction publishers", choices=QOS_NAMES),
+    ParameterSpec("output_qos", "reliable", "QoS of prediction/image and prediction/filmstrip "
+                  "(prediction/rollout, the completion notices, is always reliable)",
+                  choices=QOS_NAMES),
     ParameterSpec("output_qos_depth", 64, "history depth of the prediction publishers; per-frame "
                   "subscribers need a depth >= the horizon", 1, 10000),
     ParameterSpec("publish_frames", True, "publish prediction/image, one Image per frame"),
