@@ -108,7 +108,9 @@ def run_live(checkpoint: Path, out: Path, *, seconds: float, camera: str, task: 
 
     if out.exists():
         raise DemoError(f"output folder {out} exists already; choose another --out")
-    predictor = load_predictor(str(checkpoint), device="cpu", dtype="float32")
+    # One torch thread, the node's default (`threads: 1`; docs/budgets.md): the node is handed
+    # this predictor, so its own parameter never sets them.
+    predictor = load_predictor(str(checkpoint), device="cpu", dtype="float32", threads=1)
     height, width = predictor.image_size
     # The simulator reads its parameters from the global ROS arguments; its plans are one model
     # window (pose 0 + plan_horizon poses) at the model's frame period, as `live_specs` sets them.

@@ -71,7 +71,7 @@ def warn_dataset_not_held_out(dataset: Path, episodes: list[int]) -> None:
     """Warn when a clip comes from an episode whose bag's seed is outside the held-out range, or
     whose seed the dataset does not record (`meta/conversion.json`, the bags' ``custom_data``)."""
     from dreamx_phi_ros.lerobot.bag import custom_data
-    from dreamx_phi_ros.sim.dataset import HELD_OUT_SEEDS
+    from dreamx_phi_ros.sim.dataset import HELD_OUT_SEEDS, TRAIN_SEEDS
 
     try:
         report = json.loads((dataset / "meta/conversion.json").read_text(encoding="utf-8"))
@@ -93,7 +93,8 @@ def warn_dataset_not_held_out(dataset: Path, episodes: list[int]) -> None:
         if seed is None:
             unknown.append(f"{episode}")
         elif seed not in HELD_OUT_SEEDS:
-            outside.append(f"{episode} (seed {seed})")
+            kind = "a training seed" if seed in TRAIN_SEEDS else "neither training nor held out"
+            outside.append(f"{episode} (seed {seed}, {kind})")
     if outside:
         print(f"warning: {dataset}: clips from episodes {', '.join(outside)}, outside the held-out "
               f"seeds {HELD_OUT_SEEDS.start}-{HELD_OUT_SEEDS.stop - 1}: their figures are not "

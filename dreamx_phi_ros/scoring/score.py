@@ -140,9 +140,10 @@ def run(args: argparse.Namespace) -> int:
     results = score_bag(config, predictor)
     best = [" = ".join(c["name"] for c in o["candidates"] if c["rank"] == 1)
             for o in results["observations"] if o["candidates"]]
-    print(f"scored {results['scored']} candidates at {len(results['observations'])} observation "
-          f"times (best: {', '.join(best) or 'none'}) in {results['seconds']:.1f} s; report: "
-          f"{config.out / 'index.html'}")
+    times = len(results["observations"])
+    print(f"scored {results['scored']} candidates at {times} observation "
+          f"time{'' if times == 1 else 's'} (best: {', '.join(best) or 'none'}) in "
+          f"{results['seconds']:.1f} s; report: {config.out / 'index.html'}")
     return 0
 
 

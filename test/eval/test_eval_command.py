@@ -697,7 +697,8 @@ def test_clips_from_episodes_outside_the_held_out_seeds_are_warned_about(
     assert capsys.readouterr().err == ""
     warn_dataset_not_held_out(tmp_path / "ds", [0, 1, 2, 3, 4])
     err = capsys.readouterr().err
-    assert "clips from episodes 0 (seed 10001), outside the held-out seeds 90000-99999" in err
+    assert ("clips from episodes 0 (seed 10001, a training seed), outside the held-out seeds "
+            "90000-99999") in err
     assert "episodes 2, 3, 4 record no seed" in err  # none, not an integer, not a mapping
     # a dataset converted before the report held custom_data: the bag beside the dataset
     (tmp_path / "b" / "plain").mkdir(parents=True)

@@ -254,7 +254,7 @@ def test_score_command_end_to_end_on_the_tiny_model(tmp_path: Path,
                  "--limit", "1"])
     assert code == 0
     last = capsys.readouterr().out.strip().splitlines()[-1]
-    assert last.startswith("scored 2 candidates at 1 observation times")
+    assert last.startswith("scored 2 candidates at 1 observation time (best: ")
     assert last.endswith(f"report: {out / 'index.html'}")
     results = json.loads((out / "results.json").read_text())
     assert results["model"] == "tiny"
