@@ -65,6 +65,39 @@ def _fingerprint(bag: Path) -> str:
     return h.hexdigest()[:16]
 
 
+def _unique_bags(bags: list[Path]) -> list[Path]:
+    """The bags in order, each once (shell globs easily name one twice: `run1 run1/`)."""
+    seen: set[Path] = set()
+    unique: list[Path] = []
+    for bag in bags:
+        key = bag.resolve()
+        if key in seen:
+            print(f"note: {bag} is given twice; it is converted once", file=sys.stderr)
+            continue
+        seen.add(key)
+        unique.append(bag)
+    return unique
+
+
+def _check_resume_keeps(out: Path, bags: list[Path]) -> None:
+    """``--resume`` builds ``out`` again from the bags given: refuse when that would drop bags
+    that ``out`` holds (given in an earlier run, not this one), rather than lose them silently."""
+    report = out / "meta" / "conversion.json"
+    try:
+        episodes = json.loads(report.read_text(encoding="utf-8"))["episodes"]
+        held = [Path(b) for b in dict.fromkeys(str(e["bag"]) for e in episodes)]  # with episodes
+    except (OSError, ValueError, KeyError, TypeError) as error:
+        raise ConvertError(f"{out} exists but {report} cannot be read ({error}), so --resume cannot "
+                           "tell which bags it holds; choose another --out") from None
+    given = {b.resolve() for b in bags}
+    missing = [str(b) for b in held if b.resolve() not in given]
+    if missing:
+        shown = ", ".join(missing[:3]) + (f" and {len(missing) - 3} more" if len(missing) > 3 else "")
+        raise ConvertError(
+            f"--resume builds {out} again from the bags given, and {len(missing)} bag(s) it holds "
+            f"are not among them: {shown}; give them again to keep them, or choose another --out")
+
+
 def _bag_bytes(bag: Path) -> int:
     return sum(f.stat().st_size for f in bag.iterdir() if f.is_file()) if bag.is_dir() else 0
 
@@ -156,12 +189,15 @@ def run(args: argparse.Namespace) -> int:
         raise ConvertError(
             f"{parts} holds an unfinished conversion; pass --resume to continue it or delete {parts}"
         )
+    bags = _unique_bags(list(args.bags))
+    if out.exists():
+        _check_resume_keeps(out, bags)
 
     # 1. which optional features every bag has (a dataset has one feature set)
     skipped: list[str] = []
     readable: list[Path] = []
     bag_topics: dict[Path, set[str]] = {}
-    for bag in args.bags:
+    for bag in bags:
         if is_candidate_set(bag):
             skipped.append(
                 f"{bag}: a candidate set (`dreamx-phi sim candidates`: one start observation, "
@@ -204,13 +240,15 @@ def run(args: argparse.Namespace) -> int:
                 f"codec or feature set); use the same options or delete {parts}"
             )
     else:
-        settings_path.write_text(json.dumps(settings), encoding="utf-8")
+        written = settings_path.with_name(f"settings.json.tmp-{os.getpid()}")
+        written.write_text(json.dumps(settings), encoding="utf-8")
+        os.replace(written, settings_path)  # a run killed meanwhile leaves no half-written file
 
     # 2. stage every bag (re-using what an earlier run finished)
     results: dict[Path, dict[str, Any]] = {}
     todo: list[tuple[Path, Path]] = []
-    for i, bag in enumerate(readable):
-        stage = parts / f"bag-{i:05d}-{_fingerprint(bag)}"
+    for bag in readable:  # a stage per bag, by path and contents: the order does not matter
+        stage = parts / f"bag-{_fingerprint(bag)}"
         done = stage / "result.json"
         if done.exists():
             results[bag] = json.loads(done.read_text(encoding="utf-8"))
@@ -246,14 +284,14 @@ def run(args: argparse.Namespace) -> int:
     # 3. assemble in input order
     staged: list[layout.Staged] = []
     report_bags = []
-    for i, bag in enumerate(readable):
+    for bag in readable:
         result = results[bag]
         if "error" in result:
             skipped.append(result["error"])
             report_bags.append({"bag": str(bag), "error": result["error"]})
             continue
         skipped.extend(result["skipped"])
-        stage = parts / f"bag-{i:05d}-{_fingerprint(bag)}"
+        stage = parts / f"bag-{_fingerprint(bag)}"
         for e in result["episodes"]:
             staged.append(layout.load_staged(stage / e["dir"], str(bag)))
         report_bags.append(result)

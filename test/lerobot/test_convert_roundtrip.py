@@ -266,7 +266,7 @@ def test_resume_reuses_finished_bags(
     bags = [make_bag(frames=5), make_bag(frames=6)]
     out = tmp_path / "ds"
     assert convert(bags[0], "--out", out, "--config", cfg, "--keep-parts") == 0
-    stage = out.with_name("ds.parts") / f"bag-00000-{_fingerprint(bags[0])}"
+    stage = out.with_name("ds.parts") / f"bag-{_fingerprint(bags[0])}"
     before = (stage / "result.json").stat().st_mtime_ns
     assert convert(*bags, "--out", out, "--config", cfg) == 2  # exists, no --resume
     assert convert(*bags, "--out", out, "--config", cfg, "--resume", "--keep-parts") == 0
@@ -277,6 +277,26 @@ def test_resume_reuses_finished_bags(
     assert validate(out) == []
     assert convert(*bags, "--out", out, "--config", cfg, "--resume") == 0
     assert not out.with_name("ds.parts").exists()
+
+
+def test_resume_refuses_to_drop_bags_and_converts_a_repeated_bag_once(
+    tmp_path: Path, make_bag: Callable[..., Path], write_config: Callable[[str], Path],
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    cfg = write_config(ONE_CAMERA)
+    first, second = make_bag(frames=5), make_bag(frames=6)
+    out = tmp_path / "ds"
+    assert convert(first, first, "--out", out, "--config", cfg, "--keep-parts") == 0
+    assert f"{first} is given twice; it is converted once" in capsys.readouterr().err
+    assert json.loads((out / "meta/info.json").read_text())["total_episodes"] == 1
+    # only the new bag: the dataset would lose the first one
+    assert convert(second, "--out", out, "--config", cfg, "--resume") == 2
+    err = capsys.readouterr().err
+    assert f"1 bag(s) it holds are not among them: {first}; give them again" in err
+    assert json.loads((out / "meta/info.json").read_text())["total_episodes"] == 1
+    # both, in the other order: the first bag's stage is re-used whatever its position
+    assert convert(second, first, "--out", out, "--config", cfg, "--resume") == 0
+    assert json.loads((out / "meta/info.json").read_text())["total_episodes"] == 2
 
 
 def test_interrupted_assembly_leaves_dataset_intact(
