@@ -14,6 +14,7 @@ import bisect
 import json
 import re
 from collections import defaultdict
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -152,6 +153,12 @@ def read_recording(
                 groups[match["prefix"]].add(match["part"])
         needed = {*arms, "gripper"}
         complete = sorted(p for p, parts in groups.items() if needed <= parts)
+        names: dict[str, str] = {}
+        for prefix in complete:  # `/a/b/` and `/a_b/` would share a report name and a topic
+            other = names.setdefault(group_name(prefix), prefix)
+            if other != prefix:
+                raise ReplayError(f"bag {path}: plan groups {other} and {prefix} would both be "
+                                  f"named {group_name(prefix)!r} in the report; rename one")
         if camera_topic not in topics or not complete:
             cameras = sorted({t.split("/")[2] for t in topics if t.startswith("/observation/")
                               and t.split("/")[3:4] == ["image"]})
@@ -182,10 +189,14 @@ def read_recording(
         recording = Recording(camera_topic=camera_topic)
         parts: dict[tuple[str, int], dict[str, Any]] = defaultdict(dict)
         total = sum(c.msgcount for c in connections)
-        for connection, log_ns, data in tqdm(reader.messages(connections=connections),
-                                             total=total, desc=f"reading {path.name}",
+        messages = _checked(reader.messages(connections=connections), path)
+        for connection, log_ns, data in tqdm(messages, total=total, desc=f"reading {path.name}",
                                              unit="msg", leave=False):
-            msg: Any = reader.deserialize(data, connection.msgtype)
+            try:
+                msg: Any = reader.deserialize(data, connection.msgtype)
+            except Exception as error:  # rosbags' decoders raise several unrelated types
+                raise ReplayError(f"bag {path}: a {connection.topic} message at {log_ns} ns "
+                                  f"cannot be decoded: {error}") from error
             topic = connection.topic
             if topic == camera_topic or topic in future_topics:
                 decode = compressed_to_rgb if topic.endswith("compressed") else image_to_rgb
@@ -227,6 +238,17 @@ def read_recording(
             continue
         recording.plans.setdefault(stamp, []).append(Candidate(name=name, plan=plan))
     return recording
+
+
+def _checked(messages: Iterator[tuple[Any, int, bytes]], path: Path
+             ) -> Iterator[tuple[Any, int, bytes]]:
+    """The bag's messages; a storage error (a truncated MCAP, a damaged sqlite3 file) becomes a
+    `ReplayError` naming the bag rather than a traceback from inside rosbags."""
+    try:
+        yield from messages
+    except Exception as error:  # rosbags' storage plugins raise several unrelated types
+        raise ReplayError(f"bag {path}: reading its messages failed ({type(error).__name__}: "
+                          f"{error}); is it truncated or damaged?") from error
 
 
 def _index_entries(text: str) -> dict[str, dict[str, object]]:

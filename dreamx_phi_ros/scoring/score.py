@@ -26,6 +26,7 @@ The report folder holds ``index.html``, ``sheets/*.png``, ``videos/*.mp4``, ``re
 from __future__ import annotations
 
 import argparse
+import math
 import os
 import re
 import shutil
@@ -81,6 +82,9 @@ class ScoreConfig:
                              "observation, and one predicted frame)")
         if self.limit < 0:
             raise ScoreError(f"--limit {self.limit}: expected 0 (every plan) or more")
+        for t in self.at_s:
+            if not math.isfinite(t):
+                raise ScoreError(f"--at {t}: expected a finite time in seconds")
         if self.out.exists():
             raise ScoreError(f"report folder {self.out} exists already; choose another --out or "
                              "delete it")
@@ -165,10 +169,15 @@ def score_bag(config: ScoreConfig, predictor: PredictorLike) -> dict[str, Any]:
     if clash:
         raise ScoreError(f"--candidates {config.candidates_file}: names {clash} are plan groups "
                          f"of the bag too; rename them in the file")
+    if not recording.plans and recording.refused:
+        reasons = sorted({str(r["reason"]) for r in recording.refused})
+        raise ScoreError(f"bag {config.bag}: all {len(recording.refused)} plans were refused "
+                         f"({', '.join(reasons)}); the first: {recording.refused[0]['detail']}")
     chosen = _choose(recording, config)
     if not chosen:
-        raise ScoreError(f"bag {config.bag}: no plan stamp matches the chosen times; plans span "
-                         f"{_span(recording)}")
+        raise ScoreError(f"bag {config.bag}: no plan has a camera image within half a plan "
+                         f"period of its stamp; plans span {_span(recording)}, camera images "
+                         f"{_frames_span(recording)} (are they stamped on one clock?)")
     _warn_periods(predictor, {c.plan.period_ns for s in chosen for c in recording.plans[s]}
                   | {c.plan.period_ns for c in extra}, config.bag)
     t0 = recording.stamps_ns[0]
@@ -314,6 +323,11 @@ def _span(recording: Recording) -> str:
             " s")
 
 
+def _frames_span(recording: Recording) -> str:
+    t0 = recording.stamps_ns[0]
+    return f"0.000 s to {(recording.stamps_ns[-1] - t0) / 1e9:.3f} s"
+
+
 def _goal(path: Path, size: tuple[int, ...]) -> npt.NDArray[np.uint8]:
     import cv2
 
@@ -335,11 +349,14 @@ def _file_candidates(path: Path | None, max_frames: int) -> list[Candidate]:
     if path is None:
         return []
     try:
-        data = np.load(path, allow_pickle=False)
-        poses, grippers = np.asarray(data["poses"], np.float64), np.asarray(data["grippers"],
-                                                                            np.float64)
-        names = [str(n) for n in np.atleast_1d(data["names"])] if "names" in data else None
-        period_s = float(data["period_s"]) if "period_s" in data else 0.1
+        loaded = np.load(path, allow_pickle=False)
+        if not isinstance(loaded, np.lib.npyio.NpzFile):  # an .npy: one array, no names
+            raise ValueError(f"one {type(loaded).__name__}, not an .npz archive of named arrays")
+        with loaded as data:
+            poses = np.asarray(data["poses"], np.float64)
+            grippers = np.asarray(data["grippers"], np.float64)
+            names = [str(n) for n in np.atleast_1d(data["names"])] if "names" in data else None
+            period_s = float(data["period_s"]) if "period_s" in data else 0.1
     except (OSError, KeyError, ValueError, TypeError) as error:
         raise ScoreError(f"--candidates {path}: expected an .npz with poses and grippers "
                          f"({error})") from error
@@ -367,6 +384,7 @@ def _file_candidates(path: Path | None, max_frames: int) -> list[Candidate]:
         raise ScoreError(f"--candidates {path}: names {names} repeat; each plan needs its own")
     for k in range(count):
         _check_plan(path, names[k], poses[k], grippers[k])
+    poses[..., 3, :] = (0.0, 0.0, 0.0, 1.0)  # within POSE_TOLERANCE: exact, as the model checks it
     return [Candidate(name=names[k], plan=Plan(stamp_ns=0, period_ns=round(period_s * 1e9),
                                                poses=poses[k],
                                                grippers=np.clip(grippers[k], 0.0, 1.0),

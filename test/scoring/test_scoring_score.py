@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import json
+import struct
+from collections.abc import Iterator
 from pathlib import Path
 
 import cv2
@@ -454,3 +456,79 @@ def test_a_report_video_lasts_as_long_as_its_plan(tmp_path: Path) -> None:
         assert float(stream.average_rate) == pytest.approx(10 / 3, rel=1e-3)
         decoded = sum(1 for _ in container.decode(stream))
     assert decoded == 17
+
+
+def test_plans_that_are_all_refused_are_named_with_their_reason(tmp_path: Path) -> None:
+    bag = tmp_path / "demo"
+    write_bag(bag, candidates=False)
+    predictor = EncodingPredictor(image_size=(12, 16), max_frames=5)
+    from dreamx_phi_ros.scoring import score as score_module
+
+    real = score_module.read_recording
+
+    def in_base_link(*args: object, **kwargs: object) -> object:  # plans in another frame
+        return real(*args, **{**kwargs, "frame_id": "base_link"})  # type: ignore[arg-type]
+
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setattr(score_module, "read_recording", in_base_link)
+        with pytest.raises(ScoreError, match=r"all 3 plans were refused \(wrong_frame\); the "
+                                             r"first: .*world"):
+            score_bag(ScoreConfig(bag=bag, out=tmp_path / "r"), predictor)
+    assert predictor.calls == []
+
+
+def test_an_npy_file_a_non_finite_time_and_a_near_rigid_pose(tmp_path: Path) -> None:
+    bag = tmp_path / "demo"
+    write_bag(bag, candidates=False)
+    predictor = EncodingPredictor(image_size=(12, 16), max_frames=5)
+    np.save(tmp_path / "plans.npy", np.zeros((2, 2, 4, 4, 4)))
+    with pytest.raises(ScoreError, match=r"plans.npy: expected an .npz with poses and grippers "
+                                         r"\(one ndarray, not an .npz archive"):
+        score_bag(ScoreConfig(bag=bag, out=tmp_path / "r", candidates_file=tmp_path / "plans.npy"),
+                  predictor)
+    with pytest.raises(ScoreError, match="--at nan: expected a finite time"):
+        ScoreConfig(bag=bag, out=tmp_path / "r", at_s=(float("nan"),))
+    poses = np.tile(np.eye(4), (1, 2, 4, 1, 1))
+    poses[..., 3, 3] = 1 + 5e-5  # within the file tolerance, not within the model's
+    results = score_bag(ScoreConfig(bag=bag, out=tmp_path / "r", limit=1,
+                                    candidates_file=_npz(tmp_path / "c.npz", count=1, poses=poses)),
+                        predictor)
+    assert {c["name"] for c in results["observations"][0]["candidates"]} == {"file_0", "recorded"}
+
+
+def test_two_plan_groups_of_one_name_and_a_damaged_bag_are_clear_errors(tmp_path: Path) -> None:
+    from dreamx_phi_ros.scoring.replay import _checked, read_recording
+
+    def damaged() -> Iterator[tuple[object, int, bytes]]:  # as rosbags' storage plugins fail
+        yield object(), T0, b""
+        raise struct.error("unpack requires a buffer of 8 bytes")
+
+    messages = _checked(damaged(), tmp_path / "demo")
+    next(messages)
+    with pytest.raises(ReplayError, match=r"bag .*demo: reading its messages failed \(error: "
+                                          r"unpack requires .*truncated or damaged"):
+        next(messages)
+    clash = tmp_path / "clash"
+    writer = Writer(clash, version=9, storage_plugin=StoragePlugin.MCAP)
+    writer.open()
+    header = make_header(T0, "world", "rosbags")
+    for prefix in ("/a/b/", "/a_b/"):
+        for arm in ("left", "right"):
+            conn = writer.add_connection(f"{prefix}plan/{arm}", "geometry_msgs/msg/PoseArray",
+                                         typestore=STORE)
+            writer.write(conn, T0, STORE.serialize_cdr(
+                matrices_to_posearray(_poses([0.0] * 5), header=header, flavour="rosbags"),
+                "geometry_msgs/msg/PoseArray"))
+        conn = writer.add_connection(f"{prefix}plan/gripper", "trajectory_msgs/msg/JointTrajectory",
+                                     typestore=STORE)
+        writer.write(conn, T0, STORE.serialize_cdr(arrays_to_jointtrajectory(
+            ["left", "right"], np.full((5, 2), 0.5), np.arange(5) * 0.1, stamp_ns=T0,
+            frame_id="world", flavour="rosbags"), "trajectory_msgs/msg/JointTrajectory"))
+    conn = writer.add_connection("/observation/angle/image", "sensor_msgs/msg/Image",
+                                 typestore=STORE)
+    writer.write(conn, T0, STORE.serialize_cdr(array_to_image(
+        np.zeros((24, 32, 3), np.uint8), "rgb8", header=make_header(T0, "c", "rosbags"),
+        flavour="rosbags"), "sensor_msgs/msg/Image"))
+    writer.close()
+    with pytest.raises(ReplayError, match=r"plan groups /a/b/ and /a_b/ would both be named 'a_b'"):
+        read_recording(clash, camera="angle", image_size=(12, 16), max_frames=5)
