@@ -61,7 +61,7 @@ def write_mp4(path: Path, frames: Frames, fps: float, *, scale: int = 2) -> None
 
 
 class PredictionBag:
-    """A rosbag2 MCAP bag of the predictions (``/prediction/<candidate>/image``, rgb8 Image).
+    """A rosbag2 MCAP bag of the predictions (``/prediction/tNNN/<candidate>/image``, rgb8 Image).
 
     Open the ``.mcap`` inside with Foxglove; stamps and log times are the predicted times.
     """

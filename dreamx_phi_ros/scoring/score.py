@@ -272,7 +272,9 @@ def _score_time(index: int, stamp: int, t0: int, candidates: list[Candidate],
         report.write_png(folder / "sheets" / f"{base}.png",
                          report.contact_sheet(predicted, recorded))
         report.write_mp4(folder / "videos" / f"{base}.mp4", predicted, 1e9 / c.plan.period_ns)
-        bag.write(f"/prediction/{c.name}/image", predicted, stamps, recording.frame_id)
+        # one topic per observation time: rollouts from nearby times overlap in time
+        bag.write(f"/prediction/t{index:03d}/{c.name}/image", predicted, stamps,
+                  recording.frame_id)
         entry.update(sheet=f"sheets/{base}.png", video=f"videos/{base}.mp4")
         scored.append(entry)
     if goal is not None:
@@ -340,7 +342,7 @@ def _goal(path: Path, size: tuple[int, ...]) -> npt.NDArray[np.uint8]:
 
 
 NAME = re.compile(r"^[A-Za-z_][A-Za-z0-9_]*$")
-"""A candidate's name: it names report files and a ROS topic (``/prediction/NAME/image``)."""
+"""A candidate's name: it names report files and a ROS topic (``/prediction/tNNN/NAME/image``)."""
 
 
 def _file_candidates(path: Path | None, max_frames: int) -> list[Candidate]:

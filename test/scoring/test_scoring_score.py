@@ -134,7 +134,8 @@ def test_score_writes_a_ranked_report(tmp_path: Path) -> None:
 
     with AnyReader([out / "predictions"], default_typestore=STORE) as reader:
         counts = {c.topic: c.msgcount for c in reader.connections}
-    assert counts == {"/prediction/recorded/image": 15, "/prediction/candidates_1/image": 15}
+    assert counts == {f"/prediction/t{i:03d}/{name}/image": 5 for i in range(3)
+                      for name in ("recorded", "candidates_1")}  # 3 observation times x 5 frames
     # A goal ranks by final-frame distance instead: the all-white candidate wins.
     ranked = score_bag(ScoreConfig(bag=bag, out=tmp_path / "goal-report", limit=1, goal=goal),
                        predictor)
