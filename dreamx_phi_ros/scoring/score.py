@@ -251,19 +251,23 @@ def _score_time(index: int, stamp: int, t0: int, candidates: list[Candidate],
         for c, rollout in zip(group, frames, strict=True):
             rollouts[c.name] = rollout
     scored: list[dict[str, Any]] = []
+    psnr_at: dict[str, dict[int, float]] = {}
     for c in candidates:
         predicted = rollouts[c.name]
         stamps = c.plan.frame_stamps_ns()
         recorded = [recording.future_near(c.name, s, c.plan.period_ns // 2) for s in stamps]
         pairs = [(p, r) for k, (p, r) in enumerate(zip(predicted, recorded, strict=True))
                  if k > 0 and r is not None]
+        psnr_at[c.name] = {k: metrics.psnr(p, r) for k, (p, r)
+                           in enumerate(zip(predicted, recorded, strict=True))
+                           if k > 0 and r is not None}
         info = recording.info.get(c.name, {})
         entry: dict[str, Any] = {
             "name": c.name, "frames": c.plan.horizon, "period_s": c.plan.period_ns / 1e9,
             "future_source": "own rollout" if c.name in recording.futures else "bag camera",
             "kind": info.get("kind"), "success": info.get("success"),
             "recorded_frames": len(pairs),
-            "psnr_db": float(np.mean([metrics.psnr(p, r) for p, r in pairs])) if pairs else None,
+            "psnr_db": float(np.mean(list(psnr_at[c.name].values()))) if pairs else None,
             "ssim": float(np.mean([metrics.ssim(p, r) for p, r in pairs])) if pairs else None,
             "goal_distance": metrics.goal_distance(predicted[-1], goal) if goal is not None
             else None,
@@ -277,17 +281,22 @@ def _score_time(index: int, stamp: int, t0: int, candidates: list[Candidate],
                   recording.frame_id)
         entry.update(sheet=f"sheets/{base}.png", video=f"videos/{base}.mp4")
         scored.append(entry)
+    # PSNR ranks on the frames every compared candidate has (up to the shortest one's last), so
+    # a short plan is not ranked on its easier early frames against a longer plan's whole span.
+    spans = [max(frames) for frames in psnr_at.values() if frames]
+    ranked_frames = min(spans) if spans else 0
     if goal is not None:
         key = [e["goal_distance"] for e in scored]
-    elif any(e["psnr_db"] is not None for e in scored):
-        key = [-(e["psnr_db"] if e["psnr_db"] is not None else -np.inf) for e in scored]
+    elif spans:
+        shared = [[v for k, v in psnr_at[e["name"]].items() if k <= ranked_frames] for e in scored]
+        key = [-float(np.mean(values)) if values else np.inf for values in shared]
     else:
         key = [0.0] * len(scored)
     for entry, rank in zip(scored, competition_ranks(key), strict=True):
         entry["rank"] = rank
     scored.sort(key=lambda e: e["rank"])
     return {"stamp_ns": stamp, "time_s": (stamp - t0) / 1e9, "instruction": instruction,
-            "candidates": scored}
+            "psnr_ranked_frames": ranked_frames if goal is None else None, "candidates": scored}
 
 
 def competition_ranks(keys: list[float]) -> list[int]:

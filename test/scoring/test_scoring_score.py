@@ -533,3 +533,28 @@ def test_two_plan_groups_of_one_name_and_a_damaged_bag_are_clear_errors(tmp_path
     writer.close()
     with pytest.raises(ReplayError, match=r"plan groups /a/b/ and /a_b/ would both be named 'a_b'"):
         read_recording(clash, camera="angle", image_size=(12, 16), max_frames=5)
+
+
+def test_plans_of_different_lengths_rank_on_the_frames_they_share(tmp_path: Path) -> None:
+    class Drifting(EncodingPredictor):
+        """Frames 1-2 close to the recorded future, later frames far off, whatever the plan."""
+
+        def _rollout(self, frame: np.ndarray, poses: np.ndarray) -> np.ndarray:
+            out = super()._rollout(frame, poses)
+            for k in range(out.shape[0]):
+                out[k] = 0
+                out[k, ..., 0] = int(frame[0, 0, 0]) + k * 10 + (2 if k <= 2 else 40)
+            return out
+
+    bag = tmp_path / "demo"
+    write_bag(bag, candidates=False)  # the recorded plan: 5 poses
+    file = _npz(tmp_path / "c.npz", count=1, poses=np.tile(np.eye(4), (1, 2, 3, 1, 1)),
+                grippers=np.zeros((1, 2, 3)), names=np.array(["short"]))
+    results = score_bag(ScoreConfig(bag=bag, out=tmp_path / "r", limit=1, candidates_file=file),
+                        Drifting(image_size=(12, 16), max_frames=5))
+    (item,) = results["observations"]
+    by_name = {c["name"]: c for c in item["candidates"]}
+    assert item["psnr_ranked_frames"] == 2
+    # its own mean is higher (no far-off frames), but on frames 1-2 the two predict alike
+    assert by_name["short"]["psnr_db"] > by_name["recorded"]["psnr_db"]
+    assert by_name["short"]["rank"] == by_name["recorded"]["rank"] == 1
