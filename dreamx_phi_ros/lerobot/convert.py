@@ -296,6 +296,8 @@ def run(args: argparse.Namespace) -> int:
             staged.append(layout.load_staged(stage / e["dir"], str(bag)))
         report_bags.append(result)
     if not staged:
+        if not any(p.is_dir() for p in parts.iterdir()):  # nothing staged: nothing to resume,
+            shutil.rmtree(parts, ignore_errors=True)  # so a rerun with other options may start
         raise ConvertError("no episode could be converted:\n  " + "\n  ".join(skipped))
     keys = ep_mod.video_keys(topic_map, optional)
     first = staged[0]

@@ -89,6 +89,10 @@ def test_no_such_bag(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None
     err = capsys.readouterr().err
     assert "nope: no such bag" in err
     assert "no episode could be converted" in err
+    # nothing was staged, so nothing is left to resume: a rerun needs no --resume
+    assert not (tmp_path / "ds.parts").exists()
+    assert convert(tmp_path / "nope", "--out", tmp_path / "ds") == 2
+    assert "--resume" not in capsys.readouterr().err
 
 
 def test_a_folder_of_bags_says_to_pass_the_bags(
