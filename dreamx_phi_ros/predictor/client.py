@@ -9,7 +9,9 @@ a stamp it has used (in this call, an earlier one, or one that timed out) is mov
 until it is free (far below any plan period), so candidates sharing an observation time get
 stamps 1 ns apart, and a late rollout of a timed-out plan cannot answer a later plan. The
 returned :class:`Rollout` carries the stamp sent; filmstrips and notices for stamps nobody waits
-for are ignored.
+for are ignored. Stamps are unique per client, not across clients: two clients that send plans
+to one node under the same stamp collide (the node serves the first plan and ignores the
+other's parts), so give each its own node namespace, or distinct stamps.
 
 The client owns a private rclpy context and a spinning thread; use it as a context manager::
 
@@ -22,11 +24,13 @@ The client owns a private rclpy context and a spinning thread; use it as a conte
 from __future__ import annotations
 
 import json
+import math
 import threading
 import time
 from collections import OrderedDict
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
+from numbers import Integral, Real
 from types import TracebackType
 from typing import Any
 
@@ -36,6 +40,7 @@ import rclpy
 from diagnostic_msgs.msg import DiagnosticStatus
 from geometry_msgs.msg import PoseArray
 from rclpy.context import Context
+from rclpy.exceptions import InvalidNamespaceException, InvalidNodeNameException
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.node import Node
 from sensor_msgs.msg import Image
@@ -47,6 +52,7 @@ from dreamx_phi_ros.predictor import output
 from dreamx_phi_ros.predictor.api import ARM_NAMES
 from dreamx_phi_ros.predictor.node import instruction_qos, qos_profile
 from dreamx_phi_ros.predictor.spinning import SpinThread
+from msg_adapters.errors import AdapterError
 from msg_adapters.header import make_header
 from msg_adapters.joints import arrays_to_jointtrajectory
 from msg_adapters.pose import matrices_to_posearray
@@ -101,24 +107,38 @@ class PlanRequest:
             raise PredictorError(f"PlanRequest arms: poses for {sorted(self.poses)}, grippers for "
                                  f"{sorted(self.grippers)}; expected the same arms from "
                                  f"{list(ARM_NAMES)}")
-        lengths = {a: np.shape(self.poses[a]) for a in sorted(arms)}
-        horizon = next(iter(lengths.values()))[0] if lengths else 0
-        for arm in sorted(arms):
-            if np.shape(self.poses[arm]) != (horizon, 4, 4) or np.shape(self.grippers[arm]) != (
-                horizon,
-            ):
+        shapes = {arm: (_shape(self.poses[arm], f"arm {arm!r} poses"),
+                        _shape(self.grippers[arm], f"arm {arm!r} grippers")) for arm in sorted(arms)}
+        first = next(iter(shapes.values()))[0]
+        horizon = first[0] if first else 0
+        for arm, (poses, grippers) in shapes.items():
+            if poses != (horizon, 4, 4) or grippers != (horizon,) or horizon < 1:
                 raise PredictorError(
-                    f"PlanRequest arm {arm!r}: poses {np.shape(self.poses[arm])}, grippers "
-                    f"{np.shape(self.grippers[arm])}; expected ({horizon}, 4, 4) and ({horizon},) "
-                    "like the other arms"
-                )
-        if self.period_s is not None and not self.period_s > 0:
-            raise PredictorError(f"PlanRequest.period_s={self.period_s}: expected > 0, or None "
-                                 "for the predictor's own period")
+                    f"PlanRequest arm {arm!r}: poses {poses}, grippers {grippers}; expected "
+                    f"(T, 4, 4) and (T,) with T >= 1, the same T for every arm")
+            if not (np.isfinite(self.poses[arm]).all() and np.isfinite(self.grippers[arm]).all()):
+                raise PredictorError(f"PlanRequest arm {arm!r}: NaN or infinite poses or grippers")
+        if self.period_s is not None and (
+                not isinstance(self.period_s, Real) or not 0 < self.period_s < math.inf):
+            raise PredictorError(f"PlanRequest.period_s={self.period_s!r}: expected a finite "
+                                 "number of seconds > 0, or None for the predictor's own period")
+        if self.stamp_ns is not None and (
+                isinstance(self.stamp_ns, bool) or not isinstance(self.stamp_ns, Integral)
+                or not 0 <= self.stamp_ns < 2**31 * 10**9):
+            raise PredictorError(f"PlanRequest.stamp_ns={self.stamp_ns!r}: expected an integer "
+                                 "number of nanoseconds >= 0 (a float stamp would not match the "
+                                 "node's answer: round it, e.g. int(round(t * 1e9)))")
 
     @property
     def horizon(self) -> int:
         return int(np.shape(next(iter(self.poses.values())))[0])
+
+
+def _shape(values: object, what: str) -> tuple[int, ...]:
+    try:
+        return tuple(np.asarray(values, dtype=np.float64).shape)
+    except (TypeError, ValueError) as error:  # ragged lists, strings
+        raise PredictorError(f"PlanRequest {what}: not a numeric array ({error})") from None
 
 
 @dataclass(frozen=True, slots=True)
@@ -149,6 +169,15 @@ class PredictorClient:
         self.timeout_s = timeout_s
         self._context = Context()
         rclpy.init(context=self._context, domain_id=domain_id)
+        try:
+            self._setup(namespace, node_name)
+        except BaseException as error:  # the context must not outlive a client that failed
+            rclpy.try_shutdown(context=self._context)
+            if isinstance(error, (InvalidNodeNameException, InvalidNamespaceException)):
+                raise PredictorError(f"PredictorClient: {error}") from None
+            raise
+
+    def _setup(self, namespace: str, node_name: str) -> None:
         self._node = Node(node_name, namespace=namespace, context=self._context)
         plan_qos = qos_profile("reliable", 64)
         self._arm_pubs = {arm: self._node.create_publisher(PoseArray, f"plan/{arm}", plan_qos)
@@ -157,9 +186,11 @@ class PredictorClient:
         self._instruction_pub = self._node.create_publisher(String, "instruction",
                                                             instruction_qos())
         out_qos = qos_profile("reliable", 256)
-        self._node.create_subscription(Image, "prediction/filmstrip", self._on_strip, out_qos)
-        self._node.create_subscription(DiagnosticStatus, "prediction/rollout", self._on_status,
-                                       out_qos)
+        # Kept to ask whether they matched the node's publishers (wait_for_predictor).
+        self._strip_sub = self._node.create_subscription(Image, "prediction/filmstrip",
+                                                         self._on_strip, out_qos)
+        self._status_sub = self._node.create_subscription(DiagnosticStatus, "prediction/rollout",
+                                                          self._on_status, out_qos)
         self._node.create_subscription(String, "prediction/info", self._on_info, instruction_qos())
         self._lock = threading.Lock()
         self._info: dict[str, Any] | None = None
@@ -202,12 +233,14 @@ class PredictorClient:
         while time.monotonic() < deadline:
             found = (all(self._arm_pubs[a].get_subscription_count() > 0 for a in arms)
                      and self._gripper_pub.get_subscription_count() > 0
-                     and self._node.count_publishers(self._resolve("prediction/rollout")) > 0
-                     and self._node.count_publishers(self._resolve("prediction/filmstrip")) > 0)
+                     # matched to our own subscriptions, not only seen on the graph: else
+                     # the first rollouts could be published before they can reach us
+                     and self._status_sub.get_publisher_count() > 0
+                     and self._strip_sub.get_publisher_count() > 0)
             if found and self.info is not None:
                 return
             time.sleep(0.01)
-        waited = timeout_s or self.timeout_s
+        waited = self.timeout_s if timeout_s is None else timeout_s
         if found:
             raise PredictorTimeoutError(f"a predictor serves {self._resolve('plan/gripper')} but "
                                         f"published no {self._resolve('prediction/info')} within "
@@ -234,14 +267,22 @@ class PredictorClient:
         with self._lock:
             self._waiters.update(waiters)
         try:
-            for stamp, plan, period in zip(stamps, plans, periods, strict=True):
-                self._publish(stamp, plan, period)
+            messages = [self._messages(stamp, plan, period)  # every plan's, before any is sent
+                        for stamp, plan, period in zip(stamps, plans, periods, strict=True)]
+            for arm_msgs, gripper_msg in messages:
+                for arm, msg in arm_msgs.items():
+                    self._arm_pubs[arm].publish(msg)
+                self._gripper_pub.publish(gripper_msg)
             deadline = time.monotonic() + (self.timeout_s if timeout_s is None else timeout_s)
             for stamp in stamps:
                 if not waiters[stamp].done.wait(max(0.0, deadline - time.monotonic())):
                     missing = [s for s in stamps if not waiters[s].done.is_set()]
+                    waited = self.timeout_s if timeout_s is None else timeout_s
+                    stripless = [s for s in missing if waiters[s].status is not None]
+                    hint = (f"; {len(stripless)} of them were served but no filmstrip arrived: "
+                            "is the node's publish_filmstrip false?" if stripless else "")
                     raise PredictorTimeoutError(f"no rollout for plans {missing} within "
-                                           f"{timeout_s or self.timeout_s} s")
+                                                f"{waited} s{hint}")
             rollouts: dict[int, Rollout] = {}
             dropped: PlanDroppedError | None = None
             for index, stamp in enumerate(stamps):
@@ -272,7 +313,7 @@ class PredictorClient:
         stamps: list[int] = []
         with self._lock:
             for plan in plans:
-                stamp = now if plan.stamp_ns is None else plan.stamp_ns
+                stamp = now if plan.stamp_ns is None else int(plan.stamp_ns)
                 while stamp in self._sent:
                     stamp += 1
                 self._sent[stamp] = None
@@ -281,16 +322,23 @@ class PredictorClient:
                 self._sent.popitem(last=False)
         return stamps
 
-    def _publish(self, stamp: int, plan: PlanRequest, period_s: float) -> None:
+    @staticmethod
+    def _messages(stamp: int, plan: PlanRequest, period_s: float
+                  ) -> tuple[dict[str, PoseArray], JointTrajectory]:
+        """The plan's messages: one PoseArray per arm and the grippers' JointTrajectory."""
         arms = [a for a in ARM_NAMES if a in plan.poses]
-        for arm in arms:
-            self._arm_pubs[arm].publish(matrices_to_posearray(
+        try:
+            arm_msgs = {arm: matrices_to_posearray(
                 np.asarray(plan.poses[arm], dtype=np.float64),
-                header=make_header(stamp, plan.frame_id, "rclpy"), flavour="rclpy"))
-        positions = np.stack([np.asarray(plan.grippers[a], dtype=np.float64) for a in arms], 1)
-        times = np.arange(plan.horizon) * period_s
-        self._gripper_pub.publish(arrays_to_jointtrajectory(
-            arms, positions, times, stamp_ns=stamp, frame_id=plan.frame_id, flavour="rclpy"))
+                header=make_header(stamp, plan.frame_id, "rclpy"), flavour="rclpy")
+                for arm in arms}
+            positions = np.stack([np.asarray(plan.grippers[a], dtype=np.float64) for a in arms], 1)
+            times = np.arange(plan.horizon) * period_s
+            gripper_msg = arrays_to_jointtrajectory(
+                arms, positions, times, stamp_ns=stamp, frame_id=plan.frame_id, flavour="rclpy")
+        except AdapterError as error:  # e.g. a pose that is not a rigid transform
+            raise PredictorError(f"plan {stamp}: {error}") from None
+        return arm_msgs, gripper_msg
 
     def _period(self, plan: PlanRequest) -> float:
         if plan.period_s is not None:
@@ -347,9 +395,13 @@ class PredictorClient:
             values = output.status_values(status) if status is not None else {}
             raise PlanDroppedError(stamp, values.get("reason", "unknown"), values.get("detail", ""))
         values = output.status_values(status)
-        count = int(values["frames"])
-        frames = np.array(output.filmstrip_frames(waiter.strip, count))
-        period = int(values["period_ns"])
+        try:
+            count = int(values["frames"])
+            frames = np.array(output.filmstrip_frames(waiter.strip, count))
+            period = int(values["period_ns"])
+        except (KeyError, ValueError) as error:  # a node of another version, or another client's
+            raise PlanDroppedError(stamp, "bad_output", f"its completion notice and filmstrip "
+                                   f"do not fit together ({type(error).__name__}: {error})") from None
         return Rollout(plan_stamp_ns=stamp, frames=frames,
                        stamps_ns=[stamp + k * period for k in range(count)],
                        frame_id=str(waiter.strip.header.frame_id), info=values)

@@ -87,6 +87,8 @@ def make_node(args: Sequence[str] | None = None) -> Any:
                                    "number")
             if not float(values["rate"]) > 0 or not math.isfinite(float(values["rate"])):
                 raise SimError(f"parameter rate={values['rate']} is not valid; expected > 0")
+            if int(values["seed"]) < 0:  # numpy's generators take no negative seed
+                raise SimError(f"parameter seed={values['seed']} is not valid; expected >= 0")
             if int(values["episodes"]) < 0:
                 raise SimError(f"parameter episodes={values['episodes']} is not valid; expected "
                                "0 (run forever) or more")

@@ -167,12 +167,59 @@ def test_client_names_a_predictor_without_its_info() -> None:
 def test_plan_request_is_validated() -> None:
     with pytest.raises(PredictorError, match="expected the same arms"):
         PlanRequest(poses={"left": np.tile(np.eye(4), (3, 1, 1))}, grippers={})
-    with pytest.raises(PredictorError, match=r"expected \(3, 4, 4\)"):
+    with pytest.raises(PredictorError, match=r"arm 'right': poses \(2, 4, 4\), grippers \(2,\); "
+                                             r"expected \(T, 4, 4\) and \(T,\).* same T"):
         PlanRequest(poses={"left": np.tile(np.eye(4), (3, 1, 1)),
                            "right": np.tile(np.eye(4), (2, 1, 1))},
                     grippers={"left": np.zeros(3), "right": np.zeros(2)})
-    with pytest.raises(PredictorError, match="period_s=0.0: expected > 0, or None"):
+    with pytest.raises(PredictorError, match="period_s=0.0: expected a finite number of seconds"):
         plan(0.0, period_s=0.0)
+    with pytest.raises(PredictorError, match="period_s=inf: expected a finite"):
+        plan(0.0, period_s=float("inf"))
+    with pytest.raises(PredictorError, match="period_s='0.1': expected a finite"):
+        plan(0.0, period_s="0.1")  # type: ignore[arg-type]
+    with pytest.raises(PredictorError, match="stamp_ns=300000000.00000006: expected an integer"):
+        plan(0.0, stamp_ns=3 * 0.1 * 1e9)  # type: ignore[arg-type]
+    with pytest.raises(PredictorError, match="stamp_ns=-1: expected an integer"):
+        plan(0.0, stamp_ns=-1)
+    assert plan(0.0, stamp_ns=np.int64(5)).stamp_ns == 5
+    nan = np.tile(np.eye(4), (3, 1, 1))
+    nan[1, 0, 3] = np.nan
+    with pytest.raises(PredictorError, match="arm 'left': NaN or infinite"):
+        PlanRequest(poses={"left": nan}, grippers={"left": np.zeros(3)})
+    with pytest.raises(PredictorError, match="arm 'left' poses: not a numeric array"):
+        PlanRequest(poses={"left": [[1.0], [1.0, 2.0]]},  # type: ignore[dict-item]
+                    grippers={"left": np.zeros(3)})
+    with pytest.raises(PredictorError, match=r"arm 'left': poses \(\), grippers"):
+        PlanRequest(poses={"left": 5.0}, grippers={"left": np.zeros(3)})  # type: ignore[dict-item]
+
+
+def test_a_bad_plan_sends_nothing_and_a_bad_name_leaves_no_context() -> None:
+    from rclpy.context import Context
+
+    bent = np.tile(np.eye(4), (3, 1, 1))
+    bent[2, 0, 0] = 2.0  # finite, but not a rotation: refused when its message is built
+    with PredictorClient() as client:
+        sent: list[object] = []
+        for publisher in (*client._arm_pubs.values(), client._gripper_pub):
+            publisher.publish = sent.append  # type: ignore[method-assign]
+        bad = PlanRequest(poses={"left": bent}, grippers={"left": np.zeros(3)}, period_s=0.1)
+        with pytest.raises(PredictorError, match=r"plan \d+: .*orientation|plan \d+: .*rotation"):
+            client.predict_many([plan(0.0, period_s=0.1), bad], timeout_s=0.1)
+        assert sent == []  # not even the good plan's parts: nothing half sent
+        assert client._waiters == {}
+    contexts: list[Context] = []
+    real = Context
+
+    def recorded() -> Context:
+        contexts.append(real())
+        return contexts[-1]
+
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setattr("dreamx_phi_ros.predictor.client.Context", recorded)
+        with pytest.raises(PredictorError, match="predictor-client"):
+            PredictorClient(node_name="predictor-client")
+    assert not contexts[0].ok()
 
 
 def test_a_client_stops_spinning_before_its_executor_shuts_down(

@@ -112,3 +112,17 @@ def test_node_runs_with_sim_time_and_an_integer_rate() -> None:
     finally:
         rclpy.shutdown()
     assert len(got) >= 3
+
+
+def test_a_negative_seed_is_refused_by_name() -> None:
+    rclpy = pytest.importorskip("rclpy")
+    from dreamx_phi_ros.sim.errors import SimError
+    from dreamx_phi_ros.sim.node import make_node
+
+    rclpy.init(args=["--ros-args", "-p", "seed:=-10000", "-p", "variant:=randomised",
+                     "-p", "cameras:=['angle']"])
+    try:
+        with pytest.raises(SimError, match=r"seed=-10000 is not valid; expected >= 0"):
+            make_node()
+    finally:
+        rclpy.shutdown()
