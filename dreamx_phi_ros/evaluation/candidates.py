@@ -144,6 +144,8 @@ def candidate_figures(student: Any, sets: list[CandidateSet], config: EvalConfig
     autoencoded_success: list[float] = []  # the choice on the VAE's drawing of the truth
     autoencoded_lookalike: list[float] = []
     window_success: list[float] = []
+    without_goal: list[float] = []
+    without_goal_random: list[float] = []
     window_oracle: list[float] = []
     per_set = []
     for cs in tqdm(sets, desc="eval candidates", unit="set", disable=not show_progress):
@@ -209,6 +211,9 @@ def candidate_figures(student: Any, sets: list[CandidateSet], config: EvalConfig
             oracle_success_all.append(entry["oracle_success"])
             lookalike_success.append(entry["lookalike_success"])
             lookalike_model_success.append(entry["lookalike_chosen_success"])
+            if entry["without_goal_chosen_success"] is not None:
+                without_goal.append(entry["without_goal_chosen_success"])
+                without_goal_random.append(entry["without_goal_random_success"])
             window_success.append(window["chosen_success"])
             window_oracle.append(window["oracle_success"])
             random_success.append(float(cs.success.mean()))
@@ -223,6 +228,11 @@ def candidate_figures(student: Any, sets: list[CandidateSet], config: EvalConfig
         "random_choice_success": mean_or_none(random_success),
         "plan_choice_ratio_interval": ratio_interval(choice_success, random_success),
         "oracle_choice_success": mean_or_none(oracle_success_all),
+        "without_goal_choice_success": mean_or_none(without_goal),
+        "without_goal_random_success": mean_or_none(without_goal_random),
+        "without_goal_ratio_interval": (ratio_interval(without_goal, without_goal_random)
+                                        if any(without_goal_random) else None),
+        "without_goal_sets": len(without_goal),
         "autoencoded_choice_success": mean_or_none(autoencoded_success),
         "autoencoded_lookalike_choice_success": mean_or_none(autoencoded_lookalike),
         "lookalike_choice_success": mean_or_none(lookalike_success),
@@ -264,7 +274,19 @@ def set_choice(cs: CandidateSet, pred_last: NDArray[np.uint8], true_last: NDArra
     same = [k for k in range(K)
             if np.array_equal(cs.poses[k, :, :horizon], cs.poses[goal_idx, :, :horizon])
             and np.array_equal(cs.grippers[k, :, :horizon], cs.grippers[goal_idx, :, :horizon])]
+    # The goal is one candidate's own true end frame, so a model that renders the arms of its
+    # plan well ranks that candidate first whatever it makes of the object. Without the goal's
+    # plan (and plans identical to it up to the horizon): which other plan reaches the goal.
+    others = [k for k in range(K) if k not in same]
+    if others:
+        others_top, others_success = choose([scores[k] for k in others], cs.success[others])
+        others_random: float | None = float(cs.success[others].mean())
+    else:
+        others_top, others_success, others_random = [], None, None
     return {"horizon": horizon, "goal": cs.kinds[goal_idx], "scores": scores,
+            "without_goal_chosen": [cs.kinds[others[k]] for k in others_top],
+            "without_goal_chosen_success": others_success,
+            "without_goal_random_success": others_random,
             "chosen": [cs.kinds[k] for k in chosen], "chosen_success": success,
             "true_scores": true_scores, "oracle_chosen": [cs.kinds[k] for k in oracle],
             "oracle_success": oracle_success, "lookalikes": [cs.kinds[k] for k in alike],

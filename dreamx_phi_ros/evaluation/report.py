@@ -136,6 +136,14 @@ def markdown(results: dict[str, Any]) -> str:
             if c.get("oracle_choice_success") is not None:
                 lines.append(f"| plan choice success of the true futures (a perfect predictor) | "
                              f"{100 * c['oracle_choice_success']:.1f} % |")
+            if c.get("without_goal_choice_success") is not None:
+                interval = c.get("without_goal_ratio_interval")
+                lines.append(
+                    f"| without the goal's own plan (the goal is its true end frame): model's "
+                    f"first / random over the other plans, {c['without_goal_sets']} sets | "
+                    f"{100 * c['without_goal_choice_success']:.1f} % / "
+                    f"{100 * c['without_goal_random_success']:.1f} %"
+                    + (f" ({interval[0]:.2f}x to {interval[1]:.2f}x)" if interval else "") + " |")
             if c.get("autoencoded_choice_success") is not None:
                 lines.append(f"| plan choice success of the true futures through the model's "
                              f"VAE (the autoencoder's ceiling) | "

@@ -254,6 +254,10 @@ def test_plan_choice_shares_a_tie_and_the_true_futures_give_the_perfect_predicto
     assert out["plan_choice_success"] == 0.5  # not 1.0 because nominal happens to be listed first
     assert out["oracle_choice_success"] == 0.5
     assert entry["oracle_chosen"] == ["nominal", "stop_short"]
+    # without the goal's plan and its twin, only grasp_offset is left: it fails, as does random
+    assert entry["without_goal_chosen"] == ["grasp_offset"]
+    assert (out["without_goal_choice_success"], out["without_goal_random_success"]) == (0.0, 0.0)
+    assert out["without_goal_sets"] == 1 and out["without_goal_ratio_interval"] is None
 
 
 class _TrueFutures:
