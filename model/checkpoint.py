@@ -105,7 +105,11 @@ def save_checkpoint(path: str | Path, parts: ModelParts, *, overwrite: bool = Fa
         if path.exists():
             old = path.parent / f".{path.name}.old-{uuid.uuid4().hex[:8]}"
             path.rename(old)
-            tmp.rename(path)
+            try:
+                tmp.rename(path)
+            except BaseException:
+                old.rename(path)  # the earlier model stays where it was
+                raise
             shutil.rmtree(old)
         else:
             tmp.rename(path)

@@ -25,6 +25,7 @@ from pathlib import Path
 from typing import Any
 
 import torch
+from safetensors import SafetensorError
 from safetensors.torch import load_file, save_file
 from torch import nn
 
@@ -154,7 +155,21 @@ def resume_init(saved: SavedRun, init: str | Path | None) -> str | Path | None:
 # Settings whose change makes a resumed run differ from the uninterrupted one: the weights built,
 # the draws of clips and noise, the clips themselves.
 _EXACT = ("stage", "model", "seed", "batch_size", "pairs", "held_out_episodes", "max_frames",
-          "action_agnostic", "motion_threshold", "vae_decoder_only")
+          "action_agnostic", "motion_threshold", "vae_decoder_only", "precision",
+          "optim.betas", "optim.weight_decay", "optim.grad_clip")
+# ... and those of the stage's objective (its loss terms and what the latent cache holds).
+_EXACT_BY_STAGE: dict[str, tuple[str, ...]] = {
+    "teacher": ("fm", "depth_max_m", "jepa_teacher"),
+    "distill": ("distill",),
+    "vae": ("vae_kl_weight", "vae_frames", "vae_object_weight", "vae_object_margin"),
+}
+
+
+def _setting(config: TrainConfig, name: str) -> Any:
+    value: Any = config
+    for part in name.split("."):
+        value = getattr(value, part)
+    return value
 
 
 def resume_conflict(saved: TrainConfig, config: TrainConfig, *,
@@ -162,9 +177,11 @@ def resume_conflict(saved: TrainConfig, config: TrainConfig, *,
                     data: dict[str, Any] | None = None) -> str | None:
     """Why a run of ``config`` (on ``data``) cannot continue one saved with ``saved`` (on
     ``saved_data``), or None when it can. Options that a resume may change (steps, learning
-    rate and its schedule, EMA decay, evaluation, checkpoints) are not compared."""
-    for name in _EXACT:
-        a, b = getattr(saved, name), getattr(config, name)
+    rate and its schedule, EMA decay, evaluation, checkpoints) are not compared; every other
+    one that shapes the run is (an option left out of the resuming command falls back to the
+    recipe's value, and is refused here if the run was saved with another)."""
+    for name in (*_EXACT, *_EXACT_BY_STAGE.get(config.stage, ())):
+        a, b = _setting(saved, name), _setting(config, name)
         if a != b:
             return (f"saved with {name} = {a!r}, this run has {b!r}; a run resumes exactly "
                     f"only with its saved {name}")
@@ -284,7 +301,25 @@ def load_train_state(folder: Path, config: TrainConfig, trained: nn.Module,
                      lr_mults: Sequence[float], *, sharded: bool, dev: torch.device) -> int:
     """Restore a run from its checkpoint ``folder`` (weights, EMA, optimizers, RNG) and return
     the step it continues from. ``lr_mults`` are this run's parameter groups' factors on the
-    learning rate, which apply in place of the saved ones, as this run's learning rate does."""
+    learning rate, which apply in place of the saved ones, as this run's learning rate does.
+    A checkpoint past ``config.steps``, or one with a missing or damaged file, is refused."""
+    try:
+        step = _load_train_state(folder, config, trained, objective, dmd, ema, opt, opt_fake,
+                                 lr_mults, sharded=sharded, dev=dev)
+    except (OSError, json.JSONDecodeError, KeyError, SafetensorError) as error:
+        raise CheckpointError(f"{folder}: a file is missing or damaged ({type(error).__name__}: "
+                              f"{error}); delete this checkpoint folder to resume from the one "
+                              "before it") from error
+    if step > config.steps:
+        raise CheckpointError(f"{folder} is at step {step}, past steps = {config.steps}: pass "
+                              f"--steps {step} or more to continue it")
+    return step
+
+
+def _load_train_state(folder: Path, config: TrainConfig, trained: nn.Module,
+                      objective: nn.Module | None, dmd: DMD2 | None, ema: EMA,
+                      opt: torch.optim.Optimizer, opt_fake: torch.optim.Optimizer | None,
+                      lr_mults: Sequence[float], *, sharded: bool, dev: torch.device) -> int:
     state = json.loads((folder / "state.json").read_text(encoding="utf-8"))
     saved = TrainConfig.from_dict(state["config"])
     conflict = resume_conflict(saved, config)

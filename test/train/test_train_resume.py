@@ -132,6 +132,12 @@ def test_resume_refuses_a_setting_that_changes_the_run(tmp_path: Path) -> None:
         (recipe("vae", "tiny", steps=3), _clips(),
          "saved with stage = 'teacher', this run has 'vae'"),
         (jepa, _clips(), "saved with jepa.weight = 0.05, this run has 0.0"),
+        (dataclasses.replace(cfg, fm=dataclasses.replace(cfg.fm, lambda_mask=5.0)), _clips(),
+         r"saved with fm = FlowMatchingConfig\(.*lambda_mask=3.0.*\), this run has"),
+        (dataclasses.replace(cfg, optim=dataclasses.replace(cfg.optim, weight_decay=0.01)),
+         _clips(), "saved with optim.weight_decay = 0.0, this run has 0.01"),
+        (dataclasses.replace(cfg, depth_max_m=3.0), _clips(),
+         "saved with depth_max_m = 2.0, this run has 3.0"),
         (cfg, _clips(4), "saved with a dataset of 3 clips .* this run reads 4 clips"),
         (cfg, SyntheticClips(3, frames=9, height=32, width=32, seed=1),
          r"saved with a dataset of 3 clips \(key \w+\), this run reads 3 clips \(key \w+\)"),
@@ -145,6 +151,21 @@ def test_resume_refuses_a_setting_that_changes_the_run(tmp_path: Path) -> None:
     more = train(dataclasses.replace(cfg, steps=4), _clips(), tmp_path, resume=True,
                  show_progress=False, log=_quiet)
     assert more.start_step == 1
+
+
+def test_a_checkpoint_past_the_steps_or_with_a_damaged_file_is_refused(tmp_path: Path) -> None:
+    cfg = recipe("teacher", "tiny", steps=3, checkpoint_every=1)
+    train(cfg, _clips(), tmp_path, stop_after=2, show_progress=False, log=_quiet)
+    with pytest.raises(CheckpointError, match=r"step-0000002 is at step 2, past steps = 1: pass "
+                                              r"--steps 2 or more"):
+        train(dataclasses.replace(cfg, steps=1), _clips(), tmp_path, resume=True,
+              show_progress=False, log=_quiet)
+    weights = tmp_path / "checkpoints" / "step-0000002" / "ema.safetensors"
+    weights.write_bytes(weights.read_bytes()[:64])  # a file cut short
+    with pytest.raises(CheckpointError, match=r"step-0000002: a file is missing or damaged "
+                                              r"\(SafetensorError: .*delete this checkpoint"):
+        train(cfg, _clips(), tmp_path, resume=True, show_progress=False, log=_quiet)
+    assert not (tmp_path / "model").exists()
 
 
 def test_a_checkpoint_that_does_not_fit_the_model_is_named(tmp_path: Path) -> None:
