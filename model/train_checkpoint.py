@@ -73,7 +73,8 @@ def latest_checkpoint(out: Path) -> Path | None:
         return None
     folder = out / "checkpoints" / pointer.read_text(encoding="utf-8").strip()
     if not (folder / "state.json").exists():
-        raise CheckpointError(f"{pointer} names {folder}, which has no state.json")
+        raise CheckpointError(f"{pointer} names {folder}, which has no state.json; write the "
+                              "name of a complete checkpoint folder (step-*) into it")
     return folder
 
 
@@ -308,8 +309,8 @@ def load_train_state(folder: Path, config: TrainConfig, trained: nn.Module,
                                  lr_mults, sharded=sharded, dev=dev)
     except (OSError, json.JSONDecodeError, KeyError, SafetensorError) as error:
         raise CheckpointError(f"{folder}: a file is missing or damaged ({type(error).__name__}: "
-                              f"{error}); delete this checkpoint folder to resume from the one "
-                              "before it") from error
+                              f"{error}); to resume from an earlier checkpoint, write its folder "
+                              f"name into {folder.parent / 'latest'}") from error
     if step > config.steps:
         raise CheckpointError(f"{folder} is at step {step}, past steps = {config.steps}: pass "
                               f"--steps {step} or more to continue it")

@@ -257,7 +257,8 @@ def test_plan_choice_shares_a_tie_and_the_true_futures_give_the_perfect_predicto
     # without the goal's plan and its twin, only grasp_offset is left: it fails, as does random
     assert entry["without_goal_chosen"] == ["grasp_offset"]
     assert (out["without_goal_choice_success"], out["without_goal_random_success"]) == (0.0, 0.0)
-    assert out["without_goal_sets"] == 1 and out["without_goal_ratio_interval"] is None
+    assert out["without_goal_sets"] == 1
+    assert out["without_goal_ratio_interval"] is None
 
 
 class _TrueFutures:

@@ -163,7 +163,7 @@ def test_a_checkpoint_past_the_steps_or_with_a_damaged_file_is_refused(tmp_path:
     weights = tmp_path / "checkpoints" / "step-0000002" / "ema.safetensors"
     weights.write_bytes(weights.read_bytes()[:64])  # a file cut short
     with pytest.raises(CheckpointError, match=r"step-0000002: a file is missing or damaged "
-                                              r"\(SafetensorError: .*delete this checkpoint"):
+                                              r"\(SafetensorError: .*write its folder name into"):
         train(cfg, _clips(), tmp_path, resume=True, show_progress=False, log=_quiet)
     assert not (tmp_path / "model").exists()
 
