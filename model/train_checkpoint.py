@@ -364,6 +364,9 @@ def _load_train_state(folder: Path, config: TrainConfig, trained: nn.Module,
             "with the options the run was saved with") from exc
     for group, mult in zip(opt.param_groups, lr_mults, strict=True):
         group["lr_mult"] = mult
+    if opt_fake is not None:  # loading put back the saved rate; this run's applies (no schedule)
+        for group in opt_fake.param_groups:
+            group["lr"] = config.optim.lr_fake
     torch.set_rng_state(load_file(str(folder / "rng.safetensors"))["torch"])
     return int(state["step"])
 

@@ -9,6 +9,7 @@ import shutil
 import subprocess
 import sys
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -623,3 +624,29 @@ def test_the_jepa_mask_threshold_is_in_the_cache_key() -> None:
     # Without V-JEPA targets in the cache the threshold decides nothing in it.
     assert _fingerprint(parts, clips, cfg, [0, 1], False) == _fingerprint(parts, clips, other,
                                                                           [0, 1], False)
+
+
+def test_a_resumed_distillation_takes_this_runs_fake_score_rate(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    from model import trainer as trainer_module
+
+    clips = _clips()
+    teacher = train(recipe("teacher", "tiny", steps=1), clips, tmp_path / "t",
+                    show_progress=False, log=_quiet)
+    cfg = recipe("distill", "tiny", steps=3, checkpoint_every=1)
+    train(cfg, clips, tmp_path / "d", init=teacher.model_dir, stop_after=1, show_progress=False,
+          log=_quiet)
+    rates: list[float] = []
+    real = trainer_module.load_train_state
+
+    def spy(*args: Any, **kwargs: Any) -> int:
+        step = real(*args, **kwargs)
+        rates.extend(g["lr"] for g in args[7].param_groups)  # opt_fake, as restored
+        return step
+
+    monkeypatch.setattr(trainer_module, "load_train_state", spy)
+    faster = dataclasses.replace(cfg, optim=dataclasses.replace(cfg.optim, lr_fake=1e-2))
+    train(faster, clips, tmp_path / "d", init=teacher.model_dir, resume=True, show_progress=False,
+          log=_quiet)
+    assert rates
+    assert all(rate == 1e-2 for rate in rates)  # not the saved run's 2e-3
