@@ -89,8 +89,9 @@ def _check_resume_keeps(out: Path, bags: list[Path]) -> None:
     except (OSError, ValueError, KeyError, TypeError) as error:
         raise ConvertError(f"{out} exists but {report} cannot be read ({error}), so --resume cannot "
                            "tell which bags it holds; choose another --out") from None
-    given = {b.resolve() for b in bags}
-    missing = [str(b) for b in held if b.resolve() not in given]
+    # by path, or by folder name: a path recorded relative to another working folder
+    given = {b.resolve() for b in bags} | {Path(b.resolve().name) for b in bags}
+    missing = [str(b) for b in held if b.resolve() not in given and Path(b.name) not in given]
     if missing:
         shown = ", ".join(missing[:3]) + (f" and {len(missing) - 3} more" if len(missing) > 3 else "")
         raise ConvertError(
