@@ -162,9 +162,18 @@ def evaluate(student_path: Path, out: Path, config: EvalConfig, *, teacher_path:
         results["seconds"] = time.perf_counter() - started
         (tmp / "results.json").write_text(json.dumps(results, indent=2) + "\n", encoding="utf-8")
         (tmp / "results.md").write_text(markdown(results), encoding="utf-8")
-        if out.exists():
-            shutil.rmtree(out)
-        os.replace(tmp, out)
+        if out.exists():  # moved aside until the new results are in place, then removed
+            old = out.with_name(f".{out.name}.old-{os.getpid()}")
+            shutil.rmtree(old, ignore_errors=True)
+            out.rename(old)
+            try:
+                os.replace(tmp, out)
+            except BaseException:
+                old.rename(out)
+                raise
+            shutil.rmtree(old, ignore_errors=True)
+        else:
+            os.replace(tmp, out)
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
     return results
