@@ -711,3 +711,37 @@ def test_clips_from_episodes_outside_the_held_out_seeds_are_warned_about(
         "rosbag2_bagfile_information:\n  custom_data:\n    dreamx.seed: '90001'\n")
     warn_dataset_not_held_out(tmp_path / "ds", [2])
     assert capsys.readouterr().err == ""
+
+
+def test_earlier_results_stay_when_the_new_ones_cannot_take_their_place(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    import os
+
+    from dreamx_phi_ros.evaluation import command
+    from model.checkpoint import build_model, save_checkpoint
+    from model.config import preset
+
+    save_checkpoint(tmp_path / "tiny", build_model(preset("tiny"), seed=0))
+    out = tmp_path / "e"
+    config = EvalConfig(autoencoded=False)
+    calls: list[int] = []  # the figures themselves are tested above; here, only the folder swap
+    monkeypatch.setattr(command, "candidate_figures",
+                        lambda *args: {"run": calls.append(1) or len(calls)})
+    monkeypatch.setattr(command, "bars", lambda results: {})
+    monkeypatch.setattr(command, "markdown", lambda results: f"run {results['candidates']}\n")
+    command.evaluate(tmp_path / "tiny", out, config, teacher_path=None, dataset=None,
+                     candidates=[CANDIDATES], show_progress=False)
+    first = (out / "results.json").read_text()
+    real = os.replace
+
+    def refused(src: object, dst: object) -> None:
+        if Path(str(dst)) == out:
+            raise OSError("disk full")
+        real(src, dst)  # type: ignore[arg-type]
+
+    monkeypatch.setattr(command.os, "replace", refused)
+    with pytest.raises(OSError, match="disk full"):
+        command.evaluate(tmp_path / "tiny", out, config, teacher_path=None, dataset=None,
+                         candidates=[CANDIDATES], show_progress=False)
+    assert (out / "results.json").read_text() == first
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["e", "tiny"]  # nothing left beside
