@@ -250,7 +250,7 @@ def save_train_state(out: Path, step: int, config: TrainConfig, trained: nn.Modu
             tensors, meta = optimizer_tensors(opt_state)
             save_file(tensors, str(tmp / "optim.safetensors"))
             state: dict[str, Any] = {"step": step, "config": config.to_dict(), "optim": meta,
-                                    "init": init}
+                                    "init": init, "world_size": info.world}
             if trained_on is not None and trained_on != TrainedOnConfig():
                 state["trained_on"] = dataclasses.asdict(trained_on)
             if data is not None:
@@ -299,14 +299,16 @@ def _load_module(module: nn.Module, tensors: dict[str, torch.Tensor], where: Pat
 def load_train_state(folder: Path, config: TrainConfig, trained: nn.Module,
                      objective: nn.Module | None, dmd: DMD2 | None, ema: EMA,
                      opt: torch.optim.Optimizer, opt_fake: torch.optim.Optimizer | None,
-                     lr_mults: Sequence[float], *, sharded: bool, dev: torch.device) -> int:
+                     lr_mults: Sequence[float], *, sharded: bool, dev: torch.device,
+                     world: int = 1) -> int:
     """Restore a run from its checkpoint ``folder`` (weights, EMA, optimizers, RNG) and return
     the step it continues from. ``lr_mults`` are this run's parameter groups' factors on the
     learning rate, which apply in place of the saved ones, as this run's learning rate does.
-    A checkpoint past ``config.steps``, or one with a missing or damaged file, is refused."""
+    A checkpoint past ``config.steps``, one saved by another number of processes (``world``:
+    each process draws its rows' noise), or one with a missing or damaged file, is refused."""
     try:
         step = _load_train_state(folder, config, trained, objective, dmd, ema, opt, opt_fake,
-                                 lr_mults, sharded=sharded, dev=dev)
+                                 lr_mults, sharded=sharded, dev=dev, world=world)
     except (OSError, json.JSONDecodeError, KeyError, SafetensorError) as error:
         raise CheckpointError(f"{folder}: a file is missing or damaged ({type(error).__name__}: "
                               f"{error}); to resume from an earlier checkpoint, write its folder "
@@ -320,8 +322,14 @@ def load_train_state(folder: Path, config: TrainConfig, trained: nn.Module,
 def _load_train_state(folder: Path, config: TrainConfig, trained: nn.Module,
                       objective: nn.Module | None, dmd: DMD2 | None, ema: EMA,
                       opt: torch.optim.Optimizer, opt_fake: torch.optim.Optimizer | None,
-                      lr_mults: Sequence[float], *, sharded: bool, dev: torch.device) -> int:
+                      lr_mults: Sequence[float], *, sharded: bool, dev: torch.device,
+                      world: int) -> int:
     state = json.loads((folder / "state.json").read_text(encoding="utf-8"))
+    saved_world = int(state.get("world_size", world))  # older checkpoints do not record it
+    if saved_world != world:
+        raise CheckpointError(f"{folder}: saved by a run of {saved_world} process(es), this run "
+                              f"has {world}: each process draws its own rows' noise, so the run "
+                              f"resumes exactly only with {saved_world}")
     saved = TrainConfig.from_dict(state["config"])
     conflict = resume_conflict(saved, config)
     if conflict is not None:

@@ -608,7 +608,7 @@ def train(config: TrainConfig, source: ClipSource, out: str | Path, *,
     if folder is not None:
         mults = [g["lr_mult"] for g in param_groups(params, named, oc.gripper_lr_scale)]
         start = load_train_state(folder, config, trained, objective, dmd, ema, opt, opt_fake,
-                                 mults, sharded=sharded, dev=dev)
+                                 mults, sharded=sharded, dev=dev, world=info.world)
         if info.main:
             log(f"resumed from {folder} at step {start}")
     if resume and info.main:

@@ -205,3 +205,15 @@ def test_resume_drops_the_log_lines_past_the_checkpoint(tmp_path: Path) -> None:
     assert rest.start_step == 2
     lines = (tmp_path / "log.jsonl").read_text().splitlines()
     assert [json.loads(line)["step"] for line in lines] == [1, 2, 3, 4]
+
+
+def test_a_checkpoint_of_another_number_of_processes_is_refused(tmp_path: Path) -> None:
+    cfg = recipe("teacher", "tiny", steps=3, checkpoint_every=1)
+    _stopped(tmp_path, cfg)
+    state_file = tmp_path / "checkpoints" / "step-0000001" / "state.json"
+    state = json.loads(state_file.read_text())
+    assert state["world_size"] == 1
+    state["world_size"] = 2  # as a run under torchrun with two processes saves it
+    state_file.write_text(json.dumps(state))
+    with pytest.raises(CheckpointError, match=r"saved by a run of 2 process\(es\), this run has 1"):
+        train(cfg, _clips(), tmp_path, resume=True, show_progress=False, log=_quiet)
