@@ -166,6 +166,7 @@ def run(args: argparse.Namespace) -> int:
     from dreamx_phi_ros.lerobot.errors import BagError
     from dreamx_phi_ros.lerobot.topics import load_topic_map
     from dreamx_phi_ros.lerobot.video import VideoConfig
+    from dreamx_phi_ros.sim.bag import write_json_atomic
 
     started = time.perf_counter()
     if args.workers < 1:
@@ -241,9 +242,7 @@ def run(args: argparse.Namespace) -> int:
                 f"codec or feature set); use the same options or delete {parts}"
             )
     else:
-        written = settings_path.with_name(f"settings.json.tmp-{os.getpid()}")
-        written.write_text(json.dumps(settings), encoding="utf-8")
-        os.replace(written, settings_path)  # a run killed meanwhile leaves no half-written file
+        write_json_atomic(settings_path, settings)  # a killed run leaves no half-written file
 
     # 2. stage every bag (re-using what an earlier run finished)
     results: dict[Path, dict[str, Any]] = {}
