@@ -4,7 +4,8 @@
 (e.g. ``"rgb8; jpeg compressed bgr8"``, ``"16UC1; png compressed"``); a bare ``"jpeg"`` or
 ``"png"`` is accepted too. Colour images decode to RGB (H, W, 3) uint8, mono to (H, W) uint8,
 16-bit PNG (depth in mm) to (H, W) uint16. ``compressedDepth`` payloads (a 12-byte header before
-the PNG) are read as well.
+the PNG) are read as well: ``"16UC1; compressedDepth png"`` (ROS 2 Jazzy on) and
+``"16UC1; compressedDepth"`` (Humble, Iron and ROS 1 name no codec; the payload is a PNG).
 """
 
 from __future__ import annotations
@@ -28,6 +29,16 @@ def parse_format(fmt: str) -> tuple[str | None, Codec]:
     """(original encoding or None, codec) of a CompressedImage ``format`` string."""
     text = fmt.strip().lower()
     original = fmt.split(";", 1)[0].strip() if ";" in fmt else None
+    if "compresseddepth" in text:
+        # "16UC1; compressedDepth png" (Jazzy on), or "16UC1; compressedDepth" (a PNG too: Humble,
+        # Iron and ROS 1 name no codec)
+        codec = text.split("compresseddepth", 1)[1].split()
+        if not codec or codec[0] == "png":
+            return original, "png"
+        raise EncodingError(
+            f"CompressedImage.format {fmt!r}: compressedDepth {codec[0]} is not supported; "
+            "expected compressedDepth png (or 'compressedDepth' alone, a PNG too)"
+        )
     if "jpeg" in text or "jpg" in text:
         return original, "jpeg"
     if "png" in text:

@@ -105,3 +105,19 @@ def test_a_compressed_depth_message_without_its_png_is_named(flavour: str) -> No
         compressed_to_array(depth("16UC1; compressedDepth png", bytes(13)))
     with pytest.raises(CompressionError, match="32FC1 compressedDepth stores quantised inverse"):
         compressed_to_array(depth("32FC1; compressedDepth png", bytes(40)))
+
+
+@pytest.mark.parametrize("fmt", ["16UC1; compressedDepth", "16UC1; compressedDepth png"])
+def test_compressed_depth_with_or_without_its_codec_name(flavour: str, fmt: str) -> None:
+    # Humble and Iron's compressed_depth_image_transport write "16UC1; compressedDepth" (no codec
+    # name, a PNG after the 12-byte header); Jazzy on names it: "16UC1; compressedDepth png".
+    depth = np.arange(20, dtype=np.uint16).reshape(4, 5) * 321
+    png = memoryview(array_to_compressed(depth, "png").data).cast("B").tobytes()
+    msg = _compressed(flavour, fmt, bytes(12) + png)
+    assert parse_format(fmt) == ("16UC1", "png")
+    np.testing.assert_array_equal(compressed_to_array(msg), depth)
+
+
+def test_compressed_depth_rvl_is_refused_by_name(flavour: str) -> None:
+    with pytest.raises(EncodingError, match="compressedDepth rvl is not supported"):
+        compressed_to_array(_compressed(flavour, "16UC1; compressedDepth rvl", bytes(40)))
