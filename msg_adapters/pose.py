@@ -123,14 +123,27 @@ def check_rigid(
 
 
 def compose(positions: npt.ArrayLike, quaternions: npt.ArrayLike, *,
-            norm_tolerance: float = DEFAULT_NORM_TOLERANCE, what: str = "pose") -> Float64Array:
-    """(..., 3) positions and (..., 4) quaternions -> (..., 4, 4) SE(3) matrices."""
+            norm_tolerance: float = DEFAULT_NORM_TOLERANCE, what: str = "pose",
+            names: Sequence[str] | None = None) -> Float64Array:
+    """(..., 3) positions and (..., 4) quaternions -> (..., 4, 4) SE(3) matrices.
+
+    An error names the bad pose as ``what[i]`` (its flat index), or ``what names[i]``.
+    """
     p = np.asarray(positions, dtype=np.float64)
     if p.ndim < 1 or p.shape[-1] != 3:
         raise PoseError(f"{what}: positions of shape {p.shape}; expected (..., 3)")
-    if not np.isfinite(p).all():
-        raise PoseError(f"{what}: position has a NaN or infinite component; expected finite metres")
-    rotation = quaternions_to_rotations(quaternions, norm_tolerance=norm_tolerance, what=what)
+    if names is not None and len(names) != p.size // 3:
+        raise ValueError(f"{len(names)} names for {p.size // 3} positions")
+    finite = np.isfinite(p).all(axis=-1).reshape(-1)
+    if not finite.all():
+        index = int(np.flatnonzero(~finite)[0])
+        where = f"{what}[{index}].position" if names is None else f"{what} {names[index]}: position"
+        raise PoseError(
+            f"{where} has a NaN or infinite component {p.reshape(-1, 3)[index].tolist()}; "
+            "expected finite metres"
+        )
+    rotation = quaternions_to_rotations(quaternions, norm_tolerance=norm_tolerance, what=what,
+                                        names=names)
     if rotation.shape[:-2] != p.shape[:-1]:
         raise PoseError(f"{what}: {p.shape[:-1]} positions for {rotation.shape[:-2]} "
                         "quaternions; expected one of each")

@@ -8,7 +8,7 @@ its errors become ``BagError``. Images become HxWx3 uint8 RGB
 from __future__ import annotations
 
 import struct
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
 from types import SimpleNamespace
 from typing import Any
@@ -235,11 +235,12 @@ def posestamped7(msg: Any) -> np.ndarray:
     return np.array([p.x, p.y, p.z, q.x, q.y, q.z, q.w], dtype=np.float64)
 
 
-def checked_poses(vectors: np.ndarray, what: str) -> np.ndarray:
+def checked_poses(vectors: np.ndarray, what: str, names: Sequence[str] | None = None) -> np.ndarray:
     """(N, 7) recorded poses -> the same poses after msg_adapters' checks (finite, unit
-    quaternion within its tolerance), quaternions normalised with w >= 0."""
+    quaternion within its tolerance), quaternions normalised with w >= 0. An error names the
+    pose as ``what[i]``, or ``what names[i]``."""
     with _adapted():
-        return _vectors(pose.compose(vectors[:, :3], vectors[:, 3:], what=what))
+        return _vectors(pose.compose(vectors[:, :3], vectors[:, 3:], what=what, names=names))
 
 
 def posearray7(msg: Any) -> np.ndarray:

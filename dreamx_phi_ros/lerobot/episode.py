@@ -93,7 +93,7 @@ class _Stream:
             try:
                 checked = decode.checked_poses(np.stack(self.values), f"{self.topic} pose")
             except BagError as error:
-                raise BagError(f"{self.topic}: {error}") from None
+                raise self._bad_pose(error) from None
             self.values = list(checked)
         if self.kind == "plan" and self.values:  # one batched check for every planned pose
             sizes = [len(poses) for _, poses in self.values]
@@ -102,9 +102,23 @@ class _Stream:
                     np.concatenate([poses for _, poses in self.values]), f"{self.topic} plan"
                 )
             except BagError as error:
-                raise BagError(f"{self.topic}: {error}") from None
+                raise self._bad_pose(error) from None
             parts = np.split(flat, np.cumsum(sizes)[:-1])
             self.values = [(start, part) for (start, _), part in zip(self.values, parts, strict=True)]
+
+    def _bad_pose(self, error: BagError) -> BagError:
+        """The batched check failed: the error of the first bad message, naming its index on the
+        topic, its time and the pose in it (the batch knows only a flat index)."""
+        for m, value in enumerate(self.values):
+            poses = np.reshape(value, (1, 7)) if self.kind == "pose" else value[1]
+            when = "stamp" if self.cfg.stamp == "header" else "received"
+            what = f"{self.topic} message {int(self.kept[m])} ({when} {self.stamps[m] * 1e-9:.9f} s)"
+            names = ["pose"] if self.kind == "pose" else [f"pose {j}" for j in range(len(poses))]
+            try:
+                decode.checked_poses(poses, what, names)
+            except BagError as bad:
+                return bad
+        return BagError(f"{self.topic}: {error}")
 
 
 @dataclass(kw_only=True, slots=True)

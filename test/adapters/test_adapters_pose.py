@@ -106,6 +106,20 @@ def test_a_bad_quaternion_is_named_by_its_index_or_its_name() -> None:
         quaternions_to_rotations(q, names=names[:2])
 
 
+
+def test_a_bad_position_is_named_by_its_index_or_its_name() -> None:
+    from msg_adapters.pose import compose
+
+    p = np.zeros((2, 3))
+    p[1, 2] = np.inf
+    q = np.tile([0.0, 0.0, 0.0, 1.0], (2, 1))
+    with pytest.raises(PoseError, match=r"^plan\[1\]\.position has a NaN or infinite component \[0\.0, 0\.0, inf\]"):
+        compose(p, q, what="plan")
+    with pytest.raises(PoseError, match=r"^plan pose 1: position has a NaN"):
+        compose(p, q, what="plan", names=["pose 0", "pose 1"])
+    with pytest.raises(ValueError, match="1 names for 2 positions"):
+        compose(p, q, names=["pose 0"])
+
 def test_tolerance_is_a_parameter(flavour: str) -> None:
     pose = _pose(flavour, (0.0, 0.0, 0.0, 1.05))
     with pytest.raises(PoseError, match="norm 1.05"):

@@ -380,3 +380,37 @@ def test_the_report_keeps_each_bags_custom_data(
     by_bag = {Path(b["bag"]).name: b for b in report["bags"]}
     assert by_bag["seeded"]["custom_data"] == {"dreamx.seed": "90003"}
     assert "custom_data" not in by_bag["plain"]
+
+
+def test_a_bad_pose_or_plan_names_its_message_and_the_pose_in_it(
+    tmp_path: Path, make_bag: Callable[..., Path]
+) -> None:
+    import numpy as np
+
+    from dreamx_phi_ros.lerobot.synthetic import _header, _pose, pose_at
+
+    def stamped(t: float, v: np.ndarray) -> tuple[str, str, float, object]:
+        msg = TS.types["geometry_msgs/msg/PoseStamped"](header=_header(round((100 + t) * 1e9)), pose=_pose(v))
+        return ("/observation/left_ee", "geometry_msgs/msg/PoseStamped", t, msg)
+
+    nan_position = np.array([np.nan, 0.1, 0.3, 0.0, 0.0, 0.0, 1.0])
+    bag = make_bag(frames=10, extra=[stamped(0.2005, nan_position)])
+    with pytest.raises(BagError) as info:
+        _convert_one(bag, tmp_path)
+    assert str(info.value) == (  # the 14th message on the topic, after 13 at 60 Hz
+        "/observation/left_ee message 13 (stamp 100.200500000 s) pose: position has a NaN or "
+        "infinite component [nan, 0.1, 0.3]; expected finite metres"
+    )
+
+    poses = [_pose(pose_at(0.3, 0)) for _ in range(10)]
+    long = pose_at(0.3, 0)
+    long[3:] = [0.0, 0.0, 0.0, 2.0]
+    poses[7] = _pose(long)
+    plan = TS.types["geometry_msgs/msg/PoseArray"](header=_header(round(100.3e9)), poses=poses)
+    bag = make_bag(frames=10, extra=[("/plan/left", "geometry_msgs/msg/PoseArray", 0.3, plan)])
+    with pytest.raises(BagError) as info:
+        _convert_one(bag, tmp_path)
+    assert str(info.value) == (  # the synthetic plans come every 0.25 s: this is the third
+        "/plan/left message 2 (received 100.301000000 s) pose 7: orientation has norm 2; "
+        "expected a unit quaternion (|norm - 1| <= 0.001)"
+    )
