@@ -147,12 +147,14 @@ class Bag:
                 f"{self.path}: reading messages failed (truncated or corrupt bag?): {error}"
             ) from None
 
-    def deserialize(self, rawdata: bytes, topic: str) -> Any:
-        """A raw message of ``topic`` -> message object (fields as in rclpy)."""
+    def deserialize(self, rawdata: bytes, topic: str, index: int | None = None) -> Any:
+        """A raw message of ``topic`` (the ``index``-th on it, named in an error) -> message
+        object (fields as in rclpy)."""
         try:
             return _TYPESTORE.deserialize_cdr(rawdata, self.topics[topic])
         except Exception as error:
+            which = "a message" if index is None else f"message {index}"
             raise BagError(
-                f"{self.path}: a message on {topic} ({self.topics[topic]}) does not deserialise "
+                f"{self.path}: {which} on {topic} ({self.topics[topic]}) does not deserialise "
                 f"(corrupt data?): {error}"
             ) from None

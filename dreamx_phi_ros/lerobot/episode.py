@@ -214,8 +214,10 @@ def _first_pass(bag: Bag, streams: dict[str, _Stream], topic_map: TopicMap, fiel
     decoders = {
         s.label: _value_decoder(s.kind, topic_map, arms, fields.get(s.label, "")) for s in streams.values()
     }
+    ordinals = dict.fromkeys(by_topic, -1)
     for topic, recv, raw in bag.messages(by_topic):
         group = by_topic[topic]
+        ordinals[topic] += 1
         if all(s.kind == "video" for s in group):
             head = decode.header_stamp_ns(raw) if any(s.cfg.stamp == "header" for s in group) else 0
             for s in group:
@@ -228,13 +230,13 @@ def _first_pass(bag: Bag, streams: dict[str, _Stream], topic_map: TopicMap, fiel
                 try:
                     value = _FAST[s.kind][1](raw)
                 except BagError as error:
-                    raise BagError(f"{bag.path}: {topic}: {error}") from None
+                    raise BagError(f"{bag.path}: {topic}: message {ordinals[topic]}: {error}") from None
                 if value is not None:
                     s.recv.append(recv)
                     s.head.append(decode.header_stamp_ns(raw))
                     s.values.append(value if s.kind == "pose" else (s.head[-1], value))
                     continue
-        msg = bag.deserialize(raw, topic)
+        msg = bag.deserialize(raw, topic, ordinals[topic])
         for s in group:
             s.recv.append(recv)
             if s.cfg.stamp == "header":
@@ -247,7 +249,7 @@ def _first_pass(bag: Bag, streams: dict[str, _Stream], topic_map: TopicMap, fiel
             try:
                 s.values.append(decoders[s.label](msg))
             except BagError as error:
-                raise BagError(f"{bag.path}: {topic}: {error}") from None
+                raise BagError(f"{bag.path}: {topic}: message {ordinals[topic]}: {error}") from None
     for s in streams.values():
         s.finish()
 
@@ -572,7 +574,8 @@ def _second_pass(
                 if job.ptr >= len(job.need) or job.need[job.ptr][0] != ordinal:
                     continue
                 try:
-                    picture = _to_picture(job.kind, bag.deserialize(raw, topic), topic_map.depth_max_m)
+                    msg = bag.deserialize(raw, topic, ordinal)
+                    picture = _to_picture(job.kind, msg, topic_map.depth_max_m)
                 except BagError as error:
                     if str(error).startswith(str(bag.path)):
                         raise

@@ -414,3 +414,29 @@ def test_a_bad_pose_or_plan_names_its_message_and_the_pose_in_it(
         "/plan/left message 2 (received 100.301000000 s) pose 7: orientation has norm 2; "
         "expected a unit quaternion (|norm - 1| <= 0.001)"
     )
+
+
+def test_a_message_that_does_not_decode_is_named_by_its_index_on_the_topic(
+    tmp_path: Path, make_bag: Callable[..., Path]
+) -> None:
+    import numpy as np
+
+    from dreamx_phi_ros.lerobot.synthetic import _header
+
+    short = TS.types["sensor_msgs/msg/JointState"](
+        header=_header(round(100.1005e9)), name=["left", "right"], position=np.array([0.5]),
+        velocity=np.zeros(0), effort=np.zeros(0),
+    )
+    bag = make_bag(frames=10, extra=[("/observation/grippers", "sensor_msgs/msg/JointState", 0.1005, short)])
+    with pytest.raises(BagError) as info:
+        _convert_one(bag, tmp_path)
+    assert str(info.value) == (  # after 7 messages at 60 Hz (t = 0 .. 0.1 s)
+        f"{bag}: /observation/grippers: message 7: JointState.position has 1 values; expected 2 "
+        "(one per name ['left', 'right'])"
+    )
+    from dreamx_phi_ros.lerobot.bag import Bag
+
+    with Bag(bag) as opened, pytest.raises(
+        BagError, match=r"message 5 on /observation/grippers \(sensor_msgs/msg/JointState\) does not deserialise"
+    ):
+        opened.deserialize(b"\x00\x01\x00\x00", "/observation/grippers", 5)
