@@ -157,10 +157,21 @@ def _value_decoder(kind: str, topic_map: TopicMap, arms: list[str], field_path: 
     return lambda msg: None
 
 
+_TYPES: dict[str, tuple[str, ...]] = {
+    "video": ("sensor_msgs/msg/Image", "sensor_msgs/msg/CompressedImage"),
+    "pose": ("geometry_msgs/msg/PoseStamped",),
+    "plan": ("geometry_msgs/msg/PoseArray",),
+    "grippers": ("sensor_msgs/msg/JointState",),
+    "plan_gripper": ("trajectory_msgs/msg/JointTrajectory",),
+    "instruction": ("std_msgs/msg/String",),
+}
+"""The message types each kind of stream reads (extras and the episode marker take any)."""
+
+
 def _open_streams(
     bag: Bag, topic_map: TopicMap, keys: list[tuple[str, str, str]], extras: list[str]
 ) -> tuple[dict[str, _Stream], dict[str, str]]:
-    """Resolve every stream's topic in the bag (errors list what the bag has)."""
+    """Resolve every stream's topic in the bag (errors list what the bag has) and check its type."""
     streams: dict[str, _Stream] = {}
     fields: dict[str, str] = {}
 
@@ -168,8 +179,16 @@ def _open_streams(
         if cfg is None:
             return
         topic = bag.resolve(cfg, label, required=required)
-        if topic is not None:
-            streams[label] = _Stream(label=label, kind=kind, cfg=cfg, topic=topic, required=required)
+        if topic is None:
+            return
+        expected = _TYPES.get(kind)
+        if expected is not None and bag.topics[topic] not in expected:
+            raise BagError(
+                f"{bag.path}: {label} reads {topic} as {' or '.join(expected)}, but the bag "
+                f"records it as {bag.topics[topic]}; map {label} to a topic of that type with "
+                "--config topics.yaml"
+            )
+        streams[label] = _Stream(label=label, kind=kind, cfg=cfg, topic=topic, required=required)
 
     for key, cam, kind in keys:
         camera = topic_map.cameras[cam]

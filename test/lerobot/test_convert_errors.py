@@ -440,3 +440,22 @@ def test_a_message_that_does_not_decode_is_named_by_its_index_on_the_topic(
         BagError, match=r"message 5 on /observation/grippers \(sensor_msgs/msg/JointState\) does not deserialise"
     ):
         opened.deserialize(b"\x00\x01\x00\x00", "/observation/grippers", 5)
+
+
+def test_a_topic_of_another_message_type_is_refused_by_name(
+    tmp_path: Path, make_bag: Callable[..., Path], write_config: Callable[[str], Path]
+) -> None:
+    bag = make_bag(frames=6)
+    cfg = write_config(ONE_CAMERA + "grippers: [/observation/left_ee]\n")
+    with pytest.raises(BagError) as info:
+        _convert_one(bag, tmp_path, cfg)
+    assert str(info.value) == (
+        f"{bag}: grippers reads /observation/left_ee as sensor_msgs/msg/JointState, but the bag "
+        "records it as geometry_msgs/msg/PoseStamped; map grippers to a topic of that type with "
+        "--config topics.yaml"
+    )
+    cfg = write_config("cameras:\n  top:\n    image: [/observation/grippers]\n")
+    with pytest.raises(BagError, match=r"observation.images.top reads /observation/grippers as "
+                       r"sensor_msgs/msg/Image or sensor_msgs/msg/CompressedImage, but the bag records "
+                       r"it as sensor_msgs/msg/JointState"):
+        _convert_one(bag, tmp_path, cfg)
