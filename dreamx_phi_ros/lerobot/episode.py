@@ -82,11 +82,16 @@ class _Stream:
     values: list[Any] = field(default_factory=list)
     kept: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
     stamps: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
+    duplicates: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
+    """Stamps of the messages left out for an equal stamp on the next one (counted per episode)."""
 
     def finish(self) -> None:
         raw = np.array(self.head if self.cfg.stamp == "header" else self.recv, dtype=np.int64)
         self.kept = sync.check_monotonic(raw, self.topic, self.cfg.stamp)
         self.stamps = raw[self.kept]
+        left_out = np.ones(raw.size, dtype=bool)
+        left_out[self.kept] = False
+        self.duplicates = raw[left_out]
         if self.values:
             self.values = [self.values[i] for i in self.kept]
         if self.kind == "pose" and self.values:
@@ -349,6 +354,7 @@ def _pieces(
                 grid,
                 sel,
                 streams[label].cfg.max_age(fps),
+                streams[label].duplicates,
             )
             for label, sel in selections.items()
             if streams[label].kind in _CHECKED
@@ -390,6 +396,7 @@ def _pieces(
                     grid[run],
                     sel,
                     streams[k].cfg.max_age(fps),
+                    streams[k].duplicates,
                 )
                 for k, sel in sub.items()
                 if streams[k].kind in _CHECKED

@@ -5,7 +5,8 @@ closest message; ``linear`` the two messages around t, blended (quaternions by s
 of a frame is the distance from t to the message used (for linear, to the farther of the two);
 a frame whose age exceeds the stream's limit is *stale*. Statistics per stream: max age, frames
 that re-use the previous frame's message (held), frames blended from two (interpolated),
-messages inside the episode that no frame used (dropped), stale frames.
+messages inside the episode that no frame used (dropped), stale frames, and messages inside the
+episode left out because the next one on the topic has the same stamp (duplicates).
 """
 
 from __future__ import annotations
@@ -40,6 +41,7 @@ class StreamReport:
     interpolated: int
     dropped: int
     stale: int
+    duplicates: int = 0
     fallback: int = 0
 
     def to_dict(self) -> dict[str, object]:
@@ -142,13 +144,19 @@ def report(
     grid_ns: np.ndarray,
     sel: Selection,
     max_age_s: float,
+    duplicate_stamps_ns: np.ndarray | None = None,
 ) -> StreamReport:
-    """The synchronisation figures of one stream over one episode's grid."""
+    """The synchronisation figures of one stream over one episode's grid; ``duplicate_stamps_ns``
+    are the stamps of the messages :func:`check_monotonic` left out (equal to the next one's)."""
     used = np.union1d(sel.lo, sel.hi[sel.weight > 0])
     n = grid_ns.size
     held = int(np.sum((sel.lo[1:] == sel.lo[:-1]) & (sel.weight[1:] == 0))) if n > 1 else 0
     margin = int(max_age_s * 1e9)
-    inside = np.flatnonzero((stamps_ns >= grid_ns[0] - margin) & (stamps_ns <= grid_ns[-1] + TOLERANCE_NS))
+    def within(stamps: np.ndarray) -> np.ndarray:
+        return (stamps >= grid_ns[0] - margin) & (stamps <= grid_ns[-1] + TOLERANCE_NS)
+
+    inside = np.flatnonzero(within(stamps_ns))
+    duplicates = 0 if duplicate_stamps_ns is None else int(within(duplicate_stamps_ns).sum())
     finite = sel.age_s[np.isfinite(sel.age_s)]
     return StreamReport(
         topic=topic,
@@ -159,4 +167,5 @@ def report(
         interpolated=int(np.sum(sel.weight > 0)),
         dropped=int(np.setdiff1d(inside, used).size),
         stale=int(np.sum(sel.age_s > max_age_s)),
+        duplicates=duplicates,
     )

@@ -61,6 +61,34 @@ def test_non_monotonic_and_duplicates() -> None:
         sync.check_monotonic(np.array([1, 3, 2]), "/t", "receive")
 
 
+
+def test_messages_left_out_for_an_equal_stamp_are_counted(
+    tmp_path: Path, make_bag: Callable[..., Path]
+) -> None:
+    import yaml
+
+    from dreamx_phi_ros.lerobot.episode import convert_bag
+    from dreamx_phi_ros.lerobot.synthetic import image_msg
+    from dreamx_phi_ros.lerobot.topics import topic_map_from_dict
+    from dreamx_phi_ros.lerobot.video import VideoConfig
+
+    stamps = np.array([0, 10, 10, 20, 30]) * 10_000_000
+    keep = sync.check_monotonic(stamps, "/t", "header")
+    grid = np.array([0, 10, 20]) * 10_000_000
+    sel = sync.select(stamps[keep], grid, "nearest")
+    rep = sync.report("/t", "nearest", stamps[keep], grid, sel, 0.2, np.delete(stamps, keep))
+    assert (rep.messages, rep.dropped, rep.duplicates) == (3, 0, 1)
+
+    # a camera message sent twice with the same header stamp (the second is the one used)
+    again = image_msg(np.full((48, 64, 3), 7, np.uint8), round((100 + 4 / 30) * 1e9), raw=False)
+    bag = make_bag(frames=8, extra=[("/observation/top/image/compressed", "sensor_msgs/msg/CompressedImage",
+                                     4 / 30 + 0.001, again)])
+    topic_map = topic_map_from_dict(yaml.safe_load(ONE_CAMERA))
+    result = convert_bag(bag, tmp_path / "stage", topic_map, VideoConfig(), "v3.0", {})
+    report = result["episodes"][0]["sync"]["streams"]["observation.images.top"]
+    assert (report["messages"], report["duplicates"]) == (8, 1)
+    assert result["episodes"][0]["sync"]["streams"]["left.pose"]["duplicates"] == 0
+
 def test_sample_indices_as_lerobot() -> None:
     assert stats.estimate_num_samples(50) == 50
     assert stats.estimate_num_samples(1000) == 177
