@@ -16,7 +16,7 @@ instruction. A YAML file given with ``--config`` overrides any part (unknown key
         plan: {topics: [/plan/left], stamp: receive, policy: hold}
     episodes: {split: gap, gap_s: 1.0}
     extras:
-      observation.effort: {topics: [/observation/joints], field: effort}
+      observation.effort: {stream: [/observation/joints], field: effort}
 """
 
 from __future__ import annotations
