@@ -12,6 +12,7 @@ from __future__ import annotations
 import argparse
 import hashlib
 import json
+import math
 import os
 import shutil
 import sys
@@ -142,17 +143,22 @@ def _recover(out: Path) -> None:
 
 def _episode_line(index: int, staged: Any) -> str:
     """One line of synchronisation figures for an episode (the JSON report has them per stream)."""
-    streams = {k: v for k, v in staged.meta["sync"]["streams"].items() if "max_age_s" in v}
-    worst = max(streams, key=lambda k: streams[k]["max_age_s"]) if streams else "-"
+    ages = {  # None: no frame had a message of the stream (an infinite age)
+        k: math.inf if v["max_age_s"] is None else float(v["max_age_s"])
+        for k, v in staged.meta["sync"]["streams"].items()
+        if "max_age_s" in v
+    }
+    worst = max(ages, key=lambda k: ages[k]) if ages else "-"
     total = {
         f: sum(int(v.get(f, 0)) for v in staged.meta["sync"]["streams"].values())
-        for f in ("held", "interpolated", "dropped", "stale", "fallback")
+        for f in ("held", "interpolated", "dropped", "stale", "duplicates", "fallback")
     }
-    age = streams[worst]["max_age_s"] if streams else 0.0
+    age = ages[worst] if ages else 0.0
     return (
         f"episode {index} ({Path(staged.bag).name}): {staged.length} frames; max age {age:.3f} s "
         f"({worst}); held {total['held']}, interpolated {total['interpolated']}, messages unused "
-        f"{total['dropped']}, stale {total['stale']}, action fallbacks {total['fallback']}"
+        f"{total['dropped']}, left out for an equal stamp {total['duplicates']}, stale "
+        f"{total['stale']}, action fallbacks {total['fallback']}"
     )
 
 

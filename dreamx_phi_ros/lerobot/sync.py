@@ -11,6 +11,7 @@ episode left out because the next one on the topic has the same stamp (duplicate
 
 from __future__ import annotations
 
+import math
 from dataclasses import asdict, dataclass
 
 import numpy as np
@@ -45,8 +46,12 @@ class StreamReport:
     fallback: int = 0
 
     def to_dict(self) -> dict[str, object]:
-        """Plain JSON-ready dict."""
-        return asdict(self)
+        """Plain JSON-ready dict; ``max_age_s`` is None when no frame had a message of the stream
+        (an infinite age, which strict JSON cannot hold)."""
+        data = asdict(self)
+        if not math.isfinite(self.max_age_s):
+            data["max_age_s"] = None
+        return data
 
 
 def check_monotonic(stamps_ns: np.ndarray, topic: str, source: str) -> np.ndarray:

@@ -464,3 +464,23 @@ def test_validate_reports_column_types_unlike_the_features(dataset: Callable[[st
         f"{where}: column 'timestamp' is fixed_size_list<element: float>[1], expected float (feature "
         "dtype float32, shape [1] in meta/info.json)"
     ]
+
+
+def test_a_stream_without_any_message_has_a_max_age_of_null_in_strict_json() -> None:
+    import json
+    from types import SimpleNamespace
+
+    from dreamx_phi_ros.lerobot.convert import _episode_line
+    from dreamx_phi_ros.lerobot.sync import StreamReport
+
+    empty = StreamReport(topic="/t", policy="hold", messages=0, max_age_s=float("inf"), held=0,
+                         interpolated=0, dropped=0, stale=3, duplicates=2)
+    seen = StreamReport(topic="/u", policy="hold", messages=3, max_age_s=0.02, held=0,
+                        interpolated=0, dropped=1, stale=0)
+    streams = {"a": empty.to_dict(), "b": seen.to_dict()}
+    text = json.dumps(streams, allow_nan=False)  # raised on Infinity before
+    assert json.loads(text)["a"]["max_age_s"] is None
+    staged = SimpleNamespace(meta={"sync": {"streams": json.loads(text)}}, bag="x/bag0", length=3)
+    line = _episode_line(0, staged)
+    assert "max age inf s (a)" in line
+    assert "left out for an equal stamp 2" in line
