@@ -44,6 +44,8 @@ from dreamx_phi_ros.predictor.core import (
 
 INDEX_TOPIC = "/candidates/index"
 PLAN_TOPIC = re.compile(r"^(?P<prefix>(/[^/]+)*/)plan/(?P<part>left|right|gripper)$")
+PLAN_TYPES = {"left": "geometry_msgs/msg/PoseArray", "right": "geometry_msgs/msg/PoseArray",
+              "gripper": "trajectory_msgs/msg/JointTrajectory"}
 
 
 class ReplayError(DreamXError):
@@ -186,6 +188,11 @@ def read_recording(
             f"{p}plan/{part}" for p in complete for part in needed
         }
         connections = [c for c in reader.connections if c.topic in wanted]
+        for c in connections:  # a topic of another type would fail deep inside a decoder
+            expected = _expected_type(c.topic)
+            if c.msgtype != expected:
+                raise ReplayError(f"bag {path}: {c.topic} carries {c.msgtype}; expected "
+                                  f"{expected} (the topic contract, docs/score.md)")
         recording = Recording(camera_topic=camera_topic)
         parts: dict[tuple[str, int], dict[str, Any]] = defaultdict(dict)
         total = sum(c.msgcount for c in connections)
@@ -238,6 +245,16 @@ def read_recording(
             continue
         recording.plans.setdefault(stamp, []).append(Candidate(name=name, plan=plan))
     return recording
+
+
+def _expected_type(topic: str) -> str:
+    """The message type the scorer reads ``topic`` as (one of the topics it selects)."""
+    if topic.endswith("/image/compressed"):
+        return "sensor_msgs/msg/CompressedImage"
+    if topic.endswith("/image"):
+        return "sensor_msgs/msg/Image"
+    match = PLAN_TOPIC.match(topic)
+    return PLAN_TYPES[match["part"]] if match else "std_msgs/msg/String"
 
 
 def _checked(messages: Iterator[tuple[Any, int, bytes]], path: Path

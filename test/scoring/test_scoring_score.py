@@ -35,13 +35,16 @@ def _poses(xs: list[float]) -> np.ndarray:
 
 
 def write_bag(path: Path, *, frames: int = 12, plans: bool = True, candidates: bool = True,
-              camera: str = "angle", sim_layout: bool = False) -> None:
-    """Camera frames whose red channel is their index; a plan (and a candidate) every 4 frames."""
+              camera: str = "angle", sim_layout: bool = False, retype: str = "") -> None:
+    """Camera frames whose red channel is their index; a plan (and a candidate) every 4 frames.
+    The topic ``retype`` carries std_msgs/msg/Int32 instead."""
     writer = Writer(path, version=9, storage_plugin=StoragePlugin.MCAP)
     writer.open()
     conns: dict[str, object] = {}
 
     def put(topic: str, kind: str, stamp: int, msg: object) -> None:
+        if topic == retype:
+            kind, msg = "std_msgs/msg/Int32", STORE.types["std_msgs/msg/Int32"](data=7)
         if topic not in conns:
             conns[topic] = writer.add_connection(topic, kind, typestore=STORE)
         writer.write(conns[topic], stamp, STORE.serialize_cdr(msg, kind))
@@ -533,6 +536,18 @@ def test_two_plan_groups_of_one_name_and_a_damaged_bag_are_clear_errors(tmp_path
     writer.close()
     with pytest.raises(ReplayError, match=r"plan groups /a/b/ and /a_b/ would both be named 'a_b'"):
         read_recording(clash, camera="angle", image_size=(12, 16), max_frames=5)
+
+
+@pytest.mark.parametrize("topic", ["/observation/angle/image", "/plan/left", "/plan/gripper",
+                                   "/candidates/1/plan/right", "/instruction"])
+def test_a_topic_of_another_type_is_named(tmp_path: Path, topic: str) -> None:
+    bag = tmp_path / "demo"
+    write_bag(bag, retype=topic)
+    predictor = EncodingPredictor(image_size=(12, 16), max_frames=5)
+    with pytest.raises(ReplayError, match=rf"bag .*demo: {topic} carries std_msgs/msg/Int32; "
+                                          r"expected \w+/msg/\w+"):
+        score_bag(ScoreConfig(bag=bag, out=tmp_path / "r"), predictor)
+    assert predictor.calls == []
 
 
 def test_plans_of_different_lengths_rank_on_the_frames_they_share(tmp_path: Path) -> None:
