@@ -71,6 +71,8 @@ class Recording:
     instructions: list[tuple[int, str]] = field(default_factory=list)
     plans: dict[int, list[Candidate]] = field(default_factory=dict)
     """plan stamp -> candidates (bag plan groups) at that stamp."""
+    plans_logged_ns: dict[int, int] = field(default_factory=dict)
+    """plan stamp -> the bag log time of the first plan message of that stamp."""
     refused: list[dict[str, object]] = field(default_factory=list)
     """Plans in the bag that did not validate: group, stamp, reason, detail."""
     futures: dict[str, tuple[list[int], list[npt.NDArray[np.uint8]]]] = field(
@@ -99,6 +101,12 @@ class Recording:
         if index < 0 or stamp - self.stamps_ns[index] > tolerance_ns:
             return None
         return self.frames[index]
+
+    def instruction_for_plan(self, stamp: int) -> str:
+        """The instruction of the plans stamped ``stamp``: the last one logged at or before they
+        were. Log times are compared with log times, since header stamps may run on another
+        clock (``ros2 bag record`` logs wall time while a graph on simulation time stamps)."""
+        return self.instruction_at(self.plans_logged_ns.get(stamp, stamp))
 
     def instruction_at(self, stamp: int) -> str:
         """The last instruction logged at or before ``stamp`` (else the first one, else '')."""
@@ -226,7 +234,9 @@ def read_recording(
             else:
                 match = PLAN_TOPIC.match(topic)
                 if match:
-                    parts[(match["prefix"], stamp_ns(msg.header.stamp))][match["part"]] = msg
+                    stamp = stamp_ns(msg.header.stamp)
+                    parts[(match["prefix"], stamp)][match["part"]] = msg
+                    recording.plans_logged_ns.setdefault(stamp, log_ns)  # messages in log order
     finally:
         reader.close()
     for group, (stamps, frames) in list(recording.futures.items()):

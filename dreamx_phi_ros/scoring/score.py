@@ -241,7 +241,7 @@ def _score_time(index: int, stamp: int, t0: int, candidates: list[Candidate],
     if frame is None:
         raise ScoreError(f"no {recording.camera_topic} frame at or up to {period / 2e9:.3f} s "
                          f"before the plan stamp {stamp}")
-    instruction = recording.instruction_at(stamp)
+    instruction = recording.instruction_for_plan(stamp)
     rollouts: dict[str, npt.NDArray[np.uint8]] = {}
     for horizon in sorted({c.plan.horizon for c in candidates}):
         group = [c for c in candidates if c.plan.horizon == horizon]

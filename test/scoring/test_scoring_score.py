@@ -550,6 +550,43 @@ def test_a_topic_of_another_type_is_named(tmp_path: Path, topic: str) -> None:
     assert predictor.calls == []
 
 
+def test_the_instruction_is_the_one_logged_before_the_plan_on_the_log_clock(tmp_path: Path
+                                                                              ) -> None:
+    """`ros2 bag record` logs wall time while a graph on simulation time stamps its headers."""
+    wall = 1_700_000_000_000_000_000  # log time = header stamp + this
+    bag = tmp_path / "recorded"
+    writer = Writer(bag, version=9, storage_plugin=StoragePlugin.MCAP)
+    writer.open()
+    conns: dict[str, object] = {}
+
+    def put(topic: str, kind: str, log: int, msg: object) -> None:
+        if topic not in conns:
+            conns[topic] = writer.add_connection(topic, kind, typestore=STORE)
+        writer.write(conns[topic], log, STORE.serialize_cdr(msg, kind))
+
+    string = STORE.types["std_msgs/msg/String"]
+    put("/instruction", "std_msgs/msg/String", wall + T0, string(data="pick"))
+    put("/instruction", "std_msgs/msg/String", wall + T0 + 6 * PERIOD_NS, string(data="place"))
+    for i in range(12):
+        stamp = T0 + i * PERIOD_NS
+        put("/observation/angle/image", "sensor_msgs/msg/Image", wall + stamp, array_to_image(
+            np.zeros((24, 32, 3), np.uint8), "rgb8",
+            header=make_header(stamp, "angle_optical", "rosbags"), flavour="rosbags"))
+        if i % 4 == 0:
+            header = make_header(stamp, "world", "rosbags")
+            for arm in ("left", "right"):
+                put(f"/plan/{arm}", "geometry_msgs/msg/PoseArray", wall + stamp,
+                    matrices_to_posearray(_poses([0.0] * 5), header=header, flavour="rosbags"))
+            put("/plan/gripper", "trajectory_msgs/msg/JointTrajectory", wall + stamp,
+                arrays_to_jointtrajectory(["left", "right"], np.full((5, 2), 0.5),
+                                          np.arange(5) * 0.1, stamp_ns=stamp, frame_id="world",
+                                          flavour="rosbags"))
+    writer.close()
+    results = score_bag(ScoreConfig(bag=bag, out=tmp_path / "r", limit=0),
+                        EncodingPredictor(image_size=(12, 16), max_frames=5))
+    assert [o["instruction"] for o in results["observations"]] == ["pick", "pick", "place"]
+
+
 def test_plans_of_different_lengths_rank_on_the_frames_they_share(tmp_path: Path) -> None:
     class Drifting(EncodingPredictor):
         """Frames 1-2 close to the recorded future, later frames far off, whatever the plan."""
