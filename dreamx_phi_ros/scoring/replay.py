@@ -203,6 +203,7 @@ def read_recording(
                                   f"{expected} (the topic contract, docs/score.md)")
         recording = Recording(camera_topic=camera_topic)
         parts: dict[tuple[str, int], dict[str, Any]] = defaultdict(dict)
+        repeated: dict[tuple[str, int], str] = {}  # plan -> a topic with two of its parts
         total = sum(c.msgcount for c in connections)
         messages = _checked(reader.messages(connections=connections), path)
         for connection, log_ns, data in tqdm(messages, total=total, desc=f"reading {path.name}",
@@ -235,7 +236,10 @@ def read_recording(
                 match = PLAN_TOPIC.match(topic)
                 if match:
                     stamp = stamp_ns(msg.header.stamp)
-                    parts[(match["prefix"], stamp)][match["part"]] = msg
+                    found = parts[(match["prefix"], stamp)]
+                    if match["part"] in found:
+                        repeated.setdefault((match["prefix"], stamp), topic)
+                    found[match["part"]] = msg
                     recording.plans_logged_ns.setdefault(stamp, log_ns)  # messages in log order
     finally:
         reader.close()
@@ -248,6 +252,10 @@ def read_recording(
     for (prefix, stamp), found in sorted(parts.items(), key=lambda item: item[0][1]):
         name = group_name(prefix)
         try:
+            if (prefix, stamp) in repeated:  # as the node: never a plan from pieces of two
+                raise InputError("duplicate_part", f"plan {stamp}: {repeated[prefix, stamp]} has "
+                                 "two messages with this stamp; expected one part per topic for "
+                                 "each stamp (give each plan its own header.stamp)")
             plan = _plan(found, stamp, arms=arms, max_frames=max_frames, frame_id=frame_id)
         except InputError as error:
             recording.refused.append({"group": name, "stamp_ns": stamp, "reason": error.reason,

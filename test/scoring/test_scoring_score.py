@@ -35,9 +35,11 @@ def _poses(xs: list[float]) -> np.ndarray:
 
 
 def write_bag(path: Path, *, frames: int = 12, plans: bool = True, candidates: bool = True,
-              camera: str = "angle", sim_layout: bool = False, retype: str = "") -> None:
+              camera: str = "angle", sim_layout: bool = False, retype: str = "",
+              repeat: str = "") -> None:
     """Camera frames whose red channel is their index; a plan (and a candidate) every 4 frames.
-    The topic ``retype`` carries std_msgs/msg/Int32 instead."""
+    The topic ``retype`` carries std_msgs/msg/Int32 instead; ``repeat``'s first message is
+    written twice."""
     writer = Writer(path, version=9, storage_plugin=StoragePlugin.MCAP)
     writer.open()
     conns: dict[str, object] = {}
@@ -47,7 +49,8 @@ def write_bag(path: Path, *, frames: int = 12, plans: bool = True, candidates: b
             kind, msg = "std_msgs/msg/Int32", STORE.types["std_msgs/msg/Int32"](data=7)
         if topic not in conns:
             conns[topic] = writer.add_connection(topic, kind, typestore=STORE)
-        writer.write(conns[topic], stamp, STORE.serialize_cdr(msg, kind))
+        for _ in range(2 if topic == repeat and stamp == T0 else 1):
+            writer.write(conns[topic], stamp, STORE.serialize_cdr(msg, kind))
 
     put("/instruction", "std_msgs/msg/String", T0, STORE.types["std_msgs/msg/String"](data="go"))
     for i in range(frames):
@@ -548,6 +551,20 @@ def test_a_topic_of_another_type_is_named(tmp_path: Path, topic: str) -> None:
                                           r"expected \w+/msg/\w+"):
         score_bag(ScoreConfig(bag=bag, out=tmp_path / "r"), predictor)
     assert predictor.calls == []
+
+
+def test_a_plan_with_a_repeated_part_is_refused_not_mixed(tmp_path: Path) -> None:
+    bag = tmp_path / "demo"
+    write_bag(bag, repeat="/plan/right")
+    results = score_bag(ScoreConfig(bag=bag, out=tmp_path / "r", limit=0),
+                        EncodingPredictor(image_size=(12, 16), max_frames=5))
+    (refused,) = results["refused_plans"]
+    assert (refused["group"], refused["stamp_ns"], refused["reason"]) == (
+        "recorded", T0, "duplicate_part")
+    assert "/plan/right has two messages with this stamp" in refused["detail"]
+    first = results["observations"][0]
+    assert first["stamp_ns"] == T0
+    assert [c["name"] for c in first["candidates"]] == ["candidates_1"]
 
 
 def test_the_instruction_is_the_one_logged_before_the_plan_on_the_log_clock(tmp_path: Path
