@@ -116,6 +116,9 @@ def index_html(results: dict[str, Any]) -> str:
         parts.append(f"<h2>Observation {index}: t = {item['time_s']:.3f} s "
                      f"(stamp {item['stamp_ns']})</h2><p>Instruction: "
                      f"<i>{e(item['instruction'] or '(none)')}</i></p>")
+        if not item.get("ranked", True):
+            parts.append("<p><b>Not ranked</b>: no goal image, and the bag recorded nothing at "
+                         "the predicted times, so every candidate shares rank 1.</p>")
         parts.append("<table><tr><th>rank</th><th>candidate</th><th>kind</th>"
                      "<th>simulated success</th><th>frames</th><th>compared with</th>"
                      "<th>PSNR vs recorded (dB)</th><th>SSIM vs recorded</th>"

@@ -30,6 +30,7 @@ import math
 import os
 import re
 import shutil
+import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -83,8 +84,9 @@ class ScoreConfig:
         if self.limit < 0:
             raise ScoreError(f"--limit {self.limit}: expected 0 (every plan) or more")
         for t in self.at_s:
-            if not math.isfinite(t):
-                raise ScoreError(f"--at {t}: expected a finite time in seconds")
+            if not math.isfinite(t) or t < 0:
+                raise ScoreError(f"--at {t}: expected a finite time in seconds, 0 or more (from "
+                                 "the bag's first camera frame)")
         if self.out.exists():
             raise ScoreError(f"report folder {self.out} exists already; choose another --out or "
                              "delete it")
@@ -143,6 +145,7 @@ def run(args: argparse.Namespace) -> int:
                                threads=args.threads or None, decoder=args.decoder)
     results = score_bag(config, predictor)
     best = [" = ".join(c["name"] for c in o["candidates"] if c["rank"] == 1)
+            if o["ranked"] else f"unranked at {o['time_s']:.3f} s (nothing recorded then)"
             for o in results["observations"] if o["candidates"]]
     times = len(results["observations"])
     print(f"scored {results['scored']} candidates at {times} observation "
@@ -173,7 +176,11 @@ def score_bag(config: ScoreConfig, predictor: PredictorLike) -> dict[str, Any]:
         reasons = sorted({str(r["reason"]) for r in recording.refused})
         raise ScoreError(f"bag {config.bag}: all {len(recording.refused)} plans were refused "
                          f"({', '.join(reasons)}); the first: {recording.refused[0]['detail']}")
-    chosen = _choose(recording, config)
+    chosen, imageless = _choose(recording, config)
+    if imageless:
+        print(f"warning: {len(imageless)} plan stamp(s) of {config.bag} have no "
+              f"{recording.camera_topic} image within half a plan period before them and are not "
+              f"scored (results.json: plans_without_image)", file=sys.stderr)
     if not chosen:
         raise ScoreError(f"bag {config.bag}: no plan has a camera image within half a plan "
                          f"period of its stamp; plans span {_span(recording)}, camera images "
@@ -210,6 +217,7 @@ def score_bag(config: ScoreConfig, predictor: PredictorLike) -> dict[str, Any]:
             "horizon": horizon, "model_window": int(predictor.max_frames),
             "goal": str(config.goal) if config.goal else None,
             "observations": observations, "refused_plans": recording.refused,
+            "plans_without_image": [{"stamp_ns": s, "time_s": (s - t0) / 1e9} for s in imageless],
             "scored": sum(len(o["candidates"]) for o in observations),
             "seconds": round(time.monotonic() - started, 3),
         }
@@ -290,12 +298,13 @@ def _score_time(index: int, stamp: int, t0: int, candidates: list[Candidate],
     elif spans:
         shared = [[v for k, v in psnr_at[e["name"]].items() if k <= ranked_frames] for e in scored]
         key = [-float(np.mean(values)) if values else np.inf for values in shared]
-    else:
+    else:  # no goal and nothing recorded at the predicted times: nothing to rank by
         key = [0.0] * len(scored)
     for entry, rank in zip(scored, competition_ranks(key), strict=True):
         entry["rank"] = rank
     scored.sort(key=lambda e: e["rank"])
     return {"stamp_ns": stamp, "time_s": (stamp - t0) / 1e9, "instruction": instruction,
+            "ranked": goal is not None or bool(spans),
             "psnr_ranked_frames": ranked_frames if goal is None else None, "candidates": scored}
 
 
@@ -305,10 +314,12 @@ def competition_ranks(keys: list[float]) -> list[int]:
     return [order.index(k) + 1 for k in keys]
 
 
-def _choose(recording: Recording, config: ScoreConfig) -> list[int]:
-    stamps = sorted(s for s in recording.plans
-                    if recording.observation_at(s, recording.plans[s][0].plan.period_ns // 2)
-                    is not None)
+def _choose(recording: Recording, config: ScoreConfig) -> tuple[list[int], list[int]]:
+    """(the plan stamps to score, the plan stamps that have no camera image to start from)."""
+    usable = {s: recording.observation_at(s, recording.plans[s][0].plan.period_ns // 2)
+              is not None for s in recording.plans}
+    stamps = sorted(s for s, ok in usable.items() if ok)
+    imageless = sorted(s for s, ok in usable.items() if not ok)
     if config.at_s:
         t0 = recording.stamps_ns[0]
         chosen = []
@@ -319,11 +330,11 @@ def _choose(recording: Recording, config: ScoreConfig) -> list[int]:
                 raise ScoreError(f"--at {t}: no plan at or after {t} s; plans span "
                                  f"{_span(recording)}")
             chosen.append(later[0])
-        return sorted(set(chosen))
+        return sorted(set(chosen)), imageless
     if config.limit == 0 or len(stamps) <= config.limit:
-        return stamps
+        return stamps, imageless
     picks = np.linspace(0, len(stamps) - 1, config.limit).round().astype(int)
-    return [stamps[i] for i in sorted(set(picks.tolist()))]
+    return [stamps[i] for i in sorted(set(picks.tolist()))], imageless
 
 
 def _span(recording: Recording) -> str:

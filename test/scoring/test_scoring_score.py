@@ -627,3 +627,49 @@ def test_plans_of_different_lengths_rank_on_the_frames_they_share(tmp_path: Path
     # its own mean is higher (no far-off frames), but on frames 1-2 the two predict alike
     assert by_name["short"]["psnr_db"] > by_name["recorded"]["psnr_db"]
     assert by_name["short"]["rank"] == by_name["recorded"]["rank"] == 1
+
+
+def test_plans_without_an_image_are_listed_and_an_observation_with_nothing_recorded_is_unranked(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """Camera images from frame 2 to 11; plans at frames 0 (no image yet), 4 and 11 (nothing
+    recorded after it: no goal and no future to rank by)."""
+    bag = tmp_path / "late_camera"
+    writer = Writer(bag, version=9, storage_plugin=StoragePlugin.MCAP)
+    writer.open()
+    conns: dict[str, object] = {}
+
+    def put(topic: str, kind: str, stamp: int, msg: object) -> None:
+        if topic not in conns:
+            conns[topic] = writer.add_connection(topic, kind, typestore=STORE)
+        writer.write(conns[topic], stamp, STORE.serialize_cdr(msg, kind))
+
+    for i in range(12):
+        stamp = T0 + i * PERIOD_NS
+        if i >= 2:
+            put("/observation/angle/image", "sensor_msgs/msg/Image", stamp, array_to_image(
+                np.full((24, 32, 3), i * 10, np.uint8), "rgb8",
+                header=make_header(stamp, "angle_optical", "rosbags"), flavour="rosbags"))
+        if i in (0, 4, 11):
+            header = make_header(stamp, "world", "rosbags")
+            for arm in ("left", "right"):
+                put(f"/plan/{arm}", "geometry_msgs/msg/PoseArray", stamp,
+                    matrices_to_posearray(_poses([0.0] * 5), header=header, flavour="rosbags"))
+            put("/plan/gripper", "trajectory_msgs/msg/JointTrajectory", stamp,
+                arrays_to_jointtrajectory(["left", "right"], np.full((5, 2), 0.5),
+                                          np.arange(5) * 0.1, stamp_ns=stamp, frame_id="world",
+                                          flavour="rosbags"))
+    writer.close()
+    out = tmp_path / "r"
+    results = score_bag(ScoreConfig(bag=bag, out=out, limit=0),
+                        EncodingPredictor(image_size=(12, 16), max_frames=5))
+    assert results["plans_without_image"] == [{"stamp_ns": T0, "time_s": -0.2}]
+    assert "1 plan stamp(s) of" in capsys.readouterr().err
+    assert [(o["stamp_ns"], o["ranked"]) for o in results["observations"]] == [
+        (T0 + 4 * PERIOD_NS, True), (T0 + 11 * PERIOD_NS, False)]
+    assert json.loads((out / "results.json").read_text())["plans_without_image"][0]["stamp_ns"] == T0
+    assert (out / "index.html").read_text().count("Not ranked") == 1
+
+
+def test_a_negative_observation_time_is_refused(tmp_path: Path) -> None:
+    with pytest.raises(ScoreError, match=r"--at -1.0: expected a finite time in seconds, 0 or more"):
+        ScoreConfig(bag=tmp_path / "b", out=tmp_path / "r", at_s=(-1.0,))
