@@ -286,9 +286,22 @@ class DreamXTransformer(nn.Module):
             depth: also run the depth branch (needs `config.depth.num_blocks > 0`).
             output_hidden_states: also return the RGB tokens after every block.
         """
+        if hidden_states.ndim != 5:
+            raise ModelInputError(f"latents of shape {tuple(hidden_states.shape)}: expected "
+                                  "(B, C, F, H, W)")
         batch_size, _, num_frames, height, width = hidden_states.shape
         p_t, p_h, p_w = self.patch_size
+        if num_frames % p_t or height % p_h or width % p_w:
+            # The patch embedding would drop the remainder and the output would be smaller.
+            raise ModelInputError(f"latents of shape {tuple(hidden_states.shape)}: frames, height "
+                                  f"and width must be multiples of the patch {self.patch_size}")
         post_f, post_h, post_w = num_frames // p_t, height // p_h, width // p_w
+        tokens = post_f * post_h * post_w
+        if (timestep.ndim not in (1, 2) or timestep.shape[0] not in (1, batch_size)
+                or (timestep.ndim == 2 and timestep.shape[1] != tokens)):
+            raise ModelInputError(f"timestep of shape {tuple(timestep.shape)}: expected "
+                                  f"({batch_size},) or per token ({batch_size}, {tokens}) for "
+                                  f"latents of shape {tuple(hidden_states.shape)}")
         if actions is not None and actions.num_frames != post_f:
             raise ModelInputError(f"actions: {actions.num_frames} latent frames for latents with "
                                   f"{post_f} frames; they must match (see model.actions)")

@@ -172,7 +172,7 @@ def test_gradient_checkpointing_matches(tiny: ModelConfig) -> None:
     torch.testing.assert_close(out, ref, atol=0, rtol=0)
 
 
-@pytest.mark.parametrize("bad", ["frames", "depth"])
+@pytest.mark.parametrize("bad", ["frames", "depth", "height", "timestep"])
 def test_forward_input_errors(tiny: ModelConfig, bad: str) -> None:
     from model.config import DepthConfig
     from model.errors import ModelInputError
@@ -186,6 +186,13 @@ def test_forward_input_errors(tiny: ModelConfig, bad: str) -> None:
     if bad == "frames":
         with pytest.raises(ModelInputError, match="3 latent frames for latents with 2 frames"):
             model(latents[:, :, :2], timestep[:, : 2 * cfg.tokens_per_frame()], text, actions)
+    elif bad == "height":  # 3 rows under a 2x2 patch: the last row would be dropped
+        with pytest.raises(ModelInputError, match=r"multiples of the patch \(1, 2, 2\)"):
+            model(latents[:, :, :, :3], timestep, text, None)
+    elif bad == "timestep":  # one token's timestep missing
+        with pytest.raises(ModelInputError, match=r"timestep of shape \(2, 11\): expected "
+                           r"\(2,\) or per token \(2, 12\)"):
+            model(latents, timestep[:, :-1], text, actions)
     else:
         with pytest.raises(ModelInputError, match="no depth branch"):
             model(latents, timestep, text, actions, depth=True)
