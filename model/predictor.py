@@ -97,6 +97,8 @@ class Predictor:
         """RMS norms of the VAE switched to :class:`model.fast_norm.FastWanRMSNorm`."""
         if fast_norm and self.device.type == "cpu" and self.dtype == torch.float32:
             self.fast_norms = use_fast_rms_norm(self.vae)
+        if isinstance(max_batch, bool) or not isinstance(max_batch, int) or max_batch < 1:
+            raise ModelInputError(f"max_batch = {max_batch!r}: expected a positive integer")
         self.max_batch = max_batch
         self._text_cache: OrderedDict[str, torch.Tensor] = OrderedDict()
         self._text_cache_size = text_cache_size
@@ -171,9 +173,9 @@ class Predictor:
         if not np.issubdtype(p.dtype, np.floating) or not np.issubdtype(g.dtype, np.floating):
             raise ModelInputError(f"poses and grippers: expected float arrays, got {p.dtype} and "
                                   f"{g.dtype}")
-        if p.ndim != 5 or p.shape[1] != arms or p.shape[3:] != (4, 4):
-            raise ModelInputError(f"poses: expected shape (K, {arms}, T, 4, 4) (arms "
-                                  f"{list(self.arm_names)}), got {p.shape}")
+        if p.ndim != 5 or p.shape[1] != arms or p.shape[3:] != (4, 4) or p.shape[0] < 1:
+            raise ModelInputError(f"poses: expected shape (K, {arms}, T, 4, 4) with K >= 1 plans "
+                                  f"(arms {list(self.arm_names)}), got {p.shape}")
         if g.shape != p.shape[:3]:
             raise ModelInputError(f"grippers: expected shape {p.shape[:3]} to match the poses, "
                                   f"got {g.shape}")
@@ -196,6 +198,15 @@ class Predictor:
             raise ModelInputError(f"grippers: expected openings in [0, 1], got values in "
                                   f"[{g.min():.3g}, {g.max():.3g}]")
         return p, np.clip(g, 0.0, 1.0)
+
+    @staticmethod
+    def _check_seed(seed: object) -> int:
+        # torch.Generator.manual_seed takes a Python int in [-2^63, 2^64) and nothing else
+        # (not a numpy integer, a float or a bool).
+        if isinstance(seed, (bool, np.bool_)) or not isinstance(seed, (int, np.integer)) or not (
+                -(2**63) <= int(seed) < 2**64):
+            raise ModelInputError(f"seed = {seed!r}: expected an integer in [-2^63, 2^64)")
+        return int(seed)
 
     # -- conditioning ---------------------------------------------------------------------------
     @torch.no_grad()
@@ -260,9 +271,10 @@ class Predictor:
         k, frames = actions.A.shape[0], actions.num_frames
         h, w = self.config.latent_size
         shape = (k, self.config.vae.z_dim, frames, h, w)
-        gen = torch.Generator().manual_seed(seed)
+        gen = torch.Generator().manual_seed(self._check_seed(seed))
         denoise = self._denoiser(text, actions, frames)
-        if steps is not None and (not isinstance(steps, int) or steps < 1):
+        if steps is not None and (isinstance(steps, bool) or not isinstance(steps, int)
+                                  or steps < 1):
             raise ModelInputError(f"steps = {steps!r}: expected a positive integer or None")
         if sc.kind == "student":
             timesteps: tuple[int, ...] = sc.student_timesteps
@@ -289,6 +301,7 @@ class Predictor:
                      seed: int = 0, steps: int | None = None) -> NDArray[np.uint8]:
         """K candidate plans from one observation -> (K, T, H, W, 3) uint8."""
         p, g = self._check_plans(poses, grippers)
+        seed = self._check_seed(seed)
         first = self.encode_observation(frame)
         text = self.encode_text(instruction)
         T = p.shape[2]

@@ -199,6 +199,25 @@ def test_input_validation(predictor: Predictor) -> None:
         predictor.predict(frame, "x", poses, grips, steps=0)
 
 
+def test_no_plans_a_bad_seed_or_batch_size_are_refused_by_name(predictor: Predictor,
+                                                                 tiny: ModelConfig) -> None:
+    rng = np.random.default_rng(7)
+    poses, grips = plan(rng, 5, K=1)
+    frame = frame_for(predictor)
+    with pytest.raises(ModelInputError, match=r"with K >= 1 plans .*got \(0, 2, 5, 4, 4\)"):
+        predictor.predict_many(frame, "x", poses[:0], grips[:0])
+    for seed in (1.5, None, True, 2**64, -(2**63) - 1):
+        with pytest.raises(ModelInputError, match=r"seed = .*: expected an integer"):
+            predictor.predict_many(frame, "x", poses, grips, seed=seed)  # type: ignore[arg-type]
+    with pytest.raises(ModelInputError, match="steps = True"):
+        predictor.predict_many(frame, "x", poses, grips, steps=True)
+    # a numpy integer is the same seed as the Python int
+    np.testing.assert_array_equal(predictor.predict_many(frame, "x", poses, grips, seed=np.int64(4)),
+                                  predictor.predict_many(frame, "x", poses, grips, seed=4))
+    with pytest.raises(ModelInputError, match="max_batch = 0: expected a positive integer"):
+        Predictor.from_config(tiny, max_batch=0)
+
+
 def test_add_noise_and_clean_estimate_invert() -> None:
     from model.sampler import add_noise, clean_from_velocity
 
