@@ -313,15 +313,18 @@ class TeacherObjective(nn.Module):
 
 
 def psnr(pred: torch.Tensor, ref: torch.Tensor) -> float:
-    """PSNR in dB of videos in [-1, 1] (peak-to-peak 2)."""
-    mse = float(F.mse_loss(pred.float().clamp(-1, 1), ref.float()))
+    """PSNR in dB of videos in [-1, 1] (peak-to-peak 2); both are clamped to that range first
+    (a VAE decode, the evaluation's reference too, can leave it, as frames in uint8 cannot)."""
+    mse = float(F.mse_loss(pred.float().clamp(-1, 1), ref.float().clamp(-1, 1)))
     return float("inf") if mse == 0 else 10.0 * math.log10(4.0 / mse)
 
 
 @torch.no_grad()
 def evaluate(parts: Any, cache: LatentCache, rows: Sequence[int], *, teacher: nn.Module,
              student: DMD2 | None, config: TrainConfig, device: torch.device) -> dict[str, float]:
-    """PSNR of decoded teacher (and student) rollouts against the real future frames."""
+    """PSNR of decoded teacher (and student) rollouts against the VAE's reconstruction of the
+    real future frames (what a model that predicts the true latents would reach), and of the
+    student against the teacher."""
     if not rows:
         return {}
     b = cache.batch(rows, device)

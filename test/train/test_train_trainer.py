@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 import os
 import shutil
 import subprocess
@@ -289,6 +290,15 @@ def test_errors_name_the_problem(tmp_path: Path) -> None:
     with pytest.raises(DatasetError, match=r"Clip\.mask has shape"):
         Clip(frames=np.zeros((9, 8, 8, 3), np.uint8), instruction="x", episode=0,
              mask=np.zeros((9, 4, 4), bool))
+
+
+def test_psnr_compares_both_videos_in_the_displayable_range() -> None:
+    from model.trainer import psnr
+
+    ref = torch.linspace(-1.2, 1.2, 50).view(1, 1, 2, 5, 5)  # a decode that overshoots
+    assert psnr(ref.clamp(-1, 1), ref) == float("inf")  # the same frames once in uint8
+    assert psnr(torch.zeros_like(ref), ref) == pytest.approx(
+        10 * math.log10(4 / float(ref.clamp(-1, 1).square().mean())))
 
 
 def test_lr_schedule_warms_up_holds_and_decays_to_zero() -> None:
