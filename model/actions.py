@@ -137,6 +137,14 @@ def _check(poses: F64, grippers: F64) -> None:
                               f"poses, got {grippers.shape}")
     if not np.all(np.isfinite(poses)) or not np.all(np.isfinite(grippers)):
         raise ModelInputError("poses and grippers must be finite (found NaN or inf)")
+    # invert_rigid (eq. 1 and the inversion) is the inverse of rigid transforms only.
+    bottom = np.abs(poses[..., 3, :] - np.array([0.0, 0.0, 0.0, 1.0])).max()
+    r = poses[..., :3, :3]
+    ortho = np.abs(np.swapaxes(r, -1, -2) @ r - np.eye(3)).max()
+    if bottom > 1e-6 or ortho > 1e-3 or np.min(np.linalg.det(r)) <= 0:
+        raise ModelInputError(f"poses: expected rigid transforms (rotations orthonormal with det "
+                              f"+1, bottom row [0, 0, 0, 1]); largest deviation "
+                              f"{max(bottom, ortho):.3g}")
 
 
 def action_representation(

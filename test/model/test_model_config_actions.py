@@ -172,6 +172,12 @@ def test_input_errors() -> None:
     bad[0, 1, 0, 0] = np.nan
     with pytest.raises(ModelInputError, match="finite"):
         action_representation(bad, np.zeros((2, 3)))
+    # (G_1^1)^-1 and the inversion are taken as rigid inverses: anything else is refused
+    for row, col, value in ((0, 0, 2.0), (2, 2, -1.0), (3, 0, 0.5)):  # scale, mirror, bottom row
+        bad = np.broadcast_to(np.eye(4), (2, 3, 4, 4)).copy()
+        bad[1, 2, row, col] = value
+        with pytest.raises(ModelInputError, match="poses: expected rigid transforms"):
+            action_representation(bad, np.zeros((2, 3)))
 
 
 # -- horizon alignment --------------------------------------------------------------------------
