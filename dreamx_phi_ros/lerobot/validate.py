@@ -75,7 +75,61 @@ def _jsonl(path: Path) -> list[_Fields]:
         lines = path.read_text(encoding="utf-8").splitlines()
     except FileNotFoundError:
         raise DatasetError(f"missing {name}") from None
-    return [_Fields(json.loads(line), f"{name} line {i + 1}") for i, line in enumerate(lines) if line]
+    rows = []
+    for i, line in enumerate(lines):
+        if not line:
+            continue
+        try:
+            data = json.loads(line)
+        except json.JSONDecodeError as error:
+            raise DatasetError(f"{name} line {i + 1}: not valid JSON: {error}") from None
+        rows.append(_Fields(data, f"{name} line {i + 1}"))
+    return rows
+
+
+def _read_parquet(root: Path, path: Path) -> Any:
+    """The table of a parquet file; a file that does not open is a DatasetError naming it."""
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    try:
+        return pq.read_table(path)
+    except FileNotFoundError:
+        raise DatasetError(f"missing {path.relative_to(root)}") from None
+    except (pa.ArrowException, OSError) as error:
+        raise DatasetError(f"{path.relative_to(root)}: not a readable parquet file: {error}") from None
+
+
+def _template(info: dict[str, Any], key: str, **fields: Any) -> str:
+    """The path template ``info[key]``, checked to take exactly these fields."""
+    template = info[key]
+    wanted = ", ".join(f"{{{f}}}" for f in fields)
+    if not isinstance(template, str):
+        raise DatasetError(f"meta/info.json: {key} is {template!r}, expected a path template of {wanted}")
+    try:
+        template.format(**fields)
+    except (KeyError, IndexError, ValueError) as error:
+        raise DatasetError(
+            f"meta/info.json: {key} {template!r} is not a path template of {wanted} "
+            f"({type(error).__name__}: {error})"
+        ) from None
+    return template
+
+
+def _positive(info: dict[str, Any], key: str, integer: bool = True) -> Any:
+    """``info[key]`` when it is a positive integer (or, ``integer=False``, a positive number)."""
+    value = info[key]
+    kinds = (int,) if integer else (int, float)
+    if isinstance(value, bool) or not isinstance(value, kinds) or not value > 0:
+        kind = "integer" if integer else "number"
+        raise DatasetError(f"meta/info.json: {key} is {value!r}, expected a positive {kind}")
+    return value
+
+
+def _fps(info: dict[str, Any]) -> tuple[Any, list[str]]:
+    """The frame rate (an integer as lerobot writes it; a positive float is reported, not fatal)."""
+    fps = _positive(info, "fps", integer=False)
+    return fps, [] if isinstance(fps, int) else [f"meta/info.json: fps {fps!r} is not an integer"]
 
 
 def validate(root: Path, *, decode_videos: bool = True) -> list[str]:
@@ -108,13 +162,19 @@ def _feature_lists(info: dict[str, Any]) -> tuple[list[str], list[str]]:
     return videos, columns
 
 
-def _check_stats(where: str, st: dict[str, Any], info: dict[str, Any], quantiles: bool) -> list[str]:
+def _check_stats(where: str, st: Any, info: dict[str, Any], quantiles: bool) -> list[str]:
+    if not isinstance(st, dict):
+        return [f"{where}: statistics are {type(st).__name__} {st!r:.40}, expected an object of features"]
     problems = []
     for key, ft in info["features"].items():
         if ft["dtype"] == "string":
             continue
         if key not in st:
             problems.append(f"{where}: statistics lack feature {key!r}")
+            continue
+        if not isinstance(st[key], dict):
+            kind = type(st[key]).__name__
+            problems.append(f"{where}: statistics of {key!r} are {kind}, expected an object of min, max, ...")
             continue
         # quantiles: written by lerobot 0.4's recorder and by this converter, but not by lerobot's
         # own v2.1 -> v3.0 converter, and optional for its loader: all five or none
@@ -234,23 +294,23 @@ def _check_video(
 
 
 def _validate_v21(root: Path, info: dict[str, Any], decode_videos: bool) -> list[str]:
-    import pyarrow.parquet as pq
-
-    problems: list[str] = []
-    fps = info["fps"]
-    if not isinstance(fps, int):
-        problems.append(f"meta/info.json: fps {fps!r} is not an integer")
+    fps, problems = _fps(info)
+    chunks_size = _positive(info, "chunks_size")
+    data_path = _template(info, "data_path", episode_chunk=0, episode_index=0)
     episodes = _jsonl(root / "meta/episodes.jsonl")
     tasks = _jsonl(root / "meta/tasks.jsonl")
     ep_stats = {row["episode_index"]: row["stats"] for row in _jsonl(root / "meta/episodes_stats.jsonl")}
     videos, columns = _feature_lists(info)
+    video_path = ""
+    if videos:
+        video_path = _template(info, "video_path", episode_chunk=0, video_key="x", episode_index=0)
     n, total = len(episodes), sum(int(e["length"]) for e in episodes)
     expected = {
         "total_episodes": n,
         "total_frames": total,
         "total_tasks": len(tasks),
         "total_videos": n * len(videos),
-        "total_chunks": (n - 1) // info["chunks_size"] + 1,
+        "total_chunks": (n - 1) // chunks_size + 1,
         "splits": {"train": f"0:{n}"},
     }
     for key, value in expected.items():
@@ -261,28 +321,29 @@ def _validate_v21(root: Path, info: dict[str, Any], decode_videos: bool) -> list
     start = 0
     for e, episode in enumerate(episodes):
         if episode["episode_index"] != e:
-            problems.append(f"meta/episodes.jsonl: line {e} has episode_index {episode['episode_index']}")
+            problems.append(f"meta/episodes.jsonl: line {e + 1} has episode_index {episode['episode_index']}")
         unknown = set(episode["tasks"]) - task_names
         if unknown:
             problems.append(f"meta/episodes.jsonl: episode {e} tasks {sorted(unknown)} not in tasks.jsonl")
-        chunk = e // info["chunks_size"]
+        chunk = e // chunks_size
         length = int(episode["length"])
-        path = root / info["data_path"].format(episode_chunk=chunk, episode_index=e)
+        path = root / data_path.format(episode_chunk=chunk, episode_index=e)
         referenced.add(path)
-        if not path.exists():
-            problems.append(f"episode {e}: missing {path.relative_to(root)}")
+        try:
+            table = _read_parquet(root, path)
+        except DatasetError as error:
+            problems.append(f"episode {e}: {error}")
         else:
             where = f"episode {e} ({path.relative_to(root)})"
-            table = pq.read_table(path)
             types = _check_types(where, table.schema, info["features"])
             problems += types or _check_frames(where, table, e, start, length, fps, len(tasks), columns)
         for key in videos:
-            vpath = root / info["video_path"].format(episode_chunk=chunk, video_key=key, episode_index=e)
+            vpath = root / video_path.format(episode_chunk=chunk, video_key=key, episode_index=e)
             referenced.add(vpath)
             if decode_videos:
                 problems += _check_video(f"episode {e} {key}", vpath, 0.0, length, fps, whole=True)
             elif not vpath.exists():
-                problems.append(f"episode {e} {key}: missing video {vpath}")
+                problems.append(f"episode {e} {key}: missing video {vpath.relative_to(root)}")
         if e not in ep_stats:
             problems.append(f"meta/episodes_stats.jsonl: no statistics for episode {e}")
         else:
@@ -298,22 +359,22 @@ def _unreferenced(root: Path, referenced: set[Path]) -> list[str]:
 
 
 def _validate_v30(root: Path, info: dict[str, Any], decode_videos: bool) -> list[str]:
-    import pyarrow.parquet as pq
-
-    problems: list[str] = []
-    fps = info["fps"]
-    if not isinstance(fps, int):
-        problems.append(f"meta/info.json: fps {fps!r} is not an integer")
+    fps, problems = _fps(info)
+    # not read by lerobot's loader, but by its recorder and aggregate_datasets to add episodes
+    _positive(info, "chunks_size")
+    _positive(info, "data_files_size_in_mb", integer=False)
+    _positive(info, "video_files_size_in_mb", integer=False)
+    data_path = _template(info, "data_path", chunk_index=0, file_index=0)
     ep_files = sorted((root / "meta/episodes").glob("*/*.parquet"))
     if not ep_files:
         return [*problems, "missing meta/episodes/chunk-*/file-*.parquet"]
     rows: list[_Fields] = []
     for path in ep_files:
         rel = path.relative_to(root)
-        rows += [_Fields(r, f"{rel} row {i}") for i, r in enumerate(pq.read_table(path).to_pylist())]
+        rows += [_Fields(r, f"{rel} row {i}") for i, r in enumerate(_read_parquet(root, path).to_pylist())]
     if not (root / "meta/tasks.parquet").exists():
         return [*problems, "missing meta/tasks.parquet"]
-    tasks = pq.read_table(root / "meta/tasks.parquet")
+    tasks = _read_parquet(root, root / "meta/tasks.parquet")
     if "task_index" not in tasks.column_names:
         problems.append("meta/tasks.parquet: no task_index column")
     task_names = (
@@ -324,6 +385,9 @@ def _validate_v30(root: Path, info: dict[str, Any], decode_videos: bool) -> list
     stats = _load_json(root / "meta/stats.json")
     problems += _check_stats("meta/stats.json", stats, info, True)
     videos, columns = _feature_lists(info)
+    video_path = ""
+    if videos:
+        video_path = _template(info, "video_path", video_key="x", chunk_index=0, file_index=0)
     n, total = len(rows), sum(int(r["length"]) for r in rows)
     expected = {
         "total_episodes": n,
@@ -353,20 +417,21 @@ def _validate_v30(root: Path, info: dict[str, Any], decode_videos: bool) -> list
         unknown = set(row["tasks"]) - task_names
         if unknown:
             problems.append(f"{where}: tasks {sorted(unknown)} not in meta/tasks.parquet")
-        path = root / info["data_path"].format(
-            chunk_index=row["data/chunk_index"], file_index=row["data/file_index"]
-        )
+        path = root / data_path.format(chunk_index=row["data/chunk_index"], file_index=row["data/file_index"])
         referenced.add(path)
-        if not path.exists():
-            problems.append(f"{where}: missing {path.relative_to(root)}")
-        else:
-            if path not in tables:
-                tables[path] = pq.read_table(path)
+        if path not in tables:
+            try:
+                tables[path] = _read_parquet(root, path)
+            except DatasetError as error:
+                problems.append(f"{where}: {error}")
+                tables[path] = None  # reported once, for its first episode
+            else:
                 types = _check_types(str(path.relative_to(root)), tables[path].schema, info["features"])
                 problems += types
                 if types:
                     mistyped.add(path)
-            table = tables[path]
+        table = tables[path]
+        if table is not None:
             index = table.column("index").to_numpy() if "index" in table.column_names else None
             if index is None:
                 problems.append(f"{path.relative_to(root)}: no index column")
@@ -384,7 +449,7 @@ def _validate_v30(root: Path, info: dict[str, Any], decode_videos: bool) -> list
                     columns,
                 )
         for key in videos:
-            vpath = root / info["video_path"].format(
+            vpath = root / video_path.format(
                 video_key=key,
                 chunk_index=row[f"videos/{key}/chunk_index"],
                 file_index=row[f"videos/{key}/file_index"],

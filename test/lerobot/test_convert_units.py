@@ -466,6 +466,51 @@ def test_validate_reports_column_types_unlike_the_features(dataset: Callable[[st
     ]
 
 
+@pytest.mark.parametrize("fmt", ["v2.1", "v3.0"])
+def test_validate_names_a_damaged_file_or_info_field_instead_of_raising(
+    dataset: Callable[[str], Path], fmt: str
+) -> None:
+    root = dataset(fmt)
+    info_path = root / "meta/info.json"
+    good = info_path.read_text()
+
+    def with_info(**changes: object) -> list[str]:
+        info_path.write_text(json.dumps({**json.loads(good), **changes}))
+        return validate(root, decode_videos=False)
+
+    fields = "{episode_chunk}, {episode_index}" if fmt == "v2.1" else "{chunk_index}, {file_index}"
+    assert with_info(data_path="data/{foo}.parquet") == [
+        f"meta/info.json: data_path 'data/{{foo}}.parquet' is not a path template of {fields} (KeyError: 'foo')"
+    ]
+    assert with_info(video_path=None)[0].startswith("meta/info.json: video_path is None, expected a path template")
+    assert with_info(fps="30") == ["meta/info.json: fps is '30', expected a positive number"]
+    assert with_info(chunks_size=0) == ["meta/info.json: chunks_size is 0, expected a positive integer"]
+    if fmt == "v3.0":  # read by lerobot's recorder and aggregate_datasets, not by its loader
+        assert with_info(video_files_size_in_mb=None) == [
+            "meta/info.json: video_files_size_in_mb is None, expected a positive number"
+        ]
+    info_path.write_text(good)
+    data = sorted(root.glob("data/*/*.parquet"))[-1]
+    data.write_bytes(data.read_bytes()[:100])
+    problems = validate(root, decode_videos=False)
+    episode = 1 if fmt == "v2.1" else 0
+    assert len(problems) == 1
+    assert problems[0].startswith(f"episode {episode}: {data.relative_to(root)}: not a readable parquet file: ")
+    if fmt == "v2.1":
+        stats_path = root / "meta/episodes_stats.jsonl"
+        stats_path.write_text('{"episode_index": 0, "stats": 3}\n' + stats_path.read_text().splitlines()[1] + "\n")
+        assert validate(root, decode_videos=False)[0] == (
+            "meta/episodes_stats.jsonl episode 0: statistics are int 3, expected an object of features")
+        (root / "meta/episodes.jsonl").write_text('{"episode_index": 0,\n')
+        assert validate(root)[0].startswith("meta/episodes.jsonl line 1: not valid JSON: ")
+    else:
+        (root / "meta/tasks.parquet").write_bytes(b"PAR1")
+        assert validate(root)[0].startswith("meta/tasks.parquet: not a readable parquet file: ")
+        (root / "meta/episodes/chunk-000/file-000.parquet").write_bytes(b"")
+        assert validate(root)[0].startswith(
+            "meta/episodes/chunk-000/file-000.parquet: not a readable parquet file: ")
+
+
 def test_a_stream_without_any_message_has_a_max_age_of_null_in_strict_json() -> None:
     import json
     from types import SimpleNamespace
