@@ -3,8 +3,10 @@
 Checked: the file set (every referenced file exists, no unreferenced parquet/mp4), totals in
 info.json, the metadata fields read, per-frame columns (their arrow types as the features imply,
 frame_index from 0, timestamp = frame_index / fps, episode_index, contiguous index, valid
-task_index), decoded video frame counts and their times, statistics keys and shapes (v3.0
-quantiles q01..q99 are optional, as for lerobot's loader, but all or none).
+task_index; v3.0: each data file holds its episodes' rows and no others), decoded video frame
+counts and their times (v3.0: each episode's from/to_timestamp span is its length, the spans in
+one file do not overlap), statistics keys and shapes (v3.0 quantiles q01..q99 are optional, as
+for lerobot's loader, but all or none).
 Every problem is printed; the exit status is 1 when there is any.
 """
 
@@ -12,6 +14,7 @@ from __future__ import annotations
 
 import argparse
 import json
+from itertools import pairwise
 from pathlib import Path
 from typing import Any
 
@@ -403,6 +406,8 @@ def _validate_v30(root: Path, info: dict[str, Any], decode_videos: bool) -> list
     mistyped: set[Path] = set()  # their frames are not checked further
     times: dict[Path, list[float]] = {}
     file_frames: dict[Path, int] = {}
+    file_rows: dict[Path, int] = {}  # rows each data file should have: its episodes' lengths
+    windows: dict[Path, list[tuple[float, float, int]]] = {}  # per video: its episodes' spans
     start = 0
     for e, row in enumerate(rows):
         where = f"episode {e}"
@@ -419,6 +424,7 @@ def _validate_v30(root: Path, info: dict[str, Any], decode_videos: bool) -> list
             problems.append(f"{where}: tasks {sorted(unknown)} not in meta/tasks.parquet")
         path = root / data_path.format(chunk_index=row["data/chunk_index"], file_index=row["data/file_index"])
         referenced.add(path)
+        file_rows[path] = file_rows.get(path, 0) + length
         if path not in tables:
             try:
                 tables[path] = _read_parquet(root, path)
@@ -455,6 +461,14 @@ def _validate_v30(root: Path, info: dict[str, Any], decode_videos: bool) -> list
                 file_index=row[f"videos/{key}/file_index"],
             )
             referenced.add(vpath)
+            from_ts = float(row[f"videos/{key}/from_timestamp"])
+            to_ts = float(row[f"videos/{key}/to_timestamp"])
+            if abs(to_ts - from_ts - length / fps) > TOLERANCE_S:
+                problems.append(
+                    f"{where} {key}: from/to_timestamp span {to_ts - from_ts:.6f} s, "
+                    f"expected {length / fps:.6f} s"
+                )
+            windows.setdefault(vpath, []).append((from_ts, to_ts, e))
             if decode_videos and vpath.exists():
                 if vpath not in times:
                     from dreamx_phi_ros.lerobot.video import frame_times
@@ -465,13 +479,6 @@ def _validate_v30(root: Path, info: dict[str, Any], decode_videos: bool) -> list
                         problems.append(f"{where} {key}: {error}")
                         times[vpath] = []
                 file_frames[vpath] = file_frames.get(vpath, 0) + length
-                from_ts = float(row[f"videos/{key}/from_timestamp"])
-                to_ts = float(row[f"videos/{key}/to_timestamp"])
-                if abs(to_ts - from_ts - length / fps) > TOLERANCE_S:
-                    problems.append(
-                        f"{where} {key}: from/to_timestamp span {to_ts - from_ts:.6f} s, "
-                        f"expected {length / fps:.6f} s"
-                    )
                 if times[vpath]:
                     problems += _check_video(f"{where} {key}", vpath, from_ts, length, fps, times[vpath])
             elif not vpath.exists():
@@ -483,6 +490,19 @@ def _validate_v30(root: Path, info: dict[str, Any], decode_videos: bool) -> list
                 ep_stats.setdefault(feature, {})[stat] = value
         problems += _check_stats(f"meta/episodes episode {e}", ep_stats, info, True)
         start += length
+    for path, expected_rows in file_rows.items():
+        if tables.get(path) is not None and tables[path].num_rows != expected_rows:
+            problems.append(
+                f"{path.relative_to(root)}: {tables[path].num_rows} rows, its episodes have {expected_rows}"
+            )
+    for vpath, spans in windows.items():  # each frame of a file belongs to one episode
+        spans.sort()
+        for (_, end, a), (begin, _, b) in pairwise(spans):
+            if begin < end - TOLERANCE_S:
+                problems.append(
+                    f"{vpath.relative_to(root)}: episode {b} starts at {begin:.6f} s (from_timestamp), "
+                    f"before episode {a} ends at {end:.6f} s (to_timestamp): their frames overlap"
+                )
     for vpath, expected_frames in file_frames.items():
         if times.get(vpath) and len(times[vpath]) != expected_frames:
             problems.append(

@@ -511,6 +511,32 @@ def test_validate_names_a_damaged_file_or_info_field_instead_of_raising(
             "meta/episodes/chunk-000/file-000.parquet: not a readable parquet file: ")
 
 
+def test_validate_v30_finds_overlapping_episodes_and_rows_of_no_episode(dataset: Callable[[str], Path]) -> None:
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    root = dataset("v3.0")
+    path = root / "meta/episodes/chunk-000/file-000.parquet"
+    good = pq.read_table(path)
+    shifted = good
+    for end in ("from_timestamp", "to_timestamp"):  # episode 1 one frame early: its frames fit the grid
+        name = f"videos/observation.images.top/{end}"
+        values = good.column(name).to_pylist()
+        shifted = shifted.set_column(good.column_names.index(name), name, pa.array([values[0], values[1] - 1 / 30]))
+    pq.write_table(shifted, path)
+    assert validate(root) == [
+        "videos/observation.images.top/chunk-000/file-000.mp4: episode 1 starts at 0.166667 s "
+        "(from_timestamp), before episode 0 ends at 0.200000 s (to_timestamp): their frames overlap"
+    ]
+    pq.write_table(good, path)
+    data = root / "data/chunk-000/file-000.parquet"
+    table = pq.read_table(data)
+    stray = table.slice(10, 1)  # a row of no episode (index 11), appended
+    stray = stray.set_column(stray.column_names.index("index"), "index", pa.array([11], pa.int64()))
+    pq.write_table(pa.concat_tables([table, stray]), data)
+    assert validate(root, decode_videos=False) == ["data/chunk-000/file-000.parquet: 12 rows, its episodes have 11"]
+
+
 def test_a_stream_without_any_message_has_a_max_age_of_null_in_strict_json() -> None:
     import json
     from types import SimpleNamespace
