@@ -144,14 +144,16 @@ class ClipReader:
         self._tables: dict[Path, Any] = {}
 
     def _episodes(self) -> list[dict[str, Any]]:
+        """Episode rows in episode_index order (as lerobot's ``load_episodes`` gives them)."""
+        rows: list[dict[str, Any]] = []
         if self.version == "v2.1":
             lines = (self.root / "meta/episodes.jsonl").read_text(encoding="utf-8").splitlines()
-            return [json.loads(line) for line in lines if line]
-        rows: list[dict[str, Any]] = []
-        for path in sorted((self.root / "meta/episodes").glob("*/*.parquet")):
-            table = pq.read_table(path)
-            keep = [c for c in table.column_names if not c.startswith("stats/")]
-            rows += table.select(keep).to_pylist()
+            rows = [json.loads(line) for line in lines if line]
+        else:
+            for path in sorted((self.root / "meta/episodes").glob("*/*.parquet")):
+                table = pq.read_table(path)
+                keep = [c for c in table.column_names if not c.startswith("stats/")]
+                rows += table.select(keep).to_pylist()
         return sorted(rows, key=lambda r: r["episode_index"])
 
     def _tasks(self) -> dict[int, str]:
@@ -175,8 +177,9 @@ class ClipReader:
     def _rows(self, e: int, frames: np.ndarray) -> dict[str, np.ndarray]:
         ep = self.episodes[e]
         if self.version == "v2.1":
-            chunk = e // int(self.info["chunks_size"])
-            path = self.root / self.info["data_path"].format(episode_chunk=chunk, episode_index=e)
+            index = int(ep["episode_index"])
+            chunk = index // int(self.info["chunks_size"])
+            path = self.root / self.info["data_path"].format(episode_chunk=chunk, episode_index=index)
             offset = 0
         else:
             path = self.root / self.info["data_path"].format(
@@ -204,9 +207,10 @@ class ClipReader:
     def _video(self, e: int, key: str) -> tuple[Path, float]:
         ep = self.episodes[e]
         if self.version == "v2.1":
-            chunk = e // int(self.info["chunks_size"])
+            index = int(ep["episode_index"])
+            chunk = index // int(self.info["chunks_size"])
             return self.root / self.info["video_path"].format(
-                episode_chunk=chunk, video_key=key, episode_index=e
+                episode_chunk=chunk, video_key=key, episode_index=index
             ), 0.0
         return self.root / self.info["video_path"].format(
             video_key=key,

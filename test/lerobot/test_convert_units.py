@@ -230,6 +230,20 @@ def test_clip_reader_rules(dataset: Callable[[str], Path], fmt: str) -> None:
         ClipReader(root / "nothing")
 
 
+def test_clip_reader_v21_takes_episodes_by_their_index_not_their_line(dataset: Callable[[str], Path]) -> None:
+    root = dataset("v2.1")
+    config = ClipConfig(frames=4)
+    before = ClipReader(root, config)
+    clips = [before[i] for i in range(len(before))]
+    path = root / "meta/episodes.jsonl"
+    path.write_text("".join(line + "\n" for line in path.read_text().splitlines()[::-1]))
+    after = ClipReader(root, config)  # lerobot's load_episodes sorts them by episode_index too
+    assert after.clip_episodes() == before.clip_episodes() == [0, 0, 1]
+    for i, clip in enumerate(clips):
+        np.testing.assert_array_equal(after[i]["observation.state"], clip["observation.state"])
+        np.testing.assert_array_equal(after[i]["observation.images.top"], clip["observation.images.top"])
+
+
 def test_clip_reader_tolerance(dataset: Callable[[str], Path]) -> None:
     from dreamx_phi_ros.lerobot.video import decode_at
 
