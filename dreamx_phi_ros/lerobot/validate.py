@@ -2,11 +2,12 @@
 
 Checked: the file set (every referenced file exists, no unreferenced parquet/mp4), totals in
 info.json, the metadata fields read, per-frame columns (their arrow types as the features imply,
-frame_index from 0, timestamp = frame_index / fps, episode_index, contiguous index, valid
-task_index; v3.0: each data file holds its episodes' rows and no others), decoded video frame
-counts and their times (v3.0: each episode's from/to_timestamp span is its length, the spans in
-one file do not overlap), statistics keys and shapes (v3.0 quantiles q01..q99 are optional, as
-for lerobot's loader, but all or none).
+frame_index from 0, timestamp = frame_index / fps, episode_index, contiguous index, task_index
+giving the episode's listed tasks as lerobot's loader looks them up: v2.1 by task_index in
+tasks.jsonl, v3.0 by row of tasks.parquet, whose task_index must be its row; v3.0: each data file
+holds its episodes' rows and no others), decoded video frame counts and their times (v3.0: each
+episode's from/to_timestamp span is its length, the spans in one file do not overlap), statistics
+keys and shapes (v3.0 quantiles q01..q99 are optional, as for lerobot's loader, but all or none).
 Every problem is printed; the exit status is 1 when there is any.
 """
 
@@ -234,9 +235,11 @@ def _check_frames(
     start: int,
     length: int,
     fps: int,
-    n_tasks: int,
+    tasks: tuple[str, dict[int, str], list[str]],
     columns: list[str],
 ) -> list[str]:
+    """The frames of an episode; ``tasks``: the tasks file, the task of each task_index as lerobot's
+    loader reads it, and the tasks the episode's metadata lists (lerobot writes its frames' set)."""
     problems = []
     names = list(table.column_names)
     if names != columns:
@@ -258,9 +261,16 @@ def _check_frames(
         problems.append(f"{where}: episode_index is not {ep} on every row")
     if not np.array_equal(table.column("index").to_numpy(), np.arange(start, start + length)):
         problems.append(f"{where}: index is not {start}..{start + length - 1}")
-    task = table.column("task_index").to_numpy()
-    if task.size and (task.min() < 0 or task.max() >= n_tasks):
-        problems.append(f"{where}: task_index outside 0..{n_tasks - 1}")
+    tasks_file, task_of, listed = tasks
+    used = [int(i) for i in np.unique(table.column("task_index").to_numpy())]
+    unknown = [i for i in used if i not in task_of]
+    if unknown:
+        problems.append(f"{where}: task_index {unknown} not in {tasks_file}")
+    elif sorted({task_of[i] for i in used}) != sorted(set(listed)):
+        problems.append(
+            f"{where}: its frames' tasks (task_index) are {sorted({task_of[i] for i in used})}, "
+            f"the episode's metadata lists {sorted(set(listed))}"
+        )
     return problems
 
 
@@ -319,7 +329,13 @@ def _validate_v21(root: Path, info: dict[str, Any], decode_videos: bool) -> list
     for key, value in expected.items():
         if info.get(key) != value:
             problems.append(f"meta/info.json: {key} is {info.get(key)!r}, expected {value!r}")
-    task_names = {t["task"] for t in tasks}
+    task_of = {t["task_index"]: t["task"] for t in tasks}  # lerobot 0.3 looks a task up by its index
+    if sorted(t["task_index"] for t in tasks) != list(range(len(tasks))):
+        problems.append(
+            f"meta/tasks.jsonl: task_index {[t['task_index'] for t in tasks]}, expected 0..{len(tasks) - 1}, "
+            "each once"
+        )
+    task_names = set(task_of.values())
     referenced: set[Path] = set()
     start = 0
     for e, episode in enumerate(episodes):
@@ -339,7 +355,9 @@ def _validate_v21(root: Path, info: dict[str, Any], decode_videos: bool) -> list
         else:
             where = f"episode {e} ({path.relative_to(root)})"
             types = _check_types(where, table.schema, info["features"])
-            problems += types or _check_frames(where, table, e, start, length, fps, len(tasks), columns)
+            problems += types or _check_frames(
+                where, table, e, start, length, fps, ("meta/tasks.jsonl", task_of, episode["tasks"]), columns
+            )
         for key in videos:
             vpath = root / video_path.format(episode_chunk=chunk, video_key=key, episode_index=e)
             referenced.add(vpath)
@@ -380,11 +398,14 @@ def _validate_v30(root: Path, info: dict[str, Any], decode_videos: bool) -> list
     tasks = _read_parquet(root, root / "meta/tasks.parquet")
     if "task_index" not in tasks.column_names:
         problems.append("meta/tasks.parquet: no task_index column")
-    task_names = (
-        set(tasks.column("__index_level_0__").to_pylist())
-        if "__index_level_0__" in tasks.column_names
-        else set()
-    )
+    elif (order := tasks.column("task_index").to_pylist()) != list(range(tasks.num_rows)):
+        problems.append(
+            f"meta/tasks.parquet: task_index {order}, expected 0..{tasks.num_rows - 1} in row order "
+            "(lerobot 0.4 reads the task of task_index i from row i)"
+        )
+    names = tasks.column("__index_level_0__").to_pylist() if "__index_level_0__" in tasks.column_names else []
+    task_of = dict(enumerate(names))  # by row, as lerobot 0.4 (tasks.iloc[task_index])
+    task_names = set(names)
     stats = _load_json(root / "meta/stats.json")
     problems += _check_stats("meta/stats.json", stats, info, True)
     videos, columns = _feature_lists(info)
@@ -451,7 +472,7 @@ def _validate_v30(root: Path, info: dict[str, Any], decode_videos: bool) -> list
                     start,
                     length,
                     fps,
-                    tasks.num_rows,
+                    ("meta/tasks.parquet", task_of, row["tasks"]),
                     columns,
                 )
         for key in videos:

@@ -551,6 +551,43 @@ def test_validate_v30_finds_overlapping_episodes_and_rows_of_no_episode(dataset:
     assert validate(root, decode_videos=False) == ["data/chunk-000/file-000.parquet: 12 rows, its episodes have 11"]
 
 
+@pytest.mark.parametrize("fmt", ["v2.1", "v3.0"])
+def test_validate_checks_each_frames_task_as_lerobot_reads_it(
+    tmp_path: Path, make_bag: Callable[..., Path], write_config: Callable[[str], Path], fmt: str
+) -> None:
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    root = tmp_path / "ds"
+    bags = [make_bag(frames=5, instruction="pick"), make_bag(frames=5, instruction="place")]
+    assert convert(*bags, "--out", root, "--format", fmt, "--config", write_config(ONE_CAMERA)) == 0
+    assert validate(root, decode_videos=False) == []
+    if fmt == "v2.1":
+        path = root / "meta/episodes.jsonl"
+        rows = [json.loads(line) for line in path.read_text().splitlines()]
+        rows[0]["tasks"], rows[1]["tasks"] = rows[1]["tasks"], rows[0]["tasks"]
+        path.write_text("".join(json.dumps(r) + "\n" for r in rows))
+        assert validate(root, decode_videos=False) == [
+            f"episode {e} (data/chunk-000/episode_00000{e}.parquet): its frames' tasks (task_index) are "
+            f"[{frames!r}], the episode's metadata lists [{listed!r}]"
+            for e, frames, listed in ((0, "pick", "place"), (1, "place", "pick"))
+        ]
+        path = root / "meta/tasks.jsonl"
+        path.write_text('{"task_index": 0, "task": "pick"}\n{"task_index": 2, "task": "place"}\n')
+        assert validate(root, decode_videos=False)[0] == (
+            "meta/tasks.jsonl: task_index [0, 2], expected 0..1, each once")
+    else:  # the same mapping, rows swapped: lerobot 0.4 would give episode 0 the task "place"
+        path = root / "meta/tasks.parquet"
+        table = pq.read_table(path)
+        pq.write_table(table.take(pa.array([1, 0])), path)
+        assert validate(root, decode_videos=False)[:2] == [
+            "meta/tasks.parquet: task_index [1, 0], expected 0..1 in row order (lerobot 0.4 reads the "
+            "task of task_index i from row i)",
+            "episode 0 (data/chunk-000/file-000.parquet): its frames' tasks (task_index) are ['place'], "
+            "the episode's metadata lists ['pick']",
+        ]
+
+
 def test_a_stream_without_any_message_has_a_max_age_of_null_in_strict_json() -> None:
     import json
     from types import SimpleNamespace
