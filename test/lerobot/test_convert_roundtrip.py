@@ -287,7 +287,9 @@ def test_resume_refuses_to_drop_bags_and_converts_a_repeated_bag_once(
     first, second = make_bag(frames=5), make_bag(frames=6)
     out = tmp_path / "ds"
     assert convert(first, first, "--out", out, "--config", cfg, "--keep-parts") == 0
-    assert f"{first} is given twice; it is converted once" in capsys.readouterr().err
+    captured = capsys.readouterr()
+    assert f"{first} is given twice; it is converted once" in captured.err
+    assert "converted 1/1 bag(s) -> 1 episode(s)" in captured.out  # the bag, not the names given
     assert json.loads((out / "meta/info.json").read_text())["total_episodes"] == 1
     # only the new bag: the dataset would lose the first one
     assert convert(second, "--out", out, "--config", cfg, "--resume") == 2
