@@ -22,6 +22,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from dreamx_phi_ros.lerobot import layout, stats
+from dreamx_phi_ros.lerobot.errors import ConvertError
 from dreamx_phi_ros.lerobot.video import duration_s, video_info
 
 DATA_PATH = "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet"
@@ -48,8 +49,9 @@ def concatenate(inputs: list[Path], output: Path) -> None:
         return
     with tempfile.NamedTemporaryFile("w", suffix=".ffconcat", delete=False) as listing:
         listing.write("ffconcat version 1.0\n")
-        for path in inputs:
-            listing.write(f"file '{path.resolve()}'\n")
+        for path in inputs:  # quoted as FFmpeg reads it: a ' closes the quotes, \' is one, ' reopens
+            quoted = str(path.resolve()).replace("'", "'\\''")
+            listing.write(f"file '{quoted}'\n")
     try:
         with (
             av.open(listing.name, "r", format="concat", options={"safe": "0"}) as source,
@@ -65,6 +67,10 @@ def concatenate(inputs: list[Path], output: Path) -> None:
                     continue
                 packet.stream = mapping[packet.stream.index]
                 target.mux(packet)
+    except av.error.FFmpegError as error:
+        raise ConvertError(
+            f"{output}: the {len(inputs)} episode videos ({inputs[0]}, ...) do not concatenate: {error}"
+        ) from None
     finally:
         Path(listing.name).unlink()
 

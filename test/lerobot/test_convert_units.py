@@ -588,6 +588,28 @@ def test_validate_checks_each_frames_task_as_lerobot_reads_it(
         ]
 
 
+def test_episode_videos_concatenate_from_a_folder_with_a_quote_in_its_name(tmp_path: Path) -> None:
+    from dreamx_phi_ros.lerobot.errors import ConvertError
+    from dreamx_phi_ros.lerobot.video import VideoConfig, VideoEncoder, frame_times
+    from dreamx_phi_ros.lerobot.writer_v30 import concatenate
+
+    folder = tmp_path / "bob's data"
+    folder.mkdir()
+    parts = []
+    for n in (3, 2):
+        path = folder / f"episode{n}.mp4"
+        with VideoEncoder(path, fps=30, width=16, height=16, config=VideoConfig()) as encoder:
+            for _ in range(n):
+                encoder.write(np.full((16, 16, 3), 100, np.uint8))
+        parts.append(path)
+    concatenate(parts, folder / "file-000.mp4")
+    assert [round(t * 30, 6) for t in frame_times(folder / "file-000.mp4")] == [0, 1, 2, 3, 4]
+    parts[1].write_bytes(b"not a video")
+    with pytest.raises(ConvertError, match=r"file-001.mp4: the 2 episode videos \(.*episode3.mp4, \.\.\.\) "
+                                           r"do not concatenate: "):
+        concatenate(parts, folder / "file-001.mp4")
+
+
 def test_a_stream_without_any_message_has_a_max_age_of_null_in_strict_json() -> None:
     import json
     from types import SimpleNamespace
