@@ -5,9 +5,10 @@ info.json, the metadata fields read, per-frame columns (their arrow types as the
 frame_index from 0, timestamp = frame_index / fps, episode_index, contiguous index, task_index
 giving the episode's listed tasks as lerobot's loader looks them up: v2.1 by task_index in
 tasks.jsonl, v3.0 by row of tasks.parquet, whose task_index must be its row; v3.0: each data file
-holds its episodes' rows and no others), decoded video frame counts and their times (v3.0: each
-episode's from/to_timestamp span is its length, the spans in one file do not overlap), statistics
-keys and shapes (v3.0 quantiles q01..q99 are optional, as for lerobot's loader, but all or none).
+holds its episodes' rows and no others, the index runs 0..N-1 over the files in path order),
+decoded video frame counts and their times (v3.0: each episode's from/to_timestamp span is its
+length, the spans in one file do not overlap), statistics keys and shapes (v3.0 quantiles
+q01..q99 are optional, as for lerobot's loader, but all or none).
 Every problem is printed; the exit status is 1 when there is any.
 """
 
@@ -515,6 +516,18 @@ def _validate_v30(root: Path, info: dict[str, Any], decode_videos: bool) -> list
         if tables.get(path) is not None and tables[path].num_rows != expected_rows:
             problems.append(
                 f"{path.relative_to(root)}: {tables[path].num_rows} rows, its episodes have {expected_rows}"
+            )
+    # lerobot's loader concatenates the data files sorted by path and takes frame i from row i
+    # (delta_timestamps queries too): the index must run 0..N-1 in that order
+    read = [tables[path] for path in sorted(tables)]
+    if all(t is not None and "index" in t.column_names for t in read):
+        index = np.concatenate([t.column("index").to_numpy() for t in read]) if read else np.arange(0)
+        wrong = np.flatnonzero(index != np.arange(index.size))
+        if wrong.size:
+            k = int(wrong[0])
+            problems.append(
+                f"data/: row {k} of the data files in path order has index {index[k]}, expected {k} "
+                "(lerobot's loader reads frame i from row i)"
             )
     for vpath, spans in windows.items():  # each frame of a file belongs to one episode
         spans.sort()

@@ -549,6 +549,13 @@ def test_validate_v30_finds_overlapping_episodes_and_rows_of_no_episode(dataset:
     stray = stray.set_column(stray.column_names.index("index"), "index", pa.array([11], pa.int64()))
     pq.write_table(pa.concat_tables([table, stray]), data)
     assert validate(root, decode_videos=False) == ["data/chunk-000/file-000.parquet: 12 rows, its episodes have 11"]
+    # episode 1's rows before episode 0's: each episode is whole and in order, but lerobot reads
+    # frame i (and its delta_timestamps neighbours) from row i
+    pq.write_table(pa.concat_tables([table.slice(6), table.slice(0, 6)]), data)
+    assert validate(root, decode_videos=False) == [
+        "data/: row 0 of the data files in path order has index 6, expected 0 (lerobot's loader reads "
+        "frame i from row i)"
+    ]
 
 
 @pytest.mark.parametrize("fmt", ["v2.1", "v3.0"])
