@@ -251,7 +251,16 @@ def decode_at(
     than ``tolerance_s`` (lerobot's timestamp rule)."""
     if not timestamps:
         return
+    try:
+        yield from _decode_at(path, timestamps, tolerance_s)
+    except av.error.FFmpegError as error:
+        raise DatasetError(f"{path}: video does not decode: {error}") from None
+
+
+def _decode_at(path: Path, timestamps: list[float], tolerance_s: float) -> Iterator[tuple[float, np.ndarray]]:
     with av.open(str(path)) as container:
+        if not container.streams.video:
+            raise DatasetError(f"{path}: no video stream (truncated file?)")
         stream: Any = container.streams.video[0]
         container.seek(int(timestamps[0] / stream.time_base), stream=stream, backward=True, any_frame=False)
         wanted = iter(timestamps)

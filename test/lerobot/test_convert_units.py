@@ -253,6 +253,9 @@ def test_clip_reader_tolerance(dataset: Callable[[str], Path]) -> None:
     assert [t for t, _ in frames] == [0.0, 2 / 30]
     with pytest.raises(DatasetError, match=r"no frame within 0.0001 s of 0.050000 s"):
         list(decode_at(video, [0.05], tolerance_s=1e-4))
+    video.write_bytes(video.read_bytes()[:200])  # a damaged file names itself, as validate does
+    with pytest.raises(DatasetError, match=r"episode_000000.mp4: video does not decode: "):
+        ClipReader(root, ClipConfig(frames=2))[0]
 
 
 @pytest.mark.parametrize("frame_id", ["", "w", "wor", "world", "world_x1", "a" * 13])
