@@ -191,6 +191,17 @@ def write_candidates(out: Path, seed: int, scene: SceneConfig, render: RenderCon
             f"start_time={candidates.start_time} is not before the episode end "
             f"({scene.episode_duration} s)"
         )
+    if abs(candidates.start_time / scene.control_period - start_step) > 1e-6:
+        raise SimError(
+            f"start_time={candidates.start_time} is not a multiple of control_period="
+            f"{scene.control_period} s; expected a start on the control grid"
+        )
+    if (scene.steps - start_step) % every:
+        raise SimError(
+            f"start_time={candidates.start_time} is not a multiple of plan_period="
+            f"{record.plan_period} s before the episode end ({scene.episode_duration} s): the "
+            "candidates' last frame would come before the end, where success is decided"
+        )
     world = World(load_scene(scene, seed), scene)
     world.reset(seed)
     nominal = scripted_plan(world)

@@ -66,7 +66,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     cands.add_argument("--kinds", nargs="+", default=None,
                        help="candidate kinds (default: all that apply to the task)")
     cands.add_argument("--start-time", type=float, default=0.0,
-                       help="seconds into the scripted episode where candidates start")
+                       help="seconds into the scripted episode where candidates start (a "
+                            "multiple of --plan-period before the episode end)")
 
 
 def _configs(args: argparse.Namespace) -> tuple[SceneConfig, RenderConfig, RecordConfig,

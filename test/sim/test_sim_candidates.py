@@ -96,3 +96,15 @@ def test_bad_start_time(tmp_path: Path) -> None:
     with pytest.raises(SimError, match="is not before the episode end"):
         make_set(tmp_path / "x", "transfer_cube", ("nominal",), start_time=9.0)
     assert not (tmp_path / "x").exists()
+
+
+@pytest.mark.parametrize(("start_time", "message"), [
+    (1.45, "not a multiple of control_period"),
+    (1.42, "not a multiple of plan_period"),
+])
+def test_start_time_off_the_frame_grid_is_refused(tmp_path: Path, start_time: float,
+                                                   message: str) -> None:
+    # Silently rounded, or a future whose last frame is not the end where success is decided.
+    with pytest.raises(SimError, match=message):
+        make_set(tmp_path / "x", "transfer_cube", ("nominal",), start_time=start_time)
+    assert not (tmp_path / "x").exists()
