@@ -25,11 +25,15 @@ def psnr(pred: NDArray[np.uint8], true: NDArray[np.uint8]) -> NDArray[np.float64
 
 def ssim(pred: NDArray[np.uint8], true: NDArray[np.uint8]) -> NDArray[np.float64]:
     """SSIM per frame (Wang et al. 2004: 11x11 Gaussian window, sigma 1.5, K = 0.01, 0.03),
-    computed per channel and averaged."""
+    computed per channel and averaged over the windows that lie inside the frame, as the
+    paper's own code does (no window reaches past the border into padding)."""
     import cv2
 
     if pred.shape != true.shape:
         raise EvalError(f"ssim: shapes differ, {pred.shape} vs {true.shape}")
+    if pred.ndim != 4 or min(pred.shape[1:3]) < 11:
+        raise EvalError(f"ssim: frames of shape {pred.shape[1:]}; expected (H, W, 3) frames of "
+                        "at least 11x11 pixels (the window)")
     c1, c2 = (0.01 * 255) ** 2, (0.03 * 255) ** 2
     out = np.empty(pred.shape[0])
 
@@ -42,7 +46,7 @@ def ssim(pred: NDArray[np.uint8], true: NDArray[np.uint8]) -> NDArray[np.float64
         mx, my = blur(x), blur(y)
         vx, vy, cxy = blur(x * x) - mx * mx, blur(y * y) - my * my, blur(x * y) - mx * my
         s = ((2 * mx * my + c1) * (2 * cxy + c2)) / ((mx * mx + my * my + c1) * (vx + vy + c2))
-        out[k] = float(s.mean())
+        out[k] = float(s[5:-5, 5:-5].mean())  # the windows whole inside the frame
     return out
 
 

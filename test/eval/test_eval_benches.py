@@ -137,7 +137,7 @@ def test_choice_rules_rank_the_goal_itself_first_under_every_rule() -> None:
     from bench.choice_rules import RULES, rule_scores
 
     rng = np.random.default_rng(0)
-    goal = rng.integers(0, 256, (8, 12, 3), dtype=np.uint8)
+    goal = rng.integers(0, 256, (16, 20, 3), dtype=np.uint8)
     near = np.clip(goal.astype(int) + 20, 0, 255).astype(np.uint8)
     far = 255 - goal
     # three candidates, five frames each: their last frame is goal, near and far

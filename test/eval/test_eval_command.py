@@ -36,6 +36,35 @@ def test_psnr_and_ssim_against_hand_values() -> None:
         psnr(a, a[:1])
 
 
+def _wang_ssim(x: np.ndarray, y: np.ndarray) -> float:
+    """SSIM of one (H, W) channel as Wang et al.'s code computes it: an 11x11 Gaussian window of
+    sigma 1.5 slid over the positions where it lies inside the image ('valid'), its mean."""
+    g = np.exp(-((np.arange(11) - 5.0) ** 2) / (2 * 1.5**2))
+    w = np.outer(g, g) / np.outer(g, g).sum()
+
+    def filt(a: np.ndarray) -> np.ndarray:
+        return np.einsum("ijkl,kl->ij", np.lib.stride_tricks.sliding_window_view(a, (11, 11)), w)
+
+    x, y = x.astype(np.float64), y.astype(np.float64)
+    c1, c2 = (0.01 * 255) ** 2, (0.03 * 255) ** 2
+    mx, my = filt(x), filt(y)
+    vx, vy, cxy = filt(x * x) - mx**2, filt(y * y) - my**2, filt(x * y) - mx * my
+    return float((((2 * mx * my + c1) * (2 * cxy + c2))
+                  / ((mx**2 + my**2 + c1) * (vx + vy + c2))).mean())
+
+
+def test_ssim_is_wang_et_al_over_the_windows_inside_the_frame() -> None:
+    rng = np.random.default_rng(3)
+    true = rng.integers(0, 256, (2, 30, 40, 3), dtype=np.uint8)
+    pred = np.clip(true + rng.normal(0, 25, true.shape), 0, 255).astype(np.uint8)
+    pred[1, :6] = true[1, :6] // 2  # a difference along the border, which padding would soften
+    expected = [np.mean([_wang_ssim(pred[k, ..., c], true[k, ..., c]) for c in range(3)])
+                for k in range(2)]
+    np.testing.assert_allclose(ssim(pred, true), expected, rtol=1e-9)
+    with pytest.raises(EvalError, match="11x11"):
+        ssim(pred[:, :10], true[:, :10])
+
+
 def test_object_psnr_counts_only_the_grown_mask() -> None:
     true = np.zeros((1, 10, 10, 3), np.uint8)
     pred = true.copy()
