@@ -35,8 +35,12 @@ def psnr(a: Frame, b: Frame, *, cap_db: float = 100.0) -> float:
 
 
 def ssim(a: Frame, b: Frame) -> float:
-    """Mean SSIM of the luminance (Gaussian window 11x11, sigma 1.5, as in the paper by Wang)."""
+    """Mean SSIM of the luminance (Gaussian window 11x11, sigma 1.5, as in the paper by Wang),
+    over the windows that lie inside the frame, as the paper's own code averages it."""
     _check(a, b)
+    if min(a.shape[:2]) < 11:
+        raise MetricError(f"cannot take the SSIM of frames of shape {a.shape}: expected at least "
+                          "11x11 pixels (the window)")
     x = cv2.cvtColor(a, cv2.COLOR_RGB2GRAY).astype(np.float64) / 255.0
     y = cv2.cvtColor(b, cv2.COLOR_RGB2GRAY).astype(np.float64) / 255.0
 
@@ -47,7 +51,7 @@ def ssim(a: Frame, b: Frame) -> float:
     vx, vy, cxy = blur(x * x) - mx * mx, blur(y * y) - my * my, blur(x * y) - mx * my
     numerator = (2 * mx * my + _C1) * (2 * cxy + _C2)
     denominator = (mx * mx + my * my + _C1) * (vx + vy + _C2)
-    return float(np.mean(numerator / denominator))
+    return float(np.mean((numerator / denominator)[5:-5, 5:-5]))  # windows inside the frame
 
 
 def goal_distance(frame: Frame, goal: Frame) -> float:

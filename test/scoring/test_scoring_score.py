@@ -235,6 +235,30 @@ def test_score_without_a_checkpoint_uses_the_shipped_model(
     assert "--threads -1: expected 0 (PyTorch's default) or more" in capsys.readouterr().err
 
 
+def test_ssim_is_wang_et_al_over_the_windows_inside_the_frame() -> None:
+    import cv2
+
+    rng = np.random.default_rng(3)
+    b = rng.integers(0, 256, (30, 40, 3), dtype=np.uint8)
+    a = np.clip(b + rng.normal(0, 25, b.shape), 0, 255).astype(np.uint8)
+    a[:6] = b[:6] // 2  # a difference along the border, which padding would soften
+    x, y = (cv2.cvtColor(f, cv2.COLOR_RGB2GRAY).astype(np.float64) / 255.0 for f in (a, b))
+    g = np.exp(-((np.arange(11) - 5.0) ** 2) / (2 * 1.5**2))
+    w = np.outer(g, g) / np.outer(g, g).sum()
+
+    def filt(v: np.ndarray) -> np.ndarray:  # the 'valid' windows of Wang et al.'s code
+        return np.einsum("ijkl,kl->ij", np.lib.stride_tricks.sliding_window_view(v, (11, 11)), w)
+
+    mx, my = filt(x), filt(y)
+    vx, vy, cxy = filt(x * x) - mx**2, filt(y * y) - my**2, filt(x * y) - mx * my
+    c1, c2 = 0.01**2, 0.03**2
+    expected = (((2 * mx * my + c1) * (2 * cxy + c2))
+                / ((mx**2 + my**2 + c1) * (vx + vy + c2))).mean()
+    assert metrics.ssim(a, b) == pytest.approx(expected, rel=1e-9)
+    with pytest.raises(metrics.MetricError, match="11x11"):
+        metrics.ssim(a[:10], b[:10])
+
+
 def test_metrics_behave() -> None:
     a = np.zeros((16, 16, 3), np.uint8)
     b = a.copy()
