@@ -129,6 +129,18 @@ def _job(
     return result
 
 
+def _holds_episodes(parts: Path) -> bool:
+    """Whether a finished stage in ``parts`` holds an episode, what ``--resume`` would re-use
+    (a bag whose every piece was skipped, say as stale, leaves a stage without one)."""
+    for done in parts.glob("bag-*/result.json"):
+        try:
+            if json.loads(done.read_text(encoding="utf-8")).get("episodes"):
+                return True
+        except (OSError, ValueError):  # unreadable: keep the folder, as for anything unknown
+            return True
+    return False
+
+
 def _recover(out: Path) -> None:
     """Undo what a run killed mid-way through the final swap left: a dataset moved aside to
     ``<out>.old-<pid>`` comes back when ``<out>`` is missing; temporary folders are removed."""
@@ -302,8 +314,8 @@ def run(args: argparse.Namespace) -> int:
             staged.append(layout.load_staged(stage / e["dir"], str(bag)))
         report_bags.append(result)
     if not staged:
-        if not any(p.is_dir() for p in parts.iterdir()):  # nothing staged: nothing to resume,
-            shutil.rmtree(parts, ignore_errors=True)  # so a rerun with other options may start
+        if not _holds_episodes(parts):  # nothing staged: nothing to resume, so a rerun
+            shutil.rmtree(parts, ignore_errors=True)  # with other options may start afresh
         raise ConvertError("no episode could be converted:\n  " + "\n  ".join(skipped))
     keys = ep_mod.video_keys(topic_map, optional)
     first = staged[0]

@@ -238,8 +238,10 @@ def test_stale_frames_skip_split_fill(
     assert "observation.images.top 4 frame(s)" in err
     assert "set on_stale: split or fill" in err
     assert not out.exists()
+    # the bag's only piece was skipped, so nothing is left to resume: the advised rerun into the
+    # same --out needs no --resume (and a --resume would refuse the changed topic map)
+    assert not (tmp_path / "skip.parts").exists()
 
-    out = tmp_path / "split"
     assert convert(bag, "--out", out, "--config", write_config(STRICT_TOP + "on_stale: split\n")) == 0
     report = json.loads((out / "meta/conversion.json").read_text())
     assert [e["length"] for e in report["episodes"]] == [13, 13]
