@@ -423,7 +423,7 @@ def run(args: argparse.Namespace) -> int:
     for reason in skipped:
         print(f"skipped: {reason}", file=sys.stderr)
     print(
-        f"converted {len(readable) - sum('error' in r for r in report_bags)}/{len(bags)} "
+        f"converted {len({s.bag for s in kept})}/{len(bags)} "
         f"bag(s) -> {len(kept)} episode(s), {frames} frames ({args.format}, {topic_map.fps} fps) "
         f"in {elapsed:.1f} s ({frames / elapsed:.1f} frames/s, {mb / elapsed:.1f} MB/s); "
         f"stale frames filled {stale}, dropped {dropped}; skipped {len(skipped)}; "

@@ -126,6 +126,22 @@ def test_a_candidate_set_is_skipped_as_such(
     assert "converted 1/2 bag(s) -> 1 episode(s)" in captured.out
 
 
+def test_the_summary_counts_the_bags_that_gave_an_episode(
+    tmp_path: Path,
+    make_bag: Callable[..., Path],
+    write_config: Callable[[str], Path],
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    good = make_bag(frames=4)
+    small = make_bag(frames=4, size=(24, 32))  # read and staged, then left out for its size
+    out = tmp_path / "ds"
+    cfg = write_config(ONE_CAMERA)
+    assert convert(good, f"{good}/", small, "--out", out, "--config", cfg) == 1
+    captured = capsys.readouterr()
+    assert f"skipped: {small} (episode-000): image size differs" in captured.err
+    assert "converted 1/2 bag(s) -> 1 episode(s)" in captured.out
+
+
 def test_non_monotonic_stamps(
     tmp_path: Path, make_bag: Callable[..., Path], write_config: Callable[[str], Path]
 ) -> None:
