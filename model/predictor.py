@@ -17,7 +17,8 @@ fixed schedule (t = 1000, 750, 500, 250, shift 5) or the teacher's N Euler steps
 `steps` keeps the kind and changes the step count (student: t_i = 1000 (1 - i / steps)).
 `predict_many` encodes the observation and the instruction once and runs the K plans as one batch
 (chunks of `max_batch`); each plan gets the same noise as `predict` with the same seed, so
-`predict_many` equals K `predict` calls (tested).
+`predict_many` equals K `predict` calls to within 1 grey level (tested; a batch of another size
+rounds differently).
 """
 
 from __future__ import annotations

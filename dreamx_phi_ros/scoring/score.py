@@ -253,11 +253,17 @@ def _score_time(index: int, stamp: int, t0: int, candidates: list[Candidate],
     rollouts: dict[str, npt.NDArray[np.uint8]] = {}
     for horizon in sorted({c.plan.horizon for c in candidates}):
         group = [c for c in candidates if c.plan.horizon == horizon]
-        poses = np.stack([c.plan.poses for c in group])
-        grippers = np.stack([c.plan.grippers for c in group])
+        # Identical plans are one input: each is predicted once, so that they tie exactly
+        # (the model's batches of another size, max_batch's chunks, round differently).
+        slot: dict[bytes, int] = {}
+        row = [slot.setdefault(c.plan.poses.tobytes() + c.plan.grippers.tobytes(), len(slot))
+               for c in group]
+        unique = [group[row.index(k)] for k in range(len(slot))]
+        poses = np.stack([c.plan.poses for c in unique])
+        grippers = np.stack([c.plan.grippers for c in unique])
         frames = predict_chained(predictor, frame, instruction, poses, grippers, seed=seed)
-        for c, rollout in zip(group, frames, strict=True):
-            rollouts[c.name] = rollout
+        for c, k in zip(group, row, strict=True):
+            rollouts[c.name] = frames[k]
     scored: list[dict[str, Any]] = []
     psnr_at: dict[str, dict[int, float]] = {}
     for c in candidates:

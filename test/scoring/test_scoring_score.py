@@ -397,12 +397,17 @@ def test_a_horizon_past_the_model_window_chains_windows(tmp_path: Path) -> None:
     (item,) = results["observations"]
     own = [c for c in item["candidates"] if c["future_source"] == "own rollout"]
     assert all(c["frames"] == 20 and c["recorded_frames"] == 19 for c in own)
-    # one batched call per plan length, then one call per plan and later window (20 frames:
-    # windows 0-8, 8-16, 16-19; the recorded plan is shorter and is cut at its own length)
+    # one batched call per plan length, then one call per distinct plan and later window (20
+    # frames: windows 0-8, 8-16, 16-19; the recorded plan is shorter and is cut at its own
+    # length); c00, c05, c06 and c07 agree up to frame 20, so they are one plan, predicted once
     from dreamx_phi_ros.predictor.chain import chain_windows
 
-    later = sum(len(chain_windows(c["frames"], 9)) - 1 for c in item["candidates"])
-    assert predictor.calls.count(("predict", 1)) == later >= 2 * len(own)
+    same = [c for c in own if c["name"] in {f"candidates_c0{k}" for k in (0, 5, 6, 7)}]
+    assert len({c["psnr_db"] for c in same}) == 1
+    assert len({c["rank"] for c in same}) == 1
+    later = sum(len(chain_windows(c["frames"], 9)) - 1 for c in item["candidates"]
+                if c not in same[1:])
+    assert predictor.calls.count(("predict", 1)) == later >= 2 * (len(own) - 3)
     with pytest.raises(ScoreError, match="--horizon 0"):
         ScoreConfig(bag=bag, out=tmp_path / "r2", horizon=0)
 
@@ -451,16 +456,31 @@ def test_a_bad_candidates_file_is_named_before_any_prediction(
     assert sorted(p.name for p in tmp_path.iterdir()) == ["c.npz", "demo"]
 
 
+class RowDependent(EncodingPredictor):
+    """Each batch row comes out a little different, as a model's batches of another size (its
+    max_batch chunks) round differently."""
+
+    def predict_many(self, frame: np.ndarray, instruction: str, poses: np.ndarray,
+                     grippers: np.ndarray, *, seed: int = 0, steps: int | None = None
+                     ) -> np.ndarray:
+        out = super().predict_many(frame, instruction, poses, grippers, seed=seed, steps=steps)
+        out[..., 2] += np.arange(len(out), dtype=np.uint8)[:, None, None, None]
+        return out
+
+
 def test_equal_scores_share_a_rank(tmp_path: Path) -> None:
     bag = tmp_path / "demo"
     write_bag(bag, candidates=False)
     file = _npz(tmp_path / "c.npz", names=np.array(["same_a", "same_b"]))  # two identical plans
-    predictor = EncodingPredictor(image_size=(12, 16), max_frames=5)
+    predictor = RowDependent(image_size=(12, 16), max_frames=5)
     results = score_bag(ScoreConfig(bag=bag, out=tmp_path / "r", limit=1, candidates_file=file),
                         predictor)
     ranks = {c["name"]: c["rank"] for c in results["observations"][0]["candidates"]}
     assert ranks["same_a"] == ranks["same_b"]
     assert sorted(ranks.values()) in ([1, 1, 3], [1, 2, 2])
+    # one call per plan length (the recorded plan has 5 poses, the file's 4), and the identical
+    # plans are predicted once, so they tie whatever rows a model's batches round alike
+    assert predictor.calls == [("predict_many", 1)] * 2
 
 
 def test_the_observation_is_the_last_frame_at_or_before_the_plan_stamp() -> None:
