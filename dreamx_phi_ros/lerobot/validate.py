@@ -74,6 +74,13 @@ class _Fields(dict[str, Any]):
         raise DatasetError(f"missing field {key!r} in {self.where}")
 
 
+def _check_totals(info: dict[str, Any], expected: dict[str, Any]) -> list[str]:
+    """info.json's totals and splits against the dataset's; a missing one is named as such."""
+    return [f"missing field {key!r} in meta/info.json" if key not in info
+            else f"meta/info.json: {key} is {info[key]!r}, expected {value!r}"
+            for key, value in expected.items() if key not in info or info[key] != value]
+
+
 def _jsonl(path: Path) -> list[_Fields]:
     name = path.relative_to(path.parents[1])
     try:
@@ -327,9 +334,7 @@ def _validate_v21(root: Path, info: dict[str, Any], decode_videos: bool) -> list
         "total_chunks": (n - 1) // chunks_size + 1,
         "splits": {"train": f"0:{n}"},
     }
-    for key, value in expected.items():
-        if info.get(key) != value:
-            problems.append(f"meta/info.json: {key} is {info.get(key)!r}, expected {value!r}")
+    problems += _check_totals(info, expected)
     task_of = {t["task_index"]: t["task"] for t in tasks}  # lerobot 0.3 looks a task up by its index
     if sorted(t["task_index"] for t in tasks) != list(range(len(tasks))):
         problems.append(
@@ -420,9 +425,7 @@ def _validate_v30(root: Path, info: dict[str, Any], decode_videos: bool) -> list
         "total_tasks": tasks.num_rows,
         "splits": {"train": f"0:{n}"},
     }
-    for key, value in expected.items():
-        if info.get(key) != value:
-            problems.append(f"meta/info.json: {key} is {info.get(key)!r}, expected {value!r}")
+    problems += _check_totals(info, expected)
     referenced: set[Path] = set()
     tables: dict[Path, Any] = {}
     mistyped: set[Path] = set()  # their frames are not checked further

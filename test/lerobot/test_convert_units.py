@@ -450,6 +450,14 @@ def test_validate_reports_missing_metadata_fields(dataset: Callable[[str], Path]
     info["features"]["action"]["shape"] = [16]
     info_path.write_text(json.dumps(info))
     assert validate(root) == []
+    frames = info.pop("total_frames")  # a total is checked against the dataset's, named if missing
+    info_path.write_text(json.dumps(info))
+    assert validate(root) == ["missing field 'total_frames' in meta/info.json"]
+    info["total_frames"] = frames + 1
+    info_path.write_text(json.dumps(info))
+    assert validate(root) == [f"meta/info.json: total_frames is {frames + 1}, expected {frames}"]
+    info["total_frames"] = frames
+    info_path.write_text(json.dumps(info))
     if fmt == "v2.1":
         path = root / "meta/episodes.jsonl"
         rows = [json.loads(line) for line in path.read_text().splitlines()]
