@@ -377,6 +377,10 @@ def _file_candidates(path: Path | None, max_frames: int) -> list[Candidate]:
     if path is None:
         return []
     try:
+        with path.open("rb") as file:
+            magic = file.read(6)
+        if magic[:4] != b"PK\x03\x04" and magic != b"\x93NUMPY":  # neither a zip nor a .npy
+            raise ValueError(f"the file starts with {magic!r}, not as an .npz archive (a zip)")
         loaded = np.load(path, allow_pickle=False)
         if not isinstance(loaded, np.lib.npyio.NpzFile):  # an .npy: one array, no names
             raise ValueError(f"one {type(loaded).__name__}, not an .npz archive of named arrays")

@@ -537,6 +537,11 @@ def test_an_npy_file_a_non_finite_time_and_a_near_rigid_pose(tmp_path: Path) -> 
                                          r"\(one ndarray, not an .npz archive"):
         score_bag(ScoreConfig(bag=bag, out=tmp_path / "r", candidates_file=tmp_path / "plans.npy"),
                   predictor)
+    cv2.imwrite(str(tmp_path / "plans.jpg"), np.zeros((8, 8, 3), np.uint8))
+    with pytest.raises(ScoreError, match=r"plans.jpg: expected an .npz with poses and grippers "
+                                         r"\(the file starts with b'\\xff\\xd8.*not as an .npz"):
+        score_bag(ScoreConfig(bag=bag, out=tmp_path / "r", candidates_file=tmp_path / "plans.jpg"),
+                  predictor)
     with pytest.raises(ScoreError, match="--at nan: expected a finite time"):
         ScoreConfig(bag=bag, out=tmp_path / "r", at_s=(float("nan"),))
     poses = np.tile(np.eye(4), (1, 2, 4, 1, 1))
