@@ -515,6 +515,11 @@ def _numeric(
                 action[g_cov, a * 8 + 7] = g_vals[g_cov, 0]
             fallback[f"{arm}.pose"] = int((~covered).sum())
             fallback[f"{arm}.gripper"] = int((~g_cov).sum())
+    gp = streams.get("gripper.plan")
+    planned = topic_map.action_source == "plan" and gp is not None
+    for key, values, topic in (("observation.state", state, streams["grippers"].topic),
+                               ("action", action, gp.topic if planned and gp else streams["grippers"].topic)):
+        _check_openings(key, values, arms, grid, topic)
     out = {"observation.state": state.astype(np.float32), "action": action.astype(np.float32)}
     for key, extra in topic_map.extras.items():
         if key not in streams:
@@ -537,6 +542,26 @@ def _numeric(
     else:
         tasks = [str(topic_map.default_task)] * grid.size
     return out, fallback, tasks
+
+
+OPENING_TOLERANCE = 1e-3
+"""How far outside [0, 1] a gripper opening may be (rounding) before it is refused."""
+
+
+def _check_openings(key: str, values: np.ndarray, arms: list[str], grid: np.ndarray, topic: str) -> None:
+    """Gripper openings are exported as recorded; they must be in [0, 1] (0 closed, 1 open), the
+    model's and the node's convention, not joint units (metres, radians)."""
+    for a, arm in enumerate(arms):
+        column = values[:, a * 8 + 7]
+        bad = np.flatnonzero(~((column >= -OPENING_TOLERANCE) & (column <= 1 + OPENING_TOLERANCE)))
+        if bad.size:
+            k = int(bad[0])
+            raise BagError(
+                f"{key} {arm}_gripper from {topic}: opening {float(column[k])!r} at frame {k} "
+                f"({grid[k] * 1e-9:.3f} s; {bad.size} frame(s) outside [0, 1], range "
+                f"{np.nanmin(column):.4g} to {np.nanmax(column):.4g}); expected 0 (closed) to 1 "
+                "(open): publish the opening normalised by the gripper's stroke, not in joint units"
+            )
 
 
 def _to_picture(kind: str, msg: Any, depth_max_m: float) -> Picture:

@@ -475,3 +475,16 @@ def test_a_topic_of_another_message_type_is_refused_by_name(
                        r"sensor_msgs/msg/Image or sensor_msgs/msg/CompressedImage, but the bag records "
                        r"it as sensor_msgs/msg/JointState"):
         _convert_one(bag, tmp_path, cfg)
+
+
+def test_a_gripper_opening_outside_0_1_is_refused_by_name(
+    tmp_path: Path, make_bag: Callable[..., Path], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    from dreamx_phi_ros.lerobot import synthetic
+
+    monkeypatch.setattr(synthetic, "gripper_at", lambda t, arm: 1.4 if arm == 1 else 0.5)  # radians
+    bag = make_bag(frames=4)
+    with pytest.raises(BagError, match=r"observation.state right_gripper from /observation/grippers: "
+                                       r"opening 1.4 at frame 0 \(.*4 frame\(s\) outside \[0, 1\].*"
+                                       r"expected 0 \(closed\) to 1 \(open\)"):
+        _convert_one(bag, tmp_path)
