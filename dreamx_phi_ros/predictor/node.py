@@ -34,6 +34,7 @@ from rcl_interfaces.msg import (
     ParameterType,
 )
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
+from rclpy.clock import Clock, ClockType
 from rclpy.event_handler import SubscriptionEventCallbacks
 from rclpy.exceptions import ParameterException, ParameterUninitializedException
 from rclpy.executors import Executor, ExternalShutdownException, SingleThreadedExecutor
@@ -248,8 +249,13 @@ class PredictorNode(Node):
                                      plan_qos, callback_group=input_group)
         self.create_subscription(JointTrajectory, "plan/gripper", self._on_gripper, plan_qos,
                                  callback_group=input_group)
-        self.create_timer(min(cfg.plan_timeout / 4, 0.05), self._expire, input_group)
-        self.create_timer(cfg.diagnostics_period, self._publish_diagnostics, diagnostics_group)
+        # On the steady clock, as plan ages are measured: with use_sim_time a node timer follows
+        # /clock, and a paused or absent /clock would stop partial plans timing out and the
+        # diagnostics that tell why nothing is served.
+        steady = Clock(clock_type=ClockType.STEADY_TIME)
+        self.create_timer(min(cfg.plan_timeout / 4, 0.05), self._expire, input_group, clock=steady)
+        self.create_timer(cfg.diagnostics_period, self._publish_diagnostics, diagnostics_group,
+                          clock=steady)
         self._model_thread = threading.Thread(target=self._serve_forever, name="predictor-model",
                                               daemon=True)
         self._model_thread.start()

@@ -264,6 +264,18 @@ def test_goal_topic_adds_the_final_frame_distance_to_the_completion(durability: 
     assert distance == pytest.approx(2 / 255 / np.sqrt(3), abs=1e-6)
 
 
+def test_with_sim_time_and_no_clock_partial_plans_time_out_and_diagnostics_are_published() -> None:
+    """plan_timeout and diagnostics_period are wall time: a simulator that is paused, or has not
+    published /clock yet, stops neither."""
+    predictor = EncodingPredictor(max_frames=5)
+    with start(predictor, warmup=False, plan_timeout=0.2, use_sim_time=True) as (node, probe):
+        connect(probe)
+        probe.left.publish(pose_array(1_000, [0.0] * 3))
+        wait_for(lambda: probe.dropped() == ["dropped: partial"], what="the partial plan's drop")
+        wait_for(lambda: len(probe.diagnostics) >= 1, what="diagnostics")
+        assert node.get_clock().now().nanoseconds == 0  # no /clock: ROS time stands still
+
+
 def test_a_model_error_drops_the_plan_and_the_node_keeps_serving() -> None:
     class Flaky(EncodingPredictor):
         failures = 1
