@@ -3,7 +3,7 @@
 A plan arrives in parts on separate topics: one ``PoseArray`` per configured arm and one
 ``JointTrajectory`` for the grippers, all carrying the same ``header.stamp`` (the time of planned
 pose 0). :class:`PlanAssembler` matches the parts by stamp, times out plans whose parts do not all
-arrive, refuses a stamp whose part arrives twice, and validates a complete plan into a
+arrive (refusing them), refuses a stamp whose part arrives twice, and validates a complete plan into a
 :class:`Plan` of model-ready arrays (arms ordered ``[left, right]``; an arm that is not configured
 gets identity poses and gripper 0, as the paper's single-arm convention says). For
 ``timeout_s`` after a plan is refused or served, parts with its stamp are ignored
@@ -208,7 +208,9 @@ class PlanAssembler:
         self._rejected.add(stamp, now_s)
 
     def expire(self, now_s: float) -> list[int]:
-        """Drop partial plans older than the timeout (and the oldest beyond ``max_pending``)."""
+        """Drop partial plans older than the timeout (and the oldest beyond ``max_pending``);
+        they are refused, so their parts still to come are ignored for ``timeout_s``, not a new
+        partial plan that would time out (and be counted) again."""
         self._rejected.forget(now_s)
         self._served.forget(now_s)
         expired = [s for s, p in self._pending.items() if now_s - p.first_s > self.config.timeout_s]
@@ -220,6 +222,7 @@ class PlanAssembler:
             expired += [s for _, s in rest[:overflow]]
         for stamp in expired:
             del self._pending[stamp]
+            self._rejected.add(stamp, now_s)
         return expired
 
     def _slot(self, stamp: int, now_s: float, topic: str) -> _Pending:

@@ -65,6 +65,18 @@ def test_partial_plans_time_out_and_the_pending_set_is_bounded() -> None:
     assert assembler.pending == 2
 
 
+def test_late_parts_of_a_timed_out_plan_are_ignored_not_a_second_partial_plan() -> None:
+    assembler = PlanAssembler(AssemblyConfig(timeout_s=0.5))
+    assembler.add_arm("left", 7, arm([0.0] * 3), now_s=0.0)
+    assert assembler.expire(now_s=0.6) == [7]
+    with pytest.raises(IgnoredPartError, match="plan 7 was refused") as caught:
+        assembler.add_arm("right", 7, arm([0.0] * 3), now_s=0.7)
+    assert caught.value.reason == "rejected_plan"
+    assert assembler.pending == 0
+    assert assembler.expire(now_s=1.0) == []  # one plan, one `partial`
+    assert assembler.add_arm("left", 7, arm([0.0] * 3), now_s=1.2) is None  # then free again
+
+
 def test_a_refused_stamp_is_ignored_for_plan_timeout_then_a_retry_is_assembled() -> None:
     assembler = PlanAssembler(AssemblyConfig(timeout_s=0.5))
     assembler.add_arm("left", 5, arm([0.0] * 3), now_s=0.0)
