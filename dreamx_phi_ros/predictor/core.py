@@ -225,16 +225,25 @@ class PlanAssembler:
             self._rejected.add(stamp, now_s)
         return expired
 
+    def admit(self, stamp: int, topic: str, now_s: float) -> None:
+        """Raise :class:`IgnoredPartError` when a part on ``topic`` with ``stamp`` is to be
+        ignored: its plan was refused or served less than ``timeout_s`` ago. The node asks before
+        it converts the message, so that a malformed part of such a plan is ignored as well, not
+        refused (counted and noticed) a second time."""
+        if stamp in self._pending:
+            return
+        window = f"less than plan_timeout={self.config.timeout_s} s ago"
+        if self._rejected.holds(stamp, now_s):
+            raise IgnoredPartError("rejected_plan", f"{topic} {stamp} ignored: plan {stamp} was "
+                                   f"refused {window}; resend the corrected plan after that, or "
+                                   "under a new stamp")
+        if self._served.holds(stamp, now_s):
+            raise IgnoredPartError("served_plan", f"{topic} {stamp} ignored: plan {stamp} was "
+                                   f"complete {window}; give each plan its own header.stamp")
+
     def _slot(self, stamp: int, now_s: float, topic: str) -> _Pending:
+        self.admit(stamp, topic, now_s)
         if stamp not in self._pending:
-            window = f"less than plan_timeout={self.config.timeout_s} s ago"
-            if self._rejected.holds(stamp, now_s):
-                raise IgnoredPartError("rejected_plan", f"{topic} {stamp} ignored: plan {stamp} was "
-                                  f"refused {window}; resend the corrected plan after that, or "
-                                  "under a new stamp")
-            if self._served.holds(stamp, now_s):
-                raise IgnoredPartError("served_plan", f"{topic} {stamp} ignored: plan {stamp} was "
-                                  f"complete {window}; give each plan its own header.stamp")
             self._pending[stamp] = _Pending(first_s=now_s)
         return self._pending[stamp]
 

@@ -321,6 +321,7 @@ class PredictorNode(Node):
         self.counters.add("plan_parts_received")
         stamp = stamp_ns(msg.header.stamp)
         try:
+            self._assembler.admit(stamp, f"plan/{arm}", time.monotonic())
             part = ArmPart(frame_id=str(msg.header.frame_id),
                            poses=posearray_to_poses(msg, where=f"plan/{arm} {stamp}"))
             plan = self._assembler.add_arm(arm, stamp, part, time.monotonic())
@@ -336,6 +337,7 @@ class PredictorNode(Node):
         self.counters.add("plan_parts_received")
         stamp = stamp_ns(msg.header.stamp)
         try:
+            self._assembler.admit(stamp, "plan/gripper", time.monotonic())
             names, positions, times = trajectory_to_arrays(msg, where=f"plan/gripper {stamp}")
             part = GripperPart(names=tuple(names), positions=positions, times_s=times)
             plan = self._assembler.add_gripper(stamp, part, time.monotonic())

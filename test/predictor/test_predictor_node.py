@@ -434,6 +434,25 @@ def test_repeated_parts_refuse_a_plan_and_late_parts_of_a_served_one_are_only_co
         assert probe.dropped() == ["dropped: invalid_duplicate_part"]  # no `partial` later
 
 
+def test_malformed_parts_of_a_refused_or_served_plan_are_ignored_not_refused_again() -> None:
+    predictor = EncodingPredictor(max_frames=5)
+    with start(predictor, warmup=False, plan_timeout=5.0, warn_period=60.0) as (node, probe):
+        connect(probe)
+        send_image(probe, node, 1_000, value=3)
+        # NaN in both arms (an IK failure): one plan, one refusal.
+        probe.left.publish(pose_array(2_000, [0.0, float("nan"), 0.0]))
+        probe.right.publish(pose_array(2_000, [0.0, float("nan"), 0.0]))
+        probe.gripper.publish(trajectory(2_000, 3))
+        wait_for(lambda: node.counters.get("ignored_rejected_plan") == 2, what="its other parts")
+        # A served plan, then a malformed repeat of one of its parts.
+        probe.send_plan(3_000, [0.0] * 3)
+        wait_for(lambda: len(probe.completed()) == 1, what="the rollout")
+        probe.left.publish(pose_array(3_000, [float("nan")] * 3))
+        wait_for(lambda: node.counters.get("ignored_served_plan") == 1, what="the late part")
+        assert probe.dropped() == ["dropped: invalid_bad_pose"]
+        assert node.counters.get("dropped_invalid_bad_pose") == 1
+
+
 def test_each_plan_is_predicted_from_the_image_at_or_before_its_stamp() -> None:
     gate = threading.Event()
     predictor = EncodingPredictor(max_frames=5, gate=gate)
