@@ -36,8 +36,13 @@ from rcl_interfaces.msg import (
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
 from rclpy.clock import Clock, ClockType
 from rclpy.event_handler import SubscriptionEventCallbacks
-from rclpy.exceptions import ParameterException, ParameterUninitializedException
+from rclpy.exceptions import (
+    InvalidTopicNameException,
+    ParameterException,
+    ParameterUninitializedException,
+)
 from rclpy.executors import Executor, ExternalShutdownException, SingleThreadedExecutor
+from rclpy.expand_topic_name import expand_topic_name
 from rclpy.impl.implementation_singleton import rclpy_implementation
 from rclpy.node import Node
 from rclpy.qos import (
@@ -49,6 +54,8 @@ from rclpy.qos import (
     qos_profile_sensor_data,
 )
 from rclpy.utilities import remove_ros_args
+from rclpy.validate_full_topic_name import validate_full_topic_name
+from rclpy.validate_topic_name import validate_topic_name
 from sensor_msgs.msg import CompressedImage, Image
 from std_msgs.msg import String
 from trajectory_msgs.msg import JointTrajectory
@@ -58,7 +65,7 @@ from dreamx_phi_ros.errors import DreamXError, ros_arguments_error
 from dreamx_phi_ros.predictor import output
 from dreamx_phi_ros.predictor.api import ARM_NAMES, PredictorLike, load_predictor
 from dreamx_phi_ros.predictor.chain import chain_windows, predict_chained
-from dreamx_phi_ros.predictor.config import PARAMETERS, NodeConfig, ParameterSpec
+from dreamx_phi_ros.predictor.config import PARAMETERS, ConfigError, NodeConfig, ParameterSpec
 from dreamx_phi_ros.predictor.convert import (
     InputError,
     compressed_to_rgb,
@@ -163,6 +170,14 @@ class PredictorNode(Node):
         values = {spec.name: self.get_parameter(spec.name).value for spec in PARAMETERS}
         self.config = NodeConfig.from_values(values)
         cfg = self.config
+        if cfg.goal_topic:  # refused before the model loads, in one line, as the other values
+            try:
+                validate_topic_name(cfg.goal_topic)
+                validate_full_topic_name(expand_topic_name(cfg.goal_topic, self.get_name(),
+                                                           self.get_namespace()))
+            except InvalidTopicNameException as error:
+                raise ConfigError(f"parameter goal_topic={cfg.goal_topic!r}: "
+                                  f"{str(error).splitlines()[0].rstrip(':')}") from None
         if cfg.switch_interval_ms:
             # Every hand-off between the node's threads (the plan's callback -> the executor ->
             # the model's callback) waits for the GIL; the interpreter's 5 ms made the hand-off's

@@ -106,6 +106,8 @@ def main_in_process() -> Iterator[None]:
         ("plan_period:=abc", r"parameter plan_period='abc': expected a number, e\.g\. 0\.0"),
         ("plan_timeout:=100", r"parameter plan_timeout=100\.0: expected a value in "
                               r"\[0\.001, 60\.0\]"),
+        ("goal_topic:=goal image", r"parameter goal_topic='goal image': Invalid topic name: "
+                                   r"topic name must not contain characters other than"),
     ],
 )
 def test_main_reports_a_refused_parameter_in_one_line_with_status_2(
