@@ -13,6 +13,7 @@ plan).
 from __future__ import annotations
 
 import argparse
+import difflib
 import functools
 import json
 import sys
@@ -167,6 +168,7 @@ class PredictorNode(Node):
         super().__init__(node_name, **node_kwargs)
         for spec in PARAMETERS:
             self.declare_parameter(spec.name, spec.default, _descriptor(spec))
+        self._warn_unknown_parameters()
         values = {spec.name: self.get_parameter(spec.name).value for spec in PARAMETERS}
         self.config = NodeConfig.from_values(values)
         cfg = self.config
@@ -283,6 +285,17 @@ class PredictorNode(Node):
             f"{cfg.image_transport} camera"
             + (f"; trained on camera {', '.join(views)}" if views else "")
         )
+
+    def _warn_unknown_parameters(self) -> None:
+        """A name given in a params file or by ``-p`` that the node does not declare is not used:
+        say so, rather than let a typo (``max_bach``) leave the default without a word."""
+        known = [spec.name for spec in PARAMETERS]
+        for name in sorted(self._parameter_overrides):  # rclpy's overrides for this node
+            if not self.has_parameter(name):
+                close = difflib.get_close_matches(name, known, n=1)
+                hint = f" (did you mean {close[0]}?)" if close else ""
+                self.get_logger().warning(f"parameter {name} is not a predictor parameter and is "
+                                          f"ignored{hint}")
 
     # -- inputs (input group) --------------------------------------------------------------
 

@@ -57,6 +57,24 @@ def test_params_file_is_loaded_with_ros_args(tmp_path: Path) -> None:
         rclpy.try_shutdown(context=context)
 
 
+def test_a_parameter_the_node_does_not_have_is_warned_about(
+        tmp_path: Path, capfd: pytest.CaptureFixture[str]) -> None:
+    path = tmp_path / "predictor.yaml"
+    path.write_text(yaml.safe_dump({"/**": {"ros__parameters": {"max_bach": 3}}}))
+    context = Context()
+    rclpy.init(args=["--ros-args", "--params-file", str(path), "-p", "use_sim_time:=false"],
+               context=context)
+    try:
+        node = PredictorNode(predictor=EncodingPredictor(), context=context)
+        node.destroy_node()
+    finally:
+        rclpy.try_shutdown(context=context)
+    logged = capfd.readouterr().err
+    assert "parameter max_bach is not a predictor parameter and is ignored (did you mean " \
+           "max_batch?)" in logged
+    assert "use_sim_time is not" not in logged
+
+
 def test_out_of_range_parameter_is_refused() -> None:
     context = Context()
     rclpy.init(args=["--ros-args", "-p", "max_batch:=500"], context=context)
