@@ -94,6 +94,13 @@ def check_device(device: str) -> None:
     except (RuntimeError, TypeError, ValueError) as error:
         raise ConfigError(f"parameter device={device!r}: not a torch device ({error}); expected "
                           "e.g. cpu, cuda or cuda:1") from error
+    if parsed.type not in ("cpu", "cuda"):  # mps, xpu, ...: parsed, but this build may lack it
+        try:
+            torch.zeros(1).to(parsed)  # as the weights will be moved
+        except (RuntimeError, AssertionError, ImportError) as error:
+            first = str(error).splitlines()[0] if str(error) else type(error).__name__
+            raise ConfigError(f"parameter device={device!r}: this torch build cannot use it "
+                              f"({first}); use device cpu or cuda") from error
     if parsed.type != "cuda":
         return
     if not torch.cuda.is_available():

@@ -178,6 +178,10 @@ def test_a_device_torch_cannot_use_is_refused_before_the_weights_load(
         load_predictor("/no/such/model", device="cuda", dtype="float32")
     with pytest.raises(ConfigError, match=r"parameter device='foo': not a torch device \("):
         load_predictor("/no/such/model", device="foo", dtype="float32")
+    if not torch.backends.mps.is_available():  # a device type torch parses, this build lacks
+        with pytest.raises(ConfigError, match=r"parameter device='mps': this torch build cannot "
+                                              r"use it \(.*\); use device cpu or cuda"):
+            load_predictor("/no/such/model", device="mps", dtype="float32")
     monkeypatch.setattr(torch.cuda, "is_available", lambda: True)
     monkeypatch.setattr(torch.cuda, "device_count", lambda: 1)
     with pytest.raises(ConfigError, match=r"parameter device='cuda:1': this machine has 1 CUDA "
