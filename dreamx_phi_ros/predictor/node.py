@@ -290,7 +290,8 @@ class PredictorNode(Node):
         """A name given in a params file or by ``-p`` that the node does not declare is not used:
         say so, rather than let a typo (``max_bach``) leave the default without a word."""
         known = [spec.name for spec in PARAMETERS]
-        for name in sorted(self._parameter_overrides):  # rclpy's overrides for this node
+        # rclpy's overrides for this node (a private attribute of rclpy 7: none if it moves)
+        for name in sorted(getattr(self, "_parameter_overrides", {})):
             if not self.has_parameter(name):
                 close = difflib.get_close_matches(name, known, n=1)
                 hint = f" (did you mean {close[0]}?)" if close else ""
