@@ -429,7 +429,9 @@ class PredictorNode(Node):
 
     def destroy_node(self) -> None:
         """Stop the model thread before the publishers it uses are destroyed."""
-        self.close()
+        if not self.close():
+            self.get_logger().warning("the model thread is still running a rollout after 60 s; "
+                                      "destroying the node without waiting for it")
         super().destroy_node()
 
     def _serve_queue(self) -> None:
@@ -679,9 +681,7 @@ def spin(node: Node) -> None:
             raise
     finally:
         stop_executor(executor)
-        if isinstance(node, PredictorNode):
-            node.close()
-        node.destroy_node()
+        node.destroy_node()  # a PredictorNode's closes first: one wait for a rollout in flight
 
 
 def _parser() -> argparse.ArgumentParser:
