@@ -22,9 +22,10 @@ from __future__ import annotations
 import itertools
 import json
 import math
+import types
 from dataclasses import MISSING, asdict, dataclass, field, fields
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any, Literal, Union, get_args, get_origin, get_type_hints
 
 from model.errors import ModelConfigError
 
@@ -97,7 +98,8 @@ class TransformerConfig:
                  self.attention_head_dim, "an even number (rotary embedding)")
         _require(self.attention_head_dim // 6 > 0, c, "attention_head_dim", self.attention_head_dim,
                  ">= 6 (the rotary embedding splits it over t, h, w)")
-        _require(self.eps > 0, c, "eps", self.eps, "> 0")
+        _require(self.eps > 0 and math.isfinite(self.eps), c, "eps", self.eps,
+                 "a finite number > 0")
 
     @property
     def inner_dim(self) -> int:
@@ -220,6 +222,12 @@ class VAEConfig:
         for name in ("base_dim", "z_dim", "num_res_blocks", "in_channels", "out_channels",
                      "scale_factor_temporal", "scale_factor_spatial"):
             _positive_int(c, name, getattr(self, name))
+        for name in ("decoder_base_dim", "patch_size"):
+            if getattr(self, name) is not None:
+                _positive_int(c, name, getattr(self, name))
+        _require(len(self.dim_mult) > 0 and all(isinstance(m, int) and not isinstance(m, bool)
+                                                and m > 0 for m in self.dim_mult),
+                 c, "dim_mult", self.dim_mult, "a non-empty tuple of positive integers")
         _require(len(self.temperal_downsample) == len(self.dim_mult) - 1, c,
                  "temperal_downsample", self.temperal_downsample,
                  f"{len(self.dim_mult) - 1} flags (one per downsampling stage of dim_mult)")
@@ -239,9 +247,12 @@ class VAEConfig:
             _require(value is None or len(value) == self.z_dim, c, name,
                      None if value is None else f"<{len(value)} values>",
                      f"None or {self.z_dim} values")
+        if self.latents_mean is not None:
+            _require(all(math.isfinite(m) for m in self.latents_mean), c, "latents_mean",
+                     "<values>", "finite values")
         if self.latents_std is not None:
-            _require(all(s > 0 for s in self.latents_std), c, "latents_std", "<values>",
-                     "positive values")
+            _require(all(s > 0 and math.isfinite(s) for s in self.latents_std), c, "latents_std",
+                     "<values>", "finite positive values")
 
     def diffusers_kwargs(self) -> dict[str, Any]:
         """Keyword arguments for diffusers' `AutoencoderKLWan`."""
@@ -486,10 +497,9 @@ class ModelConfig:
                 sub = nested[key]
                 if not isinstance(value, dict):
                     raise ModelConfigError(f"ModelConfig.{key}: expected an object, got {value!r}")
-                kwargs[key] = sub(**{k: _tuplify(v) for k, v in
-                                     _checked_keys(sub, value, sub.__name__).items()})
+                kwargs[key] = sub(**_typed(sub, _checked_keys(sub, value, sub.__name__)))
             else:
-                kwargs[key] = _tuplify(value)
+                kwargs.update(_typed(cls, {key: value}))
         return cls(**kwargs)
 
     def save_json(self, path: str | Path) -> None:
@@ -529,6 +539,60 @@ def _tuplify(value: Any) -> Any:
     if isinstance(value, list):
         return tuple(_tuplify(v) for v in value)
     return value
+
+
+def _typed(cls: type, data: dict[str, Any]) -> dict[str, Any]:
+    """``data`` with lists as tuples, each value checked against its field's annotation, so that
+    a JSON value of the wrong type is refused by name (not a TypeError inside a range check)."""
+    hints = get_type_hints(cls)
+    out: dict[str, Any] = {}
+    for key, value in data.items():
+        value = _tuplify(value)
+        _require(_matches(value, hints[key]), cls.__name__, key, value, _describe(hints[key]))
+        out[key] = value
+    return out
+
+
+def _matches(value: Any, hint: Any) -> bool:
+    origin, args = get_origin(hint), get_args(hint)
+    if origin in (Union, types.UnionType):
+        return any(_matches(value, a) for a in args)
+    if origin is Literal:
+        return any(type(value) is type(a) and value == a for a in args)
+    if origin is tuple:
+        if not isinstance(value, tuple):
+            return False
+        if len(args) == 2 and args[1] is Ellipsis:
+            return all(_matches(v, args[0]) for v in value)
+        return len(value) == len(args) and all(_matches(v, a) for v, a in zip(value, args, strict=True))
+    if hint is type(None):
+        return value is None
+    if hint is bool:
+        return isinstance(value, bool)
+    if hint is int:
+        return isinstance(value, int) and not isinstance(value, bool)
+    if hint is float:  # JSON writes 1.0 as 1 in hand-edited files
+        return isinstance(value, (int, float)) and not isinstance(value, bool)
+    if hint is str:
+        return isinstance(value, str)
+    return True
+
+
+def _describe(hint: Any) -> str:
+    origin, args = get_origin(hint), get_args(hint)
+    if origin in (Union, types.UnionType):
+        return " or ".join(_describe(a) for a in args)
+    if origin is Literal:
+        return "one of " + ", ".join(repr(a) for a in args)
+    if origin is tuple:
+        if len(args) == 2 and args[1] is Ellipsis:
+            plural = {bool: "true/false values", int: "integers", float: "numbers",
+                      str: "strings"}
+            return f"a list of {plural.get(args[0], _describe(args[0]))}"
+        return f"a list of {len(args)} values ({', '.join(_describe(a) for a in args)})"
+    names = {type(None): "null", bool: "true or false", int: "an integer", float: "a number",
+             str: "a string"}
+    return names.get(hint, str(hint))
 
 
 # ------------------------------------------------------------------------------------------------

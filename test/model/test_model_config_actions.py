@@ -240,3 +240,42 @@ def test_the_gripper_offset_is_validated_and_older_configs_load_without_it() -> 
     data = preset("sim-small").to_dict()
     del data["action"]["gripper_offset_m"]  # a config.json written before the option
     assert ModelConfig.from_dict(data).action.gripper_offset_m == 0.0
+
+
+@pytest.mark.parametrize(("path", "value", "message"), [
+    ("transformer.eps", "1e-6", r"TransformerConfig.eps = '1e-6': expected a number"),
+    ("transformer.eps", float("inf"), r"TransformerConfig.eps = inf: expected a finite number"),
+    ("transformer.cross_attn_norm", "false",
+     r"TransformerConfig.cross_attn_norm = 'false': expected true or false"),
+    ("transformer.patch_size", [1, True, 2], r"TransformerConfig.patch_size = \(1, True, 2\)"),
+    ("action.epsilon", "small", r"ActionConfig.epsilon = 'small': expected a number"),
+    ("depth.num_blocks", True, r"DepthConfig.num_blocks = True: expected an integer"),
+    ("sampler.teacher_shift", None, r"SamplerConfig.teacher_shift = None: expected a number"),
+    ("sampler.student_timesteps", [1000, "500"],
+     r"SamplerConfig.student_timesteps = \(1000, '500'\): expected a list of integers"),
+    ("vae.dim_mult", [1, 0, 2], r"VAEConfig.dim_mult = \(1, 0, 2\): expected a non-empty"),
+    ("vae.decoder_base_dim", -3, r"VAEConfig.decoder_base_dim = -3: expected a positive"),
+    ("vae.patch_size", -2, r"VAEConfig.patch_size = -2: expected a positive integer"),
+    ("vae.is_residual", "yes", r"VAEConfig.is_residual = 'yes': expected true or false"),
+    ("vae.latents_mean", [float("nan")] * 4, r"VAEConfig.latents_mean = .*expected finite"),
+    ("vae.latents_std", ["1"] * 4, r"VAEConfig.latents_std = .*expected a list of numbers"),
+    ("text.path", 3, r"TextConfig.path = 3: expected a string or null"),
+    ("arm_names", "lr", r"ModelConfig.arm_names = 'lr': expected a list of strings"),
+    ("trained_on.frame_period_s", "0.1", r"TrainedOnConfig.frame_period_s = '0.1'"),
+])
+def test_from_dict_refuses_a_wrong_type_or_range_by_name(path: str, value: object,
+                                                         message: str) -> None:
+    data = preset("tiny").to_dict()
+    *parents, key = path.split(".")
+    node = data
+    for parent in parents:
+        node = node[parent]
+    node[key] = value
+    with pytest.raises(ModelConfigError, match=message):
+        ModelConfig.from_dict(data)
+
+
+def test_from_dict_takes_whole_numbers_for_float_fields() -> None:
+    data = preset("tiny").to_dict()
+    data["sampler"]["teacher_shift"] = 5  # JSON written by hand: 5, not 5.0
+    assert ModelConfig.from_dict(data).sampler.teacher_shift == 5
