@@ -10,9 +10,10 @@ Layout of our checkpoint folder:
 
 `save_checkpoint` writes a temporary sibling folder and renames it into place. `load_checkpoint`
 reads only safetensors (a folder holding `.bin`/`.pt`/`.pth`/`.ckpt`/`.pkl` files is refused, and
-a pickle renamed to `.safetensors` fails the safetensors header check); every missing, unexpected
-or mis-shaped tensor is reported by name. Modules are built on the meta device and materialised
-directly in the requested dtype, so loading does not pay for a random initialisation.
+a pickle renamed to `.safetensors` fails the safetensors header check); every missing, unexpected,
+mis-shaped or integer-typed (where the model has floats) tensor is reported by name. Modules are
+built on the meta device and materialised directly in the requested dtype, so loading does not pay
+for a random initialisation.
 
 `load_diffusers_wan` maps a diffusers-format Wan2.2-TI2V-5B folder (`transformer/`, `vae/`,
 optionally `text_encoder/` + `tokenizer/`) into our model: the stock keys load one to one, the PRoPE
@@ -145,19 +146,34 @@ def _read_safetensors(file: Path) -> dict[str, torch.Tensor]:
 def check_state(expected: Mapping[str, torch.Tensor], got: Mapping[str, torch.Tensor],
                 where: str | Path, *, may_miss: Callable[[str], bool] = lambda _k: False,
                 may_ignore: Callable[[str], bool] = lambda _k: False) -> None:
-    """Raise CheckpointError naming missing, unexpected and mis-shaped tensors."""
+    """Raise CheckpointError naming missing, unexpected, mis-shaped and mis-typed tensors.
+
+    A floating-point tensor may be stored in another floating-point dtype (a bfloat16 Wan folder,
+    a float32 checkpoint loaded in bfloat16): loading casts it. Another kind of dtype (an integer
+    or bool tensor where the model has floats) is refused, as loading would cast it silently."""
     missing = [k for k in expected if k not in got and not may_miss(k)]
     unexpected = [k for k in got if k not in expected and not may_ignore(k)]
     misshaped = [f"{k} {tuple(got[k].shape)} (expected {tuple(expected[k].shape)})"
                  for k in expected if k in got and tuple(got[k].shape) != tuple(expected[k].shape)]
+    mistyped = [f"{k} {str(got[k].dtype).removeprefix('torch.')} (expected "
+                f"{_dtype_kind(expected[k])})" for k in expected
+                if k in got and _dtype_kind(got[k]) != _dtype_kind(expected[k])]
     problems = []
-    for label, keys in (("mis-shaped", misshaped), ("missing", missing),
-                        ("unexpected", unexpected)):
+    for label, keys in (("mis-shaped", misshaped), ("wrong-dtype", mistyped),
+                        ("missing", missing), ("unexpected", unexpected)):
         if keys:
             more = f" and {len(keys) - 8} more" if len(keys) > 8 else ""
             problems.append(f"{label} tensor(s): {', '.join(keys[:8])}{more}")
     if problems:
         raise CheckpointError(f"{where}: does not match the model: " + "; ".join(problems))
+
+
+def _dtype_kind(tensor: torch.Tensor) -> str:
+    if tensor.dtype == torch.bool:
+        return "bool"
+    if tensor.is_complex():
+        return "complex"
+    return "floating point" if tensor.is_floating_point() else "integer"
 
 
 def _materialise(factory: Callable[[], nn.Module], dtype: torch.dtype) -> nn.Module:

@@ -100,6 +100,20 @@ def test_key_errors_are_named(tiny: ModelConfig, tmp_path) -> None:
         load_checkpoint(path)
 
 
+def test_a_tensor_of_another_kind_of_dtype_is_refused(tiny: ModelConfig, tmp_path) -> None:
+    path = save_checkpoint(tmp_path / "ckpt", build_model(tiny))
+    file = path / "transformer.safetensors"
+    good = load_file(str(file))
+    save_file({**good, "proj_out.bias": good["proj_out.bias"].to(torch.int64)}, str(file))
+    with pytest.raises(CheckpointError, match=r"transformer\.safetensors: does not match the "
+                       r"model: wrong-dtype tensor\(s\): proj_out.bias int64 \(expected "
+                       r"floating point\)"):
+        load_checkpoint(path)
+    # another floating-point width loads, cast (a bfloat16 Wan folder, say)
+    save_file({**good, "proj_out.bias": good["proj_out.bias"].half()}, str(file))
+    assert load_checkpoint(path).transformer.proj_out.bias.dtype == torch.float32
+
+
 def test_bad_config_is_a_checkpoint_error(tiny: ModelConfig, tmp_path) -> None:
     path = save_checkpoint(tmp_path / "ckpt", build_model(tiny))
     (path / "config.json").write_text('{"name": "x"}')
