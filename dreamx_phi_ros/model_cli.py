@@ -140,9 +140,7 @@ def with_vae(checkpoint: Path, vae: Path, out: Path, *, overwrite: bool = False)
     """
     import dataclasses
 
-    from safetensors.torch import load_file
-
-    from model.checkpoint import check_state, load_checkpoint, save_checkpoint
+    from model.checkpoint import check_state, load_checkpoint, read_safetensors, save_checkpoint
 
     parts = load_checkpoint(checkpoint)
     if vae.is_dir():
@@ -151,7 +149,7 @@ def with_vae(checkpoint: Path, vae: Path, out: Path, *, overwrite: bool = False)
         parts = dataclasses.replace(parts, config=config, vae=other.vae)
     elif vae.suffix == ".safetensors" and vae.is_file():
         module = parts.vae.vae
-        state = {k.removeprefix("vae."): v for k, v in load_file(str(vae)).items()}
+        state = {k.removeprefix("vae."): v for k, v in read_safetensors(vae).items()}
         check_state(module.state_dict(), state, vae)
         module.load_state_dict(state)
     else:

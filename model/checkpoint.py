@@ -52,6 +52,7 @@ __all__ = [
     "convert_diffusers_wan",
     "load_checkpoint",
     "load_diffusers_wan",
+    "read_safetensors",
     "save_checkpoint",
 ]
 
@@ -133,7 +134,8 @@ def _refuse_pickles(folder: Path) -> None:
             "code); convert them to .safetensors")
 
 
-def _read_safetensors(file: Path) -> dict[str, torch.Tensor]:
+def read_safetensors(file: Path) -> dict[str, torch.Tensor]:
+    """The tensors of ``file`` on the CPU; a missing or damaged file is a CheckpointError."""
     if not file.is_file():
         raise CheckpointError(f"{file}: missing (expected a .safetensors file)")
     try:
@@ -225,18 +227,18 @@ def load_checkpoint(path: str | Path, *, device: str | torch.device = "cpu",
         raise CheckpointError(str(exc)) from exc
 
     transformer = fresh_transformer(config, dtype)
-    tensors = _read_safetensors(path / TRANSFORMER)
+    tensors = read_safetensors(path / TRANSFORMER)
     check_state(transformer.state_dict(), tensors, path / TRANSFORMER)
     _load_into(transformer, tensors)
 
     vae = _fresh_vae(config.vae, dtype)
-    tensors = _read_safetensors(path / VAE)
+    tensors = read_safetensors(path / VAE)
     check_state(vae.vae.state_dict(), tensors, path / VAE)
     _load_into(vae.vae, tensors)
 
     text = build_text_encoder(config.text)
     if text.saved_in_checkpoint:
-        tensors = _read_safetensors(path / TEXT)
+        tensors = read_safetensors(path / TEXT)
         check_state(text.state_dict(), tensors, path / TEXT)
         _load_into(text, tensors)
     parts = ModelParts(config=config, transformer=transformer, vae=vae, text_encoder=text)
@@ -286,9 +288,9 @@ def _diffusers_tensors(folder: Path) -> dict[str, torch.Tensor]:
             raise CheckpointError(f"{index}: empty weight_map")
         tensors: dict[str, torch.Tensor] = {}
         for shard in shards:
-            tensors.update(_read_safetensors(folder / shard))
+            tensors.update(read_safetensors(folder / shard))
         return tensors
-    return _read_safetensors(folder / "diffusion_pytorch_model.safetensors")
+    return read_safetensors(folder / "diffusion_pytorch_model.safetensors")
 
 
 def _transformer_config(file: Path) -> TransformerConfig:

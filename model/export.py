@@ -24,7 +24,14 @@ from typing import Any, Literal
 
 import torch
 
-from model.checkpoint import ModelParts, build_model, check_state, load_checkpoint, save_checkpoint
+from model.checkpoint import (
+    ModelParts,
+    build_model,
+    check_state,
+    load_checkpoint,
+    read_safetensors,
+    save_checkpoint,
+)
 from model.config import ModelConfig, preset
 from model.errors import CheckpointError, ModelConfigError
 
@@ -114,10 +121,8 @@ def export_training_checkpoint(folder: str | Path, out: str | Path, *,
     file = folder / ("ema.safetensors" if weights == "ema" else "weights.safetensors")
     if not file.is_file():
         raise CheckpointError(f"{file}: missing; the checkpoint is incomplete")
-    from safetensors.torch import load_file
-
     prefix = _PREFIX[str(stage)][weights]
-    tensors = {k[len(prefix):]: v for k, v in load_file(str(file)).items()
+    tensors = {k[len(prefix):]: v for k, v in read_safetensors(file).items()
                if k.startswith(prefix)}
     transformer = parts.transformer
     expected = dict(transformer.named_parameters())

@@ -208,3 +208,22 @@ def test_model_with_gripper_gate_copies_every_tensor_and_predicts_as_before(tmp_
     capsys.readouterr()
     assert main(["model", "with-gripper-gate", str(tmp_path / "gated"), str(tmp_path / "x")]) == 2
     assert "already has gripper gates" in capsys.readouterr().err
+
+
+def test_a_damaged_weights_file_is_named_by_with_vae_and_export(tmp_path, capsys) -> None:
+    ckpt = tmp_path / "ckpt"
+    assert main(["model", "init", "--preset", "tiny", str(ckpt)]) == 0
+    data = (ckpt / "vae.safetensors").read_bytes()
+    half = tmp_path / "weights.safetensors"
+    half.write_bytes(data[: len(data) // 2])  # a copy cut short
+    capsys.readouterr()
+    assert main(["model", "with-vae", str(ckpt), str(tmp_path / "x"), "--vae", str(half)]) == 2
+    assert f"{half}: not a valid safetensors file" in capsys.readouterr().err
+    step = tmp_path / "run" / "checkpoints" / "step-0000001"
+    step.mkdir(parents=True)
+    (step / "state.json").write_text('{"step": 1, "config": {"stage": "teacher", "model": "tiny"}}')
+    (step / "ema.safetensors").write_bytes(data[: len(data) // 2])
+    assert main(["model", "export", str(step), str(tmp_path / "y")]) == 2
+    assert f"{step / 'ema.safetensors'}: not a valid safetensors file" in capsys.readouterr().err
+    assert not (tmp_path / "x").exists()
+    assert not (tmp_path / "y").exists()
