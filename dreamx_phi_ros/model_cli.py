@@ -132,6 +132,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     exp.add_argument("--overwrite", action="store_true")
 
 
+def _tiny_decoder(checkpoint: Path) -> list[Path]:
+    """``checkpoint``'s `tiny_decoder/` folder, if it has one, for a copy that keeps its VAE (the
+    tiny decoder names the VAE weights it was fitted to, which such a copy writes unchanged)."""
+    from model.tiny_decoder import TINY_DECODER_DIR
+
+    folder = Path(checkpoint) / TINY_DECODER_DIR
+    return [folder] if folder.is_dir() else []
+
+
 def with_vae(checkpoint: Path, vae: Path, out: Path, *, overwrite: bool = False) -> Path:
     """Write ``checkpoint`` with the VAE of ``vae`` to ``out`` (the transformer is unchanged).
 
@@ -188,7 +197,7 @@ def _with_action_option(checkpoint: Path, out: Path, *, option: str, what: str,
             if key in state:
                 tensor.copy_(state[key])
     parts = dataclasses.replace(parts, config=config, transformer=grown)
-    return save_checkpoint(out, parts, overwrite=overwrite)
+    return save_checkpoint(out, parts, overwrite=overwrite, copy_in=_tiny_decoder(checkpoint))
 
 
 def with_gripper_gate(checkpoint: Path, out: Path, *, overwrite: bool = False) -> Path:
@@ -259,13 +268,14 @@ def deepen(checkpoint: Path, out: Path, *, layers: int, overwrite: bool = False)
     parts = load_checkpoint(checkpoint)
     config, transformer = deepen_transformer(parts.transformer, layers)
     parts = dataclasses.replace(parts, config=config, transformer=transformer)
-    return save_checkpoint(out, parts, overwrite=overwrite)
+    return save_checkpoint(out, parts, overwrite=overwrite, copy_in=_tiny_decoder(checkpoint))
 
 
 def with_trained_on(checkpoint: Path, out: Path, *, cameras: tuple[str, ...], plan_poses: str,
                     plan_gripper: str, frame_period_s: float = 0.0,
                     overwrite: bool = False) -> Path:
-    """Write ``checkpoint`` to ``out`` with ``config.trained_on`` set; the weights are unchanged."""
+    """Write ``checkpoint`` to ``out`` with ``config.trained_on`` set; the weights (and a tiny
+    decoder it has) are unchanged."""
     import dataclasses
 
     from model.checkpoint import load_checkpoint, save_checkpoint
@@ -277,7 +287,7 @@ def with_trained_on(checkpoint: Path, out: Path, *, cameras: tuple[str, ...], pl
                              frame_period_s=frame_period_s)
     parts = dataclasses.replace(parts, config=dataclasses.replace(parts.config,
                                                                    trained_on=record))
-    return save_checkpoint(out, parts, overwrite=overwrite)
+    return save_checkpoint(out, parts, overwrite=overwrite, copy_in=_tiny_decoder(checkpoint))
 
 
 def _describe(record: Any) -> str:

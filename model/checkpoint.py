@@ -27,7 +27,7 @@ import dataclasses
 import json
 import shutil
 import uuid
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -90,8 +90,12 @@ def _contiguous(state: Mapping[str, torch.Tensor]) -> dict[str, torch.Tensor]:
     return {k: v.detach().cpu().contiguous() for k, v in state.items()}
 
 
-def save_checkpoint(path: str | Path, parts: ModelParts, *, overwrite: bool = False) -> Path:
-    """Write `parts` as a checkpoint folder at `path` (atomically: temp folder, then rename)."""
+def save_checkpoint(path: str | Path, parts: ModelParts, *, overwrite: bool = False,
+                    copy_in: Sequence[Path] = ()) -> Path:
+    """Write `parts` as a checkpoint folder at `path` (atomically: temp folder, then rename).
+
+    `copy_in`: folders copied into it under their own names before the rename (the `tiny_decoder/`
+    of a checkpoint whose VAE the copy keeps)."""
     path = Path(path)
     if path.exists() and not overwrite:
         raise CheckpointError(f"{path}: already exists; pass overwrite=True to replace it")
@@ -104,6 +108,8 @@ def save_checkpoint(path: str | Path, parts: ModelParts, *, overwrite: bool = Fa
         save_file(_contiguous(parts.vae.vae.state_dict()), str(tmp / VAE))
         if parts.text_encoder.saved_in_checkpoint:
             save_file(_contiguous(parts.text_encoder.state_dict()), str(tmp / TEXT))
+        for extra in copy_in:
+            shutil.copytree(extra, tmp / Path(extra).name)
         if path.exists():
             old = path.parent / f".{path.name}.old-{uuid.uuid4().hex[:8]}"
             path.rename(old)

@@ -227,3 +227,28 @@ def test_a_damaged_weights_file_is_named_by_with_vae_and_export(tmp_path, capsys
     assert f"{step / 'ema.safetensors'}: not a valid safetensors file" in capsys.readouterr().err
     assert not (tmp_path / "x").exists()
     assert not (tmp_path / "y").exists()
+
+
+def test_copies_that_keep_the_vae_keep_the_tiny_decoder(tmp_path, capsys) -> None:
+    from model.tiny_decoder import (
+        TinyDecoder,
+        TinyDecoderConfig,
+        load_tiny_decoder,
+        save_tiny_decoder,
+        vae_fingerprint,
+    )
+
+    ckpt = tmp_path / "ckpt"
+    assert main(["model", "init", "--preset", "tiny", str(ckpt)]) == 0
+    save_tiny_decoder(ckpt, TinyDecoder(TinyDecoderConfig(
+        z_dim=4, channels=(8, 6, 4), vae_sha256=vae_fingerprint(ckpt))))
+    want = load_tiny_decoder(ckpt).state_dict()
+    for command in (["with-trained-on", str(ckpt), str(tmp_path / "rec"), "--cameras", "angle",
+                     "--plan-poses", "state", "--plan-gripper", "state"],
+                    ["deepen", str(ckpt), str(tmp_path / "deep"), "--layers", "4"],
+                    ["with-gripper-gate", str(ckpt), str(tmp_path / "gate")]):
+        assert main(["model", *command]) == 0
+        got = load_tiny_decoder(tmp_path / command[2]).state_dict()  # fitted to the same VAE
+        assert all(torch.equal(got[k], v) for k, v in want.items()), command[0]
+    assert main(["model", "widen-vae", str(ckpt), str(tmp_path / "wide"), "--base-dim", "6"]) == 0
+    assert not (tmp_path / "wide" / "tiny_decoder").exists()  # fitted to the narrower VAE
