@@ -357,11 +357,20 @@ def run(args: argparse.Namespace) -> int:
                 "vae": sum(p.numel() for p in parts.vae.parameters()),
                 "text encoder": sum(p.numel() for p in parts.text_encoder.parameters()),
             }
+            tiny = ""
+            if _tiny_decoder(args.checkpoint):
+                from model.tiny_decoder import load_tiny_decoder
+
+                try:
+                    decoder = load_tiny_decoder(args.checkpoint)
+                    counts["tiny decoder"] = sum(p.numel() for p in decoder.parameters())
+                except ModelError as error:  # the rest of the folder loads: say what is wrong
+                    tiny = f"; tiny decoder refused: {error}"
             print(f"{args.checkpoint}: {cfg.name}, {cfg.height}x{cfg.width}, up to "
                   f"{cfg.max_frames} frames, arms {list(cfg.arm_names)}, sampler "
                   f"{cfg.sampler.kind}, text {cfg.text.kind}; parameters: "
                   + ", ".join(f"{k} {v / 1e6:.2f} M" for k, v in counts.items())
-                  + f"; {_describe(cfg.trained_on)}")
+                  + f"{tiny}; {_describe(cfg.trained_on)}")
     except ModelError as error:
         raise ModelCommandError(str(error)) from error
     return 0

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import shutil
 
 import torch
 from diffusers import AutoencoderKLWan, WanTransformer3DModel
@@ -252,3 +253,9 @@ def test_copies_that_keep_the_vae_keep_the_tiny_decoder(tmp_path, capsys) -> Non
         assert all(torch.equal(got[k], v) for k, v in want.items()), command[0]
     assert main(["model", "widen-vae", str(ckpt), str(tmp_path / "wide"), "--base-dim", "6"]) == 0
     assert not (tmp_path / "wide" / "tiny_decoder").exists()  # fitted to the narrower VAE
+    capsys.readouterr()
+    assert main(["model", "info", str(tmp_path / "rec")]) == 0
+    assert "tiny decoder 0.00 M; trained on" in capsys.readouterr().out
+    shutil.copytree(ckpt / "tiny_decoder", tmp_path / "wide" / "tiny_decoder")
+    assert main(["model", "info", str(tmp_path / "wide")]) == 0
+    assert "; tiny decoder refused: " in capsys.readouterr().out
