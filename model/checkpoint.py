@@ -99,6 +99,9 @@ def save_checkpoint(path: str | Path, parts: ModelParts, *, overwrite: bool = Fa
     path = Path(path)
     if path.exists() and not overwrite:
         raise CheckpointError(f"{path}: already exists; pass overwrite=True to replace it")
+    if path.exists() and not path.is_dir():  # replaced only by a checkpoint folder's rename
+        raise CheckpointError(f"{path}: exists and is not a folder; refusing to replace it with "
+                              "a checkpoint folder")
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.parent / f".{path.name}.tmp-{uuid.uuid4().hex[:8]}"
     tmp.mkdir()

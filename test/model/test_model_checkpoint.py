@@ -60,6 +60,14 @@ def test_round_trip_is_exact(tiny: ModelConfig, tmp_path) -> None:
     save_checkpoint(path, parts, overwrite=True)
 
 
+def test_overwrite_refuses_a_file_in_the_way(tiny: ModelConfig, tmp_path) -> None:
+    (tmp_path / "ckpt").write_text("notes")
+    with pytest.raises(CheckpointError, match=r"ckpt: exists and is not a folder"):
+        save_checkpoint(tmp_path / "ckpt", build_model(tiny), overwrite=True)
+    assert (tmp_path / "ckpt").read_text() == "notes"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["ckpt"]  # nothing half-written
+
+
 def test_pickles_are_refused(tiny: ModelConfig, tmp_path) -> None:
     path = save_checkpoint(tmp_path / "ckpt", build_model(tiny))
     torch.save({"x": torch.zeros(1)}, path / "transformer.bin")
