@@ -157,7 +157,8 @@ def read_safetensors(file: Path) -> dict[str, torch.Tensor]:
 def check_state(expected: Mapping[str, torch.Tensor], got: Mapping[str, torch.Tensor],
                 where: str | Path, *, may_miss: Callable[[str], bool] = lambda _k: False,
                 may_ignore: Callable[[str], bool] = lambda _k: False) -> None:
-    """Raise CheckpointError naming missing, unexpected, mis-shaped and mis-typed tensors.
+    """Raise CheckpointError naming missing, unexpected, mis-shaped, mis-typed and non-finite
+    tensors.
 
     A floating-point tensor may be stored in another floating-point dtype (a bfloat16 Wan folder,
     a float32 checkpoint loaded in bfloat16): loading casts it. Another kind of dtype (an integer
@@ -169,8 +170,12 @@ def check_state(expected: Mapping[str, torch.Tensor], got: Mapping[str, torch.Te
     mistyped = [f"{k} {str(got[k].dtype).removeprefix('torch.')} (expected "
                 f"{_dtype_kind(expected[k])})" for k in expected
                 if k in got and _dtype_kind(got[k]) != _dtype_kind(expected[k])]
+    # NaN or inf in a weight (a run that diverged, a damaged export) would load and predict noise
+    nonfinite = [k for k in expected if k in got and got[k].is_floating_point()
+                 and not bool(torch.isfinite(got[k]).all())]
     problems = []
     for label, keys in (("mis-shaped", misshaped), ("wrong-dtype", mistyped),
+                        ("non-finite (NaN or inf)", nonfinite),
                         ("missing", missing), ("unexpected", unexpected)):
         if keys:
             more = f" and {len(keys) - 8} more" if len(keys) > 8 else ""

@@ -108,7 +108,7 @@ def test_key_errors_are_named(tiny: ModelConfig, tmp_path) -> None:
         load_checkpoint(path)
 
 
-def test_a_tensor_of_another_kind_of_dtype_is_refused(tiny: ModelConfig, tmp_path) -> None:
+def test_a_tensor_of_another_kind_of_dtype_or_not_finite_is_refused(tiny: ModelConfig, tmp_path) -> None:
     path = save_checkpoint(tmp_path / "ckpt", build_model(tiny))
     file = path / "transformer.safetensors"
     good = load_file(str(file))
@@ -116,6 +116,11 @@ def test_a_tensor_of_another_kind_of_dtype_is_refused(tiny: ModelConfig, tmp_pat
     with pytest.raises(CheckpointError, match=r"transformer\.safetensors: does not match the "
                        r"model: wrong-dtype tensor\(s\): proj_out.bias int64 \(expected "
                        r"floating point\)"):
+        load_checkpoint(path)
+    bad = good["proj_out.bias"].clone()
+    bad[0] = float("nan")
+    save_file({**good, "proj_out.bias": bad}, str(file))
+    with pytest.raises(CheckpointError, match=r"non-finite \(NaN or inf\) tensor\(s\): proj_out.bias"):
         load_checkpoint(path)
     # another floating-point width loads, cast (a bfloat16 Wan folder, say)
     save_file({**good, "proj_out.bias": good["proj_out.bias"].half()}, str(file))
