@@ -85,6 +85,24 @@ def copy_checkpoint(checkpoint: Path, out: Path, *, overwrite: bool) -> Path:
     return tmp
 
 
+def _swap_into_place(tmp: Path, out: Path) -> None:
+    """Rename ``tmp`` to ``out``; an earlier ``out`` is moved aside first and deleted only once
+    the new folder is in place (put back if the rename fails)."""
+    old = out.with_name(f".{out.name}.old")
+    if old.exists():
+        shutil.rmtree(old)
+    if out.exists():
+        out.rename(old)
+    try:
+        tmp.rename(out)
+    except OSError:
+        if old.exists():
+            old.rename(out)
+        raise
+    if old.exists():
+        shutil.rmtree(old)
+
+
 def _say(message: str) -> None:
     print(message, flush=True)
 
@@ -153,11 +171,13 @@ def run(args: argparse.Namespace) -> int:
             {"dataset": str(args.dataset), "cameras": cameras, "clip_every": args.clip_every,
              "init": None if args.init is None else str(args.init), **figures},
             indent=2) + "\n", encoding="utf-8")
-    except ModelError as error:
-        raise TinyDecoderCommandError(str(error)) from error
-    if args.out.exists():
-        shutil.rmtree(args.out)
-    tmp.rename(args.out)
+    except BaseException as error:
+        partial = args.out.with_name(f".{args.out.name}.partial")
+        shutil.rmtree(partial, ignore_errors=True)  # a copy half written is of no use
+        if isinstance(error, ModelError):
+            raise TinyDecoderCommandError(str(error)) from error
+        raise
+    _swap_into_place(tmp, args.out)
     held = figures["held_out"]
     print(f"wrote {args.checkpoint} with a tiny decoder to {args.out}: PSNR against "
           f"{figures['against']} {figures['train']:.2f} dB on {figures['clips']['train']} training clips"
