@@ -24,6 +24,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from bench import positive_int, require_paths
+
 
 def main(argv: list[str] | None = None) -> int:
     from dreamx_phi_ros.evaluation.candidates import read_candidate_set, set_choice
@@ -41,10 +43,11 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--horizon", type=int, default=None,
                         help="frames from the start, pose 0 included (default: each set's whole "
                              "recorded future, as `dreamx-phi eval --choice-horizon end`)")
-    parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--threads", type=positive_int, default=1)
     from dreamx_phi_ros.trained_on import camera_of
 
     args = parser.parse_args(argv)
+    require_paths(parser, model=args.model, candidates=args.candidates)
     args.camera = camera_of(args.model, args.camera)
     if args.horizon is not None and args.horizon < 2:
         parser.error(f"--horizon {args.horizon}: expected an int >= 2")

@@ -40,7 +40,7 @@ import numpy as np
 import torch
 from numpy.typing import NDArray
 
-from bench import add_model_arguments
+from bench import add_model_arguments, positive_int, require_paths
 
 RULES = ("psnr_end", "ssim_end", "psnr_tail", "latent_end", "psnr_change", "psnr_end_mean",
          "psnr_meanimage")
@@ -130,8 +130,9 @@ def main(argv: list[str] | None = None) -> int:
                         help="noise seeds (window w of a chain uses seed + w); the first one's "
                              "predictions give every single-seed rule")
     parser.add_argument("--tail", type=int, default=5, help="frames of `psnr_tail`")
-    parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--threads", type=positive_int, default=1)
     args = parser.parse_args(argv)
+    require_paths(parser, model=args.model, candidates=args.candidates)
     if args.tail < 1:
         parser.error(f"--tail {args.tail}: expected an int >= 1")
     if any(s < 0 for s in args.seeds) or len(set(args.seeds)) != len(args.seeds):

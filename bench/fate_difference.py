@@ -25,7 +25,7 @@ import numpy as np
 import torch
 from numpy.typing import NDArray
 
-from bench import add_model_arguments
+from bench import add_model_arguments, positive_int, require_paths
 
 
 def fate_region(a: NDArray[np.uint8], b: NDArray[np.uint8], threshold: float) -> NDArray[np.bool_]:
@@ -49,7 +49,7 @@ def add_region_arguments(parser: argparse.ArgumentParser, counted: str) -> None:
     parser.add_argument("--min-pixels", type=int, default=10,
                         help=f"{counted} whose fate region is smaller is not counted")
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--threads", type=positive_int, default=1)
     parser.add_argument("--steps", type=int, default=None,
                         help="sampling steps (default: the checkpoint's sampler; e.g. 10 to look "
                              "at a teacher)")
@@ -71,6 +71,7 @@ def main(argv: list[str] | None = None) -> int:
     from dreamx_phi_ros.trained_on import camera_of
 
     args = parser.parse_args(argv)
+    require_paths(parser, model=args.model, candidates=args.candidates)
     args.camera = camera_of(args.model, args.camera)
     if args.steps is not None and args.steps < 1:
         parser.error(f"--steps {args.steps}: expected an int >= 1")

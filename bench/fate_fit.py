@@ -31,6 +31,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from bench import require_paths
+
 
 def paired_starts(sources: Sequence[tuple[str, float, int] | None], every: int,
                   start_range: tuple[int, int | None], kinds: Sequence[str]
@@ -55,6 +57,7 @@ def paired_starts(sources: Sequence[tuple[str, float, int] | None], every: int,
 def main(argv: list[str] | None = None) -> int:
     from bench.fate_difference import add_region_arguments, fate_region, region_difference
     from dreamx_phi_ros.evaluation.models import load_model, vae_reconstruction
+    from dreamx_phi_ros.lerobot.errors import DatasetError
     from dreamx_phi_ros.train import LeRobotClips, TrainCommandError
     from model.data import Clip
 
@@ -78,6 +81,7 @@ def main(argv: list[str] | None = None) -> int:
     from dreamx_phi_ros.trained_on import camera_of, plan_poses_of
 
     args = parser.parse_args(argv)
+    require_paths(parser, model=args.model, dataset=args.dataset)
     args.camera = camera_of(args.model, args.camera)
     args.plan_poses = plan_poses_of(args.model, args.plan_poses)
     if args.every < 1:
@@ -94,7 +98,7 @@ def main(argv: list[str] | None = None) -> int:
                              cameras=[args.camera], size=model.image_size,
                              plan_poses=args.plan_poses)
         sources = clips.clip_sources()
-    except TrainCommandError as exc:
+    except (TrainCommandError, DatasetError) as exc:
         parser.error(str(exc))
 
     def drawn(c: Clip) -> tuple[np.ndarray, np.ndarray]:

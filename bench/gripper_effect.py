@@ -26,7 +26,7 @@ import argparse
 import numpy as np
 import torch
 
-from bench import add_model_arguments
+from bench import add_model_arguments, positive_int, require_paths
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -39,13 +39,14 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--start", type=int, default=0,
                         help="the window's first frame in the candidates' rollouts (default 0)")
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--threads", type=positive_int, default=1)
     parser.add_argument("--steps", type=int, default=None,
                         help="sampling steps (default: the checkpoint's sampler; e.g. 20 to look "
                              "at a teacher)")
     from dreamx_phi_ros.trained_on import camera_of
 
     args = parser.parse_args(argv)
+    require_paths(parser, model=args.model, candidates=args.candidates)
     args.camera = camera_of(args.model, args.camera)
     if args.start < 0:
         parser.error(f"--start {args.start}: expected a frame index >= 0")

@@ -37,7 +37,7 @@ import numpy as np
 import numpy.typing as npt
 import torch
 
-from bench import add_model_arguments
+from bench import add_model_arguments, positive_int, require_paths
 
 
 def red_centroid(frame: npt.NDArray[np.uint8], margin: int, min_px: int) -> npt.NDArray[np.float64] | None:
@@ -59,7 +59,7 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     add_model_arguments(parser)
     parser.add_argument("--red-margin", type=int, default=40)
-    parser.add_argument("--min-px", type=int, default=3)
+    parser.add_argument("--min-px", type=positive_int, default=3)
     parser.add_argument("--still-px", type=float, default=3.0)
     parser.add_argument("--chained", action="store_true", help="also score the chained prediction")
     parser.add_argument("--by-kind", action="store_true",
@@ -68,10 +68,11 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--steps", type=int, default=None,
                         help="sampling steps (default: the checkpoint's sampler; e.g. 20 to look "
                              "at a teacher quickly)")
-    parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--threads", type=positive_int, default=1)
     from dreamx_phi_ros.trained_on import camera_of
 
     args = parser.parse_args(argv)
+    require_paths(parser, model=args.model, candidates=args.candidates)
     args.camera = camera_of(args.model, args.camera)
     torch.set_num_threads(args.threads)
     model = load_model(args.model)

@@ -31,6 +31,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from bench import positive_int, require_paths
+
 
 def latent_region(region: np.ndarray, size: tuple[int, int]) -> np.ndarray:
     """A pixel region (H, W) as the latent tokens (h, w) that hold any of its pixels."""
@@ -51,6 +53,7 @@ def main(argv: list[str] | None = None) -> int:
     from bench.fate_difference import fate_region
     from bench.fate_fit import paired_starts
     from dreamx_phi_ros.evaluation.models import load_model
+    from dreamx_phi_ros.lerobot.errors import DatasetError
     from dreamx_phi_ros.train import LeRobotClips, TrainCommandError
     from model.sampler import add_noise, clean_from_velocity, teacher_sigmas
     from model.transformer import ti2v_timesteps
@@ -79,10 +82,11 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--min-pixels", type=int, default=10,
                         help="a pair whose fate region is smaller is not counted")
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--threads", type=positive_int, default=1)
     from dreamx_phi_ros.trained_on import camera_of, plan_poses_of
 
     args = parser.parse_args(argv)
+    require_paths(parser, model=args.model, dataset=args.dataset)
     args.camera = camera_of(args.model, args.camera)
     args.plan_poses = plan_poses_of(args.model, args.plan_poses)
     if args.every < 1:
@@ -99,7 +103,7 @@ def main(argv: list[str] | None = None) -> int:
                              cameras=[args.camera], size=model.image_size,
                              plan_poses=args.plan_poses)
         sources = clips.clip_sources()
-    except TrainCommandError as exc:
+    except (TrainCommandError, DatasetError) as exc:
         parser.error(str(exc))
     sc = model.config.sampler
     sigmas = [float(s) for s in teacher_sigmas(args.sigma_steps, sc.teacher_shift)[:-1]]

@@ -20,6 +20,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from bench import positive_int, require_paths
+
 
 def main(argv: list[str] | None = None) -> int:
     from dreamx_phi_ros.evaluation.candidates import read_candidate_set
@@ -34,10 +36,11 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--against", default="nominal")
     parser.add_argument("--camera", default=None,
                         help="default: the camera the model was trained on (angle if none)")
-    parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--threads", type=positive_int, default=1)
     from dreamx_phi_ros.trained_on import camera_of
 
     args = parser.parse_args(argv)
+    require_paths(parser, model=args.model, candidates=args.candidates)
     args.camera = camera_of(args.model, args.camera)
     torch.set_num_threads(args.threads)
     model = load_model(args.model)

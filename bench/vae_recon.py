@@ -22,6 +22,8 @@ import numpy as np
 import torch
 from safetensors.torch import load_file
 
+from bench import positive_int, require_paths
+
 
 def _psnr(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Per-frame PSNR of (T, H, W, 3) frames; inf for identical frames."""
@@ -37,13 +39,14 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--weights", type=Path, default=None,
                         help="VAE weights to load instead (a training checkpoint's "
                              "ema.safetensors or weights.safetensors)")
-    parser.add_argument("--clips", type=int, default=8)
+    parser.add_argument("--clips", type=positive_int, default=8)
     parser.add_argument("--camera", default=None,
                         help="default: the camera the model was trained on (angle if none)")
-    parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--threads", type=positive_int, default=1)
     from dreamx_phi_ros.trained_on import camera_of
 
     args = parser.parse_args(argv)
+    require_paths(parser, dataset=args.dataset, model=args.model, weights=args.weights)
     args.camera = camera_of(args.model, args.camera)
 
     from dreamx_phi_ros.evaluation.metrics import object_psnr
