@@ -14,6 +14,7 @@ from typing import Any
 
 import numpy as np
 
+from bench import positive_int
 from msg_adapters.compressed import array_to_compressed, compressed_to_array
 from msg_adapters.image import array_to_image, image_to_array
 from msg_adapters.pose import compose, matrices_to_posearray, posearray_to_matrices
@@ -31,7 +32,7 @@ def _time_us(fn: Callable[[], Any], repeat: int) -> tuple[float, float]:
 
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--repeat", type=int, default=200,
+    parser.add_argument("--repeat", type=positive_int, default=200,
                         help="timed runs per conversion; a tenth of it (at least 20) for jpeg and png")
     args = parser.parse_args(argv)
     rng = np.random.default_rng(0)
