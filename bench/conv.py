@@ -25,8 +25,10 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from bench import positive_int
 from bench.model import plans
 from model.config import preset
+from model.errors import ModelConfigError
 from model.fast_norm import use_diffusers_rms_norm, use_fast_rms_norm
 from model.onednn import onednn_available, use_native_conv3d, use_onednn_conv3d
 from model.predictor import Predictor
@@ -45,15 +47,18 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--kernel", choices=sorted(_KERNELS), default="conv",
                         help="which two kernels to compare (default: conv)")
     parser.add_argument("--preset", default="sim-small")
-    parser.add_argument("--repeats", type=int, default=8, help="pairs of runs for K = 1")
-    parser.add_argument("--repeats-many", type=int, default=3, help="pairs of runs for K = 8")
-    parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--repeats", type=positive_int, default=8, help="pairs of runs for K = 1")
+    parser.add_argument("--repeats-many", type=positive_int, default=3, help="pairs of runs for K = 8")
+    parser.add_argument("--threads", type=positive_int, default=1)
     args = parser.parse_args(argv)
+    try:
+        cfg = preset(args.preset)
+    except ModelConfigError as exc:
+        parser.error(f"--preset: {exc}")
     if not onednn_available():
         print("this PyTorch build has no oneDNN: nothing to compare")
         return 1
     torch.set_num_threads(args.threads)
-    cfg = preset(args.preset)
     pr = Predictor.from_config(cfg, onednn=args.kernel == "norm", fast_norm=False)
     old, new, switch_module = _KERNELS[args.kernel]
     frame = np.random.default_rng(0).integers(0, 256, (*pr.image_size, 3), dtype=np.uint8)

@@ -35,9 +35,11 @@ from tqdm import tqdm
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from bench import positive_int
 from model.actions import pose_matrices
 from model.checkpoint import ModelParts
 from model.config import ModelConfig, preset
+from model.errors import ModelConfigError
 from model.onednn import use_native_conv3d, use_onednn_conv3d
 from model.predictor import Predictor
 from model.tiny_decoder import TinyDecoder, TinyDecoderConfig
@@ -159,8 +161,8 @@ def bench_preset(name: str, repeats: int, bar: tqdm, teacher_steps: int = 50,
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--presets", nargs="+", default=["tiny", "sim-small"])
-    parser.add_argument("--repeats", type=int, default=2)
-    parser.add_argument("--threads", type=int, default=torch.get_num_threads())
+    parser.add_argument("--repeats", type=positive_int, default=2)
+    parser.add_argument("--threads", type=positive_int, default=torch.get_num_threads())
     parser.add_argument("--teacher-steps", type=int, default=50,
                         help="steps of the teacher rollout (0 skips it)")
     parser.add_argument("--conv", choices=("onednn", "native"), default="onednn",
@@ -169,6 +171,13 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--decoder", choices=("full", "tiny"), default="full",
                         help="decode with the VAE's decoder or a tiny decoder")
     args = parser.parse_args(argv)
+    if args.teacher_steps < 0:
+        parser.error(f"--teacher-steps {args.teacher_steps}: expected an int >= 0 (0 skips it)")
+    for name in args.presets:  # before any timing, not after the presets before it
+        try:
+            preset(name)
+        except ModelConfigError as exc:
+            parser.error(f"--presets: {exc}")
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
     bar = tqdm(total=1 + 8 * len(args.presets), desc="bench", leave=False)

@@ -43,3 +43,17 @@ def test_train_fsdp_help_starts_no_torchrun(monkeypatch: pytest.MonkeyPatch,
         train_fsdp.main(["--help"])
     assert exit_.value.code == 0
     assert "FSDP against DDP" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize(("argv", "message"), [
+    (["--repeats", "0"], "argument --repeats: 0: expected an int >= 1"),
+    (["--threads", "0"], "argument --threads: 0: expected an int >= 1"),
+    (["--teacher-steps", "-1"], "--teacher-steps -1: expected an int >= 0"),
+    (["--presets", "tiny", "bogus"], "--presets: unknown model preset 'bogus'"),
+])
+def test_model_bench_refuses_bad_arguments_before_timing(
+        argv: list[str], message: str, capsys: pytest.CaptureFixture[str]) -> None:
+    with pytest.raises(SystemExit) as exit_:
+        model_bench.main(argv)
+    assert exit_.value.code == 2
+    assert message in capsys.readouterr().err
