@@ -19,8 +19,10 @@ from pathlib import Path
 
 import torch
 
+from bench import positive_int
 from model.config import preset
 from model.data import SyntheticClips
+from model.errors import ModelConfigError
 from model.trainer import recipe, train
 
 
@@ -68,15 +70,20 @@ def _step_times(out: Path) -> list[float]:
     return [json.loads(line)["step_s"] for line in lines if "step_s" in json.loads(line)]
 
 
-def main() -> None:
+def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--presets", nargs="+", default=["tiny", "sim-small"])
-    parser.add_argument("--steps", type=int, default=5)
-    parser.add_argument("--batch-size", type=int, default=2)
-    parser.add_argument("--clips", type=int, default=4)
-    parser.add_argument("--threads", type=int, default=1,
+    parser.add_argument("--steps", type=positive_int, default=5)
+    parser.add_argument("--batch-size", type=positive_int, default=2)
+    parser.add_argument("--clips", type=positive_int, default=4)
+    parser.add_argument("--threads", type=positive_int, default=1,
                         help="torch threads (1 is fastest for these sizes on a shared CPU)")
-    args = parser.parse_args()
+    args = parser.parse_args(argv)
+    for name in args.presets:  # before any run, not after the presets before it
+        try:
+            preset(name)
+        except ModelConfigError as exc:
+            parser.error(f"--presets: {exc}")
     torch.set_num_threads(args.threads)
     print(f"torch {torch.__version__}, {args.threads} threads")
     with tempfile.TemporaryDirectory() as tmp:
