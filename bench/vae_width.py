@@ -22,8 +22,10 @@ from typing import Any
 
 import torch
 
+from bench import positive_int
 from model.config import preset
 from model.data import SyntheticClips
+from model.errors import ModelConfigError
 from model.trainer import TrainConfig, _vae_loss
 from model.vae import build_vae, frames_to_video
 
@@ -34,14 +36,19 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--widths", type=int, nargs="+", default=[12, 24, 32])
     parser.add_argument("--batch-size", type=int, default=2)
     parser.add_argument("--steps", type=int, default=3, help="timed steps per width")
-    parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--threads", type=positive_int, default=2)
     parser.add_argument("--object-weight", type=float, default=3.0,
                         help="the VAE stage's --vae-object-weight (default 3, as round H)")
     args = parser.parse_args(argv)
     if args.steps < 1 or args.batch_size < 1 or any(w < 1 for w in args.widths):
         parser.error("--steps, --batch-size and every width must be >= 1")
+    if not args.object_weight >= 0:
+        parser.error(f"--object-weight {args.object_weight}: expected a number >= 0")
+    try:
+        mc = preset(args.preset)
+    except ModelConfigError as exc:
+        parser.error(f"--preset: {exc}")
     torch.set_num_threads(args.threads)
-    mc = preset(args.preset)
     clips = SyntheticClips(args.batch_size, frames=mc.max_frames, height=mc.height,
                            width=mc.width, arms=len(mc.arm_names))
     rows = list(range(args.batch_size))

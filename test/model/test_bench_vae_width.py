@@ -19,3 +19,16 @@ def test_vae_width_prints_each_width(capsys: pytest.CaptureFixture[str]) -> None
 def test_vae_width_refuses_a_zero_width() -> None:
     with pytest.raises(SystemExit):
         vae_width.main(["--preset", "tiny", "--widths", "0"])
+
+
+@pytest.mark.parametrize(("argv", "message"), [
+    (["--threads", "0"], "argument --threads: 0: expected an int >= 1"),
+    (["--object-weight", "-1"], "--object-weight -1.0: expected a number >= 0"),
+    (["--preset", "bogus"], "--preset: unknown model preset 'bogus'"),
+])
+def test_vae_width_refuses_bad_arguments(argv: list[str], message: str,
+                                         capsys: pytest.CaptureFixture[str]) -> None:
+    with pytest.raises(SystemExit) as exit_:
+        vae_width.main(argv)
+    assert exit_.value.code == 2
+    assert message in capsys.readouterr().err
