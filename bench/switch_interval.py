@@ -19,17 +19,25 @@ import time
 
 import numpy as np
 
+from bench import positive_int, require_paths
 
-def main() -> None:
+
+def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--checkpoint", default="dreamx_phi_ros/default_model")
     parser.add_argument("--intervals-ms", type=float, nargs=2, default=(5.0, 0.25))
-    parser.add_argument("--repeats", type=int, default=3, help="alternations of the intervals")
-    parser.add_argument("--rollouts", type=int, default=4, help="rollouts per interval per repeat")
+    parser.add_argument("--repeats", type=positive_int, default=3, help="alternations of the intervals")
+    parser.add_argument("--rollouts", type=positive_int, default=4, help="rollouts per interval per repeat")
     parser.add_argument("--busy-ms", type=float, default=3.0)
     parser.add_argument("--rate", type=float, default=30.0)
-    parser.add_argument("--threads", type=int, default=1, help="PyTorch CPU threads")
-    args = parser.parse_args()
+    parser.add_argument("--threads", type=positive_int, default=1, help="PyTorch CPU threads")
+    args = parser.parse_args(argv)
+    require_paths(parser, checkpoint=args.checkpoint)
+    if not all(ms > 0 for ms in args.intervals_ms):
+        parser.error(f"--intervals-ms {args.intervals_ms}: expected two intervals > 0")
+    if not args.rate > 0 or not args.busy_ms >= 0:
+        parser.error(f"--rate {args.rate}, --busy-ms {args.busy_ms}: expected a rate > 0 and a "
+                     "busy time >= 0")
 
     import torch
 
