@@ -21,6 +21,7 @@ from typing import cast
 
 import numpy as np
 
+from bench import positive_int
 from dreamx_phi_ros.lerobot.bag import Bag
 from dreamx_phi_ros.lerobot.decode import header_stamp_ns
 from dreamx_phi_ros.lerobot.episode import _to_picture
@@ -119,23 +120,28 @@ def _encode_limit(dataset: Path, video: VideoConfig) -> tuple[int, float, float]
     return total, seconds, cpu
 
 
-def main() -> None:
+def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--bags", nargs="*", type=Path, default=None)
-    parser.add_argument("--count", type=int, default=4, help="synthetic bags")
+    parser.add_argument("--count", type=positive_int, default=4, help="synthetic bags")
     parser.add_argument("--frames", type=int, default=150, help="frames per synthetic bag")
-    parser.add_argument("--height", type=int, default=480)
-    parser.add_argument("--width", type=int, default=640)
-    parser.add_argument("--workers", type=int, default=2)
+    parser.add_argument("--height", type=positive_int, default=480)
+    parser.add_argument("--width", type=positive_int, default=640)
+    parser.add_argument("--workers", type=positive_int, default=2)
     parser.add_argument("--vcodec", choices=("libsvtav1", "h264"), default="libsvtav1")
     parser.add_argument("--format", choices=("v2.1", "v3.0"), default="v3.0")
     parser.add_argument(
         "--encoder-threads",
-        type=int,
+        type=positive_int,
         default=None,
         help="threads per encoder in the converter (the limit keeps the default)",
     )
-    args = parser.parse_args()
+    args = parser.parse_args(argv)
+    if args.frames < 2:
+        parser.error(f"--frames {args.frames}: expected an int >= 2 (an episode has 2 frames or more)")
+    for bag in args.bags or []:
+        if not bag.is_dir():
+            parser.error(f"--bags {bag}: not a bag folder")
 
     from dreamx_phi_ros.cli import main as cli
 

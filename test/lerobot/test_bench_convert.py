@@ -59,3 +59,30 @@ def test_lerobot_load_answers_help_without_lerobot(capsys: pytest.CaptureFixture
         main(["--help"])
     assert exit_.value.code == 0
     assert "<owner>/<name>" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize(("argv", "message"), [
+    (["--count", "0"], "argument --count: 0: expected an int >= 1"),
+    (["--frames", "1"], "--frames 1: expected an int >= 2"),
+    (["--height", "-5"], "argument --height: -5: expected an int >= 1"),
+    (["--workers", "0"], "argument --workers: 0: expected an int >= 1"),
+    (["--encoder-threads", "0"], "argument --encoder-threads: 0: expected an int >= 1"),
+])
+def test_convert_bench_refuses_bad_sizes_before_writing_bags(
+        argv: list[str], message: str, capsys: pytest.CaptureFixture[str]) -> None:
+    from bench.convert import main
+
+    with pytest.raises(SystemExit) as exit_:
+        main(argv)
+    assert exit_.value.code == 2
+    assert message in capsys.readouterr().err
+
+
+def test_convert_bench_refuses_a_bag_that_is_no_folder(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    from bench.convert import main
+
+    with pytest.raises(SystemExit) as exit_:
+        main(["--bags", str(tmp_path / "missing")])
+    assert exit_.value.code == 2
+    assert f"--bags {tmp_path / 'missing'}: not a bag folder" in capsys.readouterr().err
