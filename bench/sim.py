@@ -15,22 +15,28 @@ import time
 from pathlib import Path
 
 from dreamx_phi_ros.sim.config import BagConfig, RecordConfig, RenderConfig, SceneConfig
+from dreamx_phi_ros.sim.errors import SimError
 
 
 def _bag_mb(path: Path) -> float:
     return sum(f.stat().st_size for f in path.iterdir()) / 1e6
 
 
-def main() -> None:
+def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--episodes", type=int, default=2, help="episodes per task")
     parser.add_argument("--record-every", type=int, default=RecordConfig().record_every)
     parser.add_argument("--height", type=int, default=RenderConfig().height)
     parser.add_argument("--width", type=int, default=RenderConfig().width)
     parser.add_argument("--candidates", action="store_true", help="also time a candidate set")
-    args = parser.parse_args()
+    args = parser.parse_args(argv)
     if args.episodes < 1 or args.record_every < 1:
         parser.error("--episodes and --record-every: expected ints >= 1")
+    try:
+        render = RenderConfig(height=args.height, width=args.width)
+    except SimError as exc:
+        parser.error(f"--height, --width: {exc}")
+    record = RecordConfig(record_every=args.record_every)
 
     from dreamx_phi_ros.sim.candidates import CandidateConfig, write_candidates
     from dreamx_phi_ros.sim.episode import command
@@ -41,8 +47,6 @@ def main() -> None:
     from dreamx_phi_ros.sim.world import World
 
     ensure_headless_gl()
-    render = RenderConfig(height=args.height, width=args.width)
-    record = RecordConfig(record_every=args.record_every)
     bag = BagConfig()
     print(f"cameras {list(render.cameras)} at {render.height}x{render.width}, rgb+depth+mask, "
           f"every {record.record_every} control step(s) "
