@@ -78,7 +78,7 @@ def rss_mib() -> float:
     return float("nan")
 
 
-def main() -> None:
+def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--plans", type=int, default=50, help="plans in the overhead run")
     parser.add_argument("--seconds", type=float, default=20.0, help="length of the load run")
@@ -96,9 +96,18 @@ def main() -> None:
     parser.add_argument("--multi-threaded", type=int, default=0, metavar="N",
                         help="spin the node on a MultiThreadedExecutor of N threads instead of "
                              "its own executor (the node's before; docs/budgets.md)")
-    args = parser.parse_args()
+    args = parser.parse_args(argv)
     if args.plans < 1:
         parser.error(f"--plans {args.plans}: expected an int >= 1")
+    if not args.overhead_only and not args.seconds > 0:
+        parser.error(f"--seconds {args.seconds}: expected a load run > 0 s (or --overhead-only)")
+    if args.frames < 2:
+        parser.error(f"--frames {args.frames}: expected a plan horizon >= 2")
+    if not args.model_ms >= 0 or min(args.size) < 1:
+        parser.error(f"--model-ms {args.model_ms:g}, --size {args.size[0]} {args.size[1]}: expected a "
+                     "latency >= 0 and a size of at least 1x1")
+    if args.checkpoint and not os.path.exists(args.checkpoint):
+        parser.error(f"--checkpoint {args.checkpoint}: no such file or folder")
     if args.multi_threaded < 0:
         parser.error(f"--multi-threaded {args.multi_threaded}: expected a thread count >= 1 "
                      "(0: the node's own executor)")

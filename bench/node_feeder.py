@@ -64,6 +64,9 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     if args.camera_hz <= 0 or args.plan_hz <= 0 or args.horizon < 1:
         parser.error("--camera-hz and --plan-hz must be > 0 and --horizon >= 1")
+    if not args.seconds > 0 or not args.wait >= 0:
+        parser.error(f"--seconds {args.seconds}, --wait {args.wait}: expected a run > 0 s and a "
+                     "wait >= 0 s")
 
     import rclpy
     from geometry_msgs.msg import PoseArray

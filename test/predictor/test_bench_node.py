@@ -46,3 +46,29 @@ def test_bench_node_refuses_an_overhead_run_of_no_plans() -> None:
                             capture_output=True, text=True, timeout=60, env=env, cwd=ROOT)
     assert result.returncode == 2  # refused before any node starts: no percentile of nothing
     assert "--plans 0: expected an int >= 1" in result.stderr
+
+
+@pytest.mark.parametrize(("argv", "message"), [
+    (["--seconds", "0"], "--seconds 0.0: expected a load run > 0 s (or --overhead-only)"),
+    (["--frames", "1"], "--frames 1: expected a plan horizon >= 2"),
+    (["--model-ms", "-5"], "--model-ms -5, --size 96 128: expected a latency >= 0"),
+    (["--size", "0", "0"], "--model-ms 50, --size 0 0: expected a latency >= 0"),
+    (["--checkpoint", "missing_model"], "--checkpoint missing_model: no such file or folder"),
+])
+def test_bench_node_refuses_bad_arguments_before_any_node_starts(
+        argv: list[str], message: str, capsys: pytest.CaptureFixture[str]) -> None:
+    from bench import node
+
+    with pytest.raises(SystemExit) as exit_:
+        node.main(argv)  # --size 0 0 waited 30 s for a rollout, then aborted
+    assert exit_.value.code == 2
+    assert message in capsys.readouterr().err
+
+
+def test_bench_node_feeder_refuses_a_run_of_no_time(capsys: pytest.CaptureFixture[str]) -> None:
+    from bench import node_feeder
+
+    with pytest.raises(SystemExit) as exit_:
+        node_feeder.main(["--seconds", "0"])
+    assert exit_.value.code == 2
+    assert "--seconds 0.0, --wait 30.0: expected a run > 0 s" in capsys.readouterr().err
