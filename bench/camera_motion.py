@@ -56,12 +56,13 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     if not args.window > 0:
         parser.error(f"--window must be positive, got {args.window}")
+    for bag in args.bags:  # all of them before the first is read
+        if not (bag / "metadata.yaml").is_file():
+            parser.error(f"{bag} is not a rosbag2 folder (no metadata.yaml)")
     totals: dict[str, list[float]] = defaultdict(list)
     windows: dict[str, list[float]] = defaultdict(list)
     print(f"{'bag':48s} {'camera':12s} {'turn':>7s} {'move':>7s} {'in window':>10s}")
     for bag in args.bags:
-        if not bag.is_dir():
-            parser.error(f"{bag} is not a rosbag2 folder")
         poses = read_poses(bag)
         if not poses:
             parser.error(f"{bag} has no /observation/CAM/pose topic")

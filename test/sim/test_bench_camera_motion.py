@@ -31,3 +31,13 @@ def test_the_sample_bags_cameras_are_fixed(capsys: pytest.CaptureFixture[str]) -
 def test_a_missing_bag_folder_is_refused(tmp_path: Path) -> None:
     with pytest.raises(SystemExit):
         camera_motion.main([str(tmp_path / "missing")])
+
+
+def test_a_folder_that_is_no_bag_is_refused_before_any_bag_is_read(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    with pytest.raises(SystemExit) as exit_:
+        camera_motion.main([str(BAGS / "transfer_cube_clean_seed0000"), str(tmp_path)])
+    assert exit_.value.code == 2
+    out, err = capsys.readouterr()
+    assert out == ""  # no row of the first bag, no header
+    assert f"{tmp_path} is not a rosbag2 folder (no metadata.yaml)" in err
