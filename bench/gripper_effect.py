@@ -40,7 +40,7 @@ def main(argv: list[str] | None = None) -> int:
                         help="the window's first frame in the candidates' rollouts (default 0)")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--threads", type=positive_int, default=1)
-    parser.add_argument("--steps", type=int, default=None,
+    parser.add_argument("--steps", type=positive_int, default=None,
                         help="sampling steps (default: the checkpoint's sampler; e.g. 20 to look "
                              "at a teacher)")
     from dreamx_phi_ros.trained_on import camera_of

@@ -70,3 +70,10 @@ def test_object_following_refuses_an_object_of_no_pixels(
         capsys: pytest.CaptureFixture[str]) -> None:
     assert "argument --min-px: 0: expected an int >= 1" in _refused(
         "object_following", [*ON_CANDIDATES, "--min-px", "0"], capsys)
+
+
+@pytest.mark.parametrize("name", ["gripper_effect", "object_following"])
+def test_no_sampling_steps_are_refused_by_name(name: str,
+                                               capsys: pytest.CaptureFixture[str]) -> None:
+    err = _refused(name, [*ON_CANDIDATES, "--steps", "0"], capsys)
+    assert "argument --steps: 0: expected an int >= 1" in err  # not after the model loaded
