@@ -77,3 +77,13 @@ def test_no_sampling_steps_are_refused_by_name(name: str,
                                                capsys: pytest.CaptureFixture[str]) -> None:
     err = _refused(name, [*ON_CANDIDATES, "--steps", "0"], capsys)
     assert "argument --steps: 0: expected an int >= 1" in err  # not after the model loaded
+
+
+def test_the_results_benches_refuse_a_missing_file_and_a_negative_tie(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    results = str(ROOT / "dreamx_phi_ros" / "default_model" / "results.json")
+    assert "--tie-db -1.0: expected a number >= 0" in _refused(
+        "choice_margins", [results, "--tie-db", "-1"], capsys)
+    for name in ("choice_margins", "pool_eval"):
+        assert f"{tmp_path / 'results.json'}: [Errno 2]" in _refused(
+            name, [str(tmp_path / "results.json")], capsys)
