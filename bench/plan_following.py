@@ -4,7 +4,7 @@
         --candidates data/cands_heldout/*/ --kind grasp_offset --against nominal
 
 For each candidate set, d_true = true(kind) - true(against) and d_pred = pred(kind) -
-pred(against) over frames 1..T of one window (pixels, 0-255). It prints the mean absolute size
+pred(against) over frames 1..T-1 of one window (pixels, 0-255). It prints the mean absolute size
 of both, their correlation (does the prediction move the right way?) and the gain
 <d_pred, d_true> / <d_true, d_true> (how much of the way: 1 = the whole true difference, 0 = the
 prediction ignores the perturbation). Action faithfulness (``dreamx-phi eval``) needs the
