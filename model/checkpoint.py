@@ -98,7 +98,8 @@ def save_checkpoint(path: str | Path, parts: ModelParts, *, overwrite: bool = Fa
     of a checkpoint whose VAE the copy keeps)."""
     path = Path(path)
     if path.exists() and not overwrite:
-        raise CheckpointError(f"{path}: already exists; pass overwrite=True (--overwrite on the command line) to replace it")
+        raise CheckpointError(f"{path}: already exists; pass overwrite=True (--overwrite on the "
+                              "command line) to replace it")
     if path.exists() and not path.is_dir():  # replaced only by a checkpoint folder's rename
         raise CheckpointError(f"{path}: exists and is not a folder; refusing to replace it with "
                               "a checkpoint folder")
