@@ -176,13 +176,13 @@ def main(argv: list[str] | None = None) -> None:
         peak_mb = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024
         self_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
         # one bag, or --workers 1: the converter runs in this process, no worker's peak to show
-        workers = f"worker {peak_mb:.0f} MB, " if peak_mb > 0 else "no worker process, "
+        workers = f"worker {peak_mb:.0f} MiB, " if peak_mb > 0 else "no worker process, "
         print(
             f"convert --workers {args.workers} ({args.vcodec}, {args.format}): {frames} video "
             f"frames of {info['features'][keys[0]]['shape'][:2]} from {len(bags)} bag(s), "
             f"{mb:.1f} MB, in {elapsed:.2f} s -> {frames / elapsed:.1f} frames/s, "
             f"{mb / elapsed:.1f} MB/s, {cpu / frames * 1e3:.1f} CPU ms/frame; peak RSS: "
-            f"{workers}main {self_mb:.0f} MB"
+            f"{workers}main {self_mb:.0f} MiB"
         )
         video = VideoConfig(vcodec=args.vcodec)
         n, seconds, enc_cpu = _encode_limit(out, video)
