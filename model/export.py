@@ -117,7 +117,7 @@ def export_training_checkpoint(folder: str | Path, out: str | Path, *,
     if init is not None:
         parts = load_checkpoint(init)
     else:
-        parts = build_model(preset(str(config.get("model"))), seed=int(config.get("seed", 0)))
+        parts = build_model(preset(str(config.get("model"))), seed=_whole(config, "seed", folder))
     file = folder / ("ema.safetensors" if weights == "ema" else "weights.safetensors")
     if not file.is_file():
         raise CheckpointError(f"{file}: missing; the checkpoint is incomplete")
@@ -132,7 +132,7 @@ def export_training_checkpoint(folder: str | Path, out: str | Path, *,
         for k, p in expected.items():
             p.copy_(tensors[k].to(p.dtype))
     model_config = _stage_config(parts.config, config, folder)
-    horizon = int(config.get("max_frames", 0))  # the run's --frames (older runs: absent, 0)
+    horizon = _whole(config, "max_frames", folder)  # the run's --frames (older runs: absent, 0)
     if horizon and horizon != model_config.max_frames:
         model_config = dataclasses.replace(model_config, max_frames=horizon)
     if isinstance(state.get("trained_on"), dict):  # how the run read its clips (newer runs)
@@ -144,3 +144,13 @@ def export_training_checkpoint(folder: str | Path, out: str | Path, *,
     return save_checkpoint(out, dataclasses.replace(parts, config=model_config,
                                                     transformer=transformer),
                            overwrite=overwrite)
+
+
+def _whole(config: dict[str, object], key: str, folder: Path) -> int:
+    """``config[key]`` of a run's state.json as an int (0 when absent); a CheckpointError naming
+    the file and key when it is not a whole number."""
+    value = config.get(key, 0)
+    if isinstance(value, bool) or not isinstance(value, int):
+        raise CheckpointError(f"{folder}: state.json config {key}={value!r}; expected a whole "
+                              "number (a damaged checkpoint? resume from an earlier one)")
+    return value

@@ -228,6 +228,10 @@ def test_a_damaged_weights_file_is_named_by_with_vae_and_export(tmp_path, capsys
     assert f"{step / 'ema.safetensors'}: not a valid safetensors file" in capsys.readouterr().err
     assert not (tmp_path / "x").exists()
     assert not (tmp_path / "y").exists()
+    (step / "state.json").write_text(
+        '{"step": 1, "config": {"stage": "teacher", "model": "tiny", "seed": "zero"}}')
+    assert main(["model", "export", str(step), str(tmp_path / "y")]) == 2
+    assert "state.json config seed='zero'; expected a whole number" in capsys.readouterr().err
 
 
 def test_copies_that_keep_the_vae_keep_the_tiny_decoder(tmp_path, capsys) -> None:
