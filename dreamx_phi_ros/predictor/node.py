@@ -19,6 +19,7 @@ import json
 import sys
 import threading
 import time
+import traceback
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
@@ -409,7 +410,7 @@ class PredictorNode(Node):
             except Exception as error:  # the model's errors are handled in _run; this is ours
                 if not self.context.ok():
                     return  # shutting down: a publisher refused
-                self.get_logger().error(f"serving plans failed: {error!r}")
+                self.get_logger().error(f"serving plans failed: {error!r}\n{traceback.format_exc()}")
                 self.counters.add("serve_errors")
 
     def close(self, timeout_s: float = 60.0) -> bool:
