@@ -22,6 +22,7 @@ import shutil
 from pathlib import Path
 
 from dreamx_phi_ros.errors import DreamXError
+from dreamx_phi_ros.folders import replace_folder
 
 
 class TinyDecoderCommandError(DreamXError):
@@ -83,24 +84,6 @@ def copy_checkpoint(checkpoint: Path, out: Path, *, overwrite: bool) -> Path:
         shutil.rmtree(tmp)
     shutil.copytree(checkpoint, tmp, ignore=shutil.ignore_patterns(TINY_DECODER_DIR))
     return tmp
-
-
-def _swap_into_place(tmp: Path, out: Path) -> None:
-    """Rename ``tmp`` to ``out``; an earlier ``out`` is moved aside first and deleted only once
-    the new folder is in place (put back if the rename fails)."""
-    old = out.with_name(f".{out.name}.old")
-    if old.exists():
-        shutil.rmtree(old)
-    if out.exists():
-        out.rename(old)
-    try:
-        tmp.rename(out)
-    except OSError:
-        if old.exists():
-            old.rename(out)
-        raise
-    if old.exists():
-        shutil.rmtree(old)
 
 
 def _say(message: str) -> None:
@@ -177,7 +160,7 @@ def run(args: argparse.Namespace) -> int:
         if isinstance(error, ModelError):
             raise TinyDecoderCommandError(str(error)) from error
         raise
-    _swap_into_place(tmp, args.out)
+    replace_folder(tmp, args.out)
     held = figures["held_out"]
     print(f"wrote {args.checkpoint} with a tiny decoder to {args.out}: PSNR against "
           f"{figures['against']} {figures['train']:.2f} dB on {figures['clips']['train']} training clips"

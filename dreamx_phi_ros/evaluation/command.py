@@ -22,6 +22,7 @@ from dreamx_phi_ros.evaluation.config import EvalConfig, EvalError
 from dreamx_phi_ros.evaluation.frames import frame_quality, held_out_clips
 from dreamx_phi_ros.evaluation.models import action_blind, load_model, with_teacher_sampler
 from dreamx_phi_ros.evaluation.report import bars, contact_sheet, markdown, plot_psnr
+from dreamx_phi_ros.folders import replace_folder
 from dreamx_phi_ros.trained_on import frame_period_for, trained_on_of, warn_frame_period
 
 
@@ -162,18 +163,7 @@ def evaluate(student_path: Path, out: Path, config: EvalConfig, *, teacher_path:
         results["seconds"] = time.perf_counter() - started
         (tmp / "results.json").write_text(json.dumps(results, indent=2) + "\n", encoding="utf-8")
         (tmp / "results.md").write_text(markdown(results), encoding="utf-8")
-        if out.exists():  # moved aside until the new results are in place, then removed
-            old = out.with_name(f".{out.name}.old-{os.getpid()}")
-            shutil.rmtree(old, ignore_errors=True)
-            out.rename(old)
-            try:
-                os.replace(tmp, out)
-            except BaseException:
-                old.rename(out)
-                raise
-            shutil.rmtree(old, ignore_errors=True)
-        else:
-            os.replace(tmp, out)
+        replace_folder(tmp, out)  # earlier results stay until the new ones are in place
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
     return results

@@ -339,25 +339,27 @@ def test_a_fit_starts_from_another_tiny_decoder_and_weighs_the_object(
 
 def test_the_new_copy_takes_the_place_of_the_old_one_only_once_it_is_renamed(
         tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
-    from dreamx_phi_ros.tiny_decoder_cli import _swap_into_place
+    import os
+
+    from dreamx_phi_ros.folders import replace_folder
 
     out, tmp = tmp_path / "out", tmp_path / ".out.partial"
     out.mkdir()
     (out / "a").write_text("old")
     tmp.mkdir()
     (tmp / "a").write_text("new")
-    _swap_into_place(tmp, out)
+    replace_folder(tmp, out)
     assert (out / "a").read_text() == "new"
     assert sorted(p.name for p in tmp_path.iterdir()) == ["out"]
     tmp.mkdir()
-    real = Path.rename
+    real = os.replace
 
-    def failing(self: Path, target: Path) -> Path:
-        if self == tmp:
+    def failing(src: Path, dst: Path) -> None:
+        if Path(src) == tmp:
             raise OSError("no space left")
-        return real(self, target)
+        real(src, dst)
 
-    monkeypatch.setattr(Path, "rename", failing)
+    monkeypatch.setattr(os, "replace", failing)
     with pytest.raises(OSError, match="no space left"):
-        _swap_into_place(tmp, out)
+        replace_folder(tmp, out)
     assert (out / "a").read_text() == "new"  # the earlier copy is back in place
